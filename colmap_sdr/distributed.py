@@ -35,6 +35,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.cluster.vq import kmeans2
 from scipy.sparse import linalg as spla
+from threadpoolctl import threadpool_limits
 from tqdm import tqdm
 
 from .graph import adjacency, connected_components, validate_edges
@@ -77,6 +78,11 @@ class DistributedOptions:
     scheduler_address: str | None = None  # Dask scheduler, e.g. "tcp://host:8786"
     client: Any | None = None  # a dask.distributed.Client; takes precedence over the address
     max_retries: int = 2  # resubmissions of a patch whose worker raised or was lost
+    # BLAS/OpenMP threads inside one patch SDR. The executor already runs one patch per core;
+    # letting every worker's BLAS spawn a thread per core as well oversubscribes the machine
+    # (measured: n = 1000, 19 patches, 2 cores: 72.5 s with the BLAS default, 12.0 s with 1).
+    # None leaves the libraries' own setting.
+    threads_per_patch: int | None = 1
     show_progress: bool = True  # tqdm bar over the patch SDRs
     random_seed: int = 0  # seeds the k-means of the spectral bisection
     stitch_tolerance: float = 1e-8  # Clarabel's gap and feasibility tolerances for (3.3)
@@ -95,6 +101,10 @@ class DistributedOptions:
             raise ValueError(f"executor={self.executor!r} but expected 'process', 'dask' or 'serial'")
         if self.num_workers is not None and (not isinstance(self.num_workers, int) or self.num_workers < 1):
             raise ValueError(f"num_workers={self.num_workers!r} but expected None or a positive integer")
+        if self.threads_per_patch is not None and (
+            not isinstance(self.threads_per_patch, int) or self.threads_per_patch < 1
+        ):
+            raise ValueError(f"threads_per_patch={self.threads_per_patch!r} but expected None or a positive integer")
         if not isinstance(self.max_retries, int) or self.max_retries < 0:
             raise ValueError(f"max_retries={self.max_retries!r} but expected a non-negative integer")
         if self.executor == "dask" and self.client is None and not self.scheduler_address:
@@ -552,9 +562,11 @@ def _solve_patch(
     directions: np.ndarray,
     num_nodes: int,
     options: LocationOptions,
+    threads: int | None,
 ) -> LocationResult:
     """One patch SDR; module level so that process pools and Dask can pickle it."""
-    return (solver or estimate_locations)(edges, directions, num_nodes, options)
+    with threadpool_limits(limits=threads):
+        return (solver or estimate_locations)(edges, directions, num_nodes, options)
 
 
 def _run_process_pool(tasks: list[tuple], options: DistributedOptions, bar: tqdm) -> list[LocationResult | None]:
@@ -660,7 +672,9 @@ def solve_patches(
     for patch in patches:
         inside = _induced(patch, edges, member)
         local = np.searchsorted(patch, edges[inside])
-        tasks.append((options.patch_solver, local, directions[inside], int(patch.size), options.local))
+        tasks.append(
+            (options.patch_solver, local, directions[inside], int(patch.size), options.local, options.threads_per_patch)
+        )
     executor = options.executor
     if executor == "process" and (options.num_workers == 1 or len(tasks) == 1):
         executor = "serial"  # a pool of one only adds start-up and pickling
