@@ -72,6 +72,11 @@ class DistributedOptions:
     # their best-connected neighbours; the rest of the budget is overlap with other patches.
     core_fraction: float = 0.5
     min_patch_size: int = 4  # rigid components with fewer nodes are not used as patches
+    # A disconnected patch graph G_P (section 3.1): "extend" grows the patches outside its main
+    # component by their 1-hop neighbourhoods until G_P is connected (falling back to "largest"
+    # when that stops helping); "largest" keeps the component covering most nodes at once.
+    disconnected_patch_graph: Literal["extend", "largest"] = "extend"
+    max_extension_rounds: int = 3  # 1-hop extensions tried before falling back to "largest"
     local: LocationOptions = field(default_factory=LocationOptions)  # SDR (2.6) per patch
     executor: Literal["process", "dask", "serial"] = "process"  # where the patch SDRs run
     num_workers: int | None = None  # process pool size; None: all cores
@@ -105,6 +110,12 @@ class DistributedOptions:
             not isinstance(self.threads_per_patch, int) or self.threads_per_patch < 1
         ):
             raise ValueError(f"threads_per_patch={self.threads_per_patch!r} but expected None or a positive integer")
+        if self.disconnected_patch_graph not in ("extend", "largest"):
+            raise ValueError(
+                f"disconnected_patch_graph={self.disconnected_patch_graph!r} but expected 'extend' or 'largest'"
+            )
+        if not isinstance(self.max_extension_rounds, int) or self.max_extension_rounds < 0:
+            raise ValueError(f"max_extension_rounds={self.max_extension_rounds!r} but expected a non-negative integer")
         if not isinstance(self.max_retries, int) or self.max_retries < 0:
             raise ValueError(f"max_retries={self.max_retries!r} but expected a non-negative integer")
         if self.executor == "dask" and self.client is None and not self.scheduler_address:
@@ -278,14 +289,27 @@ def rigid_patches(
     *,
     dim: int = 3,
     min_patch_size: int = 4,
+    disconnected: Literal["extend", "largest"] = "extend",
+    max_extension_rounds: int = 3,
 ) -> tuple[list[np.ndarray], np.ndarray]:
     """Rigid patches and the patch graph (section 3.1, second paragraph).
 
     The maximal parallel rigid components of every part's induced subgraph become the patches;
     components below ``min_patch_size`` nodes and patches contained in another are removed; the
-    patch graph joins patches sharing at least two nodes. Patches without such an overlap are
-    removed, and, when the patch graph is disconnected, its largest connected component (most
-    nodes covered) is kept: the first of the two remedies the seed names.
+    patch graph joins patches sharing at least two nodes. When the patch graph is disconnected
+    the seed names two remedies, both available through ``disconnected``:
+
+    - ``"extend"``: every patch outside the main component (the one covering most nodes) is
+      extended by its 1-hop neighbourhood in the whole graph and replaced by the maximal rigid
+      component of the extension that contains it, for up to ``max_extension_rounds`` rounds or
+      until the patch graph is connected. Extended patches may exceed the partition's size bound.
+      The main component's patches are left alone: growing them would enlarge the costliest
+      SDRs, and the other patches grow towards them anyway.
+    - ``"largest"``: the connected component covering most nodes is kept.
+
+    ``"extend"`` falls back to ``"largest"`` when a round grows no patch (the graph itself is
+    not rigid across the gap) or the rounds run out. Patches without a sufficient overlap with
+    any other are removed in the end, as in the seed.
 
     Parameters
     ----------
@@ -295,6 +319,8 @@ def rigid_patches(
         Node sets from :func:`partition_graph`.
     dim : int
     min_patch_size : int
+    disconnected : {"extend", "largest"}
+    max_extension_rounds : int
 
     Returns
     -------
@@ -303,30 +329,102 @@ def rigid_patches(
     patch_edges : ndarray of int64, shape (q, 2)
         Edges (i, j), i < j, of the connected patch graph over ``patches``.
     """
+    if disconnected not in ("extend", "largest"):
+        raise ValueError(f"disconnected={disconnected!r} but expected 'extend' or 'largest'")
     edges, num_nodes = validate_edges(edges, num_nodes)
     member = np.zeros(num_nodes, dtype=bool)
     found: dict[tuple[int, ...], np.ndarray] = {}
     for part in parts:
         part = np.asarray(part, dtype=np.int64)
-        inside = edges[_induced(part, edges, member)]
-        if inside.size == 0:
-            continue
-        local = np.searchsorted(part, inside)
-        for comp in maximal_rigid_components(part.size, local, dim=dim):
-            if comp.size >= min_patch_size:
-                nodes = part[comp]
+        for nodes in _rigid_components_within(part, edges, member, dim):
+            if nodes.size >= min_patch_size:
                 found.setdefault(tuple(nodes.tolist()), nodes)
-    candidates = sorted(found.values(), key=lambda p: (-p.size, p.tolist()))
-    # Drop patches contained in another: a subset adds no information to the stitching.
-    kept: list[np.ndarray] = []
-    if candidates:
-        overlap = patch_overlaps(candidates, num_nodes)
-        for i, p in enumerate(candidates):
-            row = overlap.getrow(i)
-            bigger = row.indices[(row.indices < i) & (row.data >= p.size)]
-            if not np.any(np.isin(bigger, [k for k, _ in kept])):
-                kept.append((i, p))
-    return patch_graph([p for _, p in kept], num_nodes)
+    patches = _drop_contained(list(found.values()), num_nodes)
+    if disconnected == "extend":
+        patches = _extend_until_connected(num_nodes, edges, patches, dim, max_extension_rounds)
+    return patch_graph(patches, num_nodes)
+
+
+def _rigid_components_within(
+    nodes: np.ndarray, edges: np.ndarray, member: np.ndarray, dim: int
+) -> list[np.ndarray]:
+    """Maximal rigid components (global node ids) of the subgraph induced by sorted ``nodes``."""
+    inside = edges[_induced(nodes, edges, member)]
+    if inside.size == 0:
+        return []
+    local = np.searchsorted(nodes, inside)
+    return [nodes[comp] for comp in maximal_rigid_components(nodes.size, local, dim=dim)]
+
+
+def _drop_contained(patches: list[np.ndarray], num_nodes: int) -> list[np.ndarray]:
+    """Distinct patches, largest first, without those contained in another.
+
+    A subset adds no information to the stitching.
+    """
+    unique = {tuple(p.tolist()): p for p in patches}
+    candidates = sorted(unique.values(), key=lambda p: (-p.size, p.tolist()))
+    if not candidates:
+        return []
+    overlap = patch_overlaps(candidates, num_nodes)
+    kept: list[int] = []
+    for i, p in enumerate(candidates):
+        row = overlap.getrow(i)
+        bigger = row.indices[(row.indices < i) & (row.data >= p.size)]
+        if not np.any(np.isin(bigger, kept)):
+            kept.append(i)
+    return [candidates[i] for i in kept]
+
+
+def _patch_components(patches: list[np.ndarray], num_nodes: int) -> tuple[np.ndarray, np.ndarray, int]:
+    """Patch-graph edges (overlap >= 2), component labels, and the label covering most nodes.
+
+    Isolated patches are components of their own and lose to any component with an edge.
+    """
+    overlap = sp.triu(patch_overlaps(patches, num_nodes), k=1).tocoo()
+    sufficient = overlap.data >= _MIN_OVERLAP
+    pairs = np.stack([overlap.row[sufficient], overlap.col[sufficient]], axis=1).astype(np.int64)
+    _, labels = connected_components(len(patches), pairs)
+    covered = np.zeros(labels.max() + 1)
+    for label in np.unique(labels):
+        members = np.flatnonzero(labels == label)
+        if members.size > 1:
+            covered[label] = np.unique(np.concatenate([patches[i] for i in members])).size
+    return pairs, labels, int(np.argmax(covered))
+
+
+def _extend_until_connected(
+    num_nodes: int, edges: np.ndarray, patches: list[np.ndarray], dim: int, max_rounds: int
+) -> list[np.ndarray]:
+    """The seed's second remedy: grow the patches outside the main component of G_P by 1 hop."""
+    adj = adjacency(num_nodes, edges)
+    member = np.zeros(num_nodes, dtype=bool)
+    for round_ in range(max_rounds):
+        if len(patches) <= 1:
+            return patches
+        _, labels, main = _patch_components(patches, num_nodes)
+        outside = np.flatnonzero(labels != main)
+        if outside.size == 0:
+            return patches
+        grown = list(patches)
+        grew = 0
+        for i in outside:
+            patch = patches[i]
+            extended = _extend(patch, adj, num_nodes)
+            # The patch is rigid, so it lies within one maximal rigid component of any
+            # subgraph containing its edges: the component holding all of it.
+            for comp in _rigid_components_within(extended, edges, member, dim):
+                if comp.size > patch.size and np.all(np.isin(patch, comp, assume_unique=True)):
+                    grown[i] = comp
+                    grew += 1
+                    break
+        logger.info(
+            "patch graph: %d components; extension round %d grew %d of %d patches outside the main one",
+            labels.max() + 1, round_ + 1, grew, outside.size,
+        )
+        if grew == 0:
+            break
+        patches = _drop_contained(grown, num_nodes)
+    return patches
 
 
 def patch_graph(patches: list[np.ndarray], num_nodes: int) -> tuple[list[np.ndarray], np.ndarray]:
@@ -334,7 +432,7 @@ def patch_graph(patches: list[np.ndarray], num_nodes: int) -> tuple[list[np.ndar
 
     Patches without such an overlap cannot be registered (3.2) and are removed; of a
     disconnected graph the connected component covering most nodes is kept (the first remedy
-    of section 3.1; the seed never met a disconnected G_P).
+    of section 3.1; :func:`rigid_patches` tries the second one first).
 
     Parameters
     ----------
@@ -351,19 +449,10 @@ def patch_graph(patches: list[np.ndarray], num_nodes: int) -> tuple[list[np.ndar
     """
     if len(patches) <= 1:
         return list(patches), np.empty((0, 2), dtype=np.int64)
-    overlap = sp.triu(patch_overlaps(patches, num_nodes), k=1).tocoo()
-    sufficient = overlap.data >= _MIN_OVERLAP
-    pairs = np.stack([overlap.row[sufficient], overlap.col[sufficient]], axis=1).astype(np.int64)
+    pairs, labels, best = _patch_components(patches, num_nodes)
     if pairs.size == 0:
         logger.warning("no two of the %d rigid patches share %d nodes; keeping the largest", len(patches), _MIN_OVERLAP)
         return patches[:1], np.empty((0, 2), dtype=np.int64)
-    _, labels = connected_components(len(patches), pairs)
-    # Isolated patches have no edge; they are their own components and lose to any pair.
-    counts = np.zeros(labels.max() + 1)
-    for label in np.unique(labels):
-        covered = np.unique(np.concatenate([patches[i] for i in np.flatnonzero(labels == label)]))
-        counts[label] = covered.size if np.sum(labels == label) > 1 else 0
-    best = int(np.argmax(counts))
     keep = np.flatnonzero(labels == best)
     if keep.size < len(patches):
         logger.warning(
@@ -744,7 +833,10 @@ def estimate_locations_distributed(
     logger.info("partition ... done in %.2f s: %d parts of %d nodes", timings["partition"], len(parts), n)
 
     start = time.perf_counter()
-    patches, patch_edges = rigid_patches(n, edges, parts, dim=dim, min_patch_size=options.min_patch_size)
+    patches, patch_edges = rigid_patches(
+        n, edges, parts, dim=dim, min_patch_size=options.min_patch_size,
+        disconnected=options.disconnected_patch_graph, max_extension_rounds=options.max_extension_rounds,
+    )
     timings["rigid_patches"] = time.perf_counter() - start
     logger.info(
         "rigid patches ... done in %.2f s: %d patches, %d patch-graph edges",
@@ -757,7 +849,8 @@ def estimate_locations_distributed(
     logger.info("patch SDRs ... done in %.2f s", timings["patch_sdrs"])
     failed = sum(r is None for r in solved)
     if failed:
-        # A failed patch leaves the patch graph; recompute its connected part without it.
+        # A failed patch leaves the patch graph; recompute its connected part without it (the
+        # largest component: extending patches now would mean solving new SDRs).
         good = [p for p, r in zip(patches, solved) if r is not None]
         results = [r for r in solved if r is not None]
         kept, patch_edges = patch_graph(good, n)

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from colmap_sdr import DistributedOptions, DistributedStatus, estimate_locations, estimate_locations_distributed
+from colmap_sdr import distributed
 from colmap_sdr.distributed import (
     partition_graph,
     pairwise_patch_signs,
@@ -19,6 +20,7 @@ from colmap_sdr.distributed import (
 )
 from colmap_sdr.locations import LocationOptions, SolverStatus
 from colmap_sdr.metrics import nrmse
+from colmap_sdr.rigidity import maximal_rigid_components
 from colmap_sdr.synthetic import erdos_renyi_edges, noisy_directions, random_rigid_graph
 
 
@@ -170,14 +172,65 @@ def test_rigid_patches_drop_contained_patches_and_build_the_patch_graph():
     np.testing.assert_array_equal(patch_edges, [[0, 1]])
 
 
-def test_disconnected_patch_graph_keeps_the_largest_connected_part():
-    # Two cliques sharing a single node: a flexible graph, no overlap of two nodes is possible.
+@pytest.mark.parametrize("remedy", ["extend", "largest"])
+def test_disconnected_patch_graph_keeps_the_largest_connected_part(remedy):
+    # Two cliques sharing a single node: a flexible graph, no overlap of two nodes is possible,
+    # so extending the patches cannot help and both remedies keep the larger side.
     big, small = np.arange(0, 12), np.arange(11, 19)
     edges = np.array([(i, j) for block in (big, small) for i in block for j in block if i < j])
     edges = np.unique(edges, axis=0)
-    patches, patch_edges = rigid_patches(19, edges, [big, small])
+    patches, patch_edges = rigid_patches(19, edges, [big, small], disconnected=remedy)
     assert [p.tolist() for p in patches] == [big.tolist()]
     assert patch_edges.shape == (0, 2)
+
+
+def _bridged_bodies(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Two dense bodies A (35 nodes) and B (25 nodes) joined by a rigid bridge.
+
+    Three nodes of B each have three edges into A, so A's rigid component extended by one hop
+    takes them in; given A and B as parts, the patches A and B share no node.
+    """
+    a, b = np.arange(0, 35), np.arange(35, 60)
+    body_a = np.array([(i, j) for i in a for j in a if i < j and rng.random() < 0.5])
+    body_b = np.array([(i, j) for i in b for j in b if i < j and rng.random() < 0.6])
+    bridge = np.array([(int(x), int(y)) for y in (35, 36, 37) for x in rng.choice(a, 3, replace=False)])
+    edges = np.unique(np.sort(np.concatenate([body_a, body_b, bridge]), axis=1), axis=0)
+    return edges, a, b
+
+
+def test_disconnected_patch_graph_is_connected_by_one_hop_extensions():
+    edges, a, b = _bridged_bodies(np.random.default_rng(4))
+    assert len(maximal_rigid_components(60, edges)) == 1  # the whole graph is rigid
+    patches, patch_edges = rigid_patches(60, edges, [a, b], disconnected="largest")
+    assert [p.tolist() for p in patches] == [a.tolist()]
+    patches, patch_edges = rigid_patches(60, edges, [a, b], disconnected="extend")
+    assert len(patches) == 2
+    np.testing.assert_array_equal(patch_edges, [[0, 1]])
+    np.testing.assert_array_equal(np.unique(np.concatenate(patches)), np.arange(60))
+    # A is the main component and stays; B grows by the A nodes its bridge reaches.
+    assert any(np.array_equal(p, a) for p in patches)
+    grown = next(p for p in patches if not np.array_equal(p, a))
+    assert set(b.tolist()) < set(grown.tolist())
+    assert np.intersect1d(grown, a).size >= 2
+    # No rounds allowed: the extension is never tried and the larger side is kept.
+    patches, _ = rigid_patches(60, edges, [a, b], disconnected="extend", max_extension_rounds=0)
+    assert [p.tolist() for p in patches] == [a.tolist()]
+
+
+@pytest.mark.parametrize(("remedy", "located"), [("extend", 60), ("largest", 35)])
+def test_disconnected_patch_graph_remedies_end_to_end(monkeypatch, remedy, located):
+    rng = np.random.default_rng(4)
+    edges, a, b = _bridged_bodies(rng)
+    truth = rng.normal(size=(60, 3))
+    # The partition is forced to the two bodies: spectral bisection would not cut this graph
+    # into parts without a shared node, and the remedies are what is under test.
+    monkeypatch.setattr(distributed, "partition_graph", lambda *args, **kwargs: [a, b])
+    options = _serial(max_patch_size=40, disconnected_patch_graph=remedy)
+    result = estimate_locations_distributed(edges, truth[edges[:, 0]] - truth[edges[:, 1]], 60, options)
+    assert np.sum(~np.isnan(result.locations[:, 0])) == located
+    assert result.status is (DistributedStatus.SOLVED if located == 60 else DistributedStatus.PARTIAL)
+    kept = ~np.isnan(result.locations[:, 0])
+    assert _congruence_residual(result.locations[kept], truth[kept]) < 1e-5
 
 
 def test_disconnected_patch_graph_end_to_end_reports_dropped_nodes():
@@ -337,6 +390,9 @@ def test_a_patch_failing_every_try_is_dropped_after_the_retries(noisy_instance, 
         ({"max_retries": -1}, "max_retries"),
         ({"num_workers": 0}, "num_workers"),
         ({"core_fraction": 1.5}, "core_fraction"),
+        ({"disconnected_patch_graph": "drop"}, "disconnected_patch_graph"),
+        ({"max_extension_rounds": -1}, "max_extension_rounds"),
+        ({"threads_per_patch": 0}, "threads_per_patch"),
     ],
 )
 def test_bad_options_raise(kwargs, message):
