@@ -396,8 +396,7 @@ def _extend_until_connected(
     num_nodes: int, edges: np.ndarray, patches: list[np.ndarray], dim: int, max_rounds: int
 ) -> list[np.ndarray]:
     """The seed's second remedy: grow the patches outside the main component of G_P by 1 hop."""
-    adj = adjacency(num_nodes, edges)
-    member = np.zeros(num_nodes, dtype=bool)
+    adj = member = None  # built at the first disconnected round: G_P is usually connected
     for round_ in range(max_rounds):
         if len(patches) <= 1:
             return patches
@@ -405,6 +404,9 @@ def _extend_until_connected(
         outside = np.flatnonzero(labels != main)
         if outside.size == 0:
             return patches
+        if adj is None:
+            adj = adjacency(num_nodes, edges)
+            member = np.zeros(num_nodes, dtype=bool)
         grown = list(patches)
         grew = 0
         for i in outside:
