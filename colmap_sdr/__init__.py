@@ -1,24 +1,109 @@
 """colmap-sdr: global structure from motion by the semidefinite relaxation of
-Ozyesil, Singer & Basri, "Stable Camera Motion Estimation Using Convex Programming" (2015)."""
+Ozyesil, Singer & Basri, "Stable Camera Motion Estimation Using Convex Programming" (2015).
 
-from .errors import ReconstructionError
-from .locations import (
-    AdmmOptions,
-    LocationOptions,
-    LocationProblem,
-    LocationResult,
-    LowRankOptions,
-    SolverStatus,
-    estimate_locations,
-)
-from .metrics import nrmse
-from .database import ViewGraphOptions, read_view_graph
-from .rotations import RotationOptions, RotationResult, RotationStatus, OutlierRule, estimate_rotations
-from .lines import LineOptions, LineResult, LineSolver, LineStatus, estimate_lines
-from .rigidity import is_parallel_rigid, maximal_rigid_components, parallel_rigidity_matrix
-from .evaluate import CameraPoses, EvaluationResult, evaluate_reconstruction, load_reference
-from .distributed import DistributedOptions, DistributedResult, DistributedStatus, estimate_locations_distributed
-from .mapper import MapperOptions, MapperReport, MapperResult, global_mapping, run_mapper
-from .reconstruct import ExtractionOptions, MatchingOptions, ReconstructOptions, map_database, reconstruct
+The public names load lazily (PEP 562): ``import colmap_sdr`` is cheap, and importing the
+numerical core (``colmap_sdr.core``, ``colmap_sdr.motion``, ``colmap_sdr.locations``) never loads
+pycolmap. See ``docs/architecture.md`` for the layout.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
 
 __version__ = "0.1.0"
+
+# Public name -> module that defines it, in the order of the seed's Table 1.
+_PUBLIC = {
+    "Status": "core.status",
+    "ReconstructionError": "errors",
+    "nrmse": "core.metrics",
+    "ViewGraph": "core.view_graph",
+    # images and database (pycolmap)
+    "ExtractionOptions": "colmap.features",
+    "MatchingOptions": "colmap.features",
+    "ViewGraphOptions": "colmap.database",
+    "read_view_graph": "colmap.database",
+    # camera motion
+    "RotationOptions": "motion.rotations",
+    "RotationResult": "motion.rotations",
+    "RotationStop": "motion.rotations",
+    "OutlierRule": "motion.rotations",
+    "estimate_rotations": "motion.rotations",
+    "LineOptions": "motion.lines",
+    "LineResult": "motion.lines",
+    "LineSolver": "motion.lines",
+    "estimate_lines": "motion.lines",
+    "is_parallel_rigid": "motion.rigidity",
+    "maximal_rigid_components": "motion.rigidity",
+    "parallel_rigidity_matrix": "motion.rigidity",
+    # locations
+    "AdmmOptions": "locations.problem",
+    "LocationOptions": "locations.problem",
+    "LocationProblem": "locations.problem",
+    "LocationResult": "locations.problem",
+    "LowRankOptions": "locations.problem",
+    "estimate_locations": "locations.estimate",
+    "DistributedOptions": "locations.distributed",
+    "DistributedResult": "locations.distributed",
+    "estimate_locations_distributed": "locations.distributed",
+    # pipeline
+    "MapperOptions": "pipeline.options",
+    "ReconstructOptions": "pipeline.options",
+    "MapperReport": "pipeline.mapper",
+    "MapperResult": "pipeline.mapper",
+    "global_mapping": "pipeline.mapper",
+    "run_mapper": "pipeline.mapper",
+    "map_database": "pipeline.reconstruct",
+    "reconstruct": "pipeline.reconstruct",
+    # evaluation
+    "CameraPoses": "evaluation.evaluate",
+    "EvaluationResult": "evaluation.evaluate",
+    "evaluate_reconstruction": "evaluation.evaluate",
+    "load_reference": "evaluation.evaluate",
+}
+
+# Names of the previous release, kept for one release: the four status enums are one now.
+_RENAMED = {
+    "SolverStatus": ("core.status", "Status"),
+    "LineStatus": ("core.status", "Status"),
+    "DistributedStatus": ("core.status", "Status"),
+    "RotationStatus": ("motion.rotations", "RotationStop"),
+}
+
+__all__ = sorted(_PUBLIC) + ["__version__"]
+
+
+def __getattr__(name: str) -> Any:
+    if name in _PUBLIC:
+        value = getattr(importlib.import_module(f".{_PUBLIC[name]}", __name__), name)
+    elif name in _RENAMED:
+        module, target = _RENAMED[name]
+        value = getattr(importlib.import_module(f".{module}", __name__), target)
+    else:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    globals()[name] = value  # later lookups skip __getattr__
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_PUBLIC))
+
+
+if TYPE_CHECKING:  # static checkers and IDEs see the names eagerly
+    from .colmap.database import ViewGraphOptions, read_view_graph
+    from .colmap.features import ExtractionOptions, MatchingOptions
+    from .core.metrics import nrmse
+    from .core.status import Status
+    from .core.view_graph import ViewGraph
+    from .errors import ReconstructionError
+    from .evaluation.evaluate import CameraPoses, EvaluationResult, evaluate_reconstruction, load_reference
+    from .locations.distributed import DistributedOptions, DistributedResult, estimate_locations_distributed
+    from .locations.estimate import estimate_locations
+    from .locations.problem import AdmmOptions, LocationOptions, LocationProblem, LocationResult, LowRankOptions
+    from .motion.lines import LineOptions, LineResult, LineSolver, estimate_lines
+    from .motion.rigidity import is_parallel_rigid, maximal_rigid_components, parallel_rigidity_matrix
+    from .motion.rotations import OutlierRule, RotationOptions, RotationResult, RotationStop, estimate_rotations
+    from .pipeline.mapper import MapperReport, MapperResult, global_mapping, run_mapper
+    from .pipeline.options import MapperOptions, ReconstructOptions
+    from .pipeline.reconstruct import map_database, reconstruct

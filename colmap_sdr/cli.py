@@ -19,8 +19,8 @@ logger = logging.getLogger("colmap_sdr")
 def _demo(args: argparse.Namespace) -> int:
     """Solve a synthetic location problem (seed section 5.1) and print the errors."""
     from .locations import LocationOptions, estimate_locations
-    from .metrics import nrmse
-    from .synthetic import noisy_directions, random_rigid_graph
+    from .core.metrics import nrmse
+    from .locations.synthetic import noisy_directions, random_rigid_graph
 
     if args.num_images < 4:
         raise ValueError(f"--num_images={args.num_images} but at least 4 are needed")
@@ -52,7 +52,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     """Compare a reconstruction with reference cameras and print the errors."""
     import json
 
-    from .evaluate import evaluate_reconstruction, plot_evaluation
+    from .evaluation.evaluate import evaluate_reconstruction, plot_evaluation
 
     result = evaluate_reconstruction(args.reconstruction, args.reference)
     print(result.summary())
@@ -100,8 +100,9 @@ def _reconstruct(args: argparse.Namespace) -> int:
     import tempfile
     from pathlib import Path
 
-    from .presets import build_options
-    from .reconstruct import reconstruct, synthesize_scene
+    from .pipeline.presets import build_options
+    from .colmap.scene import synthesize_scene
+    from .pipeline.reconstruct import reconstruct
 
     overrides = _reconstruct_overrides(args)
     truth = None
@@ -125,7 +126,7 @@ def _reconstruct(args: argparse.Namespace) -> int:
     print(f"{len(models)} model(s) in {output_path / 'sparse'}/<k>/, "
           f"report {output_path / 'report.json'}")
     if truth is not None:
-        from .evaluate import evaluate_reconstruction, plot_evaluation
+        from .evaluation.evaluate import evaluate_reconstruction, plot_evaluation
 
         evaluation = evaluate_reconstruction(models[0], truth)
         print("Against the synthetic truth (similarity-aligned, scene units):")
@@ -138,8 +139,8 @@ def _mapper(args: argparse.Namespace) -> int:
     """The drop-in for ``colmap global_mapper`` on an existing database."""
     from pathlib import Path
 
-    from .presets import build_options
-    from .reconstruct import map_database
+    from .pipeline.presets import build_options
+    from .pipeline.reconstruct import map_database
 
     overrides = {"mapper": _scheduler_overrides(args)} if args.scheduler is not None else None
     options = build_options(args.preset, args.config, overrides).mapper
@@ -153,7 +154,7 @@ def _mapper(args: argparse.Namespace) -> int:
 
 def _add_options_flags(parser: argparse.ArgumentParser) -> None:
     """--preset, --config, --overwrite and --scheduler, shared by reconstruct and mapper."""
-    from .presets import PRESETS
+    from .pipeline.presets import PRESETS
 
     parser.add_argument("--preset", default="default", choices=sorted(PRESETS),
                         help="named option set (configs/<preset>.toml holds the same values)")

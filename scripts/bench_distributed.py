@@ -41,10 +41,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _benchmarks import markdown_table, peak_rss_mib, write_section  # noqa: E402
 
 from colmap_sdr import estimate_locations, nrmse  # noqa: E402
-from colmap_sdr.distributed import DistributedOptions, estimate_locations_distributed  # noqa: E402
-from colmap_sdr.graph import degrees, require_connected  # noqa: E402
-from colmap_sdr.rigidity import maximal_rigid_components  # noqa: E402
-from colmap_sdr.synthetic import noisy_directions, random_rigid_graph  # noqa: E402
+from colmap_sdr.locations.distributed import DistributedOptions, estimate_locations_distributed  # noqa: E402
+from colmap_sdr.core.graph import degrees, require_connected  # noqa: E402
+from colmap_sdr.motion.rigidity import maximal_rigid_components  # noqa: E402
+from colmap_sdr.locations.synthetic import noisy_directions, random_rigid_graph  # noqa: E402
 
 # The seed's Table 3: (sigma, p) -> (Full, Dist.) NRMSE, n = 200, N_max = 70.
 SEED_TABLE3 = {

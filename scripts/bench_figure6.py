@@ -42,16 +42,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _benchmarks import markdown_table, peak_rss_mib, write_section  # noqa: E402
 from bench_rotations import pycolmap_rotations, reconstruction_from_database  # noqa: E402
 
-from colmap_sdr.database import ViewGraphOptions, read_view_graph  # noqa: E402
-from colmap_sdr.datasets import load_strecha_ground_truth  # noqa: E402
-from colmap_sdr.lines import LineOptions, estimate_lines  # noqa: E402
-from colmap_sdr.rotations import (  # noqa: E402
+from colmap_sdr.colmap.database import ViewGraphOptions, read_view_graph  # noqa: E402
+from colmap_sdr.evaluation.datasets import load_strecha_ground_truth  # noqa: E402
+from colmap_sdr.motion.lines import LineOptions, estimate_lines  # noqa: E402
+from colmap_sdr.motion.rotations import (  # noqa: E402
     RotationOptions,
     aligned_rotation_errors_deg,
     estimate_rotations,
     project_to_so3,
 )
-from colmap_sdr.view_graph import ViewGraph  # noqa: E402
+from colmap_sdr.core.view_graph import ViewGraph  # noqa: E402
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 STRECHA_ROOT = REPO_ROOT.parent / "shared" / "datasets" / "strecha"

@@ -24,14 +24,14 @@ import time
 import numpy as np
 
 from _benchmarks import markdown_table, peak_rss_mib, write_section
-from colmap_sdr.lines import (
+from colmap_sdr.motion.lines import (
     LineOptions,
     estimate_lines,
     pca_planes,
     s_reaper_clarabel,
     s_reaper_irls,
 )
-from colmap_sdr.view_graph import ViewGraph
+from colmap_sdr.core.view_graph import ViewGraph
 
 
 def plane_samples(

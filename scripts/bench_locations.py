@@ -10,7 +10,7 @@ Each part prints its table and rewrites its own section of BENCHMARKS.md.
 Readings of the seed where it is silent (section 5.1):
 * Graphs: "random parallel rigid graphs with average degree n/4 and minimum degree 3n/100" is
   read as an Erdos-Renyi graph with that average degree in which one random node keeps only
-  3n/100 of its edges (``colmap_sdr.synthetic.random_rigid_graph``); one graph per n is fixed,
+  3n/100 of its edges (``colmap_sdr.locations.synthetic.random_rigid_graph``); one graph per n is fixed,
   and locations and noise are redrawn in every trial, as the seed says.
 * NRMSE (5.2) after a least-squares fit of translation, scale and sign.
 * Figure 5: densities theta = 2m / (n (n - 1)) of Erdos-Renyi graphs, redrawn until parallel rigid.
@@ -32,8 +32,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _benchmarks import markdown_table, peak_rss_mib, write_section  # noqa: E402
 
 from colmap_sdr import AdmmOptions, LocationOptions, estimate_locations, nrmse  # noqa: E402
-from colmap_sdr.rigidity import is_parallel_rigid  # noqa: E402
-from colmap_sdr.synthetic import (  # noqa: E402
+from colmap_sdr.motion.rigidity import is_parallel_rigid  # noqa: E402
+from colmap_sdr.locations.synthetic import (  # noqa: E402
     erdos_renyi_edges,
     noisy_directions,
     random_rigid_graph,

@@ -84,7 +84,7 @@ CASES = (
 def measure(case: str, num_nodes: int, what: str, seed: int) -> dict:
     """One measurement in this process: seconds, peak RSS and the answer."""
     from colmap_sdr import is_parallel_rigid, maximal_rigid_components
-    from colmap_sdr.rigidity import _RIGID_EIGENVALUE_MIN, _rigidity_eigenvalue
+    from colmap_sdr.motion.rigidity import _RIGID_EIGENVALUE_MIN, _rigidity_eigenvalue
 
     n, edges = make_graph(case, num_nodes, seed)
     base_mib = peak_rss_mib()
@@ -93,7 +93,7 @@ def measure(case: str, num_nodes: int, what: str, seed: int) -> dict:
         messages: list[str] = []
         handler = logging.Handler()
         handler.emit = lambda record: messages.append(record.getMessage())
-        log = logging.getLogger("colmap_sdr.rigidity")
+        log = logging.getLogger("colmap_sdr.motion.rigidity")
         log.addHandler(handler)
         log.setLevel(logging.INFO)
         answer: object = [bool(is_parallel_rigid(n, edges, dim=DIM, random_seed=seed)), messages]

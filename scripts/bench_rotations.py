@@ -33,9 +33,9 @@ from scipy.spatial.transform import Rotation
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _benchmarks import markdown_table, peak_rss_mib, write_section  # noqa: E402
 
-from colmap_sdr.database import ViewGraphOptions, read_view_graph  # noqa: E402
-from colmap_sdr.datasets import load_strecha_ground_truth  # noqa: E402
-from colmap_sdr.rotations import (  # noqa: E402
+from colmap_sdr.colmap.database import ViewGraphOptions, read_view_graph  # noqa: E402
+from colmap_sdr.evaluation.datasets import load_strecha_ground_truth  # noqa: E402
+from colmap_sdr.motion.rotations import (  # noqa: E402
     RotationOptions,
     aligned_rotation_errors_deg,
     estimate_rotations,

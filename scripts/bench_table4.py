@@ -4,14 +4,14 @@ For each of fountain-P11 and Herz-Jesus-P25, one database (``data/<scene>/databa
 ``scripts/build_strecha_database.py``: SIFT, exhaustive matching, verification with relative
 poses, one shared PINHOLE camera from ``K.txt``) is mapped by
 
-- ``colmap_sdr.mapper`` with the SDR (2.6) and, as the baseline, with LS (2.2) locations;
+- ``colmap_sdr.pipeline.mapper`` with the SDR (2.6) and, as the baseline, with LS (2.2) locations;
 - ``pycolmap.global_mapping`` (GLOMAP);
 - ``pycolmap.incremental_mapping``.
 
 Each run gets its own copy of the database in a temporary folder, so no run can modify the shared
 one (its SHA-256 is checked before and after). The largest model of each run is aligned to the
 Strecha ground truth by the least-squares similarity of the camera centres
-(``colmap_sdr.evaluate``); the table gives registered images, centre errors in metres, rotation
+(``colmap_sdr.evaluation.evaluate``); the table gives registered images, centre errors in metres, rotation
 errors in degrees, the NRMSE (5.2) and the mapper wall time (matching excluded, model writing
 included for all three). The rows "before BA" evaluate the location stage's raw centres
 (``MapperResult.sdr_locations``). The seed's Table 4 figures are printed beside ours.
@@ -39,14 +39,16 @@ import pycolmap
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _benchmarks import markdown_table, peak_rss_mib, write_section  # noqa: E402
 
-from colmap_sdr.evaluate import (  # noqa: E402
+from colmap_sdr.evaluation.evaluate import (  # noqa: E402
     CameraPoses,
     EvaluationResult,
     evaluate_reconstruction,
     load_reference,
 )
 from colmap_sdr.locations import LocationOptions  # noqa: E402
-from colmap_sdr.mapper import MapperOptions, MapperResult, run_mapper, write_models  # noqa: E402
+from colmap_sdr.colmap.output import write_models  # noqa: E402
+from colmap_sdr.pipeline.mapper import MapperResult, run_mapper  # noqa: E402
+from colmap_sdr.pipeline.options import MapperOptions  # noqa: E402
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 STRECHA_ROOT = REPO_ROOT.parent / "shared" / "datasets" / "strecha"
@@ -240,7 +242,7 @@ def main() -> None:
         "(`data/<scene>/database.db`: SIFT, exhaustive matching, verified relative poses, one "
         "shared PINHOLE camera from K.txt; every run on its own copy). Errors of the largest model "
         "after the least-squares similarity of its camera centres to the Strecha ground truth "
-        "(`colmap_sdr.evaluate`). Mapper wall time excludes matching and includes writing the "
+        "(`colmap_sdr.evaluation.evaluate`). Mapper wall time excludes matching and includes writing the "
         "models; one run each, pycolmap mappers with default options and random_seed 0; "
         f"{os.cpu_count()} cores shared with other jobs. The seed column is Table 4's figure for "
         "that method (SDR, LS, and Bundler beside the incremental mapper); the seed does not say "

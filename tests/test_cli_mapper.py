@@ -15,7 +15,7 @@ import pycolmap
 import pytest
 
 from colmap_sdr.cli import main
-from colmap_sdr.reconstruct import synthesize_scene
+from colmap_sdr.colmap.scene import synthesize_scene
 from test_database import synthesize as synthesize_database
 from test_mapper import errors
 

@@ -11,9 +11,9 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from colmap_sdr import ReconstructionError, ViewGraphOptions, estimate_rotations, read_view_graph
-from colmap_sdr.database import essential_from_fundamental, pose_from_essential
-from colmap_sdr.datasets import load_middlebury_ground_truth, load_strecha_ground_truth
-from colmap_sdr.rotations import aligned_rotation_errors_deg
+from colmap_sdr.colmap.database import essential_from_fundamental, pose_from_essential
+from colmap_sdr.evaluation.datasets import load_middlebury_ground_truth, load_strecha_ground_truth
+from colmap_sdr.motion.rotations import aligned_rotation_errors_deg
 
 
 def synthesize(

@@ -9,19 +9,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from colmap_sdr import DistributedOptions, DistributedStatus, estimate_locations, estimate_locations_distributed
-from colmap_sdr import distributed
-from colmap_sdr.distributed import (
+from colmap_sdr import DistributedOptions, Status, estimate_locations, estimate_locations_distributed
+from colmap_sdr.locations.distributed import estimate as distributed
+from colmap_sdr.locations.distributed import (
     partition_graph,
     pairwise_patch_signs,
     rigid_patches,
     stitch_patches,
     synchronize_signs,
 )
-from colmap_sdr.locations import LocationOptions, SolverStatus
-from colmap_sdr.metrics import nrmse
-from colmap_sdr.rigidity import maximal_rigid_components
-from colmap_sdr.synthetic import erdos_renyi_edges, noisy_directions, random_rigid_graph
+from colmap_sdr.locations import LocationOptions
+from colmap_sdr.core.metrics import nrmse
+from colmap_sdr.motion.rigidity import maximal_rigid_components
+from colmap_sdr.locations.synthetic import erdos_renyi_edges, noisy_directions, random_rigid_graph
 
 
 def _serial(**kwargs) -> DistributedOptions:
@@ -81,7 +81,7 @@ def test_noiseless_local_coordinates_stitch_exactly(rng, overlap):
     global_sign = signs[0] * np.sign(scales[0])
     np.testing.assert_array_equal(signs, global_sign * np.sign(scales))
     result = stitch_patches(patches, local, signs, tolerance=1e-10)
-    assert result.status is SolverStatus.SOLVED
+    assert result.status is Status.SOLVED
     np.testing.assert_array_equal(result.nodes, np.arange(n))
     assert _congruence_residual(result.locations, truth) < 1e-6
     # (D.5b): r^i / s^i is one constant c for every patch, s^i proportional to |c^i|; c^i >= 1.
@@ -130,7 +130,7 @@ def test_noisy_stitching_is_optimal_and_feasible(rng):
     local = [truth[p] + 0.05 * rng.normal(size=(p.size, dim)) for p in patches]
     signs = np.ones(len(patches))
     result = stitch_patches(patches, local, signs, tolerance=1e-9)
-    assert result.status is SolverStatus.SOLVED
+    assert result.status is Status.SOLVED
     assert np.all(result.scales >= 1 - 1e-7)
     # Objective (3.3a) recomputed from the returned variables matches Clarabel's epigraph sum.
     cost = sum(
@@ -228,7 +228,7 @@ def test_disconnected_patch_graph_remedies_end_to_end(monkeypatch, remedy, locat
     options = _serial(max_patch_size=40, disconnected_patch_graph=remedy)
     result = estimate_locations_distributed(edges, truth[edges[:, 0]] - truth[edges[:, 1]], 60, options)
     assert np.sum(~np.isnan(result.locations[:, 0])) == located
-    assert result.status is (DistributedStatus.SOLVED if located == 60 else DistributedStatus.PARTIAL)
+    assert result.status is (Status.SOLVED if located == 60 else Status.PARTIAL)
     kept = ~np.isnan(result.locations[:, 0])
     assert _congruence_residual(result.locations[kept], truth[kept]) < 1e-5
 
@@ -242,7 +242,7 @@ def test_disconnected_patch_graph_end_to_end_reports_dropped_nodes():
     edges = np.unique(np.sort(np.concatenate([body_a, body_b]), axis=1), axis=0)
     directions = truth[edges[:, 0]] - truth[edges[:, 1]]
     result = estimate_locations_distributed(edges, directions, 70, _serial(max_patch_size=30))
-    assert result.status is DistributedStatus.PARTIAL
+    assert result.status is Status.PARTIAL
     located = np.flatnonzero(~np.isnan(result.locations[:, 0]))
     np.testing.assert_array_equal(np.sort(np.concatenate([located, result.dropped])), np.arange(70))
     # The kept bodies are one rigid side of the hinge, recovered exactly.
@@ -261,7 +261,7 @@ def test_noiseless_lines_recover_congruent_locations():
     edges = random_rigid_graph(n, 20, 6, rng)
     result = estimate_locations_distributed(edges, truth[edges[:, 0]] - truth[edges[:, 1]], n, _serial(max_patch_size=35))
     assert len(result.patches) > 2
-    assert result.status is DistributedStatus.SOLVED
+    assert result.status is Status.SOLVED
     assert result.dropped.size == 0
     assert _congruence_residual(result.locations, truth) < 1e-5
     assert set(result.timings) == {"partition", "rigid_patches", "patch_sdrs", "signs", "stitching"}
@@ -272,7 +272,7 @@ def test_noisy_distributed_is_close_to_the_full_sdr(noisy_instance, serial_run):
     truth, edges, directions = noisy_instance
     full = estimate_locations(edges, directions, truth.shape[0])
     assert len(serial_run.patches) > 1
-    assert serial_run.status is DistributedStatus.SOLVED
+    assert serial_run.status is Status.SOLVED
     assert nrmse(serial_run.locations, truth) < 1.5 * nrmse(full.locations, truth) + 0.02
 
 
@@ -353,7 +353,7 @@ def test_a_failed_worker_patch_is_retried(noisy_instance, serial_run, tmp_path, 
         max_patch_size=30, executor="process", num_workers=2, show_progress=False,
         patch_solver=FailFirstCall(tmp_path / "failed-once", kill_worker),
     )
-    with caplog.at_level(logging.WARNING, logger="colmap_sdr.distributed"):
+    with caplog.at_level(logging.WARNING, logger="colmap_sdr.locations.distributed"):
         result = estimate_locations_distributed(edges, directions, truth.shape[0], options)
     assert (tmp_path / "failed-once").exists()
     assert "retry 1 of 2" in caplog.text
@@ -372,7 +372,7 @@ def test_a_patch_failing_every_try_is_dropped_after_the_retries(noisy_instance, 
     assert len(os.listdir(tmp_path)) == 3  # one try and two retries
     assert result.num_failed_patches == 1
     assert len(result.patches) < len(serial_run.patches)
-    assert result.status is DistributedStatus.PARTIAL
+    assert result.status is Status.PARTIAL
     located = ~np.isnan(result.locations[:, 0])
     np.testing.assert_array_equal(np.flatnonzero(~located), result.dropped)
     assert nrmse(result.locations[located], truth[located]) < 0.3

@@ -8,7 +8,7 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from colmap_sdr.cli import main
-from colmap_sdr.evaluate import (
+from colmap_sdr.evaluation.evaluate import (
     CameraPoses,
     align_similarity,
     evaluate_reconstruction,

@@ -7,17 +7,17 @@ import dataclasses
 import numpy as np
 import pytest
 
-from colmap_sdr.lines import (
+from colmap_sdr.motion.lines import (
     LineOptions,
     LineSolver,
-    LineStatus,
     estimate_lines,
     pca_planes,
     s_reaper_clarabel,
     s_reaper_irls,
     subspace_samples,
 )
-from colmap_sdr.view_graph import ViewGraph
+from colmap_sdr.core.status import Status
+from colmap_sdr.core.view_graph import ViewGraph
 
 
 def _look_at(centre: np.ndarray, target: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -127,7 +127,7 @@ def test_exact_correspondences_give_exact_oriented_lines(rng, solver):
     rotations, centres, points = _scene(rng, num_cameras=6, num_points=25)
     graph = _view_graph(rotations, centres, points, rng)
     result = estimate_lines(graph, rotations, LineOptions(solver=solver))
-    assert result.status is LineStatus.SOLVED
+    assert result.status is Status.SOLVED
     assert result.solver is LineSolver(solver)
     errors = _signed_angle_errors_deg(result, centres)
     assert errors.max() < 1e-3
@@ -156,7 +156,7 @@ def test_noisy_correspondences_give_lines_within_a_small_angle(rng):
     graph = _view_graph(rotations, centres, points, rng, noise=1e-3)
     result = estimate_lines(graph, rotations)
     errors = _signed_angle_errors_deg(result, centres)
-    assert result.status is LineStatus.SOLVED
+    assert result.status is Status.SOLVED
     assert np.median(errors) < 0.5
     assert errors.max() < 2.0
     assert not result.degenerate.any()
@@ -332,8 +332,8 @@ def _synthetic_database(path, *, relative_pose: bool):
 
 def test_lines_from_a_synthetic_database_match_the_true_centres(tmp_path):
     from colmap_sdr import estimate_rotations, read_view_graph
-    from colmap_sdr.database import ViewGraphOptions
-    from colmap_sdr.rotations import project_to_so3
+    from colmap_sdr.colmap.database import ViewGraphOptions
+    from colmap_sdr.motion.rotations import project_to_so3
 
     directions = {}
     for relative_pose in (True, False):
@@ -351,7 +351,7 @@ def test_lines_from_a_synthetic_database_match_the_true_centres(tmp_path):
         # Rows W^T d: the directions in the true world frame.
         aligned = dataclasses.replace(result, directions=result.directions @ w)
         errors = _signed_angle_errors_deg(aligned, centres)
-        assert result.status is LineStatus.SOLVED
+        assert result.status is Status.SOLVED
         assert not result.degenerate.any()
         assert np.median(errors) < 0.5
         assert errors.max() < 2.0
@@ -365,8 +365,8 @@ def test_strecha_lines_match_the_ground_truth(scene):
     from pathlib import Path
 
     from colmap_sdr import estimate_rotations, read_view_graph
-    from colmap_sdr.datasets import load_strecha_ground_truth
-    from colmap_sdr.rotations import project_to_so3
+    from colmap_sdr.evaluation.datasets import load_strecha_ground_truth
+    from colmap_sdr.motion.rotations import project_to_so3
 
     root = Path(__file__).resolve().parent.parent
     database = root / "data" / scene / "database.db"
@@ -391,7 +391,7 @@ def test_iteration_cap_is_reported_in_the_status(rng, caplog):
     rotations, centres, points = _scene(rng, num_cameras=4, num_points=40)
     graph = _view_graph(rotations, centres, points, rng, noise=1e-3, outlier_fraction=0.2)
     result = estimate_lines(graph, rotations, LineOptions(irls_max_iterations=2))
-    assert result.status is LineStatus.MAX_ITERATIONS
+    assert result.status is Status.MAX_ITERATIONS
     assert np.all(result.iterations == 2)
     assert "max_iterations" in caplog.text
 
@@ -399,7 +399,7 @@ def test_iteration_cap_is_reported_in_the_status(rng, caplog):
 def test_docstring_examples_run():
     import doctest
 
-    import colmap_sdr.lines
+    import colmap_sdr.motion.lines
 
-    outcome = doctest.testmod(colmap_sdr.lines, extraglobs={"np": np})
+    outcome = doctest.testmod(colmap_sdr.motion.lines, extraglobs={"np": np})
     assert outcome.attempted >= 2 and outcome.failed == 0

@@ -12,12 +12,12 @@ import pytest
 import scipy.linalg as sla
 
 from colmap_sdr import AdmmOptions, LocationOptions, LowRankOptions, estimate_locations, nrmse
-from colmap_sdr.location_ls import centroid_basis
-from colmap_sdr.locations import LocationProblem, SdrSolution, SolverStatus
-from colmap_sdr.sdr_admm import solve_sdr_admm
-from colmap_sdr.sdr_clarabel import solve_sdr_clarabel
-from colmap_sdr.sdr_lowrank import solve_sdr_lowrank
-from colmap_sdr.synthetic import erdos_renyi_edges, noisy_directions, random_rigid_graph
+from colmap_sdr.locations.ls import centroid_basis
+from colmap_sdr.locations import LocationProblem, SdrSolution, Status
+from colmap_sdr.locations.admm import solve_sdr_admm
+from colmap_sdr.locations.clarabel import solve_sdr_clarabel
+from colmap_sdr.locations.lowrank import solve_sdr_lowrank
+from colmap_sdr.locations.synthetic import erdos_renyi_edges, noisy_directions, random_rigid_graph
 
 # ADM on noiseless lines: the default penalty scale (10) stalls, since every multiplier of
 # (2.6b) is zero at the optimum while the shortest edge's constraint is active (no strict
@@ -71,7 +71,7 @@ def sdr_options(solver: str) -> LocationOptions:
 def test_noiseless_lines_are_recovered_exactly(solver, n, dim, max_nrmse, rng):
     truth, edges = rigid_instance(rng, n, average_degree=n / 3, dim=dim)
     result = estimate_locations(edges, exact_directions(truth, edges), n, sdr_options(solver))
-    assert result.status is SolverStatus.SOLVED
+    assert result.status is Status.SOLVED
     # T* = alpha T0 is rank 1 (the proof of Proposition 2.2) ...
     assert result.spectral_gap > 0.999
     # ... and its rounding is congruent to the truth.
@@ -117,7 +117,7 @@ def noisy_problem(request) -> tuple[LocationProblem, SdrSolution]:
     directions = noisy_directions(truth, edges, case["sigma"], case["p"], rng)
     problem = LocationProblem(edges=edges, directions=directions, num_nodes=8)
     oracle = solve_sdr_clarabel(problem)
-    assert oracle.status is SolverStatus.SOLVED
+    assert oracle.status is Status.SOLVED
     return problem, oracle
 
 
@@ -133,7 +133,7 @@ def test_solvers_reach_the_clarabel_optimum(noisy_problem, solver):
     problem, oracle = noisy_problem
     solve, feasibility_tol = SOLVERS[solver]
     solution = solve(problem)
-    assert solution.status is SolverStatus.SOLVED
+    assert solution.status is Status.SOLVED
     # Same optimum of (2.6a): relative difference below 1e-4 (ADM measured at about 2e-5).
     assert abs(solution.objective - oracle.objective) <= 1e-4 * oracle.objective
     # The reported objective is Tr(L T) of the returned T.
@@ -248,7 +248,7 @@ def test_lowrank_default_options_from_a_collapsed_ls_start():
     problem = LocationProblem(edges=edges, directions=directions, num_nodes=n)
     oracle = solve_sdr_clarabel(problem)
     solution = solve_sdr_lowrank(problem)
-    assert solution.status is SolverStatus.SOLVED
+    assert solution.status is Status.SOLVED
     assert abs(solution.objective - oracle.objective) <= 1e-4 * oracle.objective
 
 
@@ -358,7 +358,7 @@ def test_bad_input_raises_a_named_value_error(case, method):
 def test_valid_base_of_the_bad_inputs_solves():
     """The base instance is fine, so each failure above is the one defect it introduces."""
     result = estimate_locations(EDGES, DIRECTIONS)
-    assert result.status is SolverStatus.SOLVED
+    assert result.status is Status.SOLVED
 
 
 @pytest.mark.parametrize(

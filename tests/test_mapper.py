@@ -18,8 +18,8 @@ from colmap_sdr import (
     global_mapping,
     run_mapper,
 )
-from colmap_sdr.mapper import orient_by_lines, select_rigid_models
-from colmap_sdr.rotations import OutlierRule
+from colmap_sdr.pipeline.mapper import orient_by_lines, select_rigid_models
+from colmap_sdr.motion.rotations import OutlierRule
 from test_database import synthesize as synthesize_database
 
 STRECHA = Path(__file__).resolve().parents[1] / ".." / "shared" / "datasets" / "strecha"
@@ -264,7 +264,7 @@ def test_orient_by_lines_fixes_the_sign(rng):
 
 @pytest.mark.slow
 def test_fountain_p11_end_to_end(tmp_path):
-    from colmap_sdr.datasets import load_strecha_ground_truth
+    from colmap_sdr.evaluation.datasets import load_strecha_ground_truth
 
     if not FOUNTAIN_DB.is_file():
         pytest.skip("data/fountain-P11/database.db is built by scripts/build_strecha_database.py")

@@ -15,8 +15,8 @@ import pytest
 
 from colmap_sdr import LocationOptions, MapperOptions, estimate_locations, run_mapper
 from colmap_sdr.cli import _reconstruct_overrides, build_parser, main
-from colmap_sdr.distributed import DistributedOptions
-from colmap_sdr.presets import build_options
+from colmap_sdr.locations.distributed import DistributedOptions
+from colmap_sdr.pipeline.presets import build_options
 from test_mapper import delete_pairs, errors, synthesize
 
 NUM_IMAGES = 20

@@ -16,19 +16,14 @@ import pycolmap
 import pytest
 
 from colmap_sdr import ReconstructionError
-from colmap_sdr.evaluate import evaluate_reconstruction
-from colmap_sdr.presets import PRESETS, build_options, load_config, merge_options
-from colmap_sdr.reconstruct import (
-    ExtractionOptions,
-    MatchingOptions,
-    ReconstructOptions,
-    build_database,
-    check_database,
-    list_images,
-    pycolmap_log_to,
-    reconstruct,
-    synthesize_scene,
-)
+from colmap_sdr.evaluation.evaluate import evaluate_reconstruction
+from colmap_sdr.pipeline.presets import PRESETS, build_options, load_config, merge_options
+from colmap_sdr.colmap.database import check_database
+from colmap_sdr.colmap.features import ExtractionOptions, MatchingOptions, build_database, list_images
+from colmap_sdr.colmap.output import pycolmap_log_to
+from colmap_sdr.colmap.scene import synthesize_scene
+from colmap_sdr.pipeline.options import ReconstructOptions
+from colmap_sdr.pipeline.reconstruct import reconstruct
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 NUM_IMAGES = 8
@@ -149,7 +144,7 @@ def test_non_image_and_corrupt_files_are_skipped_with_a_warning(tmp_path, scene,
     shutil.copytree(images, folder)
     (folder / "notes.txt").write_text("not an image")
     (folder / "broken.png").write_bytes(b"\x89PNG\r\n\x1a\n truncated")
-    with caplog.at_level(logging.WARNING, logger="colmap_sdr.reconstruct"):
+    with caplog.at_level(logging.WARNING, logger="colmap_sdr.pipeline.reconstruct"):
         listing = list_images(folder)
     assert len(listing.names) == NUM_IMAGES
     assert dict(listing.skipped) == {
@@ -380,7 +375,7 @@ def test_sequential_matching_pairs_only_neighbours(first_run, scene, tmp_path, m
     monkeypatch.setattr(pycolmap, "extract_features", lambda *a, **k: pytest.fail("extracted"))
     options = build_options(
         overrides={"matching": {"matcher": "sequential", "sequential_overlap": 2}})
-    summary = build_database(images, database, options)
+    summary = build_database(images, database, options.extraction, options.matching)
     with pycolmap.Database.open(database) as db:
         by_name = sorted(db.read_all_images(), key=lambda im: im.name)
         order = {im.image_id: k for k, im in enumerate(by_name)}

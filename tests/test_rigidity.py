@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from colmap_sdr import is_parallel_rigid, maximal_rigid_components
-from colmap_sdr import rigidity
-from colmap_sdr.rigidity import (
+from colmap_sdr.motion import rigidity
+from colmap_sdr.motion.rigidity import (
     _RIGID_EIGENVALUE_MIN,
     _braced_core,
     _pebble_game,

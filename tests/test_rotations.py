@@ -6,11 +6,12 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from colmap_sdr import rotations as rot
-from colmap_sdr.rotations import (
+from colmap_sdr.core.status import Status
+from colmap_sdr.motion import rotations as rot
+from colmap_sdr.motion.rotations import (
     OutlierRule,
     RotationOptions,
-    RotationStatus,
+    RotationStop,
     aligned_rotation_errors_deg,
     eigenvector_method,
     estimate_rotations,
@@ -55,7 +56,7 @@ def test_exact_measurements_are_recovered_exactly(rng):
     truth = Rotation.random(n, random_state=1).as_matrix()
     edges = random_graph(rng, n, 90)
     result = estimate_rotations(n, edges, relative_of(truth, edges))
-    assert result.status is RotationStatus.CONVERGED
+    assert result.status is Status.SOLVED and result.stop_reason is RotationStop.CONVERGED
     assert result.kept_nodes.tolist() == list(range(n))
     assert result.inlier_edges.tolist() == list(range(90))
     assert aligned_errors_deg(result.rotations, truth, result.kept_nodes).max() < 1e-6
@@ -104,7 +105,7 @@ def test_iterative_evm_removes_outliers_and_beats_single_pass(rng, options):
     truth, edges, relative, outliers = corrupted_problem(rng)
     single = estimate_rotations(truth.shape[0], edges, relative, RotationOptions(max_iterations=1))
     robust = estimate_rotations(truth.shape[0], edges, relative, options)
-    assert robust.status is RotationStatus.CONVERGED
+    assert robust.status is Status.SOLVED and robust.stop_reason is RotationStop.CONVERGED
     assert robust.iterations > 1
     kept = np.zeros(edges.shape[0], dtype=bool)
     kept[robust.inlier_edges] = True
@@ -157,7 +158,7 @@ def test_keeps_largest_component_and_marks_the_rest(rng):
 def test_removal_budget_stops_the_loop(rng):
     truth, edges, relative, _ = corrupted_problem(rng)
     result = estimate_rotations(truth.shape[0], edges, relative, RotationOptions(max_removed_fraction=0.0))
-    assert result.status is RotationStatus.MAX_REMOVED
+    assert result.stop_reason is RotationStop.MAX_REMOVED and result.status is Status.MAX_ITERATIONS
     assert result.inlier_edges.size == edges.shape[0]
 
 

@@ -1,8 +1,8 @@
 import numpy as np
 
 from colmap_sdr import AdmmOptions, LocationProblem
-from colmap_sdr.sdr_admm import _EdgeOperators, solve_sdr_admm
-from colmap_sdr.synthetic import erdos_renyi_edges, noisy_directions
+from colmap_sdr.locations.admm import _EdgeOperators, solve_sdr_admm
+from colmap_sdr.locations.synthetic import erdos_renyi_edges, noisy_directions
 
 
 def _problem(n: int = 12, seed: int = 1) -> LocationProblem:

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from colmap_sdr.graph import degrees, require_connected, validate_edges
-from colmap_sdr.rigidity import is_parallel_rigid
-from colmap_sdr.synthetic import erdos_renyi_edges, noisy_directions, random_rigid_graph
+from colmap_sdr.core.graph import degrees, require_connected, validate_edges
+from colmap_sdr.motion.rigidity import is_parallel_rigid
+from colmap_sdr.locations.synthetic import erdos_renyi_edges, noisy_directions, random_rigid_graph
 
 
 def complete_edges(n: int) -> np.ndarray:

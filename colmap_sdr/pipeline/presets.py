@@ -19,7 +19,7 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover - Python 3.10
     import tomli as tomllib
 
-from .reconstruct import ReconstructOptions
+from .options import ReconstructOptions
 
 PRESETS: dict[str, dict[str, Any]] = {
     # Every stage at its defaults: exhaustive matching, certified low-rank SDR, 5 BA rounds.

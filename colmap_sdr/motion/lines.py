@@ -34,7 +34,8 @@ import clarabel
 import numpy as np
 import scipy.sparse as sp
 
-from .view_graph import ViewGraph
+from ..core.status import Status
+from ..core.view_graph import ViewGraph
 
 logger = logging.getLogger(__name__)
 
@@ -53,14 +54,6 @@ class LineSolver(str, Enum):
     IRLS = "irls"  # S-REAPER (4.4) by batched IRLS
     CLARABEL = "clarabel"  # S-REAPER (4.4) by an interior-point conic solver
     PCA = "pca"  # least-squares subspace, not robust
-
-
-class LineStatus(Enum):
-    """Outcome of the subspace fits over all edges."""
-
-    SOLVED = "solved"  # every fitted edge converged
-    MAX_ITERATIONS = "max_iterations"  # some IRLS or Clarabel fits hit their iteration cap
-    SOLVER_FAILED = "solver_failed"  # Clarabel reported a numerical failure on some edge
 
 
 @dataclass(kw_only=True)
@@ -177,7 +170,9 @@ class LineResult:
     plane_spread_deg: np.ndarray  # (m,) arctan sqrt(l2 / l1) of the inlier scatter: fan in plane
     iterations: np.ndarray  # (m,) int64 solver iterations per edge
     solver: LineSolver
-    status: LineStatus
+    # SOLVED: every fitted edge converged; MAX_ITERATIONS: some fits hit their iteration cap;
+    # NUMERICAL_ERROR: Clarabel reported a numerical failure on some edge.
+    status: Status
     seconds: float
 
     @property
@@ -814,13 +809,13 @@ def estimate_lines(
     )
     fitted = counts >= 2
     if np.any(fields["failed"]):
-        status = LineStatus.SOLVER_FAILED
+        status = Status.NUMERICAL_ERROR
     elif not np.all(fields["converged"]):
-        status = LineStatus.MAX_ITERATIONS
+        status = Status.MAX_ITERATIONS
     else:
-        status = LineStatus.SOLVED
+        status = Status.SOLVED
     seconds = time.perf_counter() - start
-    if status is not LineStatus.SOLVED:
+    if status is not Status.SOLVED:
         logger.warning(
             "lines: %s on %d of %d edges (solver %s)",
             status.value,

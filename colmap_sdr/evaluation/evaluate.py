@@ -23,8 +23,8 @@ import numpy as np
 import pycolmap
 
 from .datasets import Pose, load_middlebury_ground_truth, load_strecha_ground_truth
-from .metrics import nrmse
-from .rotations import rotation_angles_deg
+from ..core.metrics import nrmse
+from ..motion.rotations import rotation_angles_deg
 
 logger = logging.getLogger(__name__)
 

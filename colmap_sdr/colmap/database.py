@@ -14,7 +14,9 @@ migrates old schemas in place, so it is opened on a private copy.
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import sqlite3
 import shutil
 import tempfile
 import time
@@ -24,8 +26,8 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from .errors import ReconstructionError
-from .view_graph import ViewGraph
+from ..errors import ReconstructionError
+from ..core.view_graph import ViewGraph
 
 logger = logging.getLogger(__name__)
 
@@ -138,7 +140,7 @@ def _normalised_keypoints(database: pycolmap.Database, image, camera) -> np.ndar
     return np.asarray(camera.cam_from_img(np.ascontiguousarray(keypoints[:, :2])), dtype=np.float64)
 
 
-def _copy_database(path: Path, folder: Path) -> Path:
+def copy_database(path: Path, folder: Path) -> Path:
     """Copy the database and its write-ahead log (if any) into ``folder``."""
     target = folder / path.name
     shutil.copyfile(path, target)
@@ -177,7 +179,7 @@ def read_view_graph(database_path: str | Path, options: ViewGraphOptions | None 
         raise FileNotFoundError(f"no COLMAP database at {path}")
     start = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="colmap_sdr_db_") as folder:
-        copy = _copy_database(path, Path(folder))
+        copy = copy_database(path, Path(folder))
         with pycolmap.Database.open(copy) as database:
             graph = _read(database, options)
     logger.info(
@@ -329,3 +331,67 @@ def _essential_of(geometry, calibrations: np.ndarray, i: int, j: int, swapped: b
             fundamental = fundamental.T
         return essential_from_fundamental(fundamental, calibrations[i], calibrations[j])
     return None
+
+
+_REQUIRED_TABLES = ("cameras", "images", "keypoints", "matches", "two_view_geometries")
+
+def _version_number(text: str) -> int:
+    """COLMAP's version as it stores it in a database's user_version (4.2.1 -> 4020100)."""
+    parts = [int(p) for p in text.split(".")[:3]] + [0, 0, 0]
+    return parts[0] * 1_000_000 + parts[1] * 10_000 + parts[2] * 100
+
+def _version_text(number: int) -> str:
+    return f"{number // 1_000_000}.{number // 10_000 % 100}.{number // 100 % 100}"
+
+def check_database(database_path: str | Path) -> None:
+    """Check that ``database_path`` is a COLMAP database pycolmap can read, without writing it.
+
+    Raises
+    ------
+    FileNotFoundError
+        No file there.
+    ValueError
+        Not an SQLite file, not a COLMAP database, or written by a newer COLMAP than pycolmap's.
+    ReconstructionError
+        Another process holds a lock on it (a COLMAP still writing it).
+    """
+    path = Path(database_path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no COLMAP database at {path}")
+    with path.open("rb") as file:
+        header = file.read(100)
+    if len(header) < 100 or not header.startswith(b"SQLite format 3\x00"):
+        raise ValueError(f"{path} is not an SQLite database, so not a COLMAP database")
+    wal_mode = header[18] == 2
+    sidecars = any(path.with_name(path.name + s).exists() for s in ("-wal", "-shm"))
+    # A write-ahead-log database without its -wal/-shm files is open nowhere, and opening it
+    # read-only would create them: read it as immutable. Otherwise a read-only connection
+    # creates nothing and meets the lock of any writer.
+    uri = f"file:{path.resolve()}?" + ("immutable=1" if wal_mode and not sidecars else "mode=ro")
+    try:
+        with contextlib.closing(sqlite3.connect(uri, uri=True, timeout=1.0)) as connection:
+            rows = connection.execute("SELECT name FROM sqlite_master WHERE type='table'")
+            tables = {row[0] for row in rows}
+            # The header's copy of user_version lags behind changes still in the -wal file.
+            theirs = connection.execute("PRAGMA user_version").fetchone()[0]
+    except sqlite3.OperationalError as exc:
+        if "locked" in str(exc) or "busy" in str(exc):
+            raise ReconstructionError(
+                f"{path} is locked by another process (is COLMAP still writing it?); retry when "
+                "it is done"
+            ) from exc
+        raise ValueError(f"{path} cannot be read as an SQLite database ({exc})") from exc
+    except sqlite3.DatabaseError as exc:
+        raise ValueError(f"{path} is not a readable SQLite database ({exc})") from exc
+    ours = _version_number(pycolmap.COLMAP_version.split()[-1])
+    if theirs > ours:
+        raise ValueError(
+            f"{path} was written by COLMAP {_version_text(theirs)}, newer than the COLMAP "
+            f"{_version_text(ours)} of this pycolmap; upgrade pycolmap or rebuild the database"
+        )
+    missing = [name for name in _REQUIRED_TABLES if name not in tables]
+    if missing:
+        raise ValueError(
+            f"{path} is no COLMAP database pycolmap reads: it lacks the table(s) "
+            f"{', '.join(missing)}"
+        )

@@ -26,14 +26,12 @@ The input database is never written: everything reads private copies.
 from __future__ import annotations
 
 import dataclasses
-import enum
 import logging
 import sqlite3
 import tempfile
 import time
-import typing
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -41,160 +39,20 @@ import numpy as np
 import pycolmap
 from tqdm import tqdm
 
-from .database import ViewGraphOptions, _copy_database, read_view_graph
-from .distributed import DistributedOptions, DistributedResult, estimate_locations_distributed
-from .errors import ReconstructionError
-from .graph import connected_components
-from .lines import LineOptions, estimate_lines
-from .locations import LocationOptions, LocationResult, SolverStatus, estimate_locations
-from .rigidity import maximal_rigid_components
-from .rotations import RotationOptions, RotationStatus, estimate_rotations
-from .view_graph import ViewGraph
+from ..colmap.database import copy_database, read_view_graph
+from ..colmap.output import write_models
+from ..core.graph import connected_components
+from ..core.status import Status
+from ..core.view_graph import ViewGraph
+from ..errors import ReconstructionError
+from ..locations import LocationResult, estimate_locations
+from ..locations.distributed import DistributedResult, estimate_locations_distributed
+from ..motion.lines import estimate_lines
+from ..motion.rigidity import maximal_rigid_components
+from ..motion.rotations import RotationStop, estimate_rotations
+from .options import MapperOptions
 
 logger = logging.getLogger(__name__)
-
-
-@dataclass(kw_only=True)
-class MapperOptions:
-    """Options of the whole mapper: one table per stage plus the pycolmap refinement settings.
-
-    A TOML configuration has the same layout (see :meth:`from_dict`): top-level keys for the
-    scalar fields and tables ``[view_graph]``, ``[rotations]``, ``[lines]``, ``[locations]``
-    (with ``[locations.lowrank]`` and ``[locations.admm]``), ``[distributed]`` and
-    ``[triangulation]``.
-    """
-
-    view_graph: ViewGraphOptions = field(default_factory=ViewGraphOptions)  # database reading
-    rotations: RotationOptions = field(default_factory=RotationOptions)  # section 4.1
-    lines: LineOptions = field(default_factory=LineOptions)  # section 4.2
-    locations: LocationOptions = field(default_factory=LocationOptions)  # SDR (2.6) or LS (2.2)
-    # Rigid models of more than distributed.max_patch_size cameras go to the distributed SDR
-    # (section 3) when locations.method is "sdr"; its patch SDRs take the [locations] settings,
-    # which replace the table's own `local`.
-    distributed: DistributedOptions = field(default_factory=DistributedOptions)
-    # Models with fewer cameras are not reconstructed (3 is the least a rigid component of
-    # lines can hold beyond a single edge).
-    min_num_images: int = 3
-    # At most this many models (disjoint rigid components), largest first.
-    max_num_models: int = 50
-    # Rounds of global bundle adjustment, each followed by track completion and merging,
-    # filtering and retriangulation.
-    ba_refinements: int = 5
-    # Stop the rounds early once fewer than this fraction of observations changed in a round
-    # (COLMAP's ba_global_max_refinement_change).
-    ba_max_refinement_change: float = 0.0005
-    # Ceres iterations per bundle adjustment.
-    ba_max_num_iterations: int = 100
-    # Ceres stops when the cost decreases by less than this fraction in an iteration.
-    ba_function_tolerance: float = 1e-6
-    # Robust loss of the reprojection residuals: "cauchy", "soft_l1", "huber" or "trivial".
-    ba_loss_function: str = "cauchy"
-    # Scale of the robust loss in pixels: residuals beyond it are down-weighted.
-    ba_loss_scale_px: float = 1.0
-    # Intrinsics refined by bundle adjustment (COLMAP's ba_refine_* flags); turn them off for
-    # known calibrations.
-    ba_refine_focal_length: bool = True
-    ba_refine_principal_point: bool = False
-    ba_refine_extra_params: bool = True
-    # Observations with a larger reprojection error are removed after each round.
-    filter_max_reproj_error_px: float = 4.0
-    # Points whose rays meet at a smaller angle are removed after each round.
-    filter_min_tri_angle_deg: float = 1.5
-    # Largest angle (degrees) between a ray and its triangulated point when tracks are first
-    # made from the SDR poses, before any bundle adjustment; later rounds use the
-    # triangulation table's (tighter) values.
-    initial_max_angle_error_deg: float = 4.0
-    # Overrides of pycolmap.IncrementalTriangulatorOptions (its own names; it rejects unknown
-    # keys and wrong types).
-    triangulation: dict[str, Any] = field(default_factory=dict)
-    # Threads for pycolmap's triangulation and bundle adjustment (-1: all cores).
-    num_threads: int = -1
-    # Extract point colours from the image folder (needs the images to be readable).
-    extract_colors: bool = True
-
-    def __post_init__(self) -> None:
-        for name in ("min_num_images", "max_num_models", "ba_refinements", "ba_max_num_iterations"):
-            value = getattr(self, name)
-            low = 0 if name == "ba_refinements" else 1
-            if isinstance(value, bool) or int(value) != value or value < low:
-                raise ValueError(f"{name}={value!r} but expected an integer >= {low}")
-        if self.min_num_images < 3:
-            raise ValueError(f"min_num_images={self.min_num_images!r} but expected >= 3")
-        if self.ba_loss_function.upper() not in pycolmap.LossFunctionType.__members__:
-            choices = [m.lower() for m in pycolmap.LossFunctionType.__members__]
-            raise ValueError(
-                f"ba_loss_function={self.ba_loss_function!r} but expected one of {choices}"
-            )
-        positive = ("ba_loss_scale_px", "filter_max_reproj_error_px", "initial_max_angle_error_deg")
-        for name in positive:
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name}={getattr(self, name)!r} but expected a positive number")
-        if not 0 <= self.filter_min_tri_angle_deg < 90:
-            raise ValueError(
-                f"filter_min_tri_angle_deg={self.filter_min_tri_angle_deg!r} but expected [0, 90)"
-            )
-        if not self.ba_function_tolerance >= 0:
-            raise ValueError(
-                f"ba_function_tolerance={self.ba_function_tolerance!r} but expected >= 0"
-            )
-        if not self.ba_max_refinement_change >= 0:
-            raise ValueError(
-                f"ba_max_refinement_change={self.ba_max_refinement_change!r} but expected >= 0"
-            )
-        # Fail at construction, not mid-run, on a bad triangulation override.
-        self.triangulator_options()
-
-    @classmethod
-    def from_dict(cls, values: dict[str, Any]) -> MapperOptions:
-        """Options from a nested dict (a parsed TOML file); unknown keys raise ValueError.
-
-        Tables are named like the fields (``rotations``, ``locations.lowrank``, ...); enum
-        fields take their value strings (``outlier_rule = "fraction"``).
-
-        Examples
-        --------
-        >>> options = MapperOptions.from_dict({"ba_refinements": 2, "locations": {"method": "ls"}})
-        >>> options.locations.method
-        'ls'
-        """
-        return _dataclass_from_dict(cls, values, "")
-
-    def triangulator_options(self, **changes: Any) -> pycolmap.IncrementalTriangulatorOptions:
-        """pycolmap's triangulator options: the ``triangulation`` overrides, then ``changes``."""
-        try:
-            options = pycolmap.IncrementalTriangulatorOptions(**{**self.triangulation, **changes})
-        except (AttributeError, TypeError, ValueError) as exc:
-            raise ValueError(f"triangulation={self.triangulation!r} is not valid: {exc}") from None
-        return options
-
-
-def _dataclass_from_dict(cls: type, values: dict[str, Any], prefix: str) -> Any:
-    if not isinstance(values, dict):
-        raise ValueError(f"[{prefix.rstrip('.') or 'options'}] must be a table, got {values!r}")
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(values) - names)
-    if unknown:
-        raise ValueError(
-            f"unknown option {prefix}{unknown[0]}; expected one of {sorted(names)}"
-        )
-    kwargs = {}
-    for key, value in values.items():
-        hint = hints[key]
-        if dataclasses.is_dataclass(hint):
-            kwargs[key] = _dataclass_from_dict(hint, value, f"{prefix}{key}.")
-        elif isinstance(hint, type) and issubclass(hint, enum.Enum) and not isinstance(value, hint):
-            try:
-                kwargs[key] = hint(value)
-            except ValueError:
-                choices = [m.value for m in hint]
-                raise ValueError(f"{prefix}{key}={value!r} but expected one of {choices}") from None
-        else:
-            kwargs[key] = value
-    try:
-        return cls(**kwargs)
-    except TypeError as exc:
-        raise ValueError(f"options [{prefix.rstrip('.') or 'mapper'}]: {exc}") from None
 
 
 @dataclass(frozen=True)
@@ -208,7 +66,7 @@ class ModelReport:
     num_observations: int
     mean_reprojection_error_px: float
     location_method: str  # "sdr", "ls" or "sdr-distributed"
-    # SolverStatus name of the location solver (DistributedStatus name when distributed).
+    # Status name of the location solver (of the whole distributed SDR when distributed).
     location_status: str
     # (lambda_1 - lambda_2) / lambda_1 of T*: 1 means a tight relaxation (distributed: the
     # smallest over the patch SDRs).
@@ -230,7 +88,8 @@ class MapperReport:
     num_rotation_nodes: int  # cameras kept by rotation averaging
     num_rotation_edges: int  # edges kept by rotation averaging
     rotation_outlier_edges: int  # edges removed as rotation outliers
-    rotation_status: str
+    rotation_status: str  # Status name of the largest part's rotation averaging
+    rotation_stop_reason: str  # why its outlier loop stopped (RotationStop name)
     num_lines: int  # lines estimated (on the rotation-inlier edges)
     num_degenerate_lines: int
     rigid_component_sizes: list[int]  # all maximal parallel rigid components, largest first
@@ -370,7 +229,8 @@ class _Rotations:
     inlier_edges: np.ndarray  # (m_kept,) int64 rows of ViewGraph.edges kept
     in_large_part: np.ndarray  # (n,) bool, node in a part of at least min_num_images images
     num_outlier_edges: int  # edges of those parts removed as rotation outliers
-    status: RotationStatus  # of the largest part
+    status: Status  # of the largest part
+    stop_reason: RotationStop  # of the largest part
 
 
 def _rotations_per_component(view_graph: ViewGraph, options: MapperOptions) -> _Rotations:
@@ -398,7 +258,7 @@ def _rotations_per_component(view_graph: ViewGraph, options: MapperOptions) -> _
         rotations[result.kept_nodes] = result.rotations[result.kept_nodes]
         kept.append(result.kept_nodes)
         inliers.append(rows[result.inlier_edges])
-        statuses.append(result.status)
+        statuses.append(result)
         num_outliers += rows.size - result.inlier_edges.size
     if not statuses:
         raise ReconstructionError(
@@ -411,7 +271,8 @@ def _rotations_per_component(view_graph: ViewGraph, options: MapperOptions) -> _
         inlier_edges=np.sort(np.concatenate(inliers)),
         in_large_part=in_large,
         num_outlier_edges=num_outliers,
-        status=statuses[0],
+        status=statuses[0].status,
+        stop_reason=statuses[0].stop_reason,
     )
 
 
@@ -616,7 +477,7 @@ def _build_models(
     are dropped."""
     built = []
     with tempfile.TemporaryDirectory(prefix="colmap_sdr_mapper_") as folder:
-        copy = _copy_database(database_path, Path(folder))
+        copy = copy_database(database_path, Path(folder))
         _restrict_pairs(copy, inlier_pairs)
         with _stage("database_cache", timings), pycolmap.Database.open(copy) as database:
             cache_options = pycolmap.DatabaseCacheOptions()
@@ -728,7 +589,7 @@ def run_mapper(
             inside = _induced(line_edges, nodes)
             local = np.searchsorted(nodes, line_edges[inside])
             result = locate_model(local, directions[inside], nodes.size, options)
-            if result.status.name != SolverStatus.SOLVED.name:
+            if result.status is not Status.SOLVED:
                 logger.warning("locations of a %d-camera model: %s", nodes.size, result.status.name)
             # A distributed run leaves NaN rows for cameras outside every usable patch; the
             # sign vote and the model use the located cameras only.
@@ -795,6 +656,7 @@ def run_mapper(
         num_rotation_edges=int(rotation.inlier_edges.size),
         rotation_outlier_edges=rotation.num_outlier_edges,
         rotation_status=rotation.status.name,
+        rotation_stop_reason=rotation.stop_reason.name,
         num_lines=int(lines.edges.shape[0]),
         num_degenerate_lines=int(lines.degenerate.sum()),
         rigid_component_sizes=component_sizes,
@@ -846,14 +708,3 @@ def global_mapping(
     result = run_mapper(database_path, image_path, options)
     write_models(result.reconstructions, output_path)
     return result.reconstructions
-
-
-def write_models(
-    reconstructions: dict[int, pycolmap.Reconstruction], output_path: str | Path
-) -> None:
-    """Write model ``k`` to ``output_path/k/`` (COLMAP binary), creating the folders."""
-    output_path = Path(output_path)
-    for index, reconstruction in reconstructions.items():
-        folder = output_path / str(index)
-        folder.mkdir(parents=True, exist_ok=True)
-        reconstruction.write(folder)

@@ -1,47 +1,30 @@
-"""Camera locations from pairwise lines: the SDR (2.6) of the seed paper and the LS baseline (2.2).
+"""The location problem of seed section 2 and what its solvers take and return.
 
 Given an undirected graph and, on every edge (i, j), a unit vector along ``t_i - t_j`` (its sign
-is ignored: only the line Gamma_ij = gamma gamma^T enters), estimate the locations up to a global
-translation, scale and sign.
-
-``method="sdr"`` solves the semidefinite relaxation (2.6) by a certified low-rank factorisation
-(``solver="lowrank"``, the default and the fastest measured), by the ADM of Algorithm 1
-(``solver="admm"``, first-order and slow to converge) or by Clarabel's interior point
-(``solver="clarabel"``, the test oracle, sensible for a handful of nodes only), then rounds by the
-leading eigenvector of T*.
-``method="ls"`` is the least-squares eigenvector method (2.2) of the seed's [3, 9], kept as a
-baseline: it is fast but collapses onto low-degree nodes when the lines are noisy.
+is ignored: only the line Gamma_ij = gamma gamma^T enters), the locations are estimated up to a
+global translation, scale and sign. This module holds the problem (with the matrix L of (2.4)),
+the options of every solver and the result types; the solvers live beside it and
+:mod:`.estimate` dispatches between them.
 """
 
 from __future__ import annotations
 
-import enum
-import logging
-import time
 from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
 import scipy.sparse as sp
 
-from .graph import require_connected, validate_edges
-
-logger = logging.getLogger(__name__)
-
-
-class SolverStatus(enum.Enum):
-    """How a solver ended."""
-
-    SOLVED = "solved"  # every stopping criterion met at the requested tolerance
-    MAX_ITERATIONS = "max_iterations"  # iteration limit reached first; the iterate is returned
-    NUMERICAL_ERROR = "numerical_error"  # the solver broke down; the result is not reliable
+from ..core.graph import require_connected, validate_edges
+from ..core.options import Options, check_choice, check_positive
+from ..core.status import Status
 
 
 @dataclass(frozen=True)
 class LocationProblem:
     """A location-from-lines instance: graph, one unit direction per edge, node count.
 
-    Directions are normalised here; edges are validated with :func:`colmap_sdr.graph.validate_edges`
+    Directions are normalised here; edges are validated with :func:`colmap_sdr.core.graph.validate_edges`
     and the graph must be connected with no isolated node (otherwise the locations are not
     determined at all, let alone up to one global similarity).
     """
@@ -110,16 +93,8 @@ class LocationProblem:
         return float(np.sum(diff * diff) - np.sum(along * along))
 
 
-def _require_positive(options: object, *names: str) -> None:
-    """Raise ValueError naming the first field of ``options`` that is not a positive number."""
-    for name in names:
-        value = getattr(options, name)
-        if not isinstance(value, (int, float)) or not np.isfinite(value) or value <= 0:
-            raise ValueError(f"{type(options).__name__}.{name}={value!r} but expected a positive number")
-
-
 @dataclass(kw_only=True)
-class AdmmOptions:
+class AdmmOptions(Options):
     """Options of the ADM solver (Algorithm 1, Appendix C; Wen, Goldfarb & Yin 2010)."""
 
     max_iterations: int = 5000  # iteration limit
@@ -137,12 +112,12 @@ class AdmmOptions:
     warm_start_ls: bool = True  # start from the LS solution (rank 1, feasible) instead of T = 0
 
     def __post_init__(self) -> None:
-        _require_positive(self, "max_iterations", "tolerance", "initial_penalty_scale",
+        check_positive(self, "max_iterations", "tolerance", "initial_penalty_scale",
                           "penalty_update_every", "penalty_balance_ratio", "penalty_factor")
 
 
 @dataclass(kw_only=True)
-class LowRankOptions:
+class LowRankOptions(Options):
     """Options of the certified Burer-Monteiro solver."""
 
     # Columns of Y at the start (the LS solution plus small random ones). Wider starts avoid
@@ -162,7 +137,7 @@ class LowRankOptions:
     random_seed: int = 0  # for the random start columns and eigensolver starts
 
     def __post_init__(self) -> None:
-        _require_positive(self, "initial_rank", "max_rank", "max_outer_iterations",
+        check_positive(self, "initial_rank", "max_rank", "max_outer_iterations",
                           "max_inner_iterations", "feasibility_tolerance", "gap_tolerance",
                           "certificate_tolerance", "initial_penalty_scale", "max_penalty_growth",
                           "escape_directions", "curvature_check_every")
@@ -171,7 +146,7 @@ class LowRankOptions:
 
 
 @dataclass(kw_only=True)
-class LocationOptions:
+class LocationOptions(Options):
     """Options of :func:`estimate_locations`."""
 
     method: Literal["sdr", "ls"] = "sdr"  # (2.6) or the LS baseline (2.2)
@@ -184,10 +159,8 @@ class LocationOptions:
     num_eigenvalues: int = 5  # leading eigenvalues of T* to report
 
     def __post_init__(self) -> None:
-        if self.method not in ("sdr", "ls"):
-            raise ValueError(f"method={self.method!r} but expected 'sdr' or 'ls'")
-        if self.solver not in ("admm", "lowrank", "clarabel"):
-            raise ValueError(f"solver={self.solver!r} but expected 'admm', 'lowrank' or 'clarabel'")
+        check_choice(self, "method", ("sdr", "ls"))
+        check_choice(self, "solver", ("lowrank", "admm", "clarabel"))
 
 
 @dataclass(frozen=True)
@@ -195,7 +168,7 @@ class SdrSolution:
     """What an SDR solver hands back: T* as a factor, T* = factor @ factor.T, and diagnostics."""
 
     factor: np.ndarray  # (dn, r)
-    status: SolverStatus
+    status: Status
     iterations: int
     objective: float  # Tr(L T*)
     dual_objective: float  # sum of the edge multipliers z
@@ -208,7 +181,7 @@ class LocationResult:
     """Estimated locations and how they were obtained."""
 
     locations: np.ndarray  # (n, d), centred; row k is node k
-    status: SolverStatus
+    status: Status
     method: str
     solver: str
     iterations: int
@@ -220,120 +193,3 @@ class LocationResult:
     dual_infeasibility: float = 0.0
     dual_objective: float = float("nan")
     certified: bool | None = None  # low-rank solver only: whether its optimality certificate held
-
-
-def estimate_locations(
-    edges: np.ndarray,
-    directions: np.ndarray,
-    num_nodes: int | None = None,
-    options: LocationOptions | None = None,
-) -> LocationResult:
-    """Estimate locations from pairwise lines by the SDR (2.6) or the LS method (2.2).
-
-    Parameters
-    ----------
-    edges : array_like, shape (m, 2)
-        Node index pairs of a connected graph (orientation irrelevant).
-    directions : array_like, shape (m, d)
-        Vectors along ``t_i - t_j`` for every edge; normalised here, sign ignored.
-    num_nodes : int, optional
-        Number of nodes; defaults to ``edges.max() + 1``.
-    options : LocationOptions, optional
-
-    Returns
-    -------
-    LocationResult
-        ``locations`` is centred and defined up to a global scale and sign.
-
-    Examples
-    --------
-    >>> import numpy as np
-    >>> from colmap_sdr import estimate_locations
-    >>> t = np.random.default_rng(0).normal(size=(6, 3))
-    >>> edges = np.array([(i, j) for i in range(6) for j in range(i + 1, 6)])
-    >>> result = estimate_locations(edges, t[edges[:, 0]] - t[edges[:, 1]])
-    >>> result.status.name, round(result.spectral_gap, 3)
-    ('SOLVED', 1.0)
-    """
-    options = options or LocationOptions()
-    if num_nodes is None:
-        num_nodes = int(np.max(np.asarray(edges))) + 1 if np.size(edges) else 0
-    problem = LocationProblem(edges=edges, directions=directions, num_nodes=num_nodes)
-    start = time.perf_counter()
-    if options.method == "ls":
-        from .location_ls import solve_ls
-
-        locations, cost = solve_ls(problem)
-        seconds = time.perf_counter() - start
-        return LocationResult(
-            locations=locations,
-            status=SolverStatus.SOLVED,
-            method="ls",
-            solver="eigen",
-            iterations=1,
-            seconds=seconds,
-            objective=cost,
-            eigenvalues=np.array([1.0]),
-            spectral_gap=1.0,
-        )
-    if options.solver == "clarabel":
-        from .sdr_clarabel import solve_sdr_clarabel
-
-        solution = solve_sdr_clarabel(problem, tolerance=options.clarabel_tolerance)
-    elif options.solver == "lowrank":
-        from .sdr_lowrank import solve_sdr_lowrank
-
-        solution = solve_sdr_lowrank(problem, options.lowrank)
-    else:
-        from .sdr_admm import solve_sdr_admm
-
-        solution = solve_sdr_admm(problem, options.admm)
-    locations, eigenvalues = round_solution(solution.factor, problem.num_nodes, problem.dim)
-    top = eigenvalues[: options.num_eigenvalues]
-    gap = float((top[0] - top[1]) / top[0]) if top.size > 1 and top[0] > 0 else 1.0
-    seconds = time.perf_counter() - start
-    logger.info(
-        "SDR (%s) on %d nodes, %d edges: %s after %d iterations in %.2f s, spectral gap %.4f",
-        options.solver,
-        problem.num_nodes,
-        problem.num_edges,
-        solution.status.name,
-        solution.iterations,
-        seconds,
-        gap,
-    )
-    if solution.status is not SolverStatus.SOLVED:
-        logger.warning("SDR solver stopped with status %s", solution.status.name)
-    return LocationResult(
-        locations=locations,
-        status=solution.status,
-        method="sdr",
-        solver=options.solver,
-        iterations=solution.iterations,
-        seconds=seconds,
-        objective=solution.objective,
-        eigenvalues=top,
-        spectral_gap=gap,
-        primal_infeasibility=solution.primal_infeasibility,
-        dual_infeasibility=solution.dual_infeasibility,
-        dual_objective=solution.dual_objective,
-        certified=getattr(solution, "certified", None),
-    )
-
-
-def round_solution(factor: np.ndarray, num_nodes: int, dim: int) -> tuple[np.ndarray, np.ndarray]:
-    """Deterministic rounding of T* = factor factor^T: its leading eigenvector, scaled.
-
-    Returns the (n, d) locations (the leading eigenvector times sqrt(lambda_1), centred, so that
-    a rank-1 T* = t t^T gives back t up to sign) and all eigenvalues of T*, descending.
-    """
-    if factor.shape[1] == 0:
-        return np.zeros((num_nodes, dim)), np.zeros(1)
-    # T = W W^T shares its nonzero spectrum with the small r x r Gram matrix W^T W.
-    u, s, _ = np.linalg.svd(factor, full_matrices=False)
-    lead = u[:, 0] * s[0]
-    # Fix the sign so that results are reproducible: largest-magnitude entry positive.
-    lead = lead * np.sign(lead[np.argmax(np.abs(lead))])
-    locations = lead.reshape(num_nodes, dim)
-    locations = locations - locations.mean(axis=0)
-    return locations, s**2

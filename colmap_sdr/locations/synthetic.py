@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .graph import degrees, require_connected
+from ..core.graph import degrees, require_connected
+from ..motion.rigidity import is_parallel_rigid
 
 
 def erdos_renyi_edges(num_nodes: int, average_degree: float, rng: np.random.Generator) -> np.ndarray:
@@ -32,7 +33,7 @@ def random_rigid_graph(
     ``min_degree`` of its edges, so that the minimum degree is exactly ``min_degree``; a draw that
     is not parallel rigid in R^dim (or leaves a node below ``min_degree``) is redrawn.
     """
-    from .rigidity import is_parallel_rigid
+
 
     for _ in range(max_tries):
         edges = erdos_renyi_edges(num_nodes, average_degree, rng)

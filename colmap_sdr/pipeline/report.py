@@ -19,7 +19,7 @@ from typing import Any
 
 import pycolmap
 
-from .evaluate import CameraPoses, plot_top_view
+from ..evaluation.evaluate import CameraPoses, plot_top_view
 from .mapper import MapperResult
 
 logger = logging.getLogger(__name__)
@@ -68,7 +68,7 @@ def build_report(
     -------
     dict
     """
-    from . import __version__
+    from .. import __version__
 
     models = []
     for index, reconstruction in mapper_result.reconstructions.items():

@@ -12,15 +12,16 @@ import clarabel
 import numpy as np
 import scipy.sparse as sp
 
-from .locations import LocationProblem, SdrSolution, SolverStatus
+from ..core.status import Status
+from .problem import LocationProblem, SdrSolution
 
 logger = logging.getLogger(__name__)
 
 _STATUS = {
-    "Solved": SolverStatus.SOLVED,
-    "AlmostSolved": SolverStatus.SOLVED,
-    "MaxIterations": SolverStatus.MAX_ITERATIONS,
-    "MaxTime": SolverStatus.MAX_ITERATIONS,
+    "Solved": Status.SOLVED,
+    "AlmostSolved": Status.SOLVED,
+    "MaxIterations": Status.MAX_ITERATIONS,
+    "MaxTime": Status.MAX_ITERATIONS,
 }
 
 
@@ -95,7 +96,7 @@ def solve_sdr_clarabel(problem: LocationProblem, *, tolerance: float = 1e-8) -> 
         clarabel.PSDTriangleConeT(size),
     ]
     sol = solve_linear_conic(q, a_mat, b, cones, tolerance)
-    status = _STATUS.get(str(sol.status), SolverStatus.NUMERICAL_ERROR)
+    status = _STATUS.get(str(sol.status), Status.NUMERICAL_ERROR)
     x = np.asarray(sol.x)
     t = np.empty((size, size))
     t[rows, cols] = x / scale

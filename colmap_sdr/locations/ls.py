@@ -10,7 +10,7 @@ import numpy as np
 import scipy.linalg as sla
 import scipy.sparse.linalg as spla
 
-from .locations import LocationProblem
+from .problem import LocationProblem
 
 # Above this dn the eigenvector is found by shift-invert Lanczos instead of a dense eigh.
 _DENSE_MAX_DIM = 600

@@ -23,7 +23,6 @@ This module takes numpy arrays only and never imports pycolmap.
 from __future__ import annotations
 
 import concurrent.futures as cf
-import enum
 import logging
 import os
 import time
@@ -38,11 +37,13 @@ from scipy.sparse import linalg as spla
 from threadpoolctl import threadpool_limits
 from tqdm import tqdm
 
-from .graph import adjacency, connected_components, validate_edges
-from .locations import LocationOptions, LocationProblem, LocationResult, SolverStatus, estimate_locations
-from .rigidity import maximal_rigid_components
-from .sdr_clarabel import _STATUS as _CLARABEL_STATUS  # Clarabel's status names, mapped once
-from .sdr_clarabel import solve_linear_conic
+from ...core.graph import adjacency, connected_components, validate_edges
+from ...core.status import Status
+from ..estimate import estimate_locations
+from ..problem import LocationOptions, LocationProblem, LocationResult
+from ...motion.rigidity import maximal_rigid_components
+from ..clarabel import _STATUS as _CLARABEL_STATUS  # Clarabel's status names, mapped once
+from ..clarabel import solve_linear_conic
 
 logger = logging.getLogger(__name__)
 
@@ -53,14 +54,6 @@ _MIN_OVERLAP = 2
 _DENSE_EIG_MAX = 400
 
 PatchSolver = Callable[[np.ndarray, np.ndarray, int, LocationOptions], LocationResult]
-
-
-class DistributedStatus(enum.Enum):
-    """How the distributed estimation ended."""
-
-    SOLVED = "solved"  # every patch solved, stitching solved, every node located
-    PARTIAL = "partial"  # locations returned, but some nodes are NaN (listed in ``dropped``)
-    NUMERICAL_ERROR = "numerical_error"  # the stitching program failed; locations unreliable
 
 
 @dataclass(kw_only=True)
@@ -131,7 +124,7 @@ class StitchResult:
     scales: np.ndarray  # (P,) c^i >= 1 of the sign-corrected patches
     translations: np.ndarray  # (P, d) t^i
     objective: float  # sum of the unsquared residual norms (3.3a)
-    status: SolverStatus
+    status: Status
     iterations: int
 
 
@@ -145,8 +138,10 @@ class DistributedResult:
     patch_signs: np.ndarray  # (P,) z^i from the EVM
     patch_scales: np.ndarray  # (P,) c^i of (3.3), signed: z^i c^i
     patch_results: list[LocationResult]  # the local SDR of every stitched patch
-    status: DistributedStatus
-    stitch_status: SolverStatus
+    # SOLVED: every patch and the stitching solved, every node located; PARTIAL: some nodes are
+    # NaN (listed in ``dropped``); NUMERICAL_ERROR: the stitching program failed.
+    status: Status
+    stitch_status: Status
     timings: dict[str, float]  # seconds per stage: partition, rigid_patches, patch_sdrs, signs, stitching
     num_failed_patches: int = 0  # patches whose SDR raised on every try
 
@@ -628,7 +623,7 @@ def stitch_patches(
     q[col_u:] = 1.0  # (3.3a)
     cones = [clarabel.SecondOrderConeT(dim + 1)] * num_terms + [clarabel.NonnegativeConeT(num_patches)]
     sol = solve_linear_conic(q, a_mat, b, cones, tolerance)
-    status = _CLARABEL_STATUS.get(str(sol.status), SolverStatus.NUMERICAL_ERROR)
+    status = _CLARABEL_STATUS.get(str(sol.status), Status.NUMERICAL_ERROR)
     x = np.asarray(sol.x)
     translations = np.zeros((num_patches, dim))
     translations[1:] = x[col_t:col_u].reshape(num_patches - 1, dim)
@@ -875,19 +870,19 @@ def estimate_locations_distributed(
         locations[stitched.nodes] = located
         stitch_status, scales = stitched.status, stitched.scales * signs
     else:
-        stitch_status, scales = SolverStatus.NUMERICAL_ERROR, np.empty(0)
+        stitch_status, scales = Status.NUMERICAL_ERROR, np.empty(0)
     timings["stitching"] = time.perf_counter() - start
     logger.info("stitching ... done in %.2f s: %s", timings["stitching"], stitch_status.name)
 
     dropped = np.flatnonzero(np.isnan(locations[:, 0]))
-    if stitch_status is not SolverStatus.SOLVED:
-        status = DistributedStatus.NUMERICAL_ERROR
+    if stitch_status is not Status.SOLVED:
+        status = Status.NUMERICAL_ERROR
         logger.warning("stitching program (3.3) ended with status %s", stitch_status.name)
     elif dropped.size or failed:
-        status = DistributedStatus.PARTIAL
+        status = Status.PARTIAL
         logger.warning("distributed SDR: %d of %d nodes outside every usable patch", dropped.size, n)
     else:
-        status = DistributedStatus.SOLVED
+        status = Status.SOLVED
     return DistributedResult(
         locations=locations,
         dropped=dropped,

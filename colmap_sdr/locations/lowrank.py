@@ -30,9 +30,10 @@ import scipy.optimize as so
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from .graph import weighted_laplacian
-from .location_ls import centroid_basis, solve_ls
-from .locations import LocationProblem, LowRankOptions, SdrSolution, SolverStatus
+from ..core.graph import weighted_laplacian
+from .ls import centroid_basis, solve_ls
+from ..core.status import Status
+from .problem import LocationProblem, LowRankOptions, SdrSolution
 
 logger = logging.getLogger(__name__)
 
@@ -198,7 +199,7 @@ def solve_sdr_lowrank(problem: LocationProblem, options: LowRankOptions | None =
     rho_start = rho
     z = np.zeros(m)
 
-    status = SolverStatus.MAX_ITERATIONS
+    status = Status.MAX_ITERATIONS
     certified = False
     min_eig = float("nan")
     violation_before = np.inf
@@ -245,7 +246,7 @@ def solve_sdr_lowrank(problem: LocationProblem, options: LowRankOptions | None =
                 continue
             if min_eig >= threshold:
                 certified = True
-                status = SolverStatus.SOLVED
+                status = Status.SOLVED
                 break
             if r >= options.max_rank:
                 logger.warning("low-rank SDR: rank limit %d reached without a certificate", r)

@@ -30,7 +30,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse import linalg as spla
 
-from .graph import connected_components, degrees, validate_edges
+from ..core.graph import connected_components, degrees, validate_edges
 
 logger = logging.getLogger(__name__)
 

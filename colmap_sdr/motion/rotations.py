@@ -28,7 +28,8 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from .graph import largest_connected_component, validate_edges
+from ..core.graph import largest_connected_component, validate_edges
+from ..core.status import Status
 
 logger = logging.getLogger(__name__)
 
@@ -46,12 +47,17 @@ class OutlierRule(enum.Enum):
     THRESHOLD = "threshold"  # error above max_consistency_error_deg
 
 
-class RotationStatus(enum.Enum):
-    """Why the outlier-removal iterations stopped."""
+class RotationStop(enum.Enum):
+    """Why the outlier-removal iterations of section 4.1 stopped (beside the result's Status)."""
 
-    CONVERGED = "converged"  # no edge flagged, or the consistency errors settled
+    CONVERGED = "converged"  # no edge flagged, or the consistency errors settled: SOLVED
     MAX_ITERATIONS = "max_iterations"  # max_iterations EVM passes without settling
     MAX_REMOVED = "max_removed"  # removing more edges would exceed max_removed_fraction
+
+    @property
+    def status(self) -> Status:
+        """The common status: SOLVED when converged, MAX_ITERATIONS when a budget ran out."""
+        return Status.SOLVED if self is RotationStop.CONVERGED else Status.MAX_ITERATIONS
 
 
 @dataclass(kw_only=True)
@@ -119,7 +125,8 @@ class RotationResult:
     # the loop stops because the errors settled, that pass's flagged edges are still in it)
     inlier_edges: np.ndarray
     consistency_errors_deg: np.ndarray  # (m,) angle of R_j R_i^T R_rel^T; NaN if a node was dropped
-    status: RotationStatus
+    status: Status  # SOLVED when the loop converged, MAX_ITERATIONS when a budget stopped it
+    stop_reason: RotationStop  # which budget, or CONVERGED
     iterations: int  # EVM passes run
     history: tuple[RotationIteration, ...]
     eigenvalues: np.ndarray  # (4,) leading eigenvalues of D^-1/2 H D^-1/2 at the last pass
@@ -318,7 +325,7 @@ def estimate_rotations(
     active = active[np.isin(edges[:, 0], nodes) & np.isin(edges[:, 1], nodes)]
     budget = int(np.floor(options.max_removed_fraction * m))
     history: list[RotationIteration] = []
-    status = RotationStatus.MAX_ITERATIONS
+    stop = RotationStop.MAX_ITERATIONS
     previous_mean = None
     for iteration in range(options.max_iterations):
         local = _local_edges(nodes, edges[active])
@@ -339,16 +346,16 @@ def estimate_rotations(
             options.settle_relative_tolerance * previous_mean
         )
         if not flagged.any() or settled:
-            status = RotationStatus.CONVERGED
+            stop = RotationStop.CONVERGED
             break
         if iteration + 1 == options.max_iterations:
             break
         if m - active.size + int(flagged.sum()) > budget:
-            status = RotationStatus.MAX_REMOVED
+            stop = RotationStop.MAX_REMOVED
             break
         remaining = active[~flagged]
         if remaining.size == 0:
-            status = RotationStatus.MAX_REMOVED
+            stop = RotationStop.MAX_REMOVED
             break
         # G_R^{k+1}: the largest connected component of what is left.
         component = nodes[largest_connected_component(nodes.size, _local_edges(nodes, edges[remaining]))]
@@ -365,8 +372,8 @@ def estimate_rotations(
     predicted = rotations[edges[inside, 1]] @ np.swapaxes(rotations[edges[inside, 0]], 1, 2)
     consistency[inside] = rotation_angles_deg(predicted, relative[inside])
     seconds = time.perf_counter() - start_time
-    if status is not RotationStatus.CONVERGED and options.max_iterations > 1:
-        logger.warning("rotations: stopped with status %s after %d passes", status.name, len(history))
+    if stop is not RotationStop.CONVERGED and options.max_iterations > 1:
+        logger.warning("rotations: stopped with status %s after %d passes", stop.name, len(history))
     logger.info("rotations: %d of %d nodes, %d of %d edges kept ... done in %.2f s",
                 nodes.size, num_nodes, active.size, m, seconds)
     return RotationResult(
@@ -374,7 +381,8 @@ def estimate_rotations(
         kept_nodes=nodes.astype(np.int64),
         inlier_edges=np.sort(active).astype(np.int64),
         consistency_errors_deg=consistency,
-        status=status,
+        status=stop.status,
+        stop_reason=stop,
         iterations=len(history),
         history=tuple(history),
         eigenvalues=np.asarray(eigenvalues, dtype=np.float64),

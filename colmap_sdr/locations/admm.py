@@ -32,9 +32,10 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from .graph import degrees, weighted_laplacian
-from .location_ls import centroid_basis, solve_ls
-from .locations import AdmmOptions, LocationProblem, SdrSolution, SolverStatus
+from ..core.graph import degrees, weighted_laplacian
+from .ls import centroid_basis, solve_ls
+from ..core.status import Status
+from .problem import AdmmOptions, LocationProblem, SdrSolution
 
 logger = logging.getLogger(__name__)
 
@@ -194,7 +195,7 @@ def solve_sdr_admm(
     nu = np.maximum(b_t - 1.0, 0.0)
     eta = np.zeros(m)
     b_r_minus_b_l = np.zeros(m)
-    status = SolverStatus.MAX_ITERATIONS
+    status = Status.MAX_ITERATIONS
     z = np.zeros(m)
     pinf = dinf = gap = np.inf
     pobj = dobj = np.nan
@@ -209,7 +210,7 @@ def solve_sdr_admm(
             vals, vecs = eig(s, w, mu)
         except (np.linalg.LinAlgError, ValueError) as exc:
             logger.warning("ADM eigendecomposition failed at iteration %d: %s", iteration, exc)
-            status = SolverStatus.NUMERICAL_ERROR
+            status = Status.NUMERICAL_ERROR
             break
         # (C.18d) T = -mu V_- D_- V_-^T, kept as its factor; project off translations (C.19).
         vecs = vecs - translations @ (translations.T @ vecs)
@@ -244,7 +245,7 @@ def solve_sdr_admm(
                 iteration, pinf, dinf, gap, pobj, mu, w.shape[1],
             )
         if max(pinf, dinf, gap) < options.tolerance:
-            status = SolverStatus.SOLVED
+            status = Status.SOLVED
             break
         if options.adapt_penalty:
             pinf_history.append(pinf)

@@ -1,0 +1,334 @@
+"""Images to a COLMAP database (seed Table 1, steps 1 and 2): pycolmap's SIFT extraction,
+matching (exhaustive, sequential or vocabulary tree) and two-view verification with relative poses.
+
+Re-running on a database reuses the features it holds; only images new to it are extracted, and
+pycolmap skips the pairs it has matched already.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import pycolmap
+from tqdm import tqdm
+
+from ..core.options import Options, check_bool, check_choice, check_number, check_positive
+from ..errors import ReconstructionError
+
+logger = logging.getLogger(__name__)
+
+IMAGE_SUFFIXES = frozenset(
+    {".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".ppm", ".pgm", ".pnm", ".webp"}
+)
+
+MATCHERS = ("exhaustive", "sequential", "vocabtree")
+
+DEVICES = ("auto", "cpu", "cuda")
+
+
+@dataclass(kw_only=True)
+class ExtractionOptions(Options):
+    """Image reading and SIFT extraction (pycolmap ``ImageReaderOptions`` and
+    ``FeatureExtractionOptions``; names as COLMAP's flags)."""
+
+    # COLMAP camera model of the images, e.g. SIMPLE_RADIAL, PINHOLE, OPENCV.
+    camera_model: str = "SIMPLE_RADIAL"
+    # One camera shared by all images (COLMAP's ImageReader.single_camera).
+    single_camera: bool = False
+    # Known intrinsics as COLMAP's comma-separated parameter list of camera_model (PINHOLE:
+    # "fx,fy,cx,cy"); empty: focal length from EXIF, else 1.2 * max(width, height).
+    camera_params: str = ""
+    # Images larger than this are downscaled for extraction (COLMAP's default 3200).
+    max_image_size_px: int = 3200
+    # At most this many SIFT features per image.
+    max_num_features: int = 8192
+    # Worker threads; -1 uses every core.
+    num_threads: int = -1
+    # "auto" uses a GPU when pycolmap was built with CUDA, "cpu" never does.
+    device: str = "auto"
+
+    def __post_init__(self) -> None:
+        check_bool(self, "single_camera")
+        models = set(pycolmap.CameraModelId.__members__) - {"INVALID"}
+        if not isinstance(self.camera_model, str) or self.camera_model not in models:
+            raise ValueError(f"camera_model={self.camera_model!r} is not a COLMAP camera model")
+        if self.camera_params:
+            probe = pycolmap.Camera.create_from_model_name(0, self.camera_model, 1.0, 1, 1)
+            expected = len(probe.params)
+            try:
+                values = [float(v) for v in self.camera_params.split(",")]
+            except ValueError:
+                values = []
+            if len(values) != expected:
+                raise ValueError(
+                    f"camera_params={self.camera_params!r} but {self.camera_model} takes "
+                    f"{expected} comma-separated numbers"
+                )
+        check_positive(self, "max_image_size_px", "max_num_features", integer=True)
+        _check_threads_and_device(self)
+
+@dataclass(kw_only=True)
+class MatchingOptions(Options):
+    """Pair selection, descriptor matching and two-view verification (pycolmap
+    ``FeatureMatchingOptions``, the pairing options and ``TwoViewGeometryOptions``)."""
+
+    # "exhaustive" (every pair), "sequential" (neighbours in file-name order, for videos) or
+    # "vocabtree" (nearest neighbours by a vocabulary tree, for large collections).
+    matcher: str = "exhaustive"
+    # Vocabulary tree file for matcher="vocabtree"; never downloaded at run time.
+    vocab_tree_path: str = ""
+    # Sequential matcher: each image is matched with this many successors.
+    sequential_overlap: int = 10
+    # Vocabulary-tree matcher: candidate images retrieved per image.
+    vocabtree_num_images: int = 100
+    # Re-match each verified pair guided by its epipolar geometry (COLMAP's guided_matching):
+    # more inliers on weakly textured scenes for about twice the matching time.
+    guided_matching: bool = False
+    # A pair is verified with at least this many inlier matches (COLMAP's default 15).
+    min_num_inliers: int = 15
+    # RANSAC threshold on the epipolar error, in pixels (COLMAP's default 4).
+    max_error_px: float = 4.0
+    # Worker threads; -1 uses every core.
+    num_threads: int = -1
+    # "auto" uses a GPU when pycolmap was built with CUDA, "cpu" never does.
+    device: str = "auto"
+
+    def __post_init__(self) -> None:
+        check_choice(self, "matcher", MATCHERS)
+        if self.matcher == "vocabtree":
+            if not self.vocab_tree_path:
+                raise ValueError(
+                    "the vocabulary-tree matcher needs a vocabulary file (--vocab_tree_path), "
+                    "and none is downloaded at run time"
+                )
+            if not Path(self.vocab_tree_path).is_file():
+                raise FileNotFoundError(f"no vocabulary tree file at {self.vocab_tree_path}")
+        check_bool(self, "guided_matching")
+        check_positive(self, "sequential_overlap", "vocabtree_num_images", integer=True)
+        check_positive(self, "max_error_px")
+        check_number(self, "min_num_inliers", low=5, integer=True)
+        _check_threads_and_device(self)
+
+def _check_threads_and_device(options: ExtractionOptions | MatchingOptions) -> None:
+    check_number(options, "num_threads", low=-1, integer=True)
+    if options.num_threads == 0:
+        raise ValueError(f"num_threads={options.num_threads} but expected -1 (all cores) or >= 1")
+    check_choice(options, "device", DEVICES)
+
+@dataclass(frozen=True)
+class ImageListing:
+    """The images of a folder that pycolmap can read, and the files skipped with why."""
+
+    names: tuple[str, ...]  # readable images, relative POSIX paths, sorted
+    skipped: tuple[tuple[str, str], ...]  # (relative path, reason) of every other file
+
+def list_images(image_path: str | Path, *, known: frozenset[str] = frozenset()) -> ImageListing:
+    """List the readable images below ``image_path`` (subfolders included).
+
+    A file whose ending is no image format, or that does not decode, is skipped with a warning.
+    Names in ``known`` (images a database already holds) are trusted without decoding them again.
+
+    Raises
+    ------
+    FileNotFoundError
+        The folder does not exist.
+    ReconstructionError
+        The folder holds no readable image.
+    """
+    folder = Path(image_path)
+    if not folder.is_dir():
+        raise FileNotFoundError(f"no image folder at {folder}")
+    files = sorted(p for p in folder.rglob("*") if p.is_file() and not p.name.startswith("."))
+    names, skipped = [], []
+    for path in tqdm(files, desc="checking images", unit="file", disable=None, leave=False):
+        name = path.relative_to(folder).as_posix()
+        if path.suffix.lower() not in IMAGE_SUFFIXES:
+            skipped.append((name, "not an image file"))
+        elif name not in known and pycolmap.Bitmap.read(path, False) is None:
+            skipped.append((name, "cannot be decoded (corrupt or unsupported)"))
+        else:
+            names.append(name)
+    for name, reason in skipped:
+        logger.warning("skipping %s: %s", name, reason)
+    if not names:
+        what = f"{len(files)} files, none of them a readable image" if files else "no files"
+        raise ReconstructionError(f"the image folder {folder} holds {what}")
+    return ImageListing(names=tuple(names), skipped=tuple(skipped))
+
+@dataclass(frozen=True)
+class DatabaseSummary:
+    """What the feature stage left in the database."""
+
+    path: Path
+    num_images: int  # images in the database
+    num_extracted: int  # images extracted by this run
+    num_reused: int  # images whose features the database held already
+    num_keypoints: int
+    num_verified_pairs: int
+    extraction_s: float
+    matching_s: float
+
+def _device(name: str) -> pycolmap.Device:
+    return getattr(pycolmap.Device, name)
+
+def build_database(
+    image_path: str | Path,
+    database_path: str | Path,
+    extraction: ExtractionOptions | None = None,
+    matching: MatchingOptions | None = None,
+    *,
+    min_num_images: int = 3,
+    image_names: tuple[str, ...] | None = None,
+) -> DatabaseSummary:
+    """Extract, match and verify the images into a COLMAP database (created or extended).
+
+    Images the database holds already keep their features; pairs it has matched already are
+    skipped by pycolmap. Verification stores each pair's relative pose ``cam2_from_cam1``.
+
+    Parameters
+    ----------
+    image_path : str or Path
+        The image folder.
+    database_path : str or Path
+        The database to write.
+    extraction : ExtractionOptions, optional
+    matching : MatchingOptions, optional
+    min_num_images : int
+        The least number of images the mapper needs (at least 3).
+    image_names : tuple of str, optional
+        Images to use, relative to ``image_path``; default every readable image there.
+
+    Returns
+    -------
+    DatabaseSummary
+
+    Raises
+    ------
+    ReconstructionError
+        Fewer images than the mapper needs, the database holds images not among
+        ``image_names``, or no pair passed the verification.
+    """
+    extraction = extraction or ExtractionOptions()
+    matching = matching or MatchingOptions()
+    database_path = Path(database_path)
+    existing = database_image_names(database_path)
+    if image_names is None:
+        image_names = list_images(image_path, known=frozenset(existing)).names
+    min_images = check_image_count(len(image_names), image_path, min_num_images)
+    stale = sorted(set(existing) - set(image_names))
+    if stale:
+        raise ReconstructionError(
+            f"{database_path} holds {len(stale)} images not in {image_path} (e.g. {stale[0]}); "
+            "delete it or choose another output folder"
+        )
+    new_names = [name for name in image_names if name not in existing]
+    start = time.perf_counter()
+    if new_names:
+        _extract(image_path, database_path, new_names, extraction, existing)
+    extraction_s = time.perf_counter() - start
+    logger.info("extraction of %d new images (%d reused) ... done in %.1f s",
+                len(new_names), len(image_names) - len(new_names), extraction_s)
+    start = time.perf_counter()
+    _match(database_path, matching)
+    matching_s = time.perf_counter() - start
+    with pycolmap.Database.open(database_path) as database:
+        summary = DatabaseSummary(
+            path=database_path,
+            num_images=database.num_images(),
+            num_extracted=database.num_images() - len(existing),
+            num_reused=len(existing),
+            num_keypoints=database.num_keypoints(),
+            num_verified_pairs=_num_verified_pairs(database),
+            extraction_s=extraction_s,
+            matching_s=matching_s,
+        )
+    logger.info(
+        "matching (%s): %d verified pairs ... done in %.1f s",
+        matching.matcher, summary.num_verified_pairs, matching_s,
+    )
+    if summary.num_images < min_images:
+        raise ReconstructionError(
+            f"only {summary.num_images} of {len(image_names)} images gave features; at least "
+            f"{min_images} are needed"
+        )
+    if summary.num_verified_pairs == 0:
+        raise ReconstructionError(
+            f"no pair of the {summary.num_images} images passed geometric verification with "
+            f"{matching.min_num_inliers} inliers; the images may not overlap"
+        )
+    return summary
+
+def _num_verified_pairs(database: pycolmap.Database) -> int:
+    """Pairs with a two-view model and inlier matches (pycolmap's num_verified_image_pairs also
+    counts the rows verification wrote for failed pairs)."""
+    _, geometries = database.read_two_view_geometries()
+    failed = (pycolmap.TwoViewGeometryConfiguration.UNDEFINED,
+              pycolmap.TwoViewGeometryConfiguration.DEGENERATE)
+    return sum(1 for g in geometries if g.config not in failed and len(g.inlier_matches) > 0)
+
+def check_image_count(count: int, image_path: str | Path, min_num_images: int) -> int:
+    """The least number of images the mapper needs; raises when ``count`` is below it."""
+    min_images = max(3, min_num_images)
+    if count < min_images:
+        raise ReconstructionError(
+            f"{image_path} holds {count} readable images but at least {min_images} are needed"
+        )
+    return min_images
+
+def database_image_names(database_path: Path) -> dict[str, int]:
+    """Image name -> camera id of the images in an existing database (empty when none)."""
+    if not database_path.exists():
+        return {}
+    with pycolmap.Database.open(database_path) as database:
+        # An image without keypoints was interrupted mid-extraction: extract it again.
+        return {
+            image.name: image.camera_id
+            for image in database.read_all_images()
+            if database.exists_keypoints(image.image_id)
+        }
+
+def _extract(image_path, database_path: Path, names: list[str], options: ExtractionOptions,
+             existing: dict[str, int]) -> None:
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = options.camera_model
+    reader.camera_params = options.camera_params
+    if options.single_camera and len(set(existing.values())) == 1:
+        # New images join the camera of the images extracted before.
+        reader.existing_camera_id = next(iter(existing.values()))
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.max_image_size = options.max_image_size_px
+    extraction.num_threads = options.num_threads
+    extraction.sift.max_num_features = options.max_num_features
+    mode = pycolmap.CameraMode.SINGLE if options.single_camera else pycolmap.CameraMode.AUTO
+    logger.info("extracting SIFT features of %d images ...", len(names))
+    pycolmap.extract_features(
+        database_path, image_path, image_names=names, camera_mode=mode,
+        reader_options=reader, extraction_options=extraction, device=_device(options.device),
+    )
+
+def _match(database_path: Path, options: MatchingOptions) -> None:
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = options.num_threads
+    matching.guided_matching = options.guided_matching
+    verification = pycolmap.TwoViewGeometryOptions()
+    # The mapper reads cam2_from_cam1 of each verified pair (colmap_sdr.database).
+    verification.compute_relative_pose = True
+    verification.min_num_inliers = options.min_num_inliers
+    verification.ransac.max_error = options.max_error_px
+    common = dict(matching_options=matching, verification_options=verification,
+                  device=_device(options.device))
+    logger.info("matching (%s) ...", options.matcher)
+    if options.matcher == "exhaustive":
+        pycolmap.match_exhaustive(database_path, **common)
+    elif options.matcher == "sequential":
+        pairing = pycolmap.SequentialPairingOptions()
+        pairing.overlap = options.sequential_overlap
+        pycolmap.match_sequential(database_path, pairing_options=pairing, **common)
+    else:
+        pairing = pycolmap.VocabTreePairingOptions()
+        pairing.vocab_tree_path = options.vocab_tree_path
+        pairing.num_images = options.vocabtree_num_images
+        pycolmap.match_vocabtree(database_path, pairing_options=pairing, **common)

@@ -1,0 +1,250 @@
+"""One idiom for every stage's options: typed keyword-only dataclasses, checked once.
+
+Each stage has an ``@dataclass(kw_only=True)`` options class deriving from :class:`Options`; its
+``__post_init__`` checks the values with the helpers below, so every message reads
+``"<name>=<value> but expected <what>"``. :meth:`Options.from_dict` reads a nested dict (a parsed
+TOML table): an unknown key is named with its full dotted path, a value of the wrong type is
+refused before the dataclass sees it, and enum fields take their value strings. Runtime objects
+(clients, callbacks) are never options fields: they are keyword arguments of the function that
+uses them, so options stay plain data that TOML, ``dataclasses.asdict`` and pickling handle.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+import types
+import typing
+from collections.abc import Iterable, Mapping
+from typing import Any, Literal, TypeVar, Union
+
+T = TypeVar("T", bound="Options")
+
+
+class Options:
+    """Base of every options dataclass: construction from nested dicts and back."""
+
+    @classmethod
+    def from_dict(cls: type[T], values: Mapping[str, Any]) -> T:
+        """Options from a nested dict (a parsed TOML file); unknown keys raise ValueError.
+
+        Tables are named like the fields; enum fields take their value strings.
+        """
+        return from_dict(cls, values)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain types only: nested dicts, enums as their values."""
+        return _plain(dataclasses.asdict(self))  # type: ignore[call-overload]
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, Mapping):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, enum.Enum):
+        return value.value
+    return value
+
+
+def from_dict(cls: type[T], values: Mapping[str, Any], prefix: str = "") -> T:
+    """Build the dataclass ``cls`` from a nested mapping, checking keys and types.
+
+    Parameters
+    ----------
+    cls : type
+        An options dataclass.
+    values : mapping
+        Field names to values; dataclass fields take nested mappings.
+    prefix : str
+        Dotted path of ``values`` inside the whole configuration, for the messages.
+
+    Raises
+    ------
+    ValueError
+        ``values`` is not a table, holds a key that is no field (named with its dotted path),
+        a value of the wrong type, or one that the dataclass's own checks refuse.
+    """
+    if not isinstance(values, Mapping):
+        raise ValueError(f"[{prefix.rstrip('.') or 'options'}] must be a table, got {values!r}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name for f in dataclasses.fields(cls) if f.init}  # type: ignore[arg-type]
+    unknown = sorted(set(values) - fields)
+    if unknown:
+        raise ValueError(f"unknown option {prefix}{unknown[0]}; expected one of {sorted(fields)}")
+    kwargs = {key: _convert(hints[key], value, f"{prefix}{key}") for key, value in values.items()}
+    try:
+        return cls(**kwargs)
+    except TypeError as exc:
+        raise ValueError(f"options [{prefix.rstrip('.') or cls.__name__}]: {exc}") from None
+
+
+class _Mismatch(Exception):
+    """A value does not fit a type hint (internal to :func:`_convert`)."""
+
+
+def _convert(hint: Any, value: Any, key: str) -> Any:
+    try:
+        return _fit(hint, value, key)
+    except _Mismatch:
+        raise ValueError(f"{key}={value!r} but expected {_describe(hint)}") from None
+
+
+def _fit(hint: Any, value: Any, key: str) -> Any:
+    origin = typing.get_origin(hint)
+    if hint is Any:
+        return value
+    if origin in (Union, types.UnionType):
+        args = typing.get_args(hint)
+        if value is None and type(None) in args:
+            return None
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _fit(arg, value, key)
+            except _Mismatch:
+                continue
+        raise _Mismatch
+    if origin is Literal:
+        if value in typing.get_args(hint) and not isinstance(value, bool):
+            return value
+        raise _Mismatch
+    if dataclasses.is_dataclass(hint):
+        if isinstance(value, hint):
+            return value
+        return from_dict(hint, value, f"{key}.")  # type: ignore[arg-type]
+    if isinstance(hint, type) and issubclass(hint, enum.Enum):
+        if isinstance(value, hint):
+            return value
+        try:
+            return hint(value)
+        except ValueError:
+            raise _Mismatch from None
+    if hint is bool:
+        if isinstance(value, bool):
+            return value
+        raise _Mismatch
+    if hint is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        raise _Mismatch
+    if hint is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        raise _Mismatch
+    if hint is str:
+        if isinstance(value, str):
+            return value
+        raise _Mismatch
+    if hint is dict or origin in (dict, Mapping):
+        if isinstance(value, Mapping):
+            return dict(value)
+        raise _Mismatch
+    if origin in (list, tuple) or hint in (list, tuple):
+        if isinstance(value, (list, tuple)):
+            return (tuple if (origin or hint) is tuple else list)(value)
+        raise _Mismatch
+    return value
+
+
+def _describe(hint: Any) -> str:
+    origin = typing.get_origin(hint)
+    if origin in (Union, types.UnionType):
+        return " or ".join(_describe(a) for a in typing.get_args(hint))
+    if origin is Literal:
+        return "one of " + ", ".join(repr(a) for a in typing.get_args(hint))
+    if isinstance(hint, type) and issubclass(hint, enum.Enum):
+        return "one of " + ", ".join(repr(m.value) for m in hint)
+    if hint is type(None):
+        return "none"
+    if dataclasses.is_dataclass(hint):
+        return "a table"
+    names = {bool: "true or false", int: "an integer", float: "a number", str: "a string",
+             dict: "a table"}
+    return names.get(hint, getattr(hint, "__name__", str(hint)))
+
+
+# ------------------------------------------------------------------------------------------
+# value checks for __post_init__, one wording for every stage
+
+
+def check_number(
+    options: object,
+    *names: str,
+    low: float | None = None,
+    high: float | None = None,
+    low_open: bool = False,
+    high_open: bool = False,
+    integer: bool = False,
+    optional: bool = False,
+) -> None:
+    """Raise ValueError naming the first field of ``options`` outside the given range.
+
+    Parameters
+    ----------
+    options : object
+        The options instance.
+    *names : str
+        Fields to check.
+    low, high : float, optional
+        Bounds, closed unless ``low_open`` / ``high_open``.
+    integer : bool
+        The value must be an integer (not a bool).
+    optional : bool
+        None is accepted.
+    """
+    for name in names:
+        value = getattr(options, name)
+        if value is None and optional:
+            continue
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        if ok and integer:
+            ok = float(value).is_integer() if isinstance(value, float) else True
+        ok = ok and math.isfinite(value)
+        if ok and low is not None:
+            ok = value > low if low_open else value >= low
+        if ok and high is not None:
+            ok = value < high if high_open else value <= high
+        if not ok:
+            raise ValueError(f"{name}={value!r} but expected {_range_text(low, high, low_open, high_open, integer, optional)}")
+
+
+def check_positive(options: object, *names: str, integer: bool = False) -> None:
+    """Raise ValueError naming the first field of ``options`` that is not a positive number."""
+    for name in names:
+        value = getattr(options, name)
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
+                or value <= 0 or (integer and float(value) != int(value)):
+            kind = "a positive integer" if integer else "a positive number"
+            raise ValueError(f"{name}={value!r} but expected {kind}")
+
+
+def check_choice(options: object, name: str, choices: Iterable[Any]) -> None:
+    """Raise ValueError when the field ``name`` is not one of ``choices``."""
+    choices = tuple(choices)
+    value = getattr(options, name)
+    if isinstance(value, bool) or value not in choices:
+        raise ValueError(f"{name}={value!r} but expected one of {', '.join(repr(c) for c in choices)}")
+
+
+def check_bool(options: object, *names: str) -> None:
+    """Raise ValueError naming the first field that is not True or False."""
+    for name in names:
+        value = getattr(options, name)
+        if not isinstance(value, bool):
+            raise ValueError(f"{name}={value!r} but expected true or false")
+
+
+def _range_text(low, high, low_open, high_open, integer, optional) -> str:
+    kind = "an integer" if integer else "a number"
+    if low is not None and high is not None:
+        text = f"{kind} in {'(' if low_open else '['}{low:g}, {high:g}{')' if high_open else ']'}"
+    elif low is not None:
+        text = f"{kind} {'>' if low_open else '>='} {low:g}"
+    elif high is not None:
+        text = f"{kind} {'<' if high_open else '<='} {high:g}"
+    else:
+        text = f"a finite {'integer' if integer else 'number'}"
+    return f"None or {text}" if optional else text

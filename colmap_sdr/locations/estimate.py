@@ -1,0 +1,134 @@
+"""The dispatcher of the location stage (seed Table 1, step 9): one problem, one solver, rounding.
+
+``method="sdr"`` solves the semidefinite relaxation (2.6) by a certified low-rank factorisation
+(``solver="lowrank"``, the default and the fastest measured), by the ADM of Algorithm 1
+(``solver="admm"``, first-order and slow to converge) or by Clarabel's interior point
+(``solver="clarabel"``, the test oracle, sensible for a handful of nodes only), then rounds by the
+leading eigenvector of T*. ``method="ls"`` is the least-squares eigenvector method (2.2) of the
+seed's [3, 9], kept as a baseline.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+
+from ..core.status import Status
+from .admm import solve_sdr_admm
+from .clarabel import solve_sdr_clarabel
+from .lowrank import solve_sdr_lowrank
+from .ls import solve_ls
+from .problem import LocationOptions, LocationProblem, LocationResult
+
+logger = logging.getLogger(__name__)
+
+
+def estimate_locations(
+    edges: np.ndarray,
+    directions: np.ndarray,
+    num_nodes: int | None = None,
+    options: LocationOptions | None = None,
+) -> LocationResult:
+    """Estimate locations from pairwise lines by the SDR (2.6) or the LS method (2.2).
+
+    Parameters
+    ----------
+    edges : array_like, shape (m, 2)
+        Node index pairs of a connected graph (orientation irrelevant).
+    directions : array_like, shape (m, d)
+        Vectors along ``t_i - t_j`` for every edge; normalised here, sign ignored.
+    num_nodes : int, optional
+        Number of nodes; defaults to ``edges.max() + 1``.
+    options : LocationOptions, optional
+
+    Returns
+    -------
+    LocationResult
+        ``locations`` is centred and defined up to a global scale and sign.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from colmap_sdr import estimate_locations
+    >>> t = np.random.default_rng(0).normal(size=(6, 3))
+    >>> edges = np.array([(i, j) for i in range(6) for j in range(i + 1, 6)])
+    >>> result = estimate_locations(edges, t[edges[:, 0]] - t[edges[:, 1]])
+    >>> result.status.name, round(result.spectral_gap, 3)
+    ('SOLVED', 1.0)
+    """
+    options = options or LocationOptions()
+    if num_nodes is None:
+        num_nodes = int(np.max(np.asarray(edges))) + 1 if np.size(edges) else 0
+    problem = LocationProblem(edges=edges, directions=directions, num_nodes=num_nodes)
+    start = time.perf_counter()
+    if options.method == "ls":
+        locations, cost = solve_ls(problem)
+        seconds = time.perf_counter() - start
+        return LocationResult(
+            locations=locations,
+            status=Status.SOLVED,
+            method="ls",
+            solver="eigen",
+            iterations=1,
+            seconds=seconds,
+            objective=cost,
+            eigenvalues=np.array([1.0]),
+            spectral_gap=1.0,
+        )
+    if options.solver == "clarabel":
+        solution = solve_sdr_clarabel(problem, tolerance=options.clarabel_tolerance)
+    elif options.solver == "lowrank":
+        solution = solve_sdr_lowrank(problem, options.lowrank)
+    else:
+        solution = solve_sdr_admm(problem, options.admm)
+    locations, eigenvalues = round_solution(solution.factor, problem.num_nodes, problem.dim)
+    top = eigenvalues[: options.num_eigenvalues]
+    gap = float((top[0] - top[1]) / top[0]) if top.size > 1 and top[0] > 0 else 1.0
+    seconds = time.perf_counter() - start
+    logger.info(
+        "SDR (%s) on %d nodes, %d edges: %s after %d iterations in %.2f s, spectral gap %.4f",
+        options.solver,
+        problem.num_nodes,
+        problem.num_edges,
+        solution.status.name,
+        solution.iterations,
+        seconds,
+        gap,
+    )
+    if solution.status is not Status.SOLVED:
+        logger.warning("SDR solver stopped with status %s", solution.status.name)
+    return LocationResult(
+        locations=locations,
+        status=solution.status,
+        method="sdr",
+        solver=options.solver,
+        iterations=solution.iterations,
+        seconds=seconds,
+        objective=solution.objective,
+        eigenvalues=top,
+        spectral_gap=gap,
+        primal_infeasibility=solution.primal_infeasibility,
+        dual_infeasibility=solution.dual_infeasibility,
+        dual_objective=solution.dual_objective,
+        certified=getattr(solution, "certified", None),
+    )
+
+
+def round_solution(factor: np.ndarray, num_nodes: int, dim: int) -> tuple[np.ndarray, np.ndarray]:
+    """Deterministic rounding of T* = factor factor^T: its leading eigenvector, scaled.
+
+    Returns the (n, d) locations (the leading eigenvector times sqrt(lambda_1), centred, so that
+    a rank-1 T* = t t^T gives back t up to sign) and all eigenvalues of T*, descending.
+    """
+    if factor.shape[1] == 0:
+        return np.zeros((num_nodes, dim)), np.zeros(1)
+    # T = W W^T shares its nonzero spectrum with the small r x r Gram matrix W^T W.
+    u, s, _ = np.linalg.svd(factor, full_matrices=False)
+    lead = u[:, 0] * s[0]
+    # Fix the sign so that results are reproducible: largest-magnitude entry positive.
+    lead = lead * np.sign(lead[np.argmax(np.abs(lead))])
+    locations = lead.reshape(num_nodes, dim)
+    locations = locations - locations.mean(axis=0)
+    return locations, s**2

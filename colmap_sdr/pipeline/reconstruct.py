@@ -1,0 +1,176 @@
+"""From an image folder, or a database COLMAP made, to written models and a report.
+
+``reconstruct`` builds ``OUT/database.db`` (:func:`colmap_sdr.colmap.features.build_database`:
+SIFT, matching, verification with relative poses), runs the global mapper
+(:func:`colmap_sdr.pipeline.mapper.run_mapper`), and writes each model to ``OUT/sparse/<k>/`` in
+COLMAP's binary format with a PLY of its points, plus the run report (``report.json``,
+``report.txt``, ``cameras.png``). pycolmap's own log goes to ``OUT/pycolmap.log``.
+``map_database`` is the drop-in for ``colmap global_mapper``: the user's database is checked first
+(:func:`colmap_sdr.colmap.database.check_database`) and never written.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+import pycolmap
+
+from ..colmap.database import check_database
+from ..colmap.features import (
+    DatabaseSummary,
+    ImageListing,
+    build_database,
+    check_image_count,
+    database_image_names,
+    list_images,
+)
+from ..colmap.output import DATABASE_NAME, LOG_NAME, check_output, export_models, prepare_output, pycolmap_log_to
+from .mapper import MapperResult, run_mapper
+from .options import MapperOptions, ReconstructOptions
+from .report import build_report, write_report
+
+logger = logging.getLogger(__name__)
+
+
+
+def _map_and_report(
+    database_path: Path,
+    image_path: Path,
+    folder: Path,
+    models_path: Path,
+    options: MapperOptions,
+    *,
+    inputs: dict[str, Any],
+    start: float,
+    timings_s: dict[str, float] | None = None,
+    listing: ImageListing | None = None,
+    summary: DatabaseSummary | None = None,
+) -> MapperResult:
+    """Run the mapper, export the models and write the report (pycolmap's log already captured)."""
+    result = run_mapper(database_path, image_path, options)
+    export_start = time.perf_counter()
+    export_models(result.reconstructions, models_path)
+    timings = {**(timings_s or {}), "mapper": result.report.timings_s["total"],
+               "export": time.perf_counter() - export_start}
+    database = None
+    if summary is not None:
+        database = {k: v for k, v in dataclasses.asdict(summary).items()
+                    if k not in ("path", "extraction_s", "matching_s")}
+    report = build_report(
+        result,
+        inputs=inputs,
+        database=database,
+        skipped_files=list(listing.skipped) if listing else None,
+        timings_s={**timings, "total": time.perf_counter() - start},
+    )
+    write_report(folder, report, result.reconstructions)
+    logger.info("%d model(s) written to %s ... done in %.1f s",
+                len(result.reconstructions), models_path, time.perf_counter() - start)
+    return result
+
+def reconstruct(
+    image_path: str | Path,
+    output_path: str | Path,
+    options: ReconstructOptions | None = None,
+    *,
+    overwrite: bool = False,
+) -> dict[int, pycolmap.Reconstruction]:
+    """Reconstruct cameras and points from a folder of images.
+
+    Parameters
+    ----------
+    image_path : str or Path
+        Folder of images (subfolders included); other files are skipped with a warning.
+    output_path : str or Path
+        Receives ``database.db``, ``sparse/<k>/`` (COLMAP binary with ``points.ply``),
+        ``report.json``, ``report.txt``, ``cameras.png`` and ``pycolmap.log``.
+    options : ReconstructOptions, optional
+    overwrite : bool
+        Replace the results of an earlier run in ``output_path``, reusing its database.
+
+    Returns
+    -------
+    dict of int to pycolmap.Reconstruction
+        Models largest first, as ``pycolmap.global_mapping`` returns them.
+
+    Raises
+    ------
+    FileNotFoundError
+        No image folder.
+    ValueError
+        A non-empty output folder without ``overwrite``.
+    ReconstructionError
+        Too few usable images, no verified pair, or no rigid component of enough cameras.
+
+    Examples
+    --------
+    >>> models = reconstruct("images", "out")  # doctest: +SKIP
+    >>> models[0].num_reg_images()  # doctest: +SKIP
+    """
+    options = options or ReconstructOptions()
+    start = time.perf_counter()
+    image_path = Path(image_path)
+    if not image_path.is_dir():
+        raise FileNotFoundError(f"no image folder at {image_path}")
+    # Every check that needs no pycolmap work comes before anything is written.
+    database_path = check_output(output_path, overwrite=overwrite) / DATABASE_NAME
+    listing = list_images(image_path, known=frozenset(database_image_names(database_path)))
+    check_image_count(len(listing.names), image_path, options.mapper.min_num_images)
+    folder = prepare_output(output_path, overwrite=overwrite)
+    with pycolmap_log_to(folder / LOG_NAME):
+        summary = build_database(
+            image_path, database_path, options.extraction, options.matching,
+            min_num_images=options.mapper.min_num_images, image_names=listing.names,
+        )
+        result = _map_and_report(
+            database_path, image_path, folder, folder / "sparse", options.mapper,
+            inputs={"image_path": image_path, "output_path": folder,
+                    "database_path": database_path, "options": dataclasses.asdict(options)},
+            start=start, listing=listing, summary=summary,
+            timings_s={"extraction": summary.extraction_s, "matching": summary.matching_s},
+        )
+    return result.reconstructions
+
+def map_database(
+    database_path: str | Path,
+    image_path: str | Path,
+    output_path: str | Path,
+    options: MapperOptions | None = None,
+    *,
+    overwrite: bool = False,
+) -> dict[int, pycolmap.Reconstruction]:
+    """``colmap global_mapper`` on a database COLMAP made: models in ``output_path/<k>/``.
+
+    Like :func:`colmap_sdr.mapper.global_mapping`, plus the checks a user-supplied database
+    needs (:func:`check_database`), a refusal to write into a non-empty folder without
+    ``overwrite``, ``points.ply`` per model, the report and pycolmap's log in ``output_path``.
+    The database is never modified.
+
+    Raises
+    ------
+    FileNotFoundError
+        No database or image folder.
+    ValueError
+        Not a COLMAP database pycolmap reads, or a non-empty output folder without ``overwrite``.
+    ReconstructionError
+        The database is locked, or the mapper cannot go on.
+    """
+    start = time.perf_counter()
+    database_path, image_path = Path(database_path), Path(image_path)
+    check_database(database_path)
+    if not image_path.is_dir():
+        raise FileNotFoundError(f"no image folder at {image_path}")
+    folder = prepare_output(output_path, overwrite=overwrite, model_folders="")
+    options = options or MapperOptions()
+    with pycolmap_log_to(folder / LOG_NAME):
+        result = _map_and_report(
+            database_path, image_path, folder, folder, options,
+            inputs={"image_path": image_path, "output_path": folder,
+                    "database_path": database_path, "options": dataclasses.asdict(options)},
+            start=start,
+        )
+    return result.reconstructions
