@@ -114,3 +114,31 @@ def require_connected(num_nodes: int, edges: np.ndarray) -> None:
         raise ValueError(
             f"the graph is disconnected: {count} components of sizes {sorted(sizes.tolist(), reverse=True)[:5]}"
         )
+
+
+def induced_edge_mask(edges: np.ndarray, nodes: np.ndarray, num_nodes: int | None = None) -> np.ndarray:
+    """Boolean mask of the edges with both ends in ``nodes``.
+
+    Parameters
+    ----------
+    edges : ndarray of int, shape (m, 2)
+    nodes : array_like of int
+        Node ids of the subgraph (any order, repeats allowed).
+    num_nodes : int, optional
+        Size of the node index space; defaults to one past the largest id seen.
+    """
+    nodes = np.asarray(nodes, dtype=np.int64)
+    if edges.shape[0] == 0:
+        return np.zeros(0, dtype=bool)
+    size = num_nodes if num_nodes is not None else int(max(edges.max(), nodes.max(initial=-1))) + 1
+    member = np.zeros(size, dtype=bool)
+    member[nodes] = True
+    return member[edges[:, 0]] & member[edges[:, 1]]
+
+
+def signed_incidence(num_nodes: int, edges: np.ndarray) -> sp.csr_matrix:
+    """(m x n) signed incidence matrix A: row l of ``A @ x`` is ``x_i - x_j`` for edge l = (i, j)."""
+    m = edges.shape[0]
+    rows = np.repeat(np.arange(m), 2)
+    vals = np.tile([1.0, -1.0], m)
+    return sp.csr_matrix((vals, (rows, edges.ravel())), shape=(m, num_nodes))
