@@ -1,0 +1,169 @@
+"""The package's shape: cheap lazy imports, a numerical core without pycolmap, layers without
+cycles, modules of a readable size (issue 10; docs/architecture.md)."""
+
+from __future__ import annotations
+
+import ast
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import colmap_sdr
+
+PACKAGE = Path(colmap_sdr.__file__).resolve().parent
+# The numerical core: numpy, scipy and clarabel only.
+CORE_PACKAGES = ("core", "motion", "locations")
+# What each layer may import from the package (besides itself).
+ALLOWED = {
+    "core": set(),
+    "motion": {"core"},
+    "locations": {"core", "motion"},
+    "colmap": {"core", "errors"},
+    "evaluation": {"core", "motion"},
+    "pipeline": {"core", "motion", "locations", "colmap", "evaluation", "errors"},
+    "cli": {"core", "motion", "locations", "colmap", "evaluation", "pipeline", "errors"},
+    "errors": set(),
+    "__init__": set(),
+}
+HEAVY = ("pycolmap", "cv2", "dask", "distributed", "matplotlib", "tqdm", "threadpoolctl")
+MAX_MODULE_LINES = 450  # "no module over about 400 lines"
+
+
+def _modules_loaded_after(code: str) -> set[str]:
+    """Top-level names in sys.modules after running ``code`` in a fresh interpreter."""
+    script = f"import sys\n{code}\nimport json\nprint(json.dumps(sorted({{m.split('.')[0] for m in sys.modules}})))"
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True)
+    return set(json.loads(out.stdout.strip().splitlines()[-1]))
+
+
+def _module_name(path: Path) -> str:
+    parts = path.relative_to(PACKAGE.parent).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _package_modules() -> list[Path]:
+    return sorted(PACKAGE.rglob("*.py"))
+
+
+def _top_level_imports(path: Path) -> set[str]:
+    """Package modules imported at module level (not inside functions or TYPE_CHECKING)."""
+    tree = ast.parse(path.read_text())
+    name = _module_name(path)
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    found: set[str] = set()
+
+    def visit(nodes: list[ast.stmt]) -> None:
+        for node in nodes:
+            if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
+                continue
+            if isinstance(node, (ast.If, ast.Try)):
+                visit(node.body)
+                visit(getattr(node, "orelse", []))
+                for handler in getattr(node, "handlers", []):
+                    visit(handler.body)
+            elif isinstance(node, ast.Import):
+                found.update(a.name for a in node.names if a.name.startswith("colmap_sdr"))
+            elif isinstance(node, ast.ImportFrom):
+                if node.level:
+                    base = package.split(".")
+                    base = base[: len(base) - node.level + 1]
+                    module = ".".join(base + ([node.module] if node.module else []))
+                else:
+                    module = node.module or ""
+                if not module.startswith("colmap_sdr"):
+                    continue
+                for alias in node.names:
+                    # "from . import x" may name a submodule
+                    candidate = f"{module}.{alias.name}"
+                    found.add(candidate if _exists(candidate) else module)
+
+    visit(tree.body)
+    return found
+
+
+def _exists(module: str) -> bool:
+    relative = Path(*module.split(".")[1:])
+    return (PACKAGE / relative).with_suffix(".py").is_file() or (PACKAGE / relative / "__init__.py").is_file()
+
+
+def _layer(module: str) -> str:
+    parts = module.split(".")
+    return parts[1] if len(parts) > 1 else "__init__"
+
+
+def test_import_colmap_sdr_is_cheap():
+    loaded = _modules_loaded_after("import colmap_sdr")
+    assert not loaded & {*HEAVY, "numpy", "scipy", "clarabel"}, loaded & {*HEAVY, "numpy", "scipy", "clarabel"}
+
+
+def test_the_numerical_core_never_loads_pycolmap():
+    imports = "\n".join(
+        f"import {_module_name(p)}"
+        for p in _package_modules()
+        if _layer(_module_name(p)) in CORE_PACKAGES
+    )
+    loaded = _modules_loaded_after(imports)
+    assert "numpy" in loaded and "scipy" in loaded
+    assert not loaded & set(HEAVY), f"the core loaded {sorted(loaded & set(HEAVY))}"
+
+
+def test_every_public_name_resolves_lazily():
+    for name in colmap_sdr.__all__:
+        assert getattr(colmap_sdr, name) is not None, name
+    # Names of the previous release, kept for one release.
+    assert colmap_sdr.SolverStatus is colmap_sdr.Status
+    assert colmap_sdr.DistributedStatus is colmap_sdr.Status
+    assert colmap_sdr.RotationStatus is colmap_sdr.RotationStop
+    with pytest.raises(AttributeError, match="no attribute 'nonexistent'"):
+        colmap_sdr.nonexistent  # noqa: B018
+
+
+def test_layers_import_only_the_layers_below():
+    offences = []
+    for path in _package_modules():
+        module = _module_name(path)
+        layer = _layer(module)
+        for imported in _top_level_imports(path):
+            target = _layer(imported)
+            if target != layer and target not in ALLOWED[layer] and imported != "colmap_sdr":
+                offences.append(f"{module} imports {imported}")
+    assert not offences, offences
+
+
+def test_no_import_cycle():
+    graph = {_module_name(p): _top_level_imports(p) for p in _package_modules()}
+    # A package's __init__ runs before its submodules: an import of "a.b" implies "a" first.
+    state: dict[str, int] = {}
+    stack: list[str] = []
+
+    def visit(node: str) -> None:
+        state[node] = 1
+        stack.append(node)
+        for nxt in sorted(graph.get(node, ())):
+            if nxt == node or nxt not in graph:
+                continue
+            if state.get(nxt) == 1:
+                cycle = stack[stack.index(nxt):] + [nxt]
+                # __init__ re-exporting its own submodules is not a cycle in execution order
+                if not all(n.startswith(cycle[0] + ".") or n == cycle[0] for n in cycle):
+                    raise AssertionError(" -> ".join(cycle))
+            elif state.get(nxt) is None:
+                visit(nxt)
+        stack.pop()
+        state[node] = 2
+
+    for module in sorted(graph):
+        if module not in state:
+            visit(module)
+
+
+def test_modules_stay_readable():
+    long = {
+        _module_name(p): n
+        for p in _package_modules()
+        if (n := len(p.read_text().splitlines())) > MAX_MODULE_LINES
+    }
+    assert not long, long
