@@ -1,12 +1,11 @@
-"""Read a COLMAP database into a :class:`~colmap_sdr.view_graph.ViewGraph` (seed Table 1, steps 1-3).
+"""Read a COLMAP database into a :class:`~colmap_sdr.core.view_graph.ViewGraph` (seed Table 1,
+steps 1-3), and check a database a user supplies.
 
-This is the stage that touches pycolmap: it reads cameras, images, keypoints and verified
-two-view geometries, normalises the inlier image points through each camera model (undistortion
-included, ``pycolmap.Camera.cam_from_img``) and takes the relative pose of every verified pair,
-either as stored (``cam2_from_cam1``) or recovered from the essential matrix E (or from the
-fundamental matrix F and the known intrinsics) by choosing the decomposition that puts the
-inlier points in front of both cameras. Planar and panoramic pairs without a stored pose use
-their homography instead.
+It reads cameras, images, keypoints and verified two-view geometries, normalises the inlier image
+points through each camera model (undistortion included, ``pycolmap.Camera.cam_from_img``) and
+takes the relative pose of every verified pair, either as stored (``cam2_from_cam1``) or
+recovered by :mod:`.two_view` (from E, F and the intrinsics by cheirality, or from the
+homography of planar and panoramic pairs).
 
 The input database is never written: pycolmap's ``Database.open`` creates missing tables and
 migrates old schemas in place, so it is opened on a private copy.
@@ -26,20 +25,28 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from ..errors import ReconstructionError
+from ..core.options import Options, check_bool, check_number
 from ..core.view_graph import ViewGraph
+from ..errors import ReconstructionError
+# essential_from_fundamental and pose_from_essential are public here as before the split.
+from .two_view import (
+    EPIPOLAR_CONFIGS,
+    REJECTED_CONFIGS,
+    essential_from_fundamental,
+    pose_from_essential,
+    recover_pose,
+)
+
+__all__ = [
+    "ViewGraphOptions", "check_database", "copy_database", "essential_from_fundamental",
+    "pose_from_essential", "read_view_graph",
+]
 
 logger = logging.getLogger(__name__)
 
-_Config = pycolmap.TwoViewGeometryConfiguration
-# Configurations whose relative pose can be recovered from E or F.
-_EPIPOLAR_CONFIGS = frozenset({_Config.CALIBRATED, _Config.UNCALIBRATED})
-# Configurations without a usable two-view model.
-_REJECTED_CONFIGS = frozenset({_Config.UNDEFINED, _Config.DEGENERATE, _Config.WATERMARK})
-
 
 @dataclass(kw_only=True)
-class ViewGraphOptions:
+class ViewGraphOptions(Options):
     """How to turn a COLMAP database into a view graph."""
 
     # Verified pairs with fewer inlier matches than this are dropped (COLMAP's verification
@@ -52,85 +59,8 @@ class ViewGraphOptions:
     include_planar_and_panoramic: bool = True
 
     def __post_init__(self) -> None:
-        if int(self.min_num_inliers) != self.min_num_inliers or self.min_num_inliers < 2:
-            raise ValueError(f"min_num_inliers={self.min_num_inliers!r} but expected an integer >= 2")
-
-
-def _depths(rotation: np.ndarray, translation: np.ndarray, rays1: np.ndarray, rays2: np.ndarray):
-    """Depths of each correspondence in camera 1 and camera 2 for the pose ``x2 = R x1 + t``.
-
-    Solves ``d2 * r2 = d1 * R r1 + t`` in the least-squares sense for ``(d1, d2)`` per point
-    (the midpoint triangulation of the two rays).
-    """
-    a = rays1 @ rotation.T  # R r1 per row
-    b = rays2
-    # Normal equations of min || d1 a - d2 b + t ||^2 over (d1, d2).
-    aa = np.einsum("ij,ij->i", a, a)
-    bb = np.einsum("ij,ij->i", b, b)
-    ab = np.einsum("ij,ij->i", a, b)
-    at = a @ translation
-    bt = b @ translation
-    det = aa * bb - ab * ab
-    safe = np.where(np.abs(det) > 1e-12, det, np.inf)
-    d1 = (ab * bt - bb * at) / safe
-    d2 = (aa * bt - ab * at) / safe
-    return d1, d2
-
-
-def pose_from_essential(
-    essential: np.ndarray, points1: np.ndarray, points2: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, int]:
-    """Relative pose ``cam2_from_cam1`` from an essential matrix, chosen by cheirality.
-
-    COLMAP's E satisfies ``x2^T E x1 = 0`` with ``E = [t]_x R`` for ``x2 = R x1 + t`` (the seed's
-    (4.1) with the roles of i and j swapped). Its SVD ``U diag(1, 1, 0) V^T`` gives the four
-    candidates ``(U W V^T or U W^T V^T, +-u_3)``; the one with the most correspondences in front of
-    both cameras is kept.
-
-    Parameters
-    ----------
-    essential : ndarray, shape (3, 3)
-    points1, points2 : ndarray, shape (K, 2)
-        Normalised image points (``K^-1`` applied, undistorted) in camera 1 and camera 2.
-
-    Returns
-    -------
-    rotation : ndarray, shape (3, 3)
-    translation : ndarray, shape (3,)
-        Unit translation.
-    num_in_front : int
-        Correspondences with positive depth in both cameras for the chosen pose.
-    """
-    essential = np.asarray(essential, dtype=np.float64)
-    if essential.shape != (3, 3) or not np.all(np.isfinite(essential)):
-        raise ValueError(f"essential.shape={essential.shape} but expected a finite (3, 3) matrix")
-    if points1.shape != points2.shape or points1.ndim != 2 or points1.shape[1] != 2:
-        raise ValueError(f"{points1.shape=} and {points2.shape=} but expected equal (K, 2)")
-    u, _, vt = np.linalg.svd(essential)
-    # Proper rotations need det(U) = det(V) = 1; flipping the sign of a singular vector pair
-    # leaves E unchanged up to sign, which the epipolar constraint ignores.
-    if np.linalg.det(u) < 0:
-        u = -u
-    if np.linalg.det(vt) < 0:
-        vt = -vt
-    w = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
-    rays1 = np.column_stack([points1, np.ones(len(points1))])
-    rays2 = np.column_stack([points2, np.ones(len(points2))])
-    best = None
-    for rotation in (u @ w @ vt, u @ w.T @ vt):
-        for translation in (u[:, 2], -u[:, 2]):
-            d1, d2 = _depths(rotation, translation, rays1, rays2)
-            count = int(np.count_nonzero((d1 > 0) & (d2 > 0)))
-            if best is None or count > best[2]:
-                best = (rotation, translation.copy(), count)
-    return best
-
-
-def essential_from_fundamental(
-    fundamental: np.ndarray, calibration1: np.ndarray, calibration2: np.ndarray
-) -> np.ndarray:
-    """``E = K2^T F K1`` for COLMAP's ``x2^T F x1 = 0`` on pixel coordinates."""
-    return calibration2.T @ fundamental @ calibration1
+        check_number(self, "min_num_inliers", low=2, integer=True)
+        check_bool(self, "use_stored_relative_pose", "include_planar_and_panoramic")
 
 
 def _normalised_keypoints(database: pycolmap.Database, image, camera) -> np.ndarray:
@@ -213,8 +143,8 @@ def _read(database: pycolmap.Database, options: ViewGraphOptions) -> ViewGraph:
     skipped = {"config": 0, "inliers": 0, "no_pose": 0}
     for pair_id, geometry in zip(pair_ids, geometries):
         config = geometry.config
-        if config in _REJECTED_CONFIGS or (
-            not options.include_planar_and_panoramic and config not in _EPIPOLAR_CONFIGS
+        if config in REJECTED_CONFIGS or (
+            not options.include_planar_and_panoramic and config not in EPIPOLAR_CONFIGS
         ):
             skipped["config"] += 1
             continue
@@ -248,7 +178,7 @@ def _read(database: pycolmap.Database, options: ViewGraphOptions) -> ViewGraph:
             rotation = np.asarray(pose.rotation.matrix(), dtype=np.float64)
             translation = np.asarray(pose.translation, dtype=np.float64)
         else:
-            recovered = _recover_pose(geometry, calibrations, i, j, swapped, p1, p2)
+            recovered = recover_pose(geometry, calibrations, i, j, swapped, p1, p2)
             if recovered is None:
                 skipped["no_pose"] += 1
                 continue
@@ -285,63 +215,19 @@ def _read(database: pycolmap.Database, options: ViewGraphOptions) -> ViewGraph:
     )
 
 
-def _recover_pose(geometry, calibrations: np.ndarray, i: int, j: int, swapped: bool,
-                  points1: np.ndarray, points2: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-    """Relative pose of edge (i, j) when the database stores none, or None if it has no model.
-
-    Epipolar pairs go through E (stored, or ``K2^T F K1``) and its cheirality check; planar and
-    panoramic pairs, whose E is unreliable or degenerate, through their homography (pycolmap's
-    decomposition, also chosen by cheirality; a panoramic pair gets a near-zero translation).
-    """
-    if geometry.config in _EPIPOLAR_CONFIGS:
-        essential = _essential_of(geometry, calibrations, i, j, swapped)
-        if essential is None:
-            return None
-        rotation, translation, _ = pose_from_essential(essential, points1, points2)
-        return rotation, translation
-    homography = geometry.H
-    if homography is None or not np.any(homography):
-        return None
-    homography = np.asarray(homography, dtype=np.float64)
-    if swapped:
-        # x2 ~ H x1 becomes x1 ~ H^-1 x2 when the cameras swap roles.
-        homography = np.linalg.inv(homography)
-    rays1 = np.column_stack([points1, np.ones(len(points1))])
-    rays2 = np.column_stack([points2, np.ones(len(points2))])
-    pose = pycolmap.pose_from_homography_matrix(
-        homography, calibrations[i], calibrations[j], rays1, rays2
-    )["cam2_from_cam1"]
-    rotation = np.asarray(pose.rotation.matrix(), dtype=np.float64)
-    return rotation, np.asarray(pose.translation, dtype=np.float64)
-
-
-def _essential_of(geometry, calibrations: np.ndarray, i: int, j: int, swapped: bool):
-    """E of the edge (i, j) with image i as camera 1, from the stored E or from F and K."""
-    essential = geometry.E
-    # COLMAP stores E for calibrated pairs; an uncalibrated pair has only F, unless a writer
-    # (e.g. pycolmap.synthesize_dataset) stored both.
-    if essential is not None and np.any(essential):
-        essential = np.asarray(essential, dtype=np.float64)
-        # x2^T E x1 = 0 becomes x1^T E^T x2 = 0 when the cameras swap roles.
-        return essential.T if swapped else essential
-    fundamental = geometry.F
-    if fundamental is not None and np.any(fundamental):
-        fundamental = np.asarray(fundamental, dtype=np.float64)
-        if swapped:
-            fundamental = fundamental.T
-        return essential_from_fundamental(fundamental, calibrations[i], calibrations[j])
-    return None
-
 
 _REQUIRED_TABLES = ("cameras", "images", "keypoints", "matches", "two_view_geometries")
+
 
 def _version_number(text: str) -> int:
     """COLMAP's version as it stores it in a database's user_version (4.2.1 -> 4020100)."""
     parts = [int(p) for p in text.split(".")[:3]] + [0, 0, 0]
     return parts[0] * 1_000_000 + parts[1] * 10_000 + parts[2] * 100
 
+
 def _version_text(number: int) -> str:
     return f"{number // 1_000_000}.{number // 10_000 % 100}.{number // 100 % 100}"
+
 
 def check_database(database_path: str | Path) -> None:
     """Check that ``database_path`` is a COLMAP database pycolmap can read, without writing it.
