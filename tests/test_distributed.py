@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
+import re
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -305,8 +308,9 @@ def test_dask_local_cluster_equals_serial(noisy_instance, serial_run):
     truth, edges, directions = noisy_instance
     with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None) as cluster:
         with distributed.Client(cluster) as client:
-            options = DistributedOptions(max_patch_size=30, executor="dask", client=client, show_progress=False)
-            _assert_same_result(estimate_locations_distributed(edges, directions, truth.shape[0], options), serial_run)
+            options = DistributedOptions(max_patch_size=30, executor="dask", show_progress=False)
+            result = estimate_locations_distributed(edges, directions, truth.shape[0], options, client=client)
+            _assert_same_result(result, serial_run)
         # The scheduler-address path opens and closes its own client.
         options = DistributedOptions(
             max_patch_size=30, executor="dask", scheduler_address=cluster.scheduler_address, show_progress=False
@@ -349,12 +353,10 @@ class FailOnPatch:
 @pytest.mark.parametrize("kill_worker", [False, True], ids=["raises", "lost-worker"])
 def test_a_failed_worker_patch_is_retried(noisy_instance, serial_run, tmp_path, caplog, kill_worker):
     truth, edges, directions = noisy_instance
-    options = DistributedOptions(
-        max_patch_size=30, executor="process", num_workers=2, show_progress=False,
-        patch_solver=FailFirstCall(tmp_path / "failed-once", kill_worker),
-    )
+    options = DistributedOptions(max_patch_size=30, executor="process", num_workers=2, show_progress=False)
+    solver = FailFirstCall(tmp_path / "failed-once", kill_worker)
     with caplog.at_level(logging.WARNING, logger="colmap_sdr.locations.distributed"):
-        result = estimate_locations_distributed(edges, directions, truth.shape[0], options)
+        result = estimate_locations_distributed(edges, directions, truth.shape[0], options, patch_solver=solver)
     assert (tmp_path / "failed-once").exists()
     assert "retry 1 of 2" in caplog.text
     assert result.num_failed_patches == 0
@@ -367,8 +369,10 @@ def test_a_patch_failing_every_try_is_dropped_after_the_retries(noisy_instance, 
     patch = serial_run.patches[-1]
     inside = directions[np.isin(edges[:, 0], patch) & np.isin(edges[:, 1], patch)]
     target = inside / np.linalg.norm(inside, axis=1, keepdims=True)
-    options = _serial(max_patch_size=30, max_retries=2, patch_solver=FailOnPatch(tmp_path, target))
-    result = estimate_locations_distributed(edges, directions, truth.shape[0], options)
+    options = _serial(max_patch_size=30, max_retries=2)
+    result = estimate_locations_distributed(
+        edges, directions, truth.shape[0], options, patch_solver=FailOnPatch(tmp_path, target)
+    )
     assert len(os.listdir(tmp_path)) == 3  # one try and two retries
     assert result.num_failed_patches == 1
     assert len(result.patches) < len(serial_run.patches)
@@ -386,7 +390,6 @@ def test_a_patch_failing_every_try_is_dropped_after_the_retries(noisy_instance, 
     [
         ({"max_patch_size": 3}, "max_patch_size"),
         ({"executor": "mpi"}, "executor"),
-        ({"executor": "dask"}, "scheduler_address"),
         ({"max_retries": -1}, "max_retries"),
         ({"num_workers": 0}, "num_workers"),
         ({"core_fraction": 1.5}, "core_fraction"),
@@ -398,6 +401,27 @@ def test_a_patch_failing_every_try_is_dropped_after_the_retries(noisy_instance, 
 def test_bad_options_raise(kwargs, message):
     with pytest.raises(ValueError, match=message):
         DistributedOptions(**kwargs)
+
+
+def test_dask_without_a_scheduler_or_a_client_raises_at_the_call():
+    edges = np.array([[0, 1], [1, 2], [0, 2]])
+    options = DistributedOptions(executor="dask", show_progress=False)
+    with pytest.raises(ValueError, match="scheduler_address"):
+        estimate_locations_distributed(edges, np.ones((3, 3)), 3, options)
+
+
+def test_dask_not_installed_names_the_extra(monkeypatch):
+    monkeypatch.setitem(sys.modules, "dask.distributed", None)  # the import raises ImportError
+    edges = np.array([[0, 1], [1, 2], [0, 2]])
+    options = DistributedOptions(executor="dask", scheduler_address="tcp://127.0.0.1:8786", show_progress=False)
+    with pytest.raises(ImportError, match=re.escape('pip install "colmap-sdr[dask]"')):
+        estimate_locations_distributed(edges, np.ones((3, 3)), 3, options)
+
+
+def test_options_are_plain_data():
+    options = DistributedOptions(max_patch_size=70, executor="dask", scheduler_address="tcp://host:8786")
+    assert DistributedOptions.from_dict(options.to_dict()) == options
+    assert dataclasses.asdict(options)["local"]["method"] == "sdr"
 
 
 def test_bad_input_raises(rng):

@@ -16,6 +16,7 @@ import pytest
 from colmap_sdr import LocationOptions, MapperOptions, estimate_locations, run_mapper
 from colmap_sdr.cli import _reconstruct_overrides, build_parser, main
 from colmap_sdr.locations.distributed import DistributedOptions
+from colmap_sdr.locations.distributed import executors
 from colmap_sdr.pipeline.presets import build_options
 from test_mapper import delete_pairs, errors, synthesize
 
@@ -121,7 +122,7 @@ def test_mapper_cli_solves_the_patches_on_a_dask_scheduler(band_scene, tmp_path,
     assert rotation.max() < 0.2
 
 
-def test_cameras_outside_every_usable_patch_leave_the_model(band_scene, tmp_path):
+def test_cameras_outside_every_usable_patch_leave_the_model(band_scene, tmp_path, monkeypatch):
     # One patch's SDR (the third of four, at an end of the band) fails with no retry: its
     # cameras that no other patch covers are NaN in the distributed result and must be
     # reported as left out, not posed.
@@ -134,8 +135,10 @@ def test_cameras_outside_every_usable_patch_leave_the_model(band_scene, tmp_path
         return estimate_locations(edges, directions, num_nodes, options)
 
     database, truth = band_scene
-    options = MapperOptions(distributed=dataclasses.replace(
-        distributed(10), max_retries=0, patch_solver=first_call_fails))
+    # The mapper passes no patch solver: the default one, estimate_locations, is replaced where
+    # the patch SDRs look it up (the serial executor runs them in this process).
+    monkeypatch.setattr(executors, "estimate_locations", first_call_fails)
+    options = MapperOptions(distributed=dataclasses.replace(distributed(10), max_retries=0))
     result = run_mapper(database, tmp_path, options)
     left_out = [e for e in result.report.left_out_images
                 if "outside every usable patch" in e["reason"]]

@@ -17,7 +17,7 @@ from .problem import LocationProblem, SdrSolution
 
 logger = logging.getLogger(__name__)
 
-_STATUS = {
+CLARABEL_STATUS = {  # Clarabel status names, mapped once for every cone program
     "Solved": Status.SOLVED,
     "AlmostSolved": Status.SOLVED,
     "MaxIterations": Status.MAX_ITERATIONS,
@@ -96,7 +96,7 @@ def solve_sdr_clarabel(problem: LocationProblem, *, tolerance: float = 1e-8) -> 
         clarabel.PSDTriangleConeT(size),
     ]
     sol = solve_linear_conic(q, a_mat, b, cones, tolerance)
-    status = _STATUS.get(str(sol.status), Status.NUMERICAL_ERROR)
+    status = CLARABEL_STATUS.get(str(sol.status), Status.NUMERICAL_ERROR)
     x = np.asarray(sol.x)
     t = np.empty((size, size))
     t[rows, cols] = x / scale

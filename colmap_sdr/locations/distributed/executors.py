@@ -1,0 +1,247 @@
+"""Running the patch SDRs (2.6): one retry loop over any ``concurrent.futures.Executor``.
+
+``executor="process"`` runs the patches in a local process pool, ``"dask"`` on a Dask cluster
+through ``Client.get_executor`` and ``"serial"`` one after the other in this process; the
+same loop resubmits a failed patch up to ``max_retries`` times on all three and rebuilds a
+process pool that a lost worker broke. tqdm, threadpoolctl and dask are imported only here,
+when patches are solved, so importing the package stays light and dask stays optional.
+"""
+
+from __future__ import annotations
+
+import collections
+import concurrent.futures as cf
+import contextlib
+import functools
+import logging
+import os
+from collections.abc import Iterator
+from typing import TYPE_CHECKING, Any, Callable
+
+import numpy as np
+
+from ...core.graph import induced_edge_mask
+from ..estimate import estimate_locations
+from ..problem import LocationOptions, LocationResult
+
+if TYPE_CHECKING:
+    from .estimate import DistributedOptions
+
+logger = logging.getLogger(__name__)
+
+PatchSolver = Callable[[np.ndarray, np.ndarray, int, LocationOptions], LocationResult]
+
+
+class SerialExecutor(cf.Executor):
+    """An executor that runs every call in this process when it is submitted."""
+
+    def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> cf.Future:
+        future: cf.Future = cf.Future()
+        try:
+            future.set_result(fn(*args, **kwargs))
+        except Exception as exc:  # noqa: BLE001 - handed to the caller through the future
+            future.set_exception(exc)
+        return future
+
+
+def run_with_retries(
+    new_executor: Callable[[], cf.Executor],
+    fn: Callable[..., Any],
+    tasks: list[tuple],
+    *,
+    max_retries: int,
+    progress: Callable[[int], Any] | None = None,
+    max_in_flight: int | None = None,
+) -> list[Any]:
+    """``fn(*task)`` for every task on an executor, resubmitting the calls that raise.
+
+    Parameters
+    ----------
+    new_executor : callable
+        Returns the executor; called once, and again whenever submitting raises
+        ``BrokenExecutor`` (a process pool whose worker died). Every executor it returns is
+        shut down here.
+    fn : callable
+        Picklable for executors of other processes.
+    tasks : list of tuple
+        Positional arguments of each call.
+    max_retries : int
+        Resubmissions of a call that raised (or whose worker was lost).
+    progress : callable, optional
+        Called with 1 whenever a task is finished: solved, or failed on its last try.
+    max_in_flight : int, optional
+        Most tasks submitted at once; 1 lets a :class:`SerialExecutor` report progress task by
+        task. None submits everything.
+
+    Returns
+    -------
+    list
+        The result of every task in task order; None for a task that raised on all
+        ``1 + max_retries`` tries.
+    """
+    results: list[Any] = [None] * len(tasks)
+    if not tasks:
+        return results
+    tries = [0] * len(tasks)
+    queue = collections.deque(range(len(tasks)))
+    running: dict[cf.Future, int] = {}
+    executor = new_executor()
+    try:
+        while queue or running:
+            while queue and (max_in_flight is None or len(running) < max_in_flight):
+                i = queue.popleft()
+                try:
+                    future = executor.submit(fn, *tasks[i])
+                except cf.BrokenExecutor:
+                    # Its pending calls fail with the same error and come back through the queue.
+                    executor.shutdown(wait=True)
+                    executor = new_executor()
+                    future = executor.submit(fn, *tasks[i])
+                running[future] = i
+            done, _ = cf.wait(list(running), return_when=cf.FIRST_COMPLETED)
+            for future in done:
+                i = running.pop(future)
+                try:
+                    results[i] = future.result()
+                except Exception as exc:  # noqa: BLE001 - includes a lost worker; retried, not fatal
+                    tries[i] += 1
+                    _log_failure(i, tries[i], max_retries, exc)
+                    if tries[i] <= max_retries:
+                        queue.appendleft(i)
+                        continue
+                if progress is not None:
+                    progress(1)
+    finally:
+        executor.shutdown(wait=True)
+    return results
+
+
+def _log_failure(patch: int, attempt: int, max_retries: int, exc: BaseException) -> None:
+    if attempt <= max_retries:
+        logger.warning("patch %d: SDR failed (%s: %s); retry %d of %d", patch, type(exc).__name__, exc, attempt, max_retries)
+    else:
+        logger.warning("patch %d: SDR failed %d times (%s: %s); patch dropped", patch, attempt, type(exc).__name__, exc)
+
+
+def _solve_patch(
+    solver: PatchSolver | None,
+    edges: np.ndarray,
+    directions: np.ndarray,
+    num_nodes: int,
+    options: LocationOptions,
+    threads: int | None,
+) -> LocationResult:
+    """One patch SDR; module level so that process pools and Dask can pickle it."""
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=threads):
+        return (solver or estimate_locations)(edges, directions, num_nodes, options)
+
+
+def _dask_client_class() -> type:
+    try:
+        from dask.distributed import Client
+    except ImportError:
+        raise ImportError(
+            "executor='dask' needs dask.distributed, which is not installed: "
+            'pip install "colmap-sdr[dask]"'
+        ) from None
+    return Client
+
+
+def check_executor(options: DistributedOptions, client: Any | None) -> None:
+    """Raise when ``options.executor`` cannot run with what was given.
+
+    Raises
+    ------
+    ValueError
+        ``executor='dask'`` with neither a client nor a scheduler address.
+    ImportError
+        ``executor='dask'`` without a client and dask is not installed.
+    """
+    if options.executor != "dask":
+        if client is not None:
+            logger.warning("a Dask client was given but executor=%r: the client is not used", options.executor)
+        return
+    if client is None:
+        if not options.scheduler_address:
+            raise ValueError("executor='dask' needs options.scheduler_address or a client argument")
+        _dask_client_class()
+
+
+@contextlib.contextmanager
+def _executors(
+    options: DistributedOptions, client: Any | None, num_tasks: int
+) -> Iterator[tuple[Callable[[], cf.Executor], int | None]]:
+    """The executor factory of ``options.executor`` and its in-flight bound."""
+    kind = options.executor
+    if kind == "process" and (options.num_workers == 1 or num_tasks == 1):
+        kind = "serial"  # a pool of one only adds start-up and pickling
+    if kind == "serial":
+        yield SerialExecutor, 1
+    elif kind == "process":
+        workers = min(options.num_workers or os.cpu_count() or 1, num_tasks)
+        yield functools.partial(cf.ProcessPoolExecutor, max_workers=workers), None
+    else:
+        own = client is None
+        if own:
+            client = _dask_client_class()(options.scheduler_address)
+        try:
+            # pure=False: a retried patch must run again, not reuse the failed key.
+            yield functools.partial(client.get_executor, pure=False), None
+        finally:
+            if own:
+                client.close()
+
+
+def solve_patches(
+    edges: np.ndarray,
+    directions: np.ndarray,
+    patches: list[np.ndarray],
+    options: DistributedOptions,
+    *,
+    client: Any | None = None,
+    patch_solver: PatchSolver | None = None,
+) -> list[LocationResult | None]:
+    """The SDR (2.6) of every patch's induced subgraph, through the chosen executor.
+
+    Parameters
+    ----------
+    edges : ndarray of int, shape (m, 2)
+    directions : ndarray, shape (m, d)
+    patches : list of ndarray
+        Sorted node ids of every patch.
+    options : DistributedOptions
+        ``executor``, ``num_workers``, ``scheduler_address``, ``max_retries``,
+        ``threads_per_patch``, ``show_progress`` and ``local`` (the patch SDR's options).
+    client : dask.distributed.Client, optional
+        Runs the patches when ``options.executor`` is "dask"; takes precedence over
+        ``options.scheduler_address``.
+    patch_solver : callable, optional
+        Replaces :func:`~colmap_sdr.locations.estimate_locations` (same signature), e.g. to
+        test failing workers; picklable for the process and Dask executors.
+
+    Returns
+    -------
+    list of LocationResult or None
+        One result per patch in patch order; None for a patch that failed on all
+        ``1 + max_retries`` tries. The process pool, Dask and serial runs give the same
+        results (the patch SDR is deterministic for fixed options).
+    """
+    from tqdm import tqdm
+
+    check_executor(options, client)
+    tasks = []
+    for patch in patches:
+        inside = induced_edge_mask(edges, patch)
+        local = np.searchsorted(patch, edges[inside])
+        tasks.append(
+            (patch_solver, local, directions[inside], int(patch.size), options.local, options.threads_per_patch)
+        )
+    with _executors(options, client, len(tasks)) as (new_executor, max_in_flight), tqdm(
+        total=len(tasks), desc="patch SDRs", unit="patch", disable=not options.show_progress
+    ) as bar:
+        return run_with_retries(
+            new_executor, _solve_patch, tasks, max_retries=options.max_retries,
+            progress=bar.update, max_in_flight=max_in_flight,
+        )
