@@ -6,7 +6,7 @@
 
 Each part prints its table and rewrites its own section of BENCHMARKS.md (keys "table3" and
 "distributed-scale") after every finished cell or size, so an interrupted run still records
-exactly what ran.
+exactly what ran; ``--no_record`` only prints.
 
 Readings of the seed where it is silent:
 * Table 3 uses the Table 2 setup for n = 200 (section 5.1): one fixed graph
@@ -67,7 +67,7 @@ def distributed_options(max_patch_size: int, num_workers: int | None) -> Distrib
     )
 
 
-def table3(trials: int, seed: int, max_patch_size: int, num_workers: int | None) -> None:
+def table3(trials: int, seed: int, max_patch_size: int, num_workers: int | None, record: bool = True) -> None:
     rng = np.random.default_rng(seed)
     n = 200
     edges = random_rigid_graph(n, n / 4, 3 * n // 100, rng)
@@ -110,7 +110,8 @@ def table3(trials: int, seed: int, max_patch_size: int, num_workers: int | None)
             "wall seconds per solve, the distributed one including its process pool's start.\n\n"
             f"Cells done: {cell + 1} of {len(SEED_TABLE3)}.\n\n" + markdown_table(header, rows)
         )
-        write_section("table3", "Seed Table 3: full vs distributed SDR", body)
+        if record:
+            write_section("table3", "Seed Table 3: full vs distributed SDR", body)
     print(markdown_table(header, rows))
 
 
@@ -240,7 +241,8 @@ def scale(args: argparse.Namespace) -> None:
             "8 GB; distributed NRMSE within 10 % of the full SDR where both ran.\n\n"
             + markdown_table(header, rows)
         )
-        write_section("distributed-scale", "Distributed SDR scaling", body)
+        if not args.no_record:
+            write_section("distributed-scale", "Distributed SDR scaling", body)
     print(markdown_table(header, rows))
 
 
@@ -260,6 +262,8 @@ def main() -> None:
                         help="largest n at which the full SDR runs beside the distributed one")
     parser.add_argument("--timeout_s", type=float, default=1800.0,
                         help="time limit of one method at one size")
+    parser.add_argument("--no_record", action="store_true",
+                        help="print the tables only; BENCHMARKS.md is left as it is")
     parser.add_argument("--child", choices=["dist", "full"], default=None, help=argparse.SUPPRESS)
     parser.add_argument("--n", type=int, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -268,7 +272,7 @@ def main() -> None:
         scale_child(args)
         return
     if args.part in ("table3", "all"):
-        table3(args.trials, args.seed, args.max_patch_size or 70, args.workers)
+        table3(args.trials, args.seed, args.max_patch_size or 70, args.workers, not args.no_record)
     if args.part in ("scale", "all"):
         args.max_patch_size = args.max_patch_size or 150
         scale(args)
