@@ -7,6 +7,7 @@ TOML table): an unknown key is named with its full dotted path, a value of the w
 refused before the dataclass sees it, and enum fields take their value strings. Runtime objects
 (clients, callbacks) are never options fields: they are keyword arguments of the function that
 uses them, so options stay plain data that TOML, ``dataclasses.asdict`` and pickling handle.
+The same checks serve a solver's keyword arguments, passed as a mapping (``{"delta": delta}``).
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from collections.abc import Iterable, Mapping
 from typing import Any, Literal, TypeVar, Union
 
 T = TypeVar("T", bound="Options")
+E = TypeVar("E", bound=enum.Enum)
 
 
 class Options:
@@ -184,8 +186,8 @@ def check_number(
 
     Parameters
     ----------
-    options : object
-        The options instance.
+    options : object or mapping
+        The options instance, or a mapping of a function's keyword arguments to their values.
     *names : str
         Fields to check.
     low, high : float, optional
@@ -196,7 +198,7 @@ def check_number(
         None is accepted.
     """
     for name in names:
-        value = getattr(options, name)
+        value = _value(options, name)
         if value is None and optional:
             continue
         ok = isinstance(value, (int, float)) and not isinstance(value, bool)
@@ -214,7 +216,7 @@ def check_number(
 def check_positive(options: object, *names: str, integer: bool = False) -> None:
     """Raise ValueError naming the first field of ``options`` that is not a positive number."""
     for name in names:
-        value = getattr(options, name)
+        value = _value(options, name)
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
                 or value <= 0 or (integer and float(value) != int(value)):
             kind = "a positive integer" if integer else "a positive number"
@@ -224,7 +226,7 @@ def check_positive(options: object, *names: str, integer: bool = False) -> None:
 def check_choice(options: object, name: str, choices: Iterable[Any]) -> None:
     """Raise ValueError when the field ``name`` is not one of ``choices``."""
     choices = tuple(choices)
-    value = getattr(options, name)
+    value = _value(options, name)
     if isinstance(value, bool) or value not in choices:
         raise ValueError(f"{name}={value!r} but expected one of {', '.join(repr(c) for c in choices)}")
 
@@ -232,9 +234,32 @@ def check_choice(options: object, name: str, choices: Iterable[Any]) -> None:
 def check_bool(options: object, *names: str) -> None:
     """Raise ValueError naming the first field that is not True or False."""
     for name in names:
-        value = getattr(options, name)
+        value = _value(options, name)
         if not isinstance(value, bool):
             raise ValueError(f"{name}={value!r} but expected true or false")
+
+
+def check_enum(options: object, name: str, kind: type[E], *, values: bool = True) -> E:
+    """The field ``name`` as a member of the enum ``kind``; raise ValueError when it is none.
+
+    With ``values`` the member's value string is accepted too (``"irls"`` for
+    ``LineSolver.IRLS``), as :func:`from_dict` accepts it; without, only members are.
+    """
+    value = _value(options, name)
+    if isinstance(value, kind):
+        return value
+    if values and not isinstance(value, bool):
+        try:
+            return kind(value)
+        except ValueError:
+            pass
+    expected = (f"one of {', '.join(repr(m.value) for m in kind)}" if values
+                else f"a {kind.__name__} ({', '.join(f'{kind.__name__}.{m.name}' for m in kind)})")
+    raise ValueError(f"{name}={value!r} but expected {expected}")
+
+
+def _value(options: object, name: str) -> Any:
+    return options[name] if isinstance(options, Mapping) else getattr(options, name)
 
 
 def _range_text(low, high, low_open, high_open, integer, optional) -> str:

@@ -6,40 +6,15 @@ The PSD cone on the dn x dn matrix T is dense, so this is only sensible for a ha
 
 from __future__ import annotations
 
-import logging
-
 import clarabel
 import numpy as np
 import scipy.sparse as sp
 
-from ..core.status import Status
+from ..core.conic import CLARABEL_STATUS, conic_status, solve_linear_conic
 from .problem import LocationProblem, SdrSolution
 
-logger = logging.getLogger(__name__)
-
-CLARABEL_STATUS = {  # Clarabel status names, mapped once for every cone program
-    "Solved": Status.SOLVED,
-    "AlmostSolved": Status.SOLVED,
-    "MaxIterations": Status.MAX_ITERATIONS,
-    "MaxTime": Status.MAX_ITERATIONS,
-}
-
-
-def solve_linear_conic(
-    q: np.ndarray, a_mat: sp.csc_matrix, b: np.ndarray, cones: list, tolerance: float
-) -> "clarabel.DefaultSolution":
-    """Minimise q^T x subject to A x + s = b, s in cones, with Clarabel, silently.
-
-    The one place that sets Clarabel's tolerances for every linear-objective cone program of the
-    project (the SDR here, the stitching SOCP (3.3) of the distributed solver).
-    """
-    settings = clarabel.DefaultSettings()
-    settings.verbose = False
-    settings.tol_gap_abs = tolerance
-    settings.tol_gap_rel = tolerance
-    settings.tol_feas = tolerance
-    nvar = q.shape[0]
-    return clarabel.DefaultSolver(sp.csc_matrix((nvar, nvar)), q, a_mat, b, cones, settings).solve()
+# CLARABEL_STATUS and solve_linear_conic live in core.conic; they stay importable from here.
+__all__ = ["CLARABEL_STATUS", "solve_linear_conic", "solve_sdr_clarabel"]
 
 
 def _svec_indices(size: int) -> tuple[np.ndarray, np.ndarray]:
@@ -96,7 +71,7 @@ def solve_sdr_clarabel(problem: LocationProblem, *, tolerance: float = 1e-8) -> 
         clarabel.PSDTriangleConeT(size),
     ]
     sol = solve_linear_conic(q, a_mat, b, cones, tolerance)
-    status = CLARABEL_STATUS.get(str(sol.status), Status.NUMERICAL_ERROR)
+    status = conic_status(sol)
     x = np.asarray(sol.x)
     t = np.empty((size, size))
     t[rows, cols] = x / scale

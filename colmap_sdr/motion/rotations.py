@@ -28,10 +28,32 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from ..core.graph import largest_connected_component, validate_edges
+from ..core.graph import induced_edge_mask, largest_connected_component, validate_edges
+from ..core.options import Options, check_enum, check_number, check_positive
+from ..core.so3 import (
+    aligned_rotation_errors_deg,
+    angle_deg_from_chordal,
+    chordal_from_angle_deg,
+    project_to_so3,
+    rotation_angles_deg,
+)
 from ..core.status import Status
 
 logger = logging.getLogger(__name__)
+
+# The SO(3) helpers live in core.so3 and stay importable from here.
+__all__ = [
+    "OutlierRule",
+    "RotationIteration",
+    "RotationOptions",
+    "RotationResult",
+    "RotationStop",
+    "aligned_rotation_errors_deg",
+    "eigenvector_method",
+    "estimate_rotations",
+    "project_to_so3",
+    "rotation_angles_deg",
+]
 
 # Up to this matrix size (50 cameras) a dense symmetric eigensolver is as fast as ARPACK
 # (measured; beyond it, multi-threaded dense BLAS loses badly on a busy machine) and always
@@ -61,7 +83,7 @@ class RotationStop(enum.Enum):
 
 
 @dataclass(kw_only=True)
-class RotationOptions:
+class RotationOptions(Options):
     """Options of the iterative EVM of seed section 4.1."""
 
     # Rule that flags outlier edges at each iteration.
@@ -85,24 +107,13 @@ class RotationOptions:
     eigen_tolerance: float = 1e-10
 
     def __post_init__(self) -> None:
-        if not isinstance(self.outlier_rule, OutlierRule):
-            raise ValueError(f"outlier_rule={self.outlier_rule!r} but expected an OutlierRule")
-        positive = {
-            "num_std": self.num_std,
-            "max_consistency_error_deg": self.max_consistency_error_deg,
-            "eigen_tolerance": self.eigen_tolerance,
-        }
-        for name, value in positive.items():
-            if not value > 0:
-                raise ValueError(f"{name}={value!r} but expected a positive number")
-        if not 0 < self.outlier_fraction < 1:
-            raise ValueError(f"outlier_fraction={self.outlier_fraction!r} but expected (0, 1)")
-        if not 0 <= self.max_removed_fraction < 1:
-            raise ValueError(f"max_removed_fraction={self.max_removed_fraction!r} but expected [0, 1)")
-        if self.min_outlier_error_deg < 0 or self.settle_relative_tolerance < 0:
-            raise ValueError("min_outlier_error_deg and settle_relative_tolerance must be >= 0")
-        if int(self.max_iterations) != self.max_iterations or self.max_iterations < 1:
-            raise ValueError(f"max_iterations={self.max_iterations!r} but expected an integer >= 1")
+        # A member, not its value string: from_dict converts TOML strings by the type hint.
+        check_enum(self, "outlier_rule", OutlierRule, values=False)
+        check_positive(self, "num_std", "max_consistency_error_deg", "eigen_tolerance")
+        check_number(self, "outlier_fraction", low=0, high=1, low_open=True, high_open=True)
+        check_number(self, "max_removed_fraction", low=0, high=1, high_open=True)
+        check_number(self, "min_outlier_error_deg", "settle_relative_tolerance", low=0)
+        check_number(self, "max_iterations", low=1, integer=True)
 
 
 @dataclass(frozen=True)
@@ -136,45 +147,6 @@ class RotationResult:
     def spectral_gap(self) -> float:
         """Gap between the third and fourth eigenvalue: near 0 means an ill-posed synchronization."""
         return float(self.eigenvalues[2] - self.eigenvalues[3])
-
-
-def project_to_so3(matrices: np.ndarray) -> np.ndarray:
-    """Nearest rotation (in Frobenius norm) to each 3x3 matrix of a (..., 3, 3) stack."""
-    u, _, vt = np.linalg.svd(matrices)
-    det = np.linalg.det(u @ vt)
-    # Flip the last singular vector where needed so that the product is a proper rotation.
-    u[..., :, 2] *= det[..., None]
-    return u @ vt
-
-
-def rotation_angles_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Angle in degrees of ``a_k b_k^T`` for two (k, 3, 3) stacks of rotations."""
-    # From the chordal distance ||a - b||_F = 2 sqrt(2) sin(theta / 2): unlike the arccos of the
-    # trace it stays accurate for tiny angles.
-    chordal = np.linalg.norm((a - b).reshape(-1, 9), axis=1)
-    return _angle_deg_from_chordal(chordal)
-
-
-def aligned_rotation_errors_deg(estimated: np.ndarray, truth: np.ndarray) -> np.ndarray:
-    """Per-camera angle between two (k, 3, 3) stacks of ``cam_from_world`` rotations after the gauge.
-
-    Both stacks may live in different world frames: the global rotation ``G`` minimising
-    ``sum_k ||estimated_k G - truth_k||_F^2`` (the SO(3) projection of ``sum_k estimated_k^T
-    truth_k``) is applied first.
-    """
-    if estimated.shape != truth.shape or estimated.shape[1:] != (3, 3):
-        raise ValueError(f"{estimated.shape=} and {truth.shape=} but expected equal (k, 3, 3)")
-    gauge = project_to_so3(np.einsum("kji,kjl->il", estimated, truth)[None])[0]
-    return rotation_angles_deg(estimated @ gauge, truth)
-
-
-def _angle_deg_from_chordal(chordal: np.ndarray) -> np.ndarray:
-    return np.degrees(2.0 * np.arcsin(np.clip(chordal / (2.0 * np.sqrt(2.0)), 0.0, 1.0)))
-
-
-def _chordal_from_angle_deg(angle_deg: float) -> float:
-    """Frobenius distance ``||A - B||_F = 2 sqrt(2) sin(theta / 2)`` of rotations theta apart."""
-    return 2.0 * np.sqrt(2.0) * np.sin(np.radians(angle_deg) / 2.0)
 
 
 def _chordal_errors(rotations: np.ndarray, edges: np.ndarray, relative: np.ndarray) -> np.ndarray:
@@ -255,8 +227,8 @@ def _flag_outliers(errors: np.ndarray, options: RotationOptions) -> np.ndarray:
         if count:
             flagged[np.argpartition(errors, errors.size - count)[errors.size - count:]] = True
     else:
-        flagged = errors > _chordal_from_angle_deg(options.max_consistency_error_deg)
-    return flagged & (errors > _chordal_from_angle_deg(options.min_outlier_error_deg))
+        flagged = errors > chordal_from_angle_deg(options.max_consistency_error_deg)
+    return flagged & (errors > chordal_from_angle_deg(options.min_outlier_error_deg))
 
 
 def estimate_rotations(
@@ -322,7 +294,7 @@ def estimate_rotations(
 
     active = np.arange(m)
     nodes = largest_connected_component(num_nodes, edges)
-    active = active[np.isin(edges[:, 0], nodes) & np.isin(edges[:, 1], nodes)]
+    active = active[induced_edge_mask(edges, nodes, num_nodes)]
     budget = int(np.floor(options.max_removed_fraction * m))
     history: list[RotationIteration] = []
     stop = RotationStop.MAX_ITERATIONS
@@ -337,7 +309,7 @@ def estimate_rotations(
         flagged = _flag_outliers(errors, options)
         history.append(RotationIteration(
             num_nodes=int(nodes.size), num_edges=int(active.size),
-            mean_error_deg=float(_angle_deg_from_chordal(np.array(mean))),
+            mean_error_deg=float(angle_deg_from_chordal(np.array(mean))),
             num_flagged=int(flagged.sum()),
         ))
         logger.debug("rotations: pass %d, %d nodes, %d edges, %d flagged", iteration + 1,
@@ -361,14 +333,14 @@ def estimate_rotations(
         component = nodes[largest_connected_component(nodes.size, _local_edges(nodes, edges[remaining]))]
         previous_mean = mean
         nodes = component
-        active = remaining[np.isin(edges[remaining, 0], nodes) & np.isin(edges[remaining, 1], nodes)]
+        active = remaining[induced_edge_mask(edges[remaining], nodes, num_nodes)]
 
     rotations = np.full((num_nodes, 3, 3), np.nan)
     # Fix the gauge (the EVM leaves a global rotation free, and an arbitrary one, since the
     # leading eigenspace is degenerate): the world frame is the first kept camera's frame.
     rotations[nodes] = local_rotations @ local_rotations[0].T
     consistency = np.full(m, np.nan)
-    inside = np.isin(edges[:, 0], nodes) & np.isin(edges[:, 1], nodes)
+    inside = induced_edge_mask(edges, nodes, num_nodes)
     predicted = rotations[edges[inside, 1]] @ np.swapaxes(rotations[edges[inside, 0]], 1, 2)
     consistency[inside] = rotation_angles_deg(predicted, relative[inside])
     seconds = time.perf_counter() - start_time
