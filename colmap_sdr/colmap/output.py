@@ -10,6 +10,8 @@ from pathlib import Path
 
 import pycolmap
 
+PYCOLMAP_VERSION: str = pycolmap.__version__  # for the run report
+
 DATABASE_NAME = "database.db"
 
 LOG_NAME = "pycolmap.log"

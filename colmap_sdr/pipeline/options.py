@@ -6,19 +6,20 @@ configuration files are read by :mod:`.presets`.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
-
-import pycolmap
+from typing import TYPE_CHECKING, Any
 
 from ..colmap.database import ViewGraphOptions
 from ..colmap.features import ExtractionOptions, MatchingOptions
-from ..core.options import Options, check_number, check_positive, from_dict
+from ..colmap.refine import LOSS_FUNCTIONS, triangulator_options
+from ..core.options import Options, check_bool, check_choice, check_number, check_positive
 from ..locations import LocationOptions
 from ..locations.distributed import DistributedOptions
 from ..motion.lines import LineOptions
 from ..motion.rotations import RotationOptions
+
+if TYPE_CHECKING:
+    import pycolmap
 
 
 @dataclass(kw_only=True)
@@ -80,45 +81,25 @@ class MapperOptions(Options):
     extract_colors: bool = True
 
     def __post_init__(self) -> None:
-        for name in ("min_num_images", "max_num_models", "ba_refinements", "ba_max_num_iterations"):
-            value = getattr(self, name)
-            low = 0 if name == "ba_refinements" else 1
-            if isinstance(value, bool) or int(value) != value or value < low:
-                raise ValueError(f"{name}={value!r} but expected an integer >= {low}")
-        if self.min_num_images < 3:
-            raise ValueError(f"min_num_images={self.min_num_images!r} but expected >= 3")
-        if self.ba_loss_function.upper() not in pycolmap.LossFunctionType.__members__:
-            choices = [m.lower() for m in pycolmap.LossFunctionType.__members__]
-            raise ValueError(
-                f"ba_loss_function={self.ba_loss_function!r} but expected one of {choices}"
-            )
-        positive = ("ba_loss_scale_px", "filter_max_reproj_error_px", "initial_max_angle_error_deg")
-        for name in positive:
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name}={getattr(self, name)!r} but expected a positive number")
-        if not 0 <= self.filter_min_tri_angle_deg < 90:
-            raise ValueError(
-                f"filter_min_tri_angle_deg={self.filter_min_tri_angle_deg!r} but expected [0, 90)"
-            )
-        if not self.ba_function_tolerance >= 0:
-            raise ValueError(
-                f"ba_function_tolerance={self.ba_function_tolerance!r} but expected >= 0"
-            )
-        if not self.ba_max_refinement_change >= 0:
-            raise ValueError(
-                f"ba_max_refinement_change={self.ba_max_refinement_change!r} but expected >= 0"
-            )
+        check_number(self, "min_num_images", low=3, integer=True)
+        check_number(self, "max_num_models", "ba_max_num_iterations", low=1, integer=True)
+        check_number(self, "ba_refinements", low=0, integer=True)
+        loss = self.ba_loss_function
+        if not (isinstance(loss, str) and loss.lower() in LOSS_FUNCTIONS):
+            check_choice(self, "ba_loss_function", LOSS_FUNCTIONS)
+        check_positive(
+            self, "ba_loss_scale_px", "filter_max_reproj_error_px", "initial_max_angle_error_deg"
+        )
+        check_number(self, "filter_min_tri_angle_deg", low=0, high=90, high_open=True)
+        check_number(self, "ba_function_tolerance", "ba_max_refinement_change", low=0)
+        check_bool(self, "ba_refine_focal_length", "ba_refine_principal_point",
+                   "ba_refine_extra_params", "extract_colors")
         # Fail at construction, not mid-run, on a bad triangulation override.
         self.triangulator_options()
 
-
     def triangulator_options(self, **changes: Any) -> pycolmap.IncrementalTriangulatorOptions:
         """pycolmap's triangulator options: the ``triangulation`` overrides, then ``changes``."""
-        try:
-            options = pycolmap.IncrementalTriangulatorOptions(**{**self.triangulation, **changes})
-        except (AttributeError, TypeError, ValueError) as exc:
-            raise ValueError(f"triangulation={self.triangulation!r} is not valid: {exc}") from None
-        return options
+        return triangulator_options(self.triangulation, **changes)
 
 
 @dataclass(kw_only=True)

@@ -1,4 +1,5 @@
-"""The run report of ``reconstruct`` and ``mapper``: JSON, a short text summary and a top-view plot.
+"""The mapper's report (:class:`MapperReport` from the stage results) and the run report of
+``reconstruct`` and ``mapper``: JSON, a short text summary and a top-view plot.
 
 ``report.json`` holds every count the stages produced (images skipped and why, database
 counts, the mapper's per-stage report with rotation outliers, rigid component sizes, the SDR's
@@ -9,20 +10,202 @@ above.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import json
 import logging
 import math
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import pycolmap
+import numpy as np
 
+from ..colmap.output import PYCOLMAP_VERSION
+from ..colmap.refine import model_statistics
+from ..core.graph import induced_edge_mask
 from ..evaluation.evaluate import CameraPoses, plot_top_view
-from .mapper import MapperResult
+from ..locations.distributed import DistributedResult
+
+if TYPE_CHECKING:
+    import pycolmap
+
+    from ..core.view_graph import ViewGraph
+    from .mapper import MapperResult, RefinedModel, RefinementStage
+    from .stages import LineStage, LocationStage, RigidityStage, RotationStage
 
 logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ModelReport:
+    """What the mapper did for one output model (one rigid component)."""
+
+    index: int  # key of the model in MapperResult.reconstructions
+    num_cameras_rigid: int  # cameras of the rigid component given to the SDR
+    num_reg_images: int  # images registered in the final model
+    num_points3D: int
+    num_observations: int
+    mean_reprojection_error_px: float
+    location_method: str  # "sdr", "ls" or "sdr-distributed"
+    # Status name of the location solver (of the whole distributed SDR when distributed).
+    location_status: str
+    # (lambda_1 - lambda_2) / lambda_1 of T*: 1 means a tight relaxation (distributed: the
+    # smallest over the patch SDRs).
+    spectral_gap: float
+    # Whether the low-rank SDR's optimality certificate held (distributed: for every patch).
+    certified: bool | None
+    num_lines: int  # pairwise lines inside the component
+    # Patches of the distributed SDR (section 3); 0 when one SDR located the whole model.
+    num_patches: int = 0
+
+
+@dataclass(frozen=True)
+class MapperReport:
+    """Counts per stage, diagnostics and timings of one mapper run (JSON-ready via to_dict)."""
+
+    num_images: int  # images in the database
+    num_verified_pairs: int  # view-graph edges read
+    num_images_with_pairs: int
+    num_rotation_nodes: int  # cameras kept by rotation averaging
+    num_rotation_edges: int  # edges kept by rotation averaging
+    rotation_outlier_edges: int  # edges removed as rotation outliers
+    rotation_status: str  # Status name of the largest part's rotation averaging
+    rotation_stop_reason: str  # why its outlier loop stopped (RotationStop name)
+    num_lines: int  # lines estimated (on the rotation-inlier edges)
+    num_degenerate_lines: int
+    rigid_component_sizes: list[int]  # all maximal parallel rigid components, largest first
+    num_models: int
+    num_reg_images: int  # registered images over all models
+    spectral_gap: float  # of the main model's SDR (NaN without a model)
+    certified: bool | None  # of the main model's SDR
+    mean_reprojection_error_px: float  # of the main model
+    models: list[ModelReport]
+    timings_s: dict[str, float]  # seconds per stage, and "total"
+    left_out_images: list[dict[str, str]]  # {"image_name", "reason"} of images in no model
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain types only (json.dump-able)."""
+        return dataclasses.asdict(self)
+
+
+def _model_report(index: int, model: RefinedModel, lines: LineStage) -> ModelReport:
+    result, nodes = model.located.result, model.located.nodes
+    if isinstance(result, DistributedResult):
+        gaps = [r.spectral_gap for r in result.patch_results]
+        certificates = result.certified
+        method, gap, num_patches = "sdr-distributed", min(gaps, default=np.nan), len(gaps)
+        certified = None if None in certificates else all(certificates)
+    else:
+        method, gap, num_patches = result.method, result.spectral_gap, 0
+        certified = result.certified
+    counts = model_statistics(model.reconstruction)
+    return ModelReport(
+        index=index,
+        num_cameras_rigid=int(nodes.size),
+        num_reg_images=counts.num_reg_images,
+        num_points3D=counts.num_points3D,
+        num_observations=counts.num_observations,
+        mean_reprojection_error_px=counts.mean_reprojection_error_px,
+        location_method=method,
+        location_status=result.status.name,
+        spectral_gap=float(gap),
+        certified=certified,
+        num_lines=int(induced_edge_mask(lines.edges, nodes).sum()),
+        num_patches=num_patches,
+    )
+
+
+def _first_dropping_stage(
+    view_graph: ViewGraph, rotations: RotationStage, lines: LineStage,
+    models: list[np.ndarray], min_num_images: int,
+) -> dict[int, str]:
+    """Why each node outside every model was left out, by the first stage that dropped it."""
+    n = view_graph.num_nodes
+    has_pair = np.zeros(n, dtype=bool)
+    has_pair[view_graph.edges.ravel()] = True
+    kept = np.zeros(n, dtype=bool)
+    kept[rotations.kept_nodes] = True
+    with_line = np.zeros(n, dtype=bool)
+    with_line[lines.edges.ravel()] = True
+    in_model = np.zeros(n, dtype=bool)
+    for nodes in models:
+        in_model[nodes] = True
+    reasons = {}
+    for node in np.flatnonzero(~in_model):
+        if not has_pair[node]:
+            reasons[node] = "no verified image pair with enough inlier matches"
+        elif not rotations.in_large_part[node]:
+            reasons[node] = (
+                f"in a connected part of the view graph with fewer than {min_num_images} images"
+            )
+        elif not kept[node]:
+            reasons[node] = (
+                "rotation outlier: its relative rotations disagree with the averaged rotations"
+            )
+        elif not with_line[node]:
+            reasons[node] = (
+                "only degenerate pairwise lines (too little parallax or no clear epipolar plane)"
+            )
+        else:
+            reasons[node] = (
+                f"not in a parallel rigid component of at least {min_num_images} cameras"
+            )
+    return reasons
+
+
+def mapper_report(
+    view_graph: ViewGraph,
+    rotations: RotationStage,
+    lines: LineStage,
+    rigidity: RigidityStage,
+    locations: LocationStage,
+    refined: RefinementStage,
+    min_num_images: int,
+    *,
+    timings_s: dict[str, float],
+) -> MapperReport:
+    """The report of one mapper run from its stage results; logs every left-out image.
+
+    An image's reason is that of the last stage that dropped it: bundle adjustment, then the
+    location stage, then the first of the view graph, rotation, line and rigidity stages.
+    """
+    reasons = {
+        **_first_dropping_stage(
+            view_graph, rotations, lines, [m.nodes for m in locations.models], min_num_images
+        ),
+        **locations.left_out,
+        **refined.left_out,
+    }
+    left_out = [
+        {"image_name": view_graph.image_names[k], "reason": reasons[k]} for k in sorted(reasons)
+    ]
+    for entry in left_out:
+        logger.info("left out %s: %s", entry["image_name"], entry["reason"])
+    models = [_model_report(index, model, lines) for index, model in enumerate(refined.models)]
+    main = models[0]
+    return MapperReport(
+        num_images=view_graph.num_nodes,
+        num_verified_pairs=view_graph.num_edges,
+        num_images_with_pairs=int(np.unique(view_graph.edges).size),
+        num_rotation_nodes=int(rotations.kept_nodes.size),
+        num_rotation_edges=int(rotations.inlier_edges.size),
+        rotation_outlier_edges=rotations.num_outlier_edges,
+        rotation_status=rotations.status.name,
+        rotation_stop_reason=rotations.stop_reason.name,
+        num_lines=lines.num_lines,
+        num_degenerate_lines=lines.num_degenerate,
+        rigid_component_sizes=list(rigidity.component_sizes),
+        num_models=len(models),
+        num_reg_images=sum(m.num_reg_images for m in models),
+        spectral_gap=main.spectral_gap,
+        certified=main.certified,
+        mean_reprojection_error_px=main.mean_reprojection_error_px,
+        models=models,
+        timings_s=timings_s,
+        left_out_images=left_out,
+    )
 
 
 def _json_ready(value: Any) -> Any:
@@ -72,16 +255,17 @@ def build_report(
 
     models = []
     for index, reconstruction in mapper_result.reconstructions.items():
+        counts = model_statistics(reconstruction)
         models.append({
             "index": index,
-            "num_reg_images": int(reconstruction.num_reg_images()),
-            "num_points3D": int(reconstruction.num_points3D()),
-            "mean_track_length": float(reconstruction.compute_mean_track_length()),
-            "mean_reprojection_error_px": float(reconstruction.compute_mean_reprojection_error()),
+            "num_reg_images": counts.num_reg_images,
+            "num_points3D": counts.num_points3D,
+            "mean_track_length": counts.mean_track_length,
+            "mean_reprojection_error_px": counts.mean_reprojection_error_px,
         })
     report = {
         "colmap_sdr_version": __version__,
-        "pycolmap_version": pycolmap.__version__,
+        "pycolmap_version": PYCOLMAP_VERSION,
         "inputs": dict(inputs),
         "skipped_files": [{"file": name, "reason": reason} for name, reason in skipped_files or []],
         "database": dict(database or {}),

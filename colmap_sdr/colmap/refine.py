@@ -1,0 +1,237 @@
+"""Posed models to refined reconstructions (seed Table 1, after the locations): pycolmap's
+triangulator and bundle adjustment on the rotations and centres the numerical stages found.
+
+Poses cam_from_world = [R | -R c] go into a ``pycolmap.Reconstruction`` loaded from a
+``pycolmap.DatabaseCache``; the triangulator makes tracks from the database's inlier matches of
+the kept (rotation-inlier) pairs only; rounds of robust bundle adjustment, filtering of
+high-error observations and retriangulation follow; the model is normalised. The input database
+is never written: the cache is read from a private, pruned copy.
+
+The options are the refinement fields of :class:`colmap_sdr.pipeline.options.MapperOptions`;
+stage timing is the caller's (``timer``), so this module knows nothing of the pipeline.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import sqlite3
+import tempfile
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import pycolmap
+from tqdm import tqdm
+
+from .database import copy_database
+
+if TYPE_CHECKING:
+    from ..pipeline.options import MapperOptions
+
+logger = logging.getLogger(__name__)
+
+# Names of pycolmap's robust losses for MapperOptions.ba_loss_function (any case).
+LOSS_FUNCTIONS = tuple(name.lower() for name in pycolmap.LossFunctionType.__members__)
+
+Timer = Callable[[str], contextlib.AbstractContextManager]
+
+
+def _untimed(name: str) -> contextlib.AbstractContextManager:
+    return contextlib.nullcontext()
+
+
+def _progress(iterable, **kwargs):
+    """A tqdm bar when INFO logging is on and stderr is a terminal (tqdm's disable=None)."""
+    return tqdm(iterable, disable=None if logger.isEnabledFor(logging.INFO) else True, **kwargs)
+
+
+def triangulator_options(
+    overrides: Mapping[str, Any], **changes: Any
+) -> pycolmap.IncrementalTriangulatorOptions:
+    """pycolmap's triangulator options: ``overrides`` (its own names), then ``changes``.
+
+    Raises
+    ------
+    ValueError
+        An unknown name or a value of the wrong type in ``overrides``.
+    """
+    try:
+        return pycolmap.IncrementalTriangulatorOptions(**{**overrides, **changes})
+    except (AttributeError, TypeError, ValueError) as exc:
+        raise ValueError(f"triangulation={overrides!r} is not valid: {exc}") from None
+
+
+def _bundle_adjustment_options(options: MapperOptions) -> pycolmap.BundleAdjustmentOptions:
+    ba = pycolmap.BundleAdjustmentOptions()
+    ba.print_summary = False
+    ba.refine_focal_length = options.ba_refine_focal_length
+    ba.refine_principal_point = options.ba_refine_principal_point
+    ba.refine_extra_params = options.ba_refine_extra_params
+    ba.ceres.loss_function_type = pycolmap.LossFunctionType.__members__[
+        options.ba_loss_function.upper()
+    ]
+    ba.ceres.loss_function_scale = options.ba_loss_scale_px
+    ba.ceres.solver_options.max_num_iterations = options.ba_max_num_iterations
+    ba.ceres.solver_options.function_tolerance = options.ba_function_tolerance
+    ba.ceres.solver_options.num_threads = options.num_threads
+    return ba
+
+
+def _mapper_options(options: MapperOptions) -> pycolmap.IncrementalMapperOptions:
+    mapper_options = pycolmap.IncrementalMapperOptions()
+    mapper_options.filter_max_reproj_error = options.filter_max_reproj_error_px
+    mapper_options.filter_min_tri_angle = options.filter_min_tri_angle_deg
+    mapper_options.num_threads = options.num_threads
+    return mapper_options
+
+
+def _restrict_pairs(database_path: Path, keep_image_pairs: np.ndarray) -> None:
+    """Delete every two-view geometry but ``keep_image_pairs`` (COLMAP image id pairs).
+
+    Works on the private copy only: pycolmap builds its correspondence graph, hence the tracks,
+    from the ``two_view_geometries`` table, and the rotation-outlier pairs must not feed it.
+    """
+    pair_ids = [
+        (int(pycolmap.image_pair_to_pair_id(int(a), int(b))),) for a, b in keep_image_pairs
+    ]
+    with sqlite3.connect(database_path) as connection:
+        connection.execute("CREATE TEMP TABLE keep (pair_id INTEGER PRIMARY KEY)")
+        connection.executemany("INSERT OR IGNORE INTO keep VALUES (?)", pair_ids)
+        connection.execute(
+            "DELETE FROM two_view_geometries WHERE pair_id NOT IN (SELECT pair_id FROM keep)"
+        )
+    connection.close()
+
+
+def load_database_cache(
+    database_path: Path, keep_image_pairs: np.ndarray, image_names: Iterable[str]
+) -> pycolmap.DatabaseCache:
+    """pycolmap's in-memory database (cameras, images, correspondence graph) of the named images,
+    with the correspondences of the pairs ``keep_image_pairs`` (COLMAP image id pairs) only.
+
+    The cache holds everything in memory; the private copy it was read from is deleted.
+    """
+    with tempfile.TemporaryDirectory(prefix="colmap_sdr_mapper_") as folder:
+        copy = copy_database(database_path, Path(folder))
+        _restrict_pairs(copy, keep_image_pairs)
+        with pycolmap.Database.open(copy) as database:
+            cache_options = pycolmap.DatabaseCacheOptions()
+            cache_options.ignore_watermarks = True
+            cache_options.image_names = set(image_names)
+            return pycolmap.DatabaseCache.create(database, cache_options)
+
+
+def posed_reconstruction(
+    cache: pycolmap.DatabaseCache, image_ids: np.ndarray, rotations: np.ndarray,
+    centres: np.ndarray,
+) -> pycolmap.Reconstruction:
+    """All of the cache's rigs, cameras, frames and images, the frames of ``image_ids`` posed
+    and registered with cam_from_world = [R | -R c] (rotations (k, 3, 3), centres (k, 3))."""
+    reconstruction = pycolmap.Reconstruction()
+    reconstruction.load(cache)
+    frame_ids = set()
+    for image_id, rotation, centre in zip(image_ids, rotations, centres):
+        image = reconstruction.image(int(image_id))
+        if image.frame_id in frame_ids:
+            # A rig frame is posed by its first image; the rig calibration places the others.
+            continue
+        cam_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(rotation), -rotation @ centre)
+        reconstruction.frame(image.frame_id).set_cam_from_world(image.camera_id, cam_from_world)
+        frame_ids.add(image.frame_id)
+    for frame_id in sorted(frame_ids):
+        reconstruction.register_frame(frame_id)
+    return reconstruction
+
+
+def triangulate_and_refine(
+    cache: pycolmap.DatabaseCache,
+    reconstruction: pycolmap.Reconstruction,
+    options: MapperOptions,
+    *,
+    timer: Timer = _untimed,
+) -> None:
+    """Tracks, triangulation and rounds of robust bundle adjustment, in place; then the
+    database's unregistered frames and images, and unused cameras, are dropped.
+
+    ``timer(name)`` wraps the "triangulation" and "bundle_adjustment" steps.
+    """
+    mapper = pycolmap.IncrementalMapper(cache)
+    mapper.begin_reconstruction(reconstruction)
+    mapper_options = _mapper_options(options)
+    ba_options = _bundle_adjustment_options(options)
+    triangulator = options.triangulator_options()
+    # The SDR poses are not yet refined: accept rays a few degrees off for the first tracks.
+    loose = max(options.initial_max_angle_error_deg, triangulator.create_max_angle_error)
+    first = options.triangulator_options(
+        create_max_angle_error=loose, continue_max_angle_error=loose
+    )
+    with timer("triangulation"):
+        for image_id in _progress(sorted(reconstruction.reg_image_ids()), desc="triangulate"):
+            mapper.triangulate_image(first, image_id)
+        mapper.complete_and_merge_tracks(first)
+        logger.info("triangulation: %d points, %d observations", reconstruction.num_points3D(),
+                    reconstruction.compute_num_observations())
+    with timer("bundle_adjustment"):
+        for round_index in _progress(range(options.ba_refinements), desc="bundle adjustment"):
+            before = reconstruction.compute_num_observations()
+            if not mapper.adjust_global_bundle(mapper_options, ba_options):
+                logger.warning("bundle adjustment round %d did not converge", round_index + 1)
+            reconstruction.normalize()
+            changed = mapper.complete_and_merge_tracks(triangulator)
+            changed += mapper.retriangulate(triangulator)
+            changed += mapper.filter_points(mapper_options)
+            logger.info(
+                "bundle adjustment round %d: %d points, %d observations (%d changed), "
+                "mean error %.3f px", round_index + 1, reconstruction.num_points3D(),
+                reconstruction.compute_num_observations(), changed,
+                reconstruction.compute_mean_reprojection_error(),
+            )
+            if before and changed / before < options.ba_max_refinement_change:
+                break
+        else:
+            if options.ba_refinements:
+                # The last round's filtering and new tracks moved the minimum: polish, so that
+                # the reported errors are of a bundle-adjusted model.
+                mapper.adjust_global_bundle(mapper_options, ba_options)
+                mapper.filter_points(mapper_options)
+        mapper.filter_frames(mapper_options)
+        reconstruction.normalize()
+    mapper.end_reconstruction(False)
+    reconstruction.tear_down()
+
+
+def extract_colors(
+    reconstruction: pycolmap.Reconstruction, image_path: Path, *, timer: Timer = _untimed
+) -> bool:
+    """Colour the points from the image folder; False (nothing done) when the folder holds none
+    of the model's images (pycolmap would warn once per missing one)."""
+    if not any((image_path / image.name).is_file() for image in reconstruction.images.values()):
+        return False
+    with timer("colors"):
+        reconstruction.extract_colors_for_all_images(str(image_path))
+    return True
+
+
+@dataclass(frozen=True)
+class ModelStatistics:
+    """The counts a report gives of one reconstruction."""
+
+    num_reg_images: int
+    num_points3D: int
+    num_observations: int
+    mean_track_length: float
+    mean_reprojection_error_px: float
+
+
+def model_statistics(reconstruction: pycolmap.Reconstruction) -> ModelStatistics:
+    """Registered images, points, observations, mean track length and reprojection error."""
+    return ModelStatistics(
+        num_reg_images=int(reconstruction.num_reg_images()),
+        num_points3D=int(reconstruction.num_points3D()),
+        num_observations=int(reconstruction.compute_num_observations()),
+        mean_track_length=float(reconstruction.compute_mean_track_length()),
+        mean_reprojection_error_px=float(reconstruction.compute_mean_reprojection_error()),
+    )
