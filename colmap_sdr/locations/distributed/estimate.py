@@ -147,7 +147,7 @@ def estimate_locations_distributed(
     --------
     >>> import numpy as np
     >>> from colmap_sdr import estimate_locations_distributed, DistributedOptions, nrmse
-    >>> from colmap_sdr.synthetic import erdos_renyi_edges
+    >>> from colmap_sdr.locations.synthetic import erdos_renyi_edges
     >>> rng = np.random.default_rng(0)
     >>> t = rng.normal(size=(60, 3))
     >>> edges = erdos_renyi_edges(60, 20, rng)
