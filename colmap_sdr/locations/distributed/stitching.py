@@ -8,8 +8,8 @@ import clarabel
 import numpy as np
 import scipy.sparse as sp
 
+from ...core.conic import conic_status, solve_linear_conic
 from ...core.status import Status
-from ..clarabel import CLARABEL_STATUS, solve_linear_conic
 
 
 @dataclass(frozen=True)
@@ -107,7 +107,7 @@ def stitch_patches(
     q[col_u:] = 1.0  # (3.3a)
     cones = [clarabel.SecondOrderConeT(dim + 1)] * num_terms + [clarabel.NonnegativeConeT(num_patches)]
     sol = solve_linear_conic(q, a_mat, b, cones, tolerance)
-    status = CLARABEL_STATUS.get(str(sol.status), Status.NUMERICAL_ERROR)
+    status = conic_status(sol)
     x = np.asarray(sol.x)
     translations = np.zeros((num_patches, dim))
     translations[1:] = x[col_t:col_u].reshape(num_patches - 1, dim)
