@@ -4,7 +4,6 @@ database, and every bad input as one sentence on stderr with exit code 2, nothin
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import re
 import sqlite3
@@ -16,14 +15,9 @@ import pytest
 
 from colmap_sdr.cli import main
 from colmap_sdr.colmap.scene import synthesize_scene
-from test_database import synthesize as synthesize_database
-from test_mapper import errors
+from helpers import digest, errors, synthesize_database
 
 NUM_IMAGES = 7
-
-
-def digest(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def folder_state(folder: Path) -> dict[str, str]:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
 
 import numpy as np
@@ -14,38 +13,7 @@ from colmap_sdr import ReconstructionError, ViewGraphOptions, estimate_rotations
 from colmap_sdr.colmap.database import essential_from_fundamental, pose_from_essential
 from colmap_sdr.evaluation.datasets import load_middlebury_ground_truth, load_strecha_ground_truth
 from colmap_sdr.motion.rotations import aligned_rotation_errors_deg
-
-
-def synthesize(
-    path: Path,
-    *,
-    relative_pose: bool,
-    num_frames: int = 8,
-    point2d_stddev_px: float = 0.0,
-    inlier_match_ratio: float = 0.8,
-    camera_model: str = "SIMPLE_RADIAL",
-    prior_focal: bool = False,
-) -> pycolmap.Reconstruction:
-    """A synthetic scene written into the database at ``path``; returns the true reconstruction."""
-    pycolmap.set_random_seed(0)
-    options = pycolmap.SyntheticDatasetOptions()
-    options.num_rigs = 1
-    options.num_cameras_per_rig = 1
-    options.num_frames_per_rig = num_frames
-    options.num_points3D = 120
-    options.inlier_match_ratio = inlier_match_ratio
-    options.two_view_geometry_has_relative_pose = relative_pose
-    options.camera_has_prior_focal_length = prior_focal
-    if camera_model == "OPENCV":
-        options.camera_model_id = pycolmap.CameraModelId.OPENCV
-        options.camera_params = [1200.0, 1250.0, 512.0, 384.0, 0.05, -0.02, 0.001, 0.002]
-    with pycolmap.Database.open(path) as database:
-        reconstruction = pycolmap.synthesize_dataset(options, database)
-        if point2d_stddev_px:
-            noise = pycolmap.SyntheticNoiseOptions()
-            noise.point2D_stddev = point2d_stddev_px
-            pycolmap.synthesize_noise(noise, reconstruction, database)
-    return reconstruction
+from helpers import MIDDLEBURY, REPO_ROOT, STRECHA, digest, synthesize_database
 
 
 def true_rotations(reconstruction: pycolmap.Reconstruction, image_ids: np.ndarray) -> np.ndarray:
@@ -76,14 +44,10 @@ def rewrite_geometries(source: Path, target: Path, make) -> None:
             database.update_two_view_geometry(id1, id2, make(id1, id2, geometry))
 
 
-def digest(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
 @pytest.fixture
 def posed_database(tmp_path) -> tuple[Path, pycolmap.Reconstruction]:
     path = tmp_path / "posed.db"
-    return path, synthesize(path, relative_pose=True, point2d_stddev_px=0.5)
+    return path, synthesize_database(path, relative_pose=True, point2d_stddev_px=0.5)
 
 
 def test_graph_matches_the_synthetic_truth(posed_database):
@@ -115,7 +79,9 @@ def test_graph_matches_the_synthetic_truth(posed_database):
 def test_points_are_undistorted_and_normalised(tmp_path, camera_model):
     """Noiseless keypoints map exactly to the true normalised projections of their 3D points."""
     path = tmp_path / "exact.db"
-    reconstruction = synthesize(path, relative_pose=True, camera_model=camera_model, num_frames=4)
+    reconstruction = synthesize_database(
+        path, relative_pose=True, camera_model=camera_model, num_frames=4
+    )
     graph = read_view_graph(path, ViewGraphOptions(min_num_inliers=10))
     with pycolmap.Database.open(path) as database:
         pair_ids, geometries = database.read_two_view_geometries()
@@ -136,7 +102,7 @@ def test_points_are_undistorted_and_normalised(tmp_path, camera_model):
 def test_database_without_relative_poses_gives_the_same_graph(tmp_path, posed_database):
     posed_path, _ = posed_database
     bare_path = tmp_path / "bare.db"
-    synthesize(bare_path, relative_pose=False, point2d_stddev_px=0.5)
+    synthesize_database(bare_path, relative_pose=False, point2d_stddev_px=0.5)
     with pycolmap.Database.open(bare_path) as database:
         assert all(g.cam2_from_cam1 is None for g in database.read_two_view_geometries()[1])
     posed = read_view_graph(posed_path, ViewGraphOptions(min_num_inliers=10))
@@ -213,7 +179,7 @@ def test_input_database_is_never_written(posed_database):
 
 def test_min_num_inliers_drops_pairs(tmp_path):
     source = tmp_path / "full.db"
-    synthesize(source, relative_pose=True, num_frames=6)
+    synthesize_database(source, relative_pose=True, num_frames=6)
     path = tmp_path / "sparse.db"
 
     def thin(id1: int, id2: int, geometry: pycolmap.TwoViewGeometry) -> pycolmap.TwoViewGeometry:
@@ -259,7 +225,7 @@ def test_rotations_from_a_verified_database_match_the_truth(tmp_path, prior_foca
     results = {}
     for relative_pose in (False, True):
         path = tmp_path / f"verified_{relative_pose}.db"
-        reconstruction = synthesize(
+        reconstruction = synthesize_database(
             path, relative_pose=False, num_frames=10, point2d_stddev_px=1.0,
             inlier_match_ratio=0.7, prior_focal=prior_focal,
         )
@@ -317,11 +283,6 @@ def test_bad_arguments(tmp_path):
 
 def _skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
-REPO_ROOT = Path(__file__).resolve().parent.parent
-STRECHA = REPO_ROOT.parent / "shared" / "datasets" / "strecha"
-MIDDLEBURY = REPO_ROOT.parent / "shared" / "datasets" / "middlebury" / "templeSparseRing"
 
 
 def test_strecha_ground_truth_converts_to_cam_from_world(tmp_path):

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import hashlib
+import dataclasses
 import itertools
 from pathlib import Path
 
@@ -18,25 +18,23 @@ from colmap_sdr import (
     global_mapping,
     run_mapper,
 )
-from colmap_sdr.pipeline.mapper import orient_by_lines, select_rigid_models
+from colmap_sdr.core.status import Status
+from colmap_sdr.core.so3 import aligned_rotation_errors_deg
 from colmap_sdr.motion.rotations import OutlierRule
-from test_database import synthesize as synthesize_database
+from colmap_sdr.pipeline import stages
+from colmap_sdr.pipeline.mapper import (
+    line_stage,
+    location_stage,
+    orient_by_lines,
+    refinement_stage,
+    rigidity_stage,
+    rotation_stage,
+    select_rigid_models,
+    view_graph_stage,
+)
+from helpers import REPO_ROOT, STRECHA, delete_pairs, digest, errors, synthesize
 
-STRECHA = Path(__file__).resolve().parents[1] / ".." / "shared" / "datasets" / "strecha"
-FOUNTAIN_DB = Path(__file__).resolve().parents[1] / "data" / "fountain-P11" / "database.db"
-
-
-def synthesize(path: Path, *, num_frames: int = 12, point2d_stddev_px: float = 0.0):
-    """A synthetic scene (one camera, relative poses stored) in the database at ``path``."""
-    return synthesize_database(
-        path, relative_pose=True, num_frames=num_frames, point2d_stddev_px=point2d_stddev_px
-    )
-
-
-def delete_pairs(path: Path, pairs) -> None:
-    with pycolmap.Database.open(path) as database:
-        for a, b in pairs:
-            database.delete_two_view_geometry(int(a), int(b))
+FOUNTAIN_DB = REPO_ROOT / "data" / "fountain-P11" / "database.db"
 
 
 def split_scene(folder: Path, size_a: int, *, hinge: bool):
@@ -49,21 +47,6 @@ def split_scene(folder: Path, size_a: int, *, hinge: bool):
     cross = list(itertools.product(group_a, group_b))
     delete_pairs(database, cross[1:] if hinge else cross)
     return database, truth, group_a, group_b
-
-
-def errors(reconstruction: pycolmap.Reconstruction, truth: pycolmap.Reconstruction):
-    """Rotation errors (deg) and centre errors (scene units) after a similarity alignment."""
-    comparison = pycolmap.compare_reconstructions(
-        reconstruction, truth, alignment_error="proj_center", max_proj_center_error=1.0
-    )
-    assert comparison is not None, "no alignment found"
-    rotation = np.array([e.rotation_error_deg for e in comparison["errors"]])
-    centre = np.array([e.proj_center_error for e in comparison["errors"]])
-    return rotation, centre
-
-
-def digest(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 @pytest.mark.parametrize(
@@ -260,6 +243,94 @@ def test_orient_by_lines_fixes_the_sign(rng):
     directions = truth[edges[:, 0]] - truth[edges[:, 1]]
     np.testing.assert_array_equal(orient_by_lines(-truth, edges, directions), truth)
     np.testing.assert_array_equal(orient_by_lines(truth, edges, directions), truth)
+
+
+# --- the stages alone ----------------------------------------------------------------------
+
+
+def numerical_stages(database: Path, options: MapperOptions):
+    """The view graph, rotation, line and rigidity stages of ``database``."""
+    view_graph = view_graph_stage(database, options)
+    rotations = rotation_stage(view_graph, options)
+    lines = line_stage(view_graph, rotations, options)
+    return view_graph, rotations, lines, rigidity_stage(lines, view_graph.num_nodes, options)
+
+
+def true_rotations(truth: pycolmap.Reconstruction, image_ids) -> np.ndarray:
+    return np.array([truth.image(int(k)).cam_from_world().rotation.matrix() for k in image_ids])
+
+
+def test_rotation_stage_averages_each_connected_part_in_its_own_gauge(tmp_path):
+    database, truth, group_a, group_b = split_scene(tmp_path, 7, hinge=False)
+    view_graph = view_graph_stage(database, MapperOptions())
+    rotations = rotation_stage(view_graph, MapperOptions())
+    assert rotations.status is Status.SOLVED and rotations.in_large_part.all()
+    assert rotations.kept_nodes.tolist() == list(range(12))
+    assert rotations.inlier_edges.size + rotations.num_outlier_edges == view_graph.num_edges
+    for group in (group_a, group_b):
+        nodes = np.searchsorted(view_graph.image_ids, group)
+        estimated, true = rotations.rotations[nodes], true_rotations(truth, group)
+        assert aligned_rotation_errors_deg(estimated, true).max() < 0.2
+    # A part smaller than min_num_images gets no rotations.
+    rotations = rotation_stage(view_graph, MapperOptions(min_num_images=6))
+    small = np.searchsorted(view_graph.image_ids, group_b)
+    assert not rotations.in_large_part[small].any() and np.isnan(rotations.rotations[small]).all()
+    assert np.intersect1d(rotations.kept_nodes, small).size == 0
+
+
+def test_line_and_rigidity_stages_split_a_hinge(tmp_path):
+    database, _, group_a, group_b = split_scene(tmp_path, 9, hinge=True)
+    view_graph, rotations, lines, rigidity = numerical_stages(database, MapperOptions())
+    assert lines.num_lines == rotations.inlier_edges.size
+    assert lines.edges.shape == (lines.num_lines - lines.num_degenerate, 2)
+    np.testing.assert_allclose(np.linalg.norm(lines.directions, axis=1), 1.0)
+    assert rigidity.component_sizes == (9, 3, 2)
+    assert [view_graph.image_ids[m].tolist() for m in rigidity.models] == [group_a, group_b]
+    with pytest.raises(ReconstructionError, match="parallel rigid component"):
+        rigidity_stage(lines, view_graph.num_nodes, MapperOptions(min_num_images=10))
+
+
+def test_location_stage_leaves_out_unlocated_cameras_and_shrunken_models(tmp_path, monkeypatch):
+    # Each model loses its first camera, as a failed patch of the distributed SDR would leave
+    # it: the 9-camera model keeps 8, the 3-camera one drops below min_num_images and leaves.
+    database, *_ = split_scene(tmp_path, 9, hinge=True)
+    options = MapperOptions()
+    view_graph, _, lines, rigidity = numerical_stages(database, options)
+    solve = stages.locate_model
+
+    def lose_first_camera(*args, **kwargs):
+        result = solve(*args, **kwargs)
+        locations = result.locations.copy()
+        locations[0] = np.nan
+        return dataclasses.replace(result, locations=locations)
+
+    monkeypatch.setattr(stages, "locate_model", lose_first_camera)
+    located = location_stage(view_graph, lines, rigidity, options)
+    big, small = rigidity.models
+    (model,) = located.models
+    np.testing.assert_array_equal(model.nodes, big[1:])
+    np.testing.assert_array_equal(model.unlocated, big[:1])
+    too_few = "its model kept fewer than 3 cameras in the distributed SDR's patches"
+    assert located.left_out == {
+        int(big[0]): stages.OUTSIDE_PATCHES, int(small[0]): stages.OUTSIDE_PATCHES,
+        int(small[1]): too_few, int(small[2]): too_few,
+    }
+    names = {view_graph.image_names[k] for k in [*big[1:], *small[1:]]}
+    assert set(located.sdr_locations) == names
+
+
+def test_refinement_stage_alone(tmp_path):
+    database = tmp_path / "database.db"
+    truth = synthesize(database, point2d_stddev_px=0.5)
+    options = MapperOptions(ba_refinements=1)
+    view_graph, rotations, lines, rigidity = numerical_stages(database, options)
+    located = location_stage(view_graph, lines, rigidity, options)
+    refined = refinement_stage(database, tmp_path, view_graph, rotations, located, options)
+    (model,) = refined.models
+    assert model.located is located.models[0] and refined.left_out == {}
+    assert model.reconstruction.num_reg_images() == 12
+    rotation, _ = errors(model.reconstruction, truth)
+    assert rotation.max() < 0.2
 
 
 @pytest.mark.slow

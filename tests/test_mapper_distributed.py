@@ -18,7 +18,7 @@ from colmap_sdr.cli import _reconstruct_overrides, build_parser, main
 from colmap_sdr.locations.distributed import DistributedOptions
 from colmap_sdr.locations.distributed import executors
 from colmap_sdr.pipeline.presets import build_options
-from test_mapper import delete_pairs, errors, synthesize
+from helpers import delete_pairs, errors, synthesize
 
 NUM_IMAGES = 20
 BANDWIDTH = 4  # images i and j are matched when |i - j| <= BANDWIDTH

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import logging
 import shutil
@@ -24,6 +23,7 @@ from colmap_sdr.colmap.output import pycolmap_log_to
 from colmap_sdr.colmap.scene import synthesize_scene
 from colmap_sdr.pipeline.options import ReconstructOptions
 from colmap_sdr.pipeline.reconstruct import reconstruct
+from helpers import STRECHA, digest
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 NUM_IMAGES = 8
@@ -44,10 +44,6 @@ def first_run(scene, tmp_path_factory):
     options = ReconstructOptions(extraction=ExtractionOptions(single_camera=True))
     models = reconstruct(images, output, options)
     return output, models, truth
-
-
-def digest(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def test_reconstruct_recovers_the_synthetic_cameras(first_run):
@@ -335,9 +331,6 @@ def test_pycolmap_log_goes_to_the_file(tmp_path, capfd):
     assert "inside the block" in log.read_text()
     assert "after the block" not in log.read_text()
     assert "inside the block" not in capfd.readouterr().err
-
-
-STRECHA = Path(__file__).resolve().parents[1] / ".." / "shared" / "datasets" / "strecha"
 
 
 @pytest.mark.slow
