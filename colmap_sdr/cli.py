@@ -9,8 +9,6 @@ import argparse
 import logging
 import sys
 
-import numpy as np
-
 from .errors import ReconstructionError
 
 logger = logging.getLogger("colmap_sdr")
@@ -18,8 +16,10 @@ logger = logging.getLogger("colmap_sdr")
 
 def _demo(args: argparse.Namespace) -> int:
     """Solve a synthetic location problem (seed section 5.1) and print the errors."""
-    from .locations import LocationOptions, estimate_locations
+    import numpy as np
+
     from .core.metrics import nrmse
+    from .locations import LocationOptions, estimate_locations
     from .locations.synthetic import noisy_directions, random_rigid_graph
 
     if args.num_images < 4:

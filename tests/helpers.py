@@ -1,4 +1,5 @@
-"""Helpers shared by the tests: synthetic COLMAP databases, pose errors against the truth, hashes."""
+"""Helpers shared by the tests: synthetic COLMAP databases, pose errors against the truth, file
+hashes and the shared datasets' folders."""
 
 from __future__ import annotations
 

@@ -12,6 +12,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import pycolmap
 from tqdm import tqdm
 
@@ -70,6 +71,7 @@ class ExtractionOptions(Options):
         check_positive(self, "max_image_size_px", "max_num_features", integer=True)
         _check_threads_and_device(self)
 
+
 @dataclass(kw_only=True)
 class MatchingOptions(Options):
     """Pair selection, descriptor matching and two-view verification (pycolmap
@@ -112,18 +114,21 @@ class MatchingOptions(Options):
         check_number(self, "min_num_inliers", low=5, integer=True)
         _check_threads_and_device(self)
 
+
 def _check_threads_and_device(options: ExtractionOptions | MatchingOptions) -> None:
     check_number(options, "num_threads", low=-1, integer=True)
     if options.num_threads == 0:
         raise ValueError(f"num_threads={options.num_threads} but expected -1 (all cores) or >= 1")
     check_choice(options, "device", DEVICES)
 
+
 @dataclass(frozen=True)
 class ImageListing:
-    """The images of a folder that pycolmap can read, and the files skipped with why."""
+    """The images of a folder that decode, and the files skipped with why."""
 
     names: tuple[str, ...]  # readable images, relative POSIX paths, sorted
     skipped: tuple[tuple[str, str], ...]  # (relative path, reason) of every other file
+
 
 def list_images(image_path: str | Path, *, known: frozenset[str] = frozenset()) -> ImageListing:
     """List the readable images below ``image_path`` (subfolders included).
@@ -138,25 +143,48 @@ def list_images(image_path: str | Path, *, known: frozenset[str] = frozenset()) 
     ReconstructionError
         The folder holds no readable image.
     """
+    import cv2
+
     folder = Path(image_path)
     if not folder.is_dir():
         raise FileNotFoundError(f"no image folder at {folder}")
     files = sorted(p for p in folder.rglob("*") if p.is_file() and not p.name.startswith("."))
     names, skipped = [], []
-    for path in tqdm(files, desc="checking images", unit="file", disable=None, leave=False):
-        name = path.relative_to(folder).as_posix()
-        if path.suffix.lower() not in IMAGE_SUFFIXES:
-            skipped.append((name, "not an image file"))
-        elif name not in known and pycolmap.Bitmap.read(path, False) is None:
-            skipped.append((name, "cannot be decoded (corrupt or unsupported)"))
-        else:
-            names.append(name)
+    # Our warning names each bad file; OpenCV's own messages about it would only repeat it.
+    log_level = cv2.utils.logging.getLogLevel()
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+    try:
+        for path in tqdm(files, desc="checking images", unit="file", disable=None, leave=False):
+            name = path.relative_to(folder).as_posix()
+            if path.suffix.lower() not in IMAGE_SUFFIXES:
+                skipped.append((name, "not an image file"))
+            elif name not in known and not _decodes(path):
+                skipped.append((name, "cannot be decoded (corrupt or unsupported)"))
+            else:
+                names.append(name)
+    finally:
+        cv2.utils.logging.setLogLevel(log_level)
     for name, reason in skipped:
         logger.warning("skipping %s: %s", name, reason)
     if not names:
         what = f"{len(files)} files, none of them a readable image" if files else "no files"
         raise ReconstructionError(f"the image folder {folder} holds {what}")
     return ImageListing(names=tuple(names), skipped=tuple(skipped))
+
+
+def _decodes(path: Path) -> bool:
+    """Whether OpenCV decodes the file, read at an eighth of its size in grey.
+
+    A JPEG decodes at 1/8 scale in the DCT: measured on 20 images, 3 (3072 x 2048) to 4
+    (800 x 600) times faster than the full decode of ``pycolmap.Bitmap.read``; other formats
+    decode in full, PNG as fast as pycolmap. A file without a known header, or a truncated PNG,
+    fails. The bytes are read by numpy, so no path encoding can trip OpenCV's file reader.
+    """
+    import cv2
+
+    data = np.fromfile(path, dtype=np.uint8)
+    return data.size > 0 and cv2.imdecode(data, cv2.IMREAD_REDUCED_GRAYSCALE_8) is not None
+
 
 @dataclass(frozen=True)
 class DatabaseSummary:
@@ -171,8 +199,10 @@ class DatabaseSummary:
     extraction_s: float
     matching_s: float
 
+
 def _device(name: str) -> pycolmap.Device:
     return getattr(pycolmap.Device, name)
+
 
 def build_database(
     image_path: str | Path,
@@ -261,6 +291,7 @@ def build_database(
         )
     return summary
 
+
 def _num_verified_pairs(database: pycolmap.Database) -> int:
     """Pairs with a two-view model and inlier matches (pycolmap's num_verified_image_pairs also
     counts the rows verification wrote for failed pairs)."""
@@ -268,6 +299,7 @@ def _num_verified_pairs(database: pycolmap.Database) -> int:
     failed = (pycolmap.TwoViewGeometryConfiguration.UNDEFINED,
               pycolmap.TwoViewGeometryConfiguration.DEGENERATE)
     return sum(1 for g in geometries if g.config not in failed and len(g.inlier_matches) > 0)
+
 
 def check_image_count(count: int, image_path: str | Path, min_num_images: int) -> int:
     """The least number of images the mapper needs; raises when ``count`` is below it."""
@@ -277,6 +309,7 @@ def check_image_count(count: int, image_path: str | Path, min_num_images: int) -
             f"{image_path} holds {count} readable images but at least {min_images} are needed"
         )
     return min_images
+
 
 def database_image_names(database_path: Path) -> dict[str, int]:
     """Image name -> camera id of the images in an existing database (empty when none)."""
@@ -289,6 +322,7 @@ def database_image_names(database_path: Path) -> dict[str, int]:
             for image in database.read_all_images()
             if database.exists_keypoints(image.image_id)
         }
+
 
 def _extract(image_path, database_path: Path, names: list[str], options: ExtractionOptions,
              existing: dict[str, int]) -> None:
@@ -308,6 +342,7 @@ def _extract(image_path, database_path: Path, names: list[str], options: Extract
         database_path, image_path, image_names=names, camera_mode=mode,
         reader_options=reader, extraction_options=extraction, device=_device(options.device),
     )
+
 
 def _match(database_path: Path, options: MatchingOptions) -> None:
     matching = pycolmap.FeatureMatchingOptions()

@@ -15,9 +15,9 @@ PYCOLMAP_VERSION: str = pycolmap.__version__  # for the run report
 DATABASE_NAME = "database.db"
 
 LOG_NAME = "pycolmap.log"
+
 # Files of a run's report besides the models; --overwrite replaces exactly these and the model
 # folders, nothing else the user keeps in the output folder.
-
 REPORT_ENTRIES = ("report.json", "report.txt", "cameras.png", LOG_NAME)
 
 
@@ -50,6 +50,7 @@ def pycolmap_log_to(path: str | Path) -> Iterator[Path]:
                 target.write(piece.read_bytes())
                 piece.unlink()
 
+
 def check_output(output_path: str | Path, *, overwrite: bool) -> Path:
     """Refuse an output path that is a file, or a non-empty folder without ``overwrite``;
     changes nothing.
@@ -68,6 +69,7 @@ def check_output(output_path: str | Path, *, overwrite: bool) -> Path:
             "results in it (a database there is kept and reused)"
         )
     return folder
+
 
 def prepare_output(
     output_path: str | Path, *, overwrite: bool, model_folders: str = "sparse"
@@ -104,6 +106,7 @@ def prepare_output(
                 entry.unlink()
     folder.mkdir(parents=True, exist_ok=True)
     return folder
+
 
 def export_models(
     reconstructions: Mapping[int, pycolmap.Reconstruction], models_path: Path

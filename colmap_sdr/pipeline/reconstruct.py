@@ -15,9 +15,7 @@ import dataclasses
 import logging
 import time
 from pathlib import Path
-from typing import Any
-
-import pycolmap
+from typing import TYPE_CHECKING
 
 from ..colmap.database import check_database
 from ..colmap.features import (
@@ -28,13 +26,22 @@ from ..colmap.features import (
     database_image_names,
     list_images,
 )
-from ..colmap.output import DATABASE_NAME, LOG_NAME, check_output, export_models, prepare_output, pycolmap_log_to
+from ..colmap.output import (
+    DATABASE_NAME,
+    LOG_NAME,
+    check_output,
+    export_models,
+    prepare_output,
+    pycolmap_log_to,
+)
 from .mapper import MapperResult, run_mapper
 from .options import MapperOptions, ReconstructOptions
 from .report import build_report, write_report
 
-logger = logging.getLogger(__name__)
+if TYPE_CHECKING:
+    import pycolmap
 
+logger = logging.getLogger(__name__)
 
 
 def _map_and_report(
@@ -44,13 +51,16 @@ def _map_and_report(
     models_path: Path,
     options: MapperOptions,
     *,
-    inputs: dict[str, Any],
+    recorded_options: ReconstructOptions | MapperOptions,
     start: float,
     timings_s: dict[str, float] | None = None,
     listing: ImageListing | None = None,
     summary: DatabaseSummary | None = None,
 ) -> MapperResult:
-    """Run the mapper, export the models and write the report (pycolmap's log already captured)."""
+    """Run the mapper, export the models and write the report (pycolmap's log already captured).
+
+    ``recorded_options`` are the run's options as the report names them.
+    """
     result = run_mapper(database_path, image_path, options)
     export_start = time.perf_counter()
     export_models(result.reconstructions, models_path)
@@ -62,7 +72,8 @@ def _map_and_report(
                     if k not in ("path", "extraction_s", "matching_s")}
     report = build_report(
         result,
-        inputs=inputs,
+        inputs={"image_path": image_path, "output_path": folder, "database_path": database_path,
+                "options": dataclasses.asdict(recorded_options)},
         database=database,
         skipped_files=list(listing.skipped) if listing else None,
         timings_s={**timings, "total": time.perf_counter() - start},
@@ -71,6 +82,7 @@ def _map_and_report(
     logger.info("%d model(s) written to %s ... done in %.1f s",
                 len(result.reconstructions), models_path, time.perf_counter() - start)
     return result
+
 
 def reconstruct(
     image_path: str | Path,
@@ -128,12 +140,11 @@ def reconstruct(
         )
         result = _map_and_report(
             database_path, image_path, folder, folder / "sparse", options.mapper,
-            inputs={"image_path": image_path, "output_path": folder,
-                    "database_path": database_path, "options": dataclasses.asdict(options)},
-            start=start, listing=listing, summary=summary,
+            recorded_options=options, start=start, listing=listing, summary=summary,
             timings_s={"extraction": summary.extraction_s, "matching": summary.matching_s},
         )
     return result.reconstructions
+
 
 def map_database(
     database_path: str | Path,
@@ -168,9 +179,7 @@ def map_database(
     options = options or MapperOptions()
     with pycolmap_log_to(folder / LOG_NAME):
         result = _map_and_report(
-            database_path, image_path, folder, folder, options,
-            inputs={"image_path": image_path, "output_path": folder,
-                    "database_path": database_path, "options": dataclasses.asdict(options)},
+            database_path, image_path, folder, folder, options, recorded_options=options,
             start=start,
         )
     return result.reconstructions

@@ -104,7 +104,9 @@ class LineStage:
     num_degenerate: int  # of those, dropped as degenerate
 
 
-def line_stage(view_graph: ViewGraph, rotations: RotationStage, options: MapperOptions) -> LineStage:
+def line_stage(
+    view_graph: ViewGraph, rotations: RotationStage, options: MapperOptions
+) -> LineStage:
     """S-REAPER lines (4.4) of the rotation-inlier edges, the degenerate ones dropped."""
     lines = estimate_lines(
         view_graph, rotations.rotations, options.lines, edge_indices=rotations.inlier_edges
@@ -281,7 +283,9 @@ def location_stage(
 ) -> LocationStage:
     """Every rigid model located; a model the distributed SDR shrank below min_num_images is
     left out with its cameras."""
-    located = [locate_rigid_model(nodes, lines, options, client=client) for nodes in rigidity.models]
+    located = [
+        locate_rigid_model(nodes, lines, options, client=client) for nodes in rigidity.models
+    ]
     too_few = (
         f"its model kept fewer than {options.min_num_images} cameras in the distributed SDR's "
         "patches"
