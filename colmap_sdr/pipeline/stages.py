@@ -1,4 +1,4 @@
-"""The mapper's numerical stages (seed Table 1, steps 4-9): functions of typed stage results.
+"""The mapper's numerical stages (seed Table 1, rotations to locations) on typed results.
 
 Each stage takes the view graph and the results before it and returns its own small frozen
 dataclass, so each can be run and tested alone on arrays; none touches pycolmap.
@@ -240,8 +240,9 @@ def locate_model(
             options.distributed.max_patch_size,
         )
         distributed = dataclasses.replace(options.distributed, local=options.locations)
-        extra = {} if client is None else {"client": client}
-        return estimate_locations_distributed(edges, directions, num_nodes, distributed, **extra)
+        return estimate_locations_distributed(
+            edges, directions, num_nodes, distributed, client=client
+        )
     return estimate_locations(edges, directions, num_nodes, options.locations)
 
 
@@ -293,7 +294,6 @@ def location_stage(
     left_out: dict[int, str] = {}
     for model in located:
         left_out.update(dict.fromkeys(model.unlocated.tolist(), OUTSIDE_PATCHES))
-    for model in located:
         if model.nodes.size < options.min_num_images:
             left_out.update(dict.fromkeys(model.nodes.tolist(), too_few))
     return LocationStage(
