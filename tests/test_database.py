@@ -34,6 +34,14 @@ def true_relative(reconstruction, graph) -> tuple[np.ndarray, np.ndarray]:
     return np.array(rotations), np.array(translations)
 
 
+def assert_true_relative_poses(path: Path, reconstruction, *, atol: float) -> None:
+    """The view graph of the database ``path`` holds the true relative poses."""
+    graph = read_view_graph(path, ViewGraphOptions(min_num_inliers=10))
+    rotations, translations = true_relative(reconstruction, graph)
+    np.testing.assert_allclose(graph.relative_rotations, rotations, atol=atol)
+    np.testing.assert_allclose(graph.relative_translations, translations, atol=atol)
+
+
 def rewrite_geometries(source: Path, target: Path, make) -> None:
     """Copy ``source`` to ``target`` and replace each two-view geometry by ``make(id1, id2, g)``."""
     target.write_bytes(source.read_bytes())
@@ -130,10 +138,7 @@ def test_pose_from_fundamental_when_essential_is_missing(tmp_path, posed_databas
         return stripped
 
     rewrite_geometries(source, path, strip)
-    graph = read_view_graph(path, ViewGraphOptions(min_num_inliers=10))
-    rotations, translations = true_relative(reconstruction, graph)
-    np.testing.assert_allclose(graph.relative_rotations, rotations, atol=1e-6)
-    np.testing.assert_allclose(graph.relative_translations, translations, atol=1e-6)
+    assert_true_relative_poses(path, reconstruction, atol=1e-6)
 
 
 def test_planar_pairs_use_their_homography(tmp_path, posed_database):
@@ -161,10 +166,7 @@ def test_planar_pairs_use_their_homography(tmp_path, posed_database):
         return result
 
     rewrite_geometries(source, path, planar)
-    graph = read_view_graph(path, ViewGraphOptions(min_num_inliers=10))
-    rotations, translations = true_relative(reconstruction, graph)
-    np.testing.assert_allclose(graph.relative_rotations, rotations, atol=1e-6)
-    np.testing.assert_allclose(graph.relative_translations, translations, atol=1e-6)
+    assert_true_relative_poses(path, reconstruction, atol=1e-6)
     with pytest.raises(ReconstructionError):
         read_view_graph(path, ViewGraphOptions(min_num_inliers=10, include_planar_and_panoramic=False))
 
