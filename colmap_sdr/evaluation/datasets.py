@@ -11,15 +11,9 @@ from pathlib import Path
 
 import numpy as np
 
+from ..core.so3 import project_to_so3
+
 Pose = tuple[np.ndarray, np.ndarray]
-
-
-def _project_rotation(matrix: np.ndarray) -> np.ndarray:
-    """Nearest rotation: the files print rotations to six digits."""
-    u, _, vt = np.linalg.svd(matrix)
-    if np.linalg.det(u @ vt) < 0:
-        u[:, 2] *= -1.0
-    return u @ vt
 
 
 def load_strecha_ground_truth(scene_dir: str | Path) -> dict[str, Pose]:
@@ -54,7 +48,7 @@ def load_strecha_ground_truth(scene_dir: str | Path) -> dict[str, Pose]:
             raise ValueError(f"{path} holds {values.size} numbers but expected 26")
         world_from_cam = values[12:21].reshape(3, 3)
         centre = values[21:24]
-        rotation = _project_rotation(world_from_cam.T)
+        rotation = project_to_so3(world_from_cam.T)  # the files print six digits
         poses[path.name[: -len(".camera")]] = (rotation, -rotation @ centre)
     return poses
 
@@ -94,5 +88,6 @@ def load_middlebury_ground_truth(par_path: str | Path) -> dict[str, Pose]:
         if len(fields) != 22:
             raise ValueError(f"{path}: line for {fields[0]} holds {len(fields) - 1} numbers, not 21")
         values = np.array(fields[1:], dtype=np.float64)
-        poses[fields[0]] = (_project_rotation(values[9:18].reshape(3, 3)), values[18:21].copy())
+        # The nearest rotation: the file prints six digits.
+        poses[fields[0]] = (project_to_so3(values[9:18].reshape(3, 3)), values[18:21].copy())
     return poses

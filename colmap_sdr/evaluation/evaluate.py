@@ -1,20 +1,20 @@
 """Evaluation of a reconstruction against reference cameras (seed section 5.3, Table 4).
 
-The estimated camera centres are aligned to the reference centres by the least-squares similarity
-transform (Umeyama's closed form), then each image matched by name gets a centre error (in the
-reference's units: metres for the Strecha and Middlebury ground truth) and, where the estimate
-has rotations, a rotation error in degrees measured in the aligned frame. The seed's NRMSE (5.2)
+The estimated camera centres are aligned to the reference centres by the least-squares
+similarity transform (Umeyama's closed form, :mod:`.alignment`), then each image matched by name
+gets a centre error (in the reference's units: metres for the Strecha and Middlebury ground
+truth) and, where the estimate has rotations, a rotation error in degrees measured in the
+aligned frame. The seed's NRMSE (5.2)
 is the same residual normalised by the spread of the reference centres.
 
 References may be a COLMAP model folder, a Strecha scene folder (``gt_dense_cameras``) or a
-Middlebury ``*_par.txt`` file; see :func:`load_reference`.
+Middlebury ``*_par.txt`` file, read by :mod:`.poses`; :mod:`.plots` draws the result.
 """
 
 from __future__ import annotations
 
 import logging
 import os
-from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Union
@@ -22,148 +22,28 @@ from typing import Any, Union
 import numpy as np
 import pycolmap
 
-from .datasets import Pose, load_middlebury_ground_truth, load_strecha_ground_truth
 from ..core.metrics import nrmse
-from ..motion.rotations import rotation_angles_deg
+from ..core.so3 import rotation_angles_deg
+from .alignment import Similarity, align_similarity
+# The poses, their readers and the plots live beside this module; they stay importable from here
+# (pipeline.report and the CLI import the plots from here).
+from .plots import plot_evaluation, plot_top_view, top_view_axes
+from .poses import CameraPoses, load_reconstruction, load_reference
 
 logger = logging.getLogger(__name__)
 
-# Collinear centres leave the rotation about their common line undetermined: below this ratio of
-# the second to the first singular value of the centred centres the alignment is refused.
-_MIN_SPREAD_RATIO = 1e-9
-
-_MODEL_FILES = ("cameras.bin", "images.bin", "cameras.txt", "images.txt")
-
-
-@dataclass(frozen=True)
-class CameraPoses:
-    """Named cameras: centres in world coordinates and, optionally, ``cam_from_world`` rotations.
-
-    Attributes
-    ----------
-    names : tuple of str
-        Image names, unique.
-    centres : ndarray, shape (n, 3)
-        Camera centres ``-R^T t``.
-    rotations : ndarray, shape (n, 3, 3), or None
-        ``cam_from_world`` rotations; None when only centres are known (e.g. the SDR's raw
-        locations before bundle adjustment).
-    """
-
-    names: tuple[str, ...]
-    centres: np.ndarray
-    rotations: np.ndarray | None = None
-
-    def __post_init__(self) -> None:
-        names = tuple(str(n) for n in self.names)
-        centres = np.asarray(self.centres, dtype=np.float64)
-        if centres.ndim != 2 or centres.shape != (len(names), 3):
-            raise ValueError(f"{centres.shape=} but expected ({len(names)}, 3), one row per name")
-        if len(set(names)) != len(names):
-            raise ValueError("image names must be unique")
-        if not np.all(np.isfinite(centres)):
-            raise ValueError("camera centres must be finite")
-        object.__setattr__(self, "names", names)
-        object.__setattr__(self, "centres", centres)
-        if self.rotations is not None:
-            rotations = np.asarray(self.rotations, dtype=np.float64)
-            if rotations.shape != (len(names), 3, 3):
-                raise ValueError(f"{rotations.shape=} but expected ({len(names)}, 3, 3)")
-            if not np.all(np.isfinite(rotations)):
-                raise ValueError("camera rotations must be finite")
-            object.__setattr__(self, "rotations", rotations)
-
-    def __len__(self) -> int:
-        return len(self.names)
-
-    @classmethod
-    def from_poses(cls, poses: Mapping[str, Pose]) -> CameraPoses:
-        """From ``{name: (R, t)}`` with ``cam_from_world`` rotation ``R`` and translation ``t``."""
-        names = sorted(poses)
-        rotations = np.array([poses[n][0] for n in names], dtype=np.float64).reshape(-1, 3, 3)
-        translations = np.array([poses[n][1] for n in names], dtype=np.float64).reshape(-1, 3)
-        # Centre c = -R^T t of x_cam = R x + t.
-        centres = -np.einsum("kji,kj->ki", rotations, translations)
-        return cls(names=tuple(names), centres=centres, rotations=rotations)
-
-    @classmethod
-    def from_centres(cls, centres: Mapping[str, np.ndarray]) -> CameraPoses:
-        """From ``{name: centre}``, without rotations."""
-        names = sorted(centres)
-        return cls(names=tuple(names),
-                   centres=np.array([centres[n] for n in names], dtype=np.float64).reshape(-1, 3))
-
-    @classmethod
-    def from_reconstruction(cls, reconstruction: pycolmap.Reconstruction) -> CameraPoses:
-        """The registered images of a ``pycolmap.Reconstruction`` (unregistered ones are left out)."""
-        images = sorted((image for image in reconstruction.images.values() if image.has_pose),
-                        key=lambda image: image.name)
-        return cls(
-            names=tuple(image.name for image in images),
-            centres=np.array([image.projection_center() for image in images]).reshape(-1, 3),
-            rotations=np.array([image.cam_from_world().rotation.matrix()
-                                for image in images]).reshape(-1, 3, 3),
-        )
-
-
-@dataclass(frozen=True)
-class Similarity:
-    """The map ``x -> scale * rotation @ x + translation`` from estimate to reference frame."""
-
-    scale: float
-    rotation: np.ndarray
-    translation: np.ndarray
-
-    def apply(self, points: np.ndarray) -> np.ndarray:
-        """Map (n, 3) points from the estimate's frame to the reference's frame."""
-        return self.scale * np.asarray(points) @ self.rotation.T + self.translation
-
-
-def align_similarity(source: np.ndarray, target: np.ndarray) -> Similarity:
-    """Least-squares similarity from ``source`` to ``target`` points (Umeyama 1991).
-
-    Minimises ``sum_k ||s R source_k + t - target_k||^2`` over scale ``s > 0``, rotation ``R``
-    and translation ``t`` in closed form.
-
-    Parameters
-    ----------
-    source, target : ndarray, shape (n, 3)
-        Corresponding points, ``n >= 3``, ``source`` not all on one line.
-
-    Returns
-    -------
-    Similarity
-
-    Raises
-    ------
-    ValueError
-        Mismatched shapes, fewer than 3 points, or collinear (or coincident) source points.
-
-    Examples
-    --------
-    >>> x = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
-    >>> s = align_similarity(x, 2.0 * x + 1.0)
-    >>> round(s.scale, 6), np.allclose(s.translation, 1.0)
-    (2.0, True)
-    """
-    source = np.asarray(source, dtype=np.float64)
-    target = np.asarray(target, dtype=np.float64)
-    if source.shape != target.shape or source.ndim != 2 or source.shape[1] != 3:
-        raise ValueError(f"{source.shape=} and {target.shape=} but expected equal (n, 3) shapes")
-    if source.shape[0] < 3:
-        raise ValueError(f"a similarity needs at least 3 common cameras but got {source.shape[0]}")
-    mu_s, mu_t = source.mean(axis=0), target.mean(axis=0)
-    s_c, t_c = source - mu_s, target - mu_t
-    spread = np.linalg.svd(s_c, compute_uv=False)
-    if spread[0] == 0.0 or spread[1] < _MIN_SPREAD_RATIO * spread[0]:
-        raise ValueError("the estimated camera centres are collinear, so the alignment is undetermined")
-    u, d, vt = np.linalg.svd(t_c.T @ s_c)
-    # The sign flip keeps R a rotation when the best orthogonal fit is a reflection.
-    signs = np.array([1.0, 1.0, np.sign(np.linalg.det(u) * np.linalg.det(vt))])
-    rotation = (u * signs) @ vt
-    scale = float(np.sum(d * signs) / np.sum(s_c * s_c))
-    return Similarity(scale=scale, rotation=rotation, translation=mu_t - scale * rotation @ mu_s)
-
+__all__ = [
+    "CameraPoses",
+    "EvaluationResult",
+    "Similarity",
+    "align_similarity",
+    "evaluate_reconstruction",
+    "load_reconstruction",
+    "load_reference",
+    "plot_evaluation",
+    "plot_top_view",
+    "top_view_axes",
+]
 
 @dataclass(frozen=True)
 class EvaluationResult:
@@ -293,75 +173,6 @@ class EvaluationResult:
 PosesLike = Union[CameraPoses, pycolmap.Reconstruction, str, os.PathLike]
 
 
-def _is_model_folder(path: Path) -> bool:
-    return any((path / name).is_file() for name in _MODEL_FILES)
-
-
-def load_reconstruction(path: str | os.PathLike) -> pycolmap.Reconstruction:
-    """Read a COLMAP model folder (binary or text), with a clear error when it is not one.
-
-    Raises
-    ------
-    FileNotFoundError
-        ``path`` does not exist.
-    ValueError
-        ``path`` is not a folder holding a COLMAP model.
-    """
-    folder = Path(path)
-    if not folder.exists():
-        raise FileNotFoundError(f"no reconstruction at {folder}")
-    if not folder.is_dir() or not _is_model_folder(folder):
-        raise ValueError(f"{folder} is not a COLMAP model folder (cameras.bin / images.bin or .txt)")
-    try:
-        return pycolmap.Reconstruction(folder)
-    except Exception as exc:  # pycolmap raises bare RuntimeErrors on corrupt files
-        raise ValueError(f"{folder} holds a COLMAP model that cannot be read: {exc}") from exc
-
-
-def load_reference(path: str | os.PathLike) -> CameraPoses:
-    """Reference cameras from a COLMAP model, a Strecha scene or a Middlebury parameter file.
-
-    Parameters
-    ----------
-    path : str or PathLike
-        One of: a COLMAP model folder (``cameras.bin``/``images.bin`` or the text files); a
-        Strecha scene folder holding ``gt_dense_cameras/`` (or that folder itself); a Middlebury
-        ``*_par.txt`` file, or a folder holding exactly one.
-
-    Returns
-    -------
-    CameraPoses
-        Reference centres and ``cam_from_world`` rotations by image name.
-
-    Raises
-    ------
-    FileNotFoundError
-        ``path`` does not exist.
-    ValueError
-        ``path`` is none of the formats above, or its contents are malformed.
-    """
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"no reference at {path}")
-    if path.is_file():
-        if path.suffix.lower() == ".txt":
-            return CameraPoses.from_poses(load_middlebury_ground_truth(path))
-        raise ValueError(f"{path} is a file but not a Middlebury *_par.txt parameter file")
-    if (path / "gt_dense_cameras").is_dir():
-        return CameraPoses.from_poses(load_strecha_ground_truth(path))
-    if path.name == "gt_dense_cameras":
-        return CameraPoses.from_poses(load_strecha_ground_truth(path.parent))
-    if _is_model_folder(path):
-        return CameraPoses.from_reconstruction(load_reconstruction(path))
-    par_files = sorted(path.glob("*_par.txt"))
-    if len(par_files) == 1:
-        return CameraPoses.from_poses(load_middlebury_ground_truth(par_files[0]))
-    raise ValueError(
-        f"{path} is not a reference: expected a COLMAP model folder, a Strecha scene folder with "
-        "gt_dense_cameras/, or a Middlebury *_par.txt file"
-    )
-
-
 def _as_poses(value: PosesLike, loader) -> CameraPoses:
     if isinstance(value, CameraPoses):
         return value
@@ -450,79 +261,4 @@ def evaluate_reconstruction(reconstruction: PosesLike, reference: PosesLike) -> 
         similarity=similarity,
         aligned_centres=aligned,
         reference_centres=reference_centres,
-    )
-
-
-def top_view_axes(centres: np.ndarray) -> np.ndarray:
-    """The two principal directions of ``centres`` (rows of a (2, 3) array), for a top view.
-
-    Captures spread their cameras around or along the object far more than up and down, so the
-    plane of the two largest principal axes is the ground plane seen from above.
-    """
-    centres = np.asarray(centres, dtype=np.float64)
-    if centres.ndim != 2 or centres.shape[1] != 3 or centres.shape[0] == 0:
-        raise ValueError(f"{centres.shape=} but expected (n, 3) with n >= 1")
-    _, _, vt = np.linalg.svd(centres - centres.mean(axis=0), full_matrices=True)
-    return vt[:2]
-
-
-def plot_top_view(
-    path: str | os.PathLike,
-    centres: np.ndarray,
-    *,
-    reference_centres: np.ndarray | None = None,
-    title: str = "",
-) -> Path:
-    """Write a PNG of camera centres seen from above, optionally against matched reference centres.
-
-    Parameters
-    ----------
-    path : str or PathLike
-        PNG file to write; its folder must exist.
-    centres : ndarray, shape (n, 3)
-        Camera centres (aligned to the reference frame when a reference is given).
-    reference_centres : ndarray, shape (n, 3), optional
-        Reference centres, row k matching ``centres[k]``; drawn as circles joined to the estimate.
-    title : str
-        Figure title.
-
-    Returns
-    -------
-    Path
-        ``path``.
-    """
-    # The object-oriented Figure API needs no GUI backend and leaves pyplot's global state alone.
-    from matplotlib.figure import Figure
-
-    centres = np.asarray(centres, dtype=np.float64)
-    axes_3d = top_view_axes(centres if reference_centres is None else reference_centres)
-    est_2d = centres @ axes_3d.T
-    figure = Figure(figsize=(6, 6), dpi=100)
-    ax = figure.add_subplot()
-    if reference_centres is not None:
-        reference_centres = np.asarray(reference_centres, dtype=np.float64)
-        if reference_centres.shape != centres.shape:
-            raise ValueError(f"{reference_centres.shape=} but expected {centres.shape} like centres")
-        ref_2d = reference_centres @ axes_3d.T
-        for a, b in zip(est_2d, ref_2d):
-            ax.plot([a[0], b[0]], [a[1], b[1]], color="0.6", linewidth=0.8)
-        ax.scatter(ref_2d[:, 0], ref_2d[:, 1], facecolors="none", edgecolors="tab:green",
-                   s=40, label="reference")
-    ax.scatter(est_2d[:, 0], est_2d[:, 1], marker="x", color="tab:blue", s=30, label="estimate")
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("first principal axis")
-    ax.set_ylabel("second principal axis")
-    ax.set_title(title or "camera centres, top view")
-    ax.legend(loc="best")
-    path = Path(path)
-    figure.savefig(path)
-    return path
-
-
-def plot_evaluation(result: EvaluationResult, path: str | os.PathLike) -> Path:
-    """Top view of the aligned estimated centres against the reference centres (PNG)."""
-    return plot_top_view(
-        path, result.aligned_centres, reference_centres=result.reference_centres,
-        title=f"{result.num_registered}/{result.num_reference_images} registered, median centre "
-              f"error {result.median_centre_error_m:.3g}",
     )
