@@ -30,9 +30,9 @@ import scipy.optimize as so
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from ..core.graph import weighted_laplacian
-from .ls import centroid_basis, solve_ls
+from ..core.graph import signed_incidence, weighted_laplacian
 from ..core.status import Status
+from .ls import DENSE_MAX_DIM, centroid_basis, lift_translations, solve_ls
 from .problem import LocationProblem, LowRankOptions, SdrSolution
 
 logger = logging.getLogger(__name__)
@@ -51,13 +51,9 @@ class _Objective:
     """Augmented Lagrangian of the factorised problem, value and gradient in one pass."""
 
     def __init__(self, problem: LocationProblem) -> None:
-        n, m = problem.num_nodes, problem.num_edges
-        self.n, self.d = n, problem.dim
-        rows = np.repeat(np.arange(m), 2)
-        cols = problem.edges.ravel()
-        vals = np.tile([1.0, -1.0], m)
-        # Signed incidence: (A Y)_l = Y_i - Y_j for edge l = (i, j).
-        self.incidence = sp.csr_matrix((vals, (rows, cols)), shape=(m, n))
+        self.n, self.d = problem.num_nodes, problem.dim
+        # (A Y)_l = Y_i - Y_j for edge l = (i, j).
+        self.incidence = signed_incidence(problem.num_nodes, problem.edges)
         self.incidence_t = self.incidence.T.tocsr()
         self.gamma = problem.directions
         self.edges = problem.edges
@@ -97,10 +93,8 @@ def _dual_slack_min_eigen(
     slack = (lap - sp.kron(zlap, sp.identity(d))).tocsr()
     u = centroid_basis(n, d)
     size = n * d
-    if size <= 600:
-        dense = slack.toarray()
-        shift = 2.0 * np.abs(dense).sum(axis=1).max() + 1.0
-        vals, vecs = np.linalg.eigh(dense + shift * (u @ u.T))
+    if size <= DENSE_MAX_DIM:
+        vals, vecs = np.linalg.eigh(lift_translations(slack.toarray(), u))
         return vals[:count], vecs[:, :count]
     # Start from the range of Y (where S is ~0 at a KKT point) plus random directions, made
     # orthonormal and centred; precondition with (L + eps I)^-1, which S differs from only on

@@ -13,7 +13,7 @@ import scipy.sparse.linalg as spla
 from .problem import LocationProblem
 
 # Above this dn the eigenvector is found by shift-invert Lanczos instead of a dense eigh.
-_DENSE_MAX_DIM = 600
+DENSE_MAX_DIM = 600
 
 
 def centroid_basis(num_nodes: int, dim: int) -> np.ndarray:
@@ -24,16 +24,21 @@ def centroid_basis(num_nodes: int, dim: int) -> np.ndarray:
     return u
 
 
+def lift_translations(matrix: np.ndarray, basis: np.ndarray) -> np.ndarray:
+    """``matrix + s U U^T`` for the translation basis U and s above the spectral radius of the
+    symmetric ``matrix`` (its largest absolute row sum, doubled): the translations move to the top
+    of the spectrum, so the bottom eigenpairs are those of the centred subspace (2.2b)."""
+    shift = 2.0 * np.abs(matrix).sum(axis=1).max() + 1.0
+    return matrix + shift * (basis @ basis.T)
+
+
 def solve_ls(problem: LocationProblem) -> tuple[np.ndarray, float]:
     """Solve (2.2): return the (n, d) centred unit-norm minimiser and its cost."""
     n, d = problem.num_nodes, problem.dim
     lap = problem.laplacian()
     u = centroid_basis(n, d)
-    if n * d <= _DENSE_MAX_DIM:
-        dense = lap.toarray()
-        # Exclude translations by lifting them out of the bottom of the spectrum (2.2b).
-        shift = 2.0 * np.abs(dense).sum(axis=1).max() + 1.0
-        _, vec = sla.eigh(dense + shift * (u @ u.T), subset_by_index=[0, 0])
+    if n * d <= DENSE_MAX_DIM:
+        _, vec = sla.eigh(lift_translations(lap.toarray(), u), subset_by_index=[0, 0])
         t = vec[:, 0]
     else:
         # Eigenvalues nearest a slightly negative shift: the translations (exact zeros) and the

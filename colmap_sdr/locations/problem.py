@@ -16,7 +16,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..core.graph import require_connected, validate_edges
-from ..core.options import Options, check_choice, check_positive
+from ..core.options import Options, check_bool, check_choice, check_number, check_positive
 from ..core.status import Status
 
 
@@ -113,7 +113,9 @@ class AdmmOptions(Options):
 
     def __post_init__(self) -> None:
         check_positive(self, "max_iterations", "tolerance", "initial_penalty_scale",
-                          "penalty_update_every", "penalty_balance_ratio", "penalty_factor")
+                       "penalty_update_every", "penalty_balance_ratio", "penalty_factor")
+        check_number(self, "dense_max_dim", "eig_buffer", low=0, integer=True)
+        check_bool(self, "adapt_penalty", "warm_start_ls")
 
 
 @dataclass(kw_only=True)
@@ -138,9 +140,10 @@ class LowRankOptions(Options):
 
     def __post_init__(self) -> None:
         check_positive(self, "initial_rank", "max_rank", "max_outer_iterations",
-                          "max_inner_iterations", "feasibility_tolerance", "gap_tolerance",
-                          "certificate_tolerance", "initial_penalty_scale", "max_penalty_growth",
-                          "escape_directions", "curvature_check_every")
+                       "max_inner_iterations", "feasibility_tolerance", "gap_tolerance",
+                       "certificate_tolerance", "initial_penalty_scale", "max_penalty_growth",
+                       "escape_directions", "curvature_check_every")
+        check_number(self, "random_seed", low=0, integer=True)
         if self.max_rank < self.initial_rank:
             raise ValueError(f"max_rank={self.max_rank} but expected >= initial_rank={self.initial_rank}")
 
@@ -161,6 +164,8 @@ class LocationOptions(Options):
     def __post_init__(self) -> None:
         check_choice(self, "method", ("sdr", "ls"))
         check_choice(self, "solver", ("lowrank", "admm", "clarabel"))
+        check_positive(self, "clarabel_tolerance")
+        check_positive(self, "num_eigenvalues", integer=True)
 
 
 @dataclass(frozen=True)

@@ -33,8 +33,6 @@ def random_rigid_graph(
     ``min_degree`` of its edges, so that the minimum degree is exactly ``min_degree``; a draw that
     is not parallel rigid in R^dim (or leaves a node below ``min_degree``) is redrawn.
     """
-
-
     for _ in range(max_tries):
         edges = erdos_renyi_edges(num_nodes, average_degree, rng)
         low = int(rng.integers(num_nodes))
