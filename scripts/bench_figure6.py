@@ -43,15 +43,11 @@ from _benchmarks import markdown_table, peak_rss_mib, write_section  # noqa: E40
 from bench_rotations import pycolmap_rotations, reconstruction_from_database  # noqa: E402
 
 from colmap_sdr.colmap.database import ViewGraphOptions, read_view_graph  # noqa: E402
+from colmap_sdr.core.so3 import aligned_rotation_errors_deg, project_to_so3  # noqa: E402
+from colmap_sdr.core.view_graph import ViewGraph  # noqa: E402
 from colmap_sdr.evaluation.datasets import load_strecha_ground_truth  # noqa: E402
 from colmap_sdr.motion.lines import LineOptions, estimate_lines  # noqa: E402
-from colmap_sdr.motion.rotations import (  # noqa: E402
-    RotationOptions,
-    aligned_rotation_errors_deg,
-    estimate_rotations,
-    project_to_so3,
-)
-from colmap_sdr.core.view_graph import ViewGraph  # noqa: E402
+from colmap_sdr.motion.rotations import RotationOptions, estimate_rotations  # noqa: E402
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 STRECHA_ROOT = REPO_ROOT.parent / "shared" / "datasets" / "strecha"

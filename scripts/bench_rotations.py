@@ -34,13 +34,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _benchmarks import markdown_table, peak_rss_mib, write_section  # noqa: E402
 
 from colmap_sdr.colmap.database import ViewGraphOptions, read_view_graph  # noqa: E402
+from colmap_sdr.core.so3 import aligned_rotation_errors_deg, rotation_angles_deg  # noqa: E402
 from colmap_sdr.evaluation.datasets import load_strecha_ground_truth  # noqa: E402
-from colmap_sdr.motion.rotations import (  # noqa: E402
-    RotationOptions,
-    aligned_rotation_errors_deg,
-    estimate_rotations,
-    rotation_angles_deg,
-)
+from colmap_sdr.motion.rotations import RotationOptions, estimate_rotations  # noqa: E402
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 STRECHA_ROOT = REPO_ROOT.parent / "shared" / "datasets" / "strecha"
