@@ -254,7 +254,7 @@ def check_enum(options: object, name: str, kind: type[E], *, values: bool = True
         except ValueError:
             pass
     expected = (f"one of {', '.join(repr(m.value) for m in kind)}" if values
-                else f"a {kind.__name__} ({', '.join(f'{kind.__name__}.{m.name}' for m in kind)})")
+                else f"a member of {kind.__name__} ({', '.join(m.name for m in kind)})")
     raise ValueError(f"{name}={value!r} but expected {expected}")
 
 

@@ -66,7 +66,8 @@ class LineOptions(Options):
     def __post_init__(self) -> None:
         self.solver = check_enum(self, "solver", LineSolver)  # a member or its value string
         check_number(self, "min_samples", low=2, integer=True)
-        check_number(self, "min_parallax_deg", "min_plane_spread_deg", low=0, high=90, high_open=True)
+        check_number(self, "min_parallax_deg", "min_plane_spread_deg", low=0, high=90,
+                     high_open=True)
         check_number(self, "inlier_angle_deg", low=0, high=90, low_open=True, high_open=True)
         check_number(self, "min_inlier_fraction", low=0, high=1)
         check_positive(self, "irls_delta", "clarabel_tolerance")

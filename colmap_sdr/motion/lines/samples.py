@@ -17,7 +17,6 @@ from .segments import check_segments, segment_ids
 _RAY_CHUNK_SAMPLES = 1 << 18
 
 
-
 @dataclass(frozen=True)
 class SubspaceSamples:
     """The samples nu_ij^k of (4.3b) for a set of edges, flat with CSR offsets.
