@@ -18,9 +18,3 @@ class Status(enum.Enum):
     MAX_ITERATIONS = "max_iterations"
     PARTIAL = "partial"  # a result for only part of the input; the result lists what is missing
     NUMERICAL_ERROR = "numerical_error"  # the solver broke down; the result is not reliable
-
-    @classmethod
-    def worst(cls, statuses: "list[Status]") -> "Status":
-        """The least favourable of several statuses (SOLVED for none)."""
-        order = [cls.SOLVED, cls.MAX_ITERATIONS, cls.PARTIAL, cls.NUMERICAL_ERROR]
-        return max(statuses, key=order.index, default=cls.SOLVED)

@@ -1,0 +1,84 @@
+"""The one options idiom (colmap_sdr.core.options): from_dict names bad keys and checks types,
+enum fields take their value strings, and every options tree is plain data."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pickle
+from dataclasses import dataclass, field
+from typing import Literal
+
+import pytest
+
+from colmap_sdr import LineSolver, OutlierRule, ReconstructOptions
+from colmap_sdr.core.options import Options, check_choice, check_number, from_dict
+
+
+@dataclass(kw_only=True)
+class Inner(Options):
+    count: int = 1
+    rate_hz: float = 2.0
+    rule: OutlierRule = OutlierRule.MEAN_STD
+
+
+@dataclass(kw_only=True)
+class Outer(Options):
+    name: str = "a"
+    mode: Literal["fast", "exact"] = "fast"
+    limit: int | None = None
+    flag: bool = False
+    inner: Inner = field(default_factory=Inner)
+    overrides: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        check_number(self, "limit", low=1, integer=True, optional=True)
+
+
+def test_nested_values_enums_and_literals_are_read():
+    options = Outer.from_dict(
+        {"mode": "exact", "limit": 3, "inner": {"rate_hz": 5, "rule": "fraction"}, "overrides": {"x": 1}}
+    )
+    assert options.mode == "exact" and options.limit == 3
+    assert options.inner.rule is OutlierRule.FRACTION
+    # an integer where a float is expected is widened, as TOML writers expect
+    assert options.inner.rate_hz == 5.0 and isinstance(options.inner.rate_hz, float)
+    assert options.overrides == {"x": 1}
+    assert Outer.from_dict({}) == Outer()
+
+
+@pytest.mark.parametrize(
+    ("values", "message"),
+    [
+        ({"inner": {"cuont": 2}}, "unknown option inner.cuont"),
+        ({"inner": {"count": "2"}}, r"inner.count='2' but expected an integer"),
+        ({"inner": {"count": True}}, r"inner.count=True but expected an integer"),
+        ({"inner": {"rule": "median"}}, r"inner.rule='median' but expected one of 'mean_std'"),
+        ({"mode": "slow"}, r"mode='slow' but expected one of 'fast', 'exact'"),
+        ({"flag": 1}, r"flag=1 but expected true or false"),
+        ({"limit": 2.5}, r"limit=2.5 but expected an integer or none"),
+        ({"limit": 0}, r"limit=0 but expected None or an integer >= 1"),
+        ({"inner": 3}, r"\[inner\] must be a table"),
+        ({"name": ["a"]}, r"name=\['a'\] but expected a string"),
+    ],
+)
+def test_bad_keys_and_types_are_named(values, message):
+    with pytest.raises(ValueError, match=message):
+        from_dict(Outer, values)
+
+
+def test_check_choice_words_its_error():
+    with pytest.raises(ValueError, match=r"mode='x' but expected one of 'fast', 'exact'"):
+        check_choice({"mode": "x"}, "mode", ("fast", "exact"))
+
+
+def test_every_options_tree_is_plain_data():
+    # The whole reconstruct options tree: no runtime object (clients, callbacks) hides in it,
+    # so the report can serialise it and a TOML file can say everything it holds.
+    options = ReconstructOptions()
+    values = options.to_dict()
+    json.dumps(values)
+    assert ReconstructOptions.from_dict(values) == options
+    assert dataclasses.asdict(options)
+    assert pickle.loads(pickle.dumps(options)) == options
+    assert values["mapper"]["lines"]["solver"] == LineSolver.IRLS.value
