@@ -50,17 +50,17 @@ _PUBLIC = {
     # pipeline
     "MapperOptions": "pipeline.options",
     "ReconstructOptions": "pipeline.options",
-    "MapperReport": "pipeline.mapper",
+    "MapperReport": "pipeline.report",
     "MapperResult": "pipeline.mapper",
     "global_mapping": "pipeline.mapper",
     "run_mapper": "pipeline.mapper",
     "map_database": "pipeline.reconstruct",
     "reconstruct": "pipeline.reconstruct",
     # evaluation
-    "CameraPoses": "evaluation.evaluate",
+    "CameraPoses": "evaluation.poses",
     "EvaluationResult": "evaluation.evaluate",
     "evaluate_reconstruction": "evaluation.evaluate",
-    "load_reference": "evaluation.evaluate",
+    "load_reference": "evaluation.poses",
 }
 
 # Names of the previous release, kept for one release: the four status enums are one now.
@@ -97,13 +97,15 @@ if TYPE_CHECKING:  # static checkers and IDEs see the names eagerly
     from .core.status import Status
     from .core.view_graph import ViewGraph
     from .errors import ReconstructionError
-    from .evaluation.evaluate import CameraPoses, EvaluationResult, evaluate_reconstruction, load_reference
+    from .evaluation.evaluate import EvaluationResult, evaluate_reconstruction
+    from .evaluation.poses import CameraPoses, load_reference
     from .locations.distributed import DistributedOptions, DistributedResult, estimate_locations_distributed
     from .locations.estimate import estimate_locations
     from .locations.problem import AdmmOptions, LocationOptions, LocationProblem, LocationResult, LowRankOptions
     from .motion.lines import LineOptions, LineResult, LineSolver, estimate_lines
     from .motion.rigidity import is_parallel_rigid, maximal_rigid_components, parallel_rigidity_matrix
     from .motion.rotations import OutlierRule, RotationOptions, RotationResult, RotationStop, estimate_rotations
-    from .pipeline.mapper import MapperReport, MapperResult, global_mapping, run_mapper
+    from .pipeline.mapper import MapperResult, global_mapping, run_mapper
     from .pipeline.options import MapperOptions, ReconstructOptions
     from .pipeline.reconstruct import map_database, reconstruct
+    from .pipeline.report import MapperReport
