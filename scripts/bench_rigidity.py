@@ -84,7 +84,7 @@ CASES = (
 def measure(case: str, num_nodes: int, what: str, seed: int) -> dict:
     """One measurement in this process: seconds, peak RSS and the answer."""
     from colmap_sdr import is_parallel_rigid, maximal_rigid_components
-    from colmap_sdr.motion.rigidity import _RIGID_EIGENVALUE_MIN, _rigidity_eigenvalue
+    from colmap_sdr.motion.rigidity import RIGID_EIGENVALUE_MIN, rigidity_eigenvalue
 
     n, edges = make_graph(case, num_nodes, seed)
     base_mib = peak_rss_mib()
@@ -101,7 +101,7 @@ def measure(case: str, num_nodes: int, what: str, seed: int) -> dict:
         if np.bincount(edges.ravel(), minlength=n).min() == 0:
             answer = "isolated node"
         else:
-            value = _rigidity_eigenvalue(n, edges, DIM, seed)
+            value = rigidity_eigenvalue(n, edges, DIM, seed)
             answer = "unconverged" if value is None else f"{value:.2e}"
     else:
         comps = maximal_rigid_components(n, edges, dim=DIM)
@@ -113,7 +113,7 @@ def measure(case: str, num_nodes: int, what: str, seed: int) -> dict:
         "base_mib": base_mib,
         "answer": answer,
         "edges": int(len(edges)),
-        "threshold": _RIGID_EIGENVALUE_MIN,
+        "threshold": RIGID_EIGENVALUE_MIN,
     }
 
 

@@ -9,10 +9,10 @@ import pytest
 from colmap_sdr import is_parallel_rigid, maximal_rigid_components
 from colmap_sdr.motion import rigidity
 from colmap_sdr.motion.rigidity import (
-    _RIGID_EIGENVALUE_MIN,
-    _braced_core,
-    _pebble_game,
-    _rigidity_eigenvalue,
+    RIGID_EIGENVALUE_MIN,
+    braced_core,
+    run_pebble_game,
+    rigidity_eigenvalue,
     parallel_rigidity_matrix,
 )
 
@@ -180,7 +180,7 @@ def test_pebble_game_rank_equals_numerical_rank(dim, rng):
         n = int(rng.integers(4, 16))
         m = int(rng.integers(n - 1, min(3 * n, n * (n - 1) // 2) + 1))
         edges = random_graph(n, m, rng)
-        game = _pebble_game(n, edges, dim)
+        game = run_pebble_game(n, edges, dim)
         assert game.independent == numerical_rank(n, edges, dim, rng), (trial, edges.tolist())
 
 
@@ -245,7 +245,7 @@ def test_eigenvalue_is_zero_exactly_on_flexible_graphs(dim, rng):
             continue
         comps = maximal_rigid_components(n, edges, dim=dim)
         rigid = len(comps) == 1 and comps[0].size == n
-        value = _rigidity_eigenvalue(n, edges, dim, 5)
+        value = rigidity_eigenvalue(n, edges, dim, 5)
         assert value is not None
         if not rigid:
             assert value < 1e-12
@@ -265,7 +265,7 @@ def test_randomized_test_agrees_with_the_pebble_game(dim, rng):
 
 def test_well_braced_graph_is_decided_by_the_eigenvalue_alone(rng, monkeypatch):
     edges = random_graph(400, 4000, rng)
-    assert _rigidity_eigenvalue(400, edges, 3, 0) > _RIGID_EIGENVALUE_MIN
+    assert rigidity_eigenvalue(400, edges, 3, 0) > RIGID_EIGENVALUE_MIN
 
     def no_pebble_game(*args, **kwargs):
         raise AssertionError("the pebble game ran")
@@ -339,7 +339,7 @@ def test_two_valent_nodes_on_a_rigid_block_are_peeled(dim, rng, monkeypatch):
     block = np.array(list(combinations(range(10), 2)))
     hangers = [[int(a), 10 + i] for i in range(30) for a in rng.choice(10, size=2, replace=False)]
     edges = np.vstack([block, hangers])
-    core_nodes, core_edges = _braced_core(40, edges, peel_below=3 * dim)
+    core_nodes, core_edges = braced_core(40, edges, peel_below=3 * dim)
     assert core_nodes == 10 and len(core_edges) == len(block)
 
     def no_pebble_game(*args, **kwargs):
@@ -356,7 +356,7 @@ def test_rigid_core_implies_rigid_graph(dim, rng):
     for _ in range(30):
         n = int(rng.integers(8, 30))
         edges = random_graph(n, int(rng.integers(n, 5 * n)), rng)
-        core_nodes, core_edges = _braced_core(n, edges, peel_below=3 * dim)
+        core_nodes, core_edges = braced_core(n, edges, peel_below=3 * dim)
         if core_nodes < 2 or len(core_edges) == 0:
             continue
         core = maximal_rigid_components(core_nodes, core_edges, dim=dim)

@@ -31,8 +31,8 @@ import numpy as np
 from ...core.graph import connected_components, degrees
 # The private names are the tests' and benchmarks' probes of the two halves; is_parallel_rigid
 # calls maximal_rigid_components through this module's namespace.
-from .matrix import _rigidity_eigenvalue, parallel_rigidity_matrix
-from .pebble_game import _check_graph, _pebble_game, maximal_rigid_components
+from .matrix import rigidity_eigenvalue, parallel_rigidity_matrix
+from .pebble_game import check_graph, run_pebble_game, maximal_rigid_components
 
 __all__ = ["is_parallel_rigid", "maximal_rigid_components", "parallel_rigidity_matrix"]
 
@@ -48,9 +48,9 @@ logger = logging.getLogger(__name__)
 # iterations spent (Kaniel-Paige bound); well-braced random graphs of mean degree 20 to 40
 # give 5e-2 to 1e-1 (scripts/bench_rigidity.py). Anything lower, including the 1e-17 that
 # sparse minimally rigid graphs reach at random points, goes to the exact pebble game.
-_RIGID_EIGENVALUE_MIN = 1e-2
+RIGID_EIGENVALUE_MIN = 1e-2
 # Nodes of degree below this many times d are peeled off before the eigenvalue test (their
-# Henneberg re-insertion keeps rigidity; see _braced_core).
+# Henneberg re-insertion keeps rigidity; see braced_core).
 _PEEL_DEGREE_PER_DIM = 3
 
 
@@ -102,7 +102,7 @@ def is_parallel_rigid(
     >>> is_parallel_rigid(4, [[0, 1], [1, 2], [2, 3], [3, 0]], dim=2)
     False
     """
-    edges, num_nodes, dim = _check_graph(num_nodes, edges, dim)
+    edges, num_nodes, dim = check_graph(num_nodes, edges, dim)
     deg = degrees(num_nodes, edges)
     if num_nodes == 2:
         return True
@@ -111,14 +111,14 @@ def is_parallel_rigid(
     if (dim - 1) * edges.shape[0] < dim * num_nodes - (dim + 1):
         return False
     start = time.perf_counter()
-    core_nodes, core_edges = _braced_core(num_nodes, edges, peel_below=_PEEL_DEGREE_PER_DIM * dim)
+    core_nodes, core_edges = braced_core(num_nodes, edges, peel_below=_PEEL_DEGREE_PER_DIM * dim)
     if core_nodes == 2 and len(core_edges) == 1:
         logger.info("parallel rigidity test ... done: rigid by 2-valent extensions alone")
         return True
     value = None
     if core_nodes > 2 and np.all(degrees(core_nodes, core_edges) > 0):
-        value = _rigidity_eigenvalue(core_nodes, core_edges, dim, random_seed)
-        if value is not None and value > _RIGID_EIGENVALUE_MIN:
+        value = rigidity_eigenvalue(core_nodes, core_edges, dim, random_seed)
+        if value is not None and value > RIGID_EIGENVALUE_MIN:
             logger.info(
                 "parallel rigidity test ... done in %.2f s: rigid, smallest eigenvalue %.3g "
                 "on a core of %d of %d nodes",
@@ -134,7 +134,7 @@ def is_parallel_rigid(
     return len(comps) == 1 and comps[0].size == num_nodes
 
 
-def _braced_core(num_nodes: int, edges: np.ndarray, peel_below: int) -> tuple[int, np.ndarray]:
+def braced_core(num_nodes: int, edges: np.ndarray, peel_below: int) -> tuple[int, np.ndarray]:
     """Peel, one at a time, nodes whose current degree is at least 2 and below ``peel_below``.
 
     Putting the nodes back in reverse order adds each with edges to at least two distinct

@@ -127,7 +127,7 @@ def _rigidity_operator(points: np.ndarray, edges: np.ndarray) -> spla.LinearOper
     )
 
 
-def _rigidity_eigenvalue(
+def rigidity_eigenvalue(
     num_nodes: int, edges: np.ndarray, dim: int, random_seed: int
 ) -> float | None:
     """Smallest eigenvalue of the degree-normalized W of Appendix A, step 3, or None when the

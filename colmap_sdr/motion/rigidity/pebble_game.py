@@ -23,14 +23,15 @@ def _check_dim(dim: int) -> int:
     return int(dim)
 
 
-def _check_graph(num_nodes: int, edges: np.ndarray, dim: int) -> tuple[np.ndarray, int, int]:
+def check_graph(num_nodes: int, edges: np.ndarray, dim: int) -> tuple[np.ndarray, int, int]:
+    """Validated edges, node count and dimension of a rigidity query (ValueError otherwise)."""
     if num_nodes is None:
         raise ValueError("num_nodes is None but expected a positive integer")
     edges, num_nodes = validate_edges(edges, num_nodes)
     return edges, num_nodes, _check_dim(dim)
 
 
-class _PebbleGame:
+class PebbleGame:
     """The (k, l) = (d, d+1) pebble game with components on (d-1) copies of each edge.
 
     Every node holds k pebbles, each either free or covering one accepted edge copy, which is
@@ -251,8 +252,9 @@ def _processing_order(num_nodes: int, edges: np.ndarray) -> np.ndarray:
     return np.asarray(order, dtype=np.int64)
 
 
-def _pebble_game(num_nodes: int, edges: np.ndarray, dim: int) -> _PebbleGame:
-    game = _PebbleGame(num_nodes, dim)
+def run_pebble_game(num_nodes: int, edges: np.ndarray, dim: int) -> PebbleGame:
+    """Play the pebble game on every edge, in the order of :func:`_processing_order`."""
+    game = PebbleGame(num_nodes, dim)
     for i in _processing_order(num_nodes, edges).tolist():
         a, b = int(edges[i, 0]), int(edges[i, 1])
         for _ in range(dim - 1):
@@ -296,9 +298,9 @@ def maximal_rigid_components(num_nodes: int, edges: np.ndarray, dim: int = 3) ->
     >>> [c.tolist() for c in comps]
     [[0, 1, 2], [2, 3, 4]]
     """
-    edges, num_nodes, dim = _check_graph(num_nodes, edges, dim)
+    edges, num_nodes, dim = check_graph(num_nodes, edges, dim)
     start = time.perf_counter()
-    game = _pebble_game(num_nodes, edges, dim)
+    game = run_pebble_game(num_nodes, edges, dim)
     comps = [np.array(sorted(c), dtype=np.int64) for c in game.components.values()]
     comps.sort(key=lambda c: (-c.size, c.tolist()))
     logger.info(
