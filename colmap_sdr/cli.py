@@ -248,7 +248,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         return int(args.func(args))
-    except (ValueError, FileNotFoundError, ReconstructionError) as exc:
+    except (ValueError, FileNotFoundError, ImportError, ReconstructionError) as exc:
         print(f"colmap-sdr: error: {exc}", file=sys.stderr)
         return 2
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import json
 import re
+import sys
 import sqlite3
 from pathlib import Path
 
@@ -235,6 +236,18 @@ def test_mapper_missing_inputs(noisy_database, tmp_path, capsys):
     (tmp_path / "images").rmdir()
     assert main(mapper_args(database, tmp_path / "out")) == 2
     one_sentence_error(capsys, "no image folder at")
+    assert not (tmp_path / "out").exists()
+
+
+def test_mapper_scheduler_without_dask_is_refused_before_any_work(noisy_database, tmp_path, capsys,
+                                                                  monkeypatch):
+    # A user who asks for a cluster without the dask extra hears so at once, even though this
+    # small model would never reach the distributed SDR; nothing is written.
+    database, _ = noisy_database
+    monkeypatch.setitem(sys.modules, "dask.distributed", None)  # the import raises ImportError
+    args = mapper_args(database, tmp_path / "out", "--scheduler", "tcp://127.0.0.1:1")
+    assert main(args) == 2
+    one_sentence_error(capsys, re.escape('pip install "colmap-sdr[dask]"'))
     assert not (tmp_path / "out").exists()
 
 

@@ -46,6 +46,7 @@ from ..colmap.refine import (
     triangulate_and_refine,
 )
 from ..core.view_graph import ViewGraph
+from ..locations.distributed.executors import check_executor
 from ..errors import ReconstructionError
 from .options import MapperOptions
 from .report import MapperReport, ModelReport, mapper_report
@@ -241,6 +242,9 @@ def run_mapper(
     """
     options = options if options is not None else MapperOptions()
     database_path, image_path = _check_inputs(database_path, image_path)
+    # A cluster the run cannot reach (no address, no dask) is refused before any work, even
+    # though only models above max_patch_size would use it.
+    check_executor(options.distributed, client if options.distributed.executor == "dask" else None)
     start = time.perf_counter()
     stage = _StageTimer()
     with stage("view_graph"):

@@ -34,6 +34,7 @@ from ..colmap.output import (
     prepare_output,
     pycolmap_log_to,
 )
+from ..locations.distributed.executors import check_executor
 from .mapper import MapperResult, run_mapper
 from .options import MapperOptions, ReconstructOptions
 from .report import build_report, write_report
@@ -124,6 +125,8 @@ def reconstruct(
     >>> models[0].num_reg_images()  # doctest: +SKIP
     """
     options = options or ReconstructOptions()
+    # A Dask cluster the run cannot reach is refused before any image is read.
+    check_executor(options.mapper.distributed, None)
     start = time.perf_counter()
     image_path = Path(image_path)
     if not image_path.is_dir():
@@ -175,8 +178,9 @@ def map_database(
     check_database(database_path)
     if not image_path.is_dir():
         raise FileNotFoundError(f"no image folder at {image_path}")
-    folder = prepare_output(output_path, overwrite=overwrite, model_folders="")
     options = options or MapperOptions()
+    check_executor(options.distributed, None)
+    folder = prepare_output(output_path, overwrite=overwrite, model_folders="")
     with pycolmap_log_to(folder / LOG_NAME):
         result = _map_and_report(
             database_path, image_path, folder, folder, options, recorded_options=options,
