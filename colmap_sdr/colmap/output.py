@@ -1,11 +1,12 @@
-"""Output folders and what goes into them: refusing or clearing a folder, writing models in
-COLMAP's binary format with a PLY of their points, and pycolmap's own log captured to a file."""
+"""Output folders and what goes into them: checking a folder, writing models in COLMAP's binary
+format with a PLY of their points, pycolmap's own log captured to a file, and the manifest of
+what a run wrote, so that ``--overwrite`` replaces exactly that and never a user's file."""
 
 from __future__ import annotations
 
 import contextlib
-import shutil
-from collections.abc import Iterator, Mapping
+import json
+from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 
 import pycolmap
@@ -16,8 +17,7 @@ DATABASE_NAME = "database.db"
 
 LOG_NAME = "pycolmap.log"
 
-# Files of a run's report besides the models; --overwrite replaces exactly these and the model
-# folders, nothing else the user keeps in the output folder.
+# Files of a run's report besides the models.
 REPORT_ENTRIES = ("report.json", "report.txt", "cameras.png", LOG_NAME)
 
 
@@ -72,40 +72,140 @@ def check_output(output_path: str | Path, *, overwrite: bool) -> Path:
 
 
 def prepare_output(
-    output_path: str | Path, *, overwrite: bool, model_folders: str = "sparse"
+    output_path: str | Path,
+    *,
+    overwrite: bool,
+    model_folders: str = "sparse",
+    inputs: Mapping[str, str | Path] | None = None,
 ) -> Path:
-    """Create the output folder, or clear what an earlier run wrote there when ``overwrite``.
+    """Check the output folder and create it; nothing in it is removed yet.
+
+    The results of an earlier run are replaced only once the new ones are ready
+    (:func:`replace_previous_outputs`), so a run that fails or is refused keeps them.
 
     Parameters
     ----------
     output_path : str or Path
     overwrite : bool
-        Allow a non-empty folder: the report files, the log and the model folders of an earlier
-        run are removed; a database is kept (its features and matches are reused) and files the
-        user put there are never touched.
+        Allow a non-empty folder.
     model_folders : str
         ``"sparse"``: models live in ``sparse/<k>/`` (``reconstruct``); ``""``: directly in
         ``<k>/`` (``mapper``, as ``colmap global_mapper`` writes them).
+    inputs : mapping of str to path, optional
+        The run's inputs by what the user calls them ("image folder", "database"): none may lie
+        where models are written or replaced.
 
     Raises
     ------
     ValueError
-        The folder holds files and ``overwrite`` is False, or the path is a file.
+        The folder holds files and ``overwrite`` is False, the path is a file, or an input lies
+        inside the models' folders.
     """
     folder = check_output(output_path, overwrite=overwrite)
-    if folder.is_dir() and any(folder.iterdir()):
-        previous = [folder / name for name in REPORT_ENTRIES]
-        if model_folders:
-            previous.append(folder / model_folders)
-        else:
-            previous += [e for e in folder.iterdir() if e.is_dir() and e.name.isdigit()]
-        for entry in previous:
-            if entry.is_dir():
-                shutil.rmtree(entry)
-            elif entry.exists():
-                entry.unlink()
+    root = (folder / model_folders) if model_folders else folder
+    for what, path in (inputs or {}).items():
+        inside = _model_folder_holding(Path(path), root, nested=bool(model_folders))
+        if inside is not None:
+            raise ValueError(
+                f"the {what} {path} lies inside {inside}, where colmap-sdr writes its models; "
+                "choose another output folder"
+            )
     folder.mkdir(parents=True, exist_ok=True)
     return folder
+
+
+def _model_folder_holding(path: Path, root: Path, *, nested: bool) -> Path | None:
+    """The models' folder that holds ``path`` (or is it), or None: all of ``root`` when models
+    live in a folder of their own (``sparse/``), else the digit-named model folder of ``root``."""
+    path, root = path.resolve(), root.resolve()
+    if nested:
+        return root if path == root or root in path.parents else None
+    for parent in (path, *path.parents):
+        if parent.parent == root and parent.name.isdigit():
+            return parent
+    return None
+
+
+# Files COLMAP's writer and our PLY export put in a model folder; nothing else is ever removed
+# from one.
+MODEL_FILES = frozenset(
+    {"cameras.bin", "images.bin", "points3D.bin", "rigs.bin", "frames.bin", "points.ply"}
+)
+# The list of files a run wrote, kept in the output folder: the next --overwrite removes exactly
+# these (and the folders they leave empty), never a file the user put there.
+MANIFEST_NAME = ".colmap-sdr-outputs.json"
+
+
+def previous_outputs(folder: Path, *, model_folders: str = "sparse") -> list[Path]:
+    """The files an earlier run of colmap-sdr wrote in ``folder``.
+
+    Read from the folder's manifest; a folder written before manifests existed is recognised by
+    content: its ``report.json`` names colmap-sdr and the number of models, and only the model
+    files of those model folders and the report entries count.
+    """
+    manifest = folder / MANIFEST_NAME
+    if manifest.is_file():
+        try:
+            names = json.loads(manifest.read_text())["files"]
+        except (ValueError, KeyError, TypeError, UnicodeDecodeError):
+            raise ValueError(
+                f"{manifest} is damaged, so colmap-sdr cannot tell its own files from yours; "
+                "remove the old results by hand or choose another output folder"
+            ) from None
+        files = [folder / name for name in names if isinstance(name, str)]
+        # A hand-edited manifest may not point outside the folder.
+        return [f for f in files if folder.resolve() in f.resolve().parents or f.is_symlink()]
+    try:
+        report = json.loads((folder / "report.json").read_text())
+        num_models = int(report["mapper"]["num_models"]) if "colmap_sdr_version" in report else 0
+    except (OSError, ValueError, KeyError, TypeError):
+        return []
+    root = (folder / model_folders) if model_folders else folder
+    files = [folder / name for name in REPORT_ENTRIES]
+    files += [root / str(k) / name for k in range(num_models) for name in sorted(MODEL_FILES)]
+    return [f for f in files if f.is_file()]
+
+
+def replace_previous_outputs(folder: Path, *, model_folders: str = "sparse") -> int:
+    """Remove the files an earlier run wrote in ``folder`` and the folders they leave empty.
+
+    Returns
+    -------
+    int
+        Files removed.
+    """
+    files = previous_outputs(folder, model_folders=model_folders)
+    for path in files:
+        if path.is_file() or path.is_symlink():
+            path.unlink()
+    for parent in sorted({p.parent for p in files}, key=lambda p: len(p.parts), reverse=True):
+        while parent != folder and folder in parent.parents:
+            if not parent.is_dir() or any(parent.iterdir()):
+                break
+            parent.rmdir()
+            parent = parent.parent
+    # Empty model folders hold nothing to lose, and a stale one would read as a model.
+    root = (folder / model_folders) if model_folders else folder
+    if root.is_dir():
+        for entry in root.iterdir():
+            if entry.name.isdigit() and entry.is_dir() and not entry.is_symlink() and not any(entry.iterdir()):
+                entry.rmdir()
+    (folder / MANIFEST_NAME).unlink(missing_ok=True)
+    return len(files)
+
+
+def write_manifest(folder: Path, files: Iterable[Path]) -> Path:
+    """Record the files this run wrote in ``folder`` (paths relative to it)."""
+    names = sorted({Path(f).resolve().relative_to(folder.resolve()).as_posix() for f in files})
+    path = folder / MANIFEST_NAME
+    path.write_text(json.dumps({"files": names}, indent=1) + "\n")
+    return path
+
+
+def model_files(models_path: Path, indices: Iterable[int]) -> list[Path]:
+    """The files the model writers left in ``models_path/<k>/`` for the given models."""
+    return [models_path / str(k) / name for k in indices for name in sorted(MODEL_FILES)
+            if (models_path / str(k) / name).is_file()]
 
 
 def export_models(

@@ -31,8 +31,11 @@ from ..colmap.output import (
     LOG_NAME,
     check_output,
     export_models,
+    model_files,
     prepare_output,
     pycolmap_log_to,
+    replace_previous_outputs,
+    write_manifest,
 )
 from ..locations.distributed.executors import check_executor
 from .mapper import MapperResult, run_mapper
@@ -49,7 +52,7 @@ def _map_and_report(
     database_path: Path,
     image_path: Path,
     folder: Path,
-    models_path: Path,
+    model_folders: str,
     options: MapperOptions,
     *,
     recorded_options: ReconstructOptions | MapperOptions,
@@ -64,6 +67,9 @@ def _map_and_report(
     """
     result = run_mapper(database_path, image_path, options)
     export_start = time.perf_counter()
+    # Only now, with the new results in hand, do the old ones go: a failed run keeps them.
+    replace_previous_outputs(folder, model_folders=model_folders)
+    models_path = folder / model_folders if model_folders else folder
     export_models(result.reconstructions, models_path)
     timings = {**(timings_s or {}), "mapper": result.report.timings_s["total"],
                "export": time.perf_counter() - export_start}
@@ -79,7 +85,11 @@ def _map_and_report(
         skipped_files=list(listing.skipped) if listing else None,
         timings_s={**timings, "total": time.perf_counter() - start},
     )
-    write_report(folder, report, result.reconstructions)
+    written = write_report(folder, report, result.reconstructions)
+    write_manifest(
+        folder,
+        [*model_files(models_path, result.reconstructions), *written.values(), folder / LOG_NAME],
+    )
     logger.info("%d model(s) written to %s ... done in %.1f s",
                 len(result.reconstructions), models_path, time.perf_counter() - start)
     return result
@@ -135,14 +145,14 @@ def reconstruct(
     database_path = check_output(output_path, overwrite=overwrite) / DATABASE_NAME
     listing = list_images(image_path, known=frozenset(database_image_names(database_path)))
     check_image_count(len(listing.names), image_path, options.mapper.min_num_images)
-    folder = prepare_output(output_path, overwrite=overwrite)
+    folder = prepare_output(output_path, overwrite=overwrite, inputs={"image folder": image_path})
     with pycolmap_log_to(folder / LOG_NAME):
         summary = build_database(
             image_path, database_path, options.extraction, options.matching,
             min_num_images=options.mapper.min_num_images, image_names=listing.names,
         )
         result = _map_and_report(
-            database_path, image_path, folder, folder / "sparse", options.mapper,
+            database_path, image_path, folder, "sparse", options.mapper,
             recorded_options=options, start=start, listing=listing, summary=summary,
             timings_s={"extraction": summary.extraction_s, "matching": summary.matching_s},
         )
@@ -180,10 +190,13 @@ def map_database(
         raise FileNotFoundError(f"no image folder at {image_path}")
     options = options or MapperOptions()
     check_executor(options.distributed, None)
-    folder = prepare_output(output_path, overwrite=overwrite, model_folders="")
+    folder = prepare_output(
+        output_path, overwrite=overwrite, model_folders="",
+        inputs={"database": database_path, "image folder": image_path},
+    )
     with pycolmap_log_to(folder / LOG_NAME):
         result = _map_and_report(
-            database_path, image_path, folder, folder, options, recorded_options=options,
+            database_path, image_path, folder, "", options, recorded_options=options,
             start=start,
         )
     return result.reconstructions
