@@ -7,7 +7,10 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
+import signal
 import sys
+from pathlib import Path
 
 from .errors import ReconstructionError
 
@@ -27,7 +30,10 @@ def _demo(args: argparse.Namespace) -> int:
     rng = np.random.default_rng(args.random_seed)
     n = args.num_images
     average_degree = min(n / 4, 40) if args.average_degree is None else args.average_degree
-    edges = random_rigid_graph(n, max(average_degree, 3), max(3 * n // 100, 2), rng)
+    # The seed's graphs (section 5.1): minimum degree 3n/100 beside the average n/4, i.e. 12 % of
+    # the average, which the cap on the average degree keeps.
+    min_degree = max(2, min(3 * n // 100, int(0.12 * average_degree)))
+    edges = random_rigid_graph(n, max(average_degree, 3), min_degree, rng)
     truth = rng.standard_normal((n, 3))
     directions = noisy_directions(truth, edges, args.noise_sigma, args.outlier_probability, rng)
     print(
@@ -98,7 +104,6 @@ def _scheduler_overrides(args: argparse.Namespace) -> dict:
 def _reconstruct(args: argparse.Namespace) -> int:
     """Images to a COLMAP model: features, matches, the SDR mapper, PLY and report."""
     import tempfile
-    from pathlib import Path
 
     from .pipeline.presets import build_options
     from .colmap.scene import synthesize_scene
@@ -122,9 +127,7 @@ def _reconstruct(args: argparse.Namespace) -> int:
         image_path, output_path = Path(args.image_path), Path(args.output_path)
     options = build_options(args.preset, args.config, overrides)
     models = reconstruct(image_path, output_path, options, overwrite=args.overwrite)
-    print((output_path / "report.txt").read_text().rstrip())
-    print(f"{len(models)} model(s) in {output_path / 'sparse'}/<k>/, "
-          f"report {output_path / 'report.json'}")
+    _print_summary(output_path, output_path / "sparse", len(models))
     if truth is not None:
         from .evaluation.evaluate import evaluate_reconstruction, plot_evaluation
 
@@ -137,8 +140,6 @@ def _reconstruct(args: argparse.Namespace) -> int:
 
 def _mapper(args: argparse.Namespace) -> int:
     """The drop-in for ``colmap global_mapper`` on an existing database."""
-    from pathlib import Path
-
     from .pipeline.presets import build_options
     from .pipeline.reconstruct import map_database
 
@@ -147,9 +148,22 @@ def _mapper(args: argparse.Namespace) -> int:
     models = map_database(args.database_path, args.image_path, args.output_path, options,
                           overwrite=args.overwrite)
     output_path = Path(args.output_path)
-    print((output_path / "report.txt").read_text().rstrip())
-    print(f"{len(models)} model(s) in {output_path}/<k>/, report {output_path / 'report.json'}")
+    _print_summary(output_path, output_path, len(models))
     return 0
+
+
+def _print_summary(output_path: Path, models_path: Path, num_models: int) -> None:
+    """The report's text, where the models are, and last the models not to trust blindly."""
+    import json
+
+    from .pipeline.report import verdict_text
+
+    print((output_path / "report.txt").read_text().rstrip())
+    print(f"{num_models} model(s) in {models_path}/<k>/, report {output_path / 'report.json'}")
+    report = json.loads((output_path / "report.json").read_text())
+    for model in report["mapper"]["models"]:
+        if model["verdict"] != "good":
+            print(f"model {model['index']} is {verdict_text(model)}")
 
 
 def _add_options_flags(parser: argparse.ArgumentParser) -> None:
@@ -235,6 +249,32 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class _Terminated(Exception):
+    """SIGTERM arrived (raised from the signal handler, so that cleanup code runs)."""
+
+
+def _on_sigterm(signum: int, frame: object) -> None:
+    raise _Terminated()
+
+
+def _crash_log(exc: BaseException) -> Path:
+    """Write the traceback of an unexpected error to a log file and return its path."""
+    import tempfile
+    import traceback
+
+    handle, name = tempfile.mkstemp(prefix="colmap-sdr-error-", suffix=".log")
+    with os.fdopen(handle, "w") as file:
+        file.write(f"colmap-sdr {' '.join(sys.argv[1:])}\n\n")
+        traceback.print_exception(type(exc), exc, exc.__traceback__, file=file)
+    return Path(name)
+
+
+def _os_error_text(exc: OSError) -> str:
+    """One sentence for a file-system error: what could not be done to which path."""
+    what = exc.strerror or type(exc).__name__
+    return f"{exc.filename}: {what.lower()}" if exc.filename else str(exc)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -246,11 +286,29 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 2
+    previous = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         return int(args.func(args))
     except (ValueError, FileNotFoundError, ImportError, ReconstructionError) as exc:
         print(f"colmap-sdr: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:
+        print(f"colmap-sdr: error: {_os_error_text(exc)}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("colmap-sdr: interrupted (Ctrl-C); rerun with --overwrite to resume from the "
+              "features and matches already in the database", file=sys.stderr)
+        return 130
+    except _Terminated:
+        print("colmap-sdr: terminated (SIGTERM); rerun with --overwrite to resume from the "
+              "features and matches already in the database", file=sys.stderr)
+        return 143
+    except Exception as exc:  # noqa: BLE001 - the last line of defence: one sentence and a log
+        print(f"colmap-sdr: error: unexpected {type(exc).__name__}: {exc}; the traceback is in "
+              f"{_crash_log(exc)}", file=sys.stderr)
+        return 1
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

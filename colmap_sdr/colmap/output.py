@@ -11,11 +11,16 @@ from pathlib import Path
 
 import pycolmap
 
+from ..errors import ReconstructionError
+
 PYCOLMAP_VERSION: str = pycolmap.__version__  # for the run report
 
 DATABASE_NAME = "database.db"
 
 LOG_NAME = "pycolmap.log"
+
+# Held by the run writing into the folder: a second run into the same folder is refused.
+LOCK_NAME = ".colmap-sdr.lock"
 
 # Files of a run's report besides the models.
 REPORT_ENTRIES = ("report.json", "report.txt", "cameras.png", LOG_NAME)
@@ -51,6 +56,31 @@ def pycolmap_log_to(path: str | Path) -> Iterator[Path]:
                 piece.unlink()
 
 
+@contextlib.contextmanager
+def output_lock(folder: Path) -> Iterator[None]:
+    """Hold ``folder`` for this run (a file lock); a second run into it is refused at once.
+
+    Raises
+    ------
+    ReconstructionError
+        Another run holds the folder.
+    """
+    from filelock import FileLock, Timeout
+
+    lock = FileLock(folder / LOCK_NAME, timeout=0)
+    try:
+        lock.acquire()
+    except Timeout:
+        raise ReconstructionError(
+            f"another colmap-sdr run is writing to {folder}; wait for it to end or choose "
+            "another output folder"
+        ) from None
+    try:
+        yield
+    finally:
+        lock.release()
+
+
 def check_output(output_path: str | Path, *, overwrite: bool) -> Path:
     """Refuse an output path that is a file, or a non-empty folder without ``overwrite``;
     changes nothing.
@@ -63,7 +93,7 @@ def check_output(output_path: str | Path, *, overwrite: bool) -> Path:
     folder = Path(output_path)
     if folder.exists() and not folder.is_dir():
         raise ValueError(f"--output_path {folder} is a file, not a folder")
-    if not overwrite and folder.is_dir() and any(folder.iterdir()):
+    if not overwrite and folder.is_dir() and any(e.name != LOCK_NAME for e in folder.iterdir()):
         raise ValueError(
             f"the output folder {folder} is not empty; pass --overwrite to replace the "
             "results in it (a database there is kept and reused)"

@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import math
+import os
 import types
 import typing
 from collections.abc import Iterable, Mapping
@@ -25,7 +26,23 @@ E = TypeVar("E", bound=enum.Enum)
 
 
 class Options:
-    """Base of every options dataclass: construction from nested dicts and back."""
+    """Base of every options dataclass: construction from nested dicts and back.
+
+    Every subclass checks, before its own ``__post_init__``, that its nested options fields hold
+    options of the declared class: ``MapperOptions(locations={...})`` fails at construction with
+    a TypeError naming the field, not mid-run (a dict is what :meth:`from_dict` is for).
+    """
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        own = cls.__dict__.get("__post_init__")
+
+        def __post_init__(self: Options) -> None:
+            _check_nested(self)
+            if own is not None:
+                own(self)
+
+        cls.__post_init__ = __post_init__  # type: ignore[attr-defined]
 
     @classmethod
     def from_dict(cls: type[T], values: Mapping[str, Any]) -> T:
@@ -38,6 +55,49 @@ class Options:
     def to_dict(self) -> dict[str, Any]:
         """Plain types only: nested dicts, enums as their values."""
         return _plain(dataclasses.asdict(self))  # type: ignore[call-overload]
+
+
+def _check_nested(options: Options) -> None:
+    cls = type(options)
+    if not dataclasses.is_dataclass(cls):
+        return
+    for name, hint in _nested_fields(cls).items():
+        value = getattr(options, name)
+        if not isinstance(value, hint):
+            raise TypeError(
+                f"{cls.__name__}.{name}={value!r} but expected a {hint.__name__}; build nested "
+                f"options from a dict with {cls.__name__}.from_dict"
+            )
+
+
+_NESTED: dict[type, dict[str, type]] = {}
+
+
+def _nested_fields(cls: type) -> dict[str, type]:
+    """The fields of ``cls`` whose type is itself an options dataclass (cached per class)."""
+    if cls not in _NESTED:
+        hints = typing.get_type_hints(cls)
+        _NESTED[cls] = {f.name: hints[f.name] for f in dataclasses.fields(cls)
+                        if dataclasses.is_dataclass(hints.get(f.name))}
+    return _NESTED[cls]
+
+
+def coerce_options(value: Any, cls: type[T], name: str = "options") -> T:
+    """``value`` as options of ``cls``: None gives the defaults, a mapping goes through
+    :func:`from_dict`, an instance is kept; anything else is a TypeError naming ``name``."""
+    if value is None:
+        return cls()
+    if isinstance(value, cls):
+        return value
+    if isinstance(value, Mapping):
+        return from_dict(cls, value)
+    raise TypeError(f"{name}={value!r} but expected {cls.__name__}, a dict of its fields, or None")
+
+
+def check_path(value: Any, name: str) -> None:
+    """Raise TypeError unless ``value`` is a path (str or os.PathLike)."""
+    if not isinstance(value, (str, os.PathLike)):
+        raise TypeError(f"{name}={value!r} but expected a path (str or pathlib.Path)")
 
 
 def _plain(value: Any) -> Any:

@@ -15,7 +15,8 @@ import dataclasses
 import logging
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING
+from collections.abc import Mapping
+from typing import TYPE_CHECKING, Any
 
 from ..colmap.database import check_database
 from ..colmap.features import (
@@ -32,11 +33,13 @@ from ..colmap.output import (
     check_output,
     export_models,
     model_files,
+    output_lock,
     prepare_output,
     pycolmap_log_to,
     replace_previous_outputs,
     write_manifest,
 )
+from ..core.options import check_path, coerce_options
 from ..locations.distributed.executors import check_executor
 from .mapper import MapperResult, run_mapper
 from .options import MapperOptions, ReconstructOptions
@@ -98,7 +101,7 @@ def _map_and_report(
 def reconstruct(
     image_path: str | Path,
     output_path: str | Path,
-    options: ReconstructOptions | None = None,
+    options: ReconstructOptions | Mapping[str, Any] | None = None,
     *,
     overwrite: bool = False,
 ) -> dict[int, pycolmap.Reconstruction]:
@@ -111,7 +114,8 @@ def reconstruct(
     output_path : str or Path
         Receives ``database.db``, ``sparse/<k>/`` (COLMAP binary with ``points.ply``),
         ``report.json``, ``report.txt``, ``cameras.png`` and ``pycolmap.log``.
-    options : ReconstructOptions, optional
+    options : ReconstructOptions or dict, optional
+        A dict is read by :meth:`ReconstructOptions.from_dict`.
     overwrite : bool
         Replace the results of an earlier run in ``output_path``, reusing its database.
 
@@ -134,7 +138,9 @@ def reconstruct(
     >>> models = reconstruct("images", "out")  # doctest: +SKIP
     >>> models[0].num_reg_images()  # doctest: +SKIP
     """
-    options = options or ReconstructOptions()
+    check_path(image_path, "image_path")
+    check_path(output_path, "output_path")
+    options = coerce_options(options, ReconstructOptions)
     # A Dask cluster the run cannot reach is refused before any image is read.
     check_executor(options.mapper.distributed, None)
     start = time.perf_counter()
@@ -146,7 +152,7 @@ def reconstruct(
     listing = list_images(image_path, known=frozenset(database_image_names(database_path)))
     check_image_count(len(listing.names), image_path, options.mapper.min_num_images)
     folder = prepare_output(output_path, overwrite=overwrite, inputs={"image folder": image_path})
-    with pycolmap_log_to(folder / LOG_NAME):
+    with output_lock(folder), pycolmap_log_to(folder / LOG_NAME):
         summary = build_database(
             image_path, database_path, options.extraction, options.matching,
             min_num_images=options.mapper.min_num_images, image_names=listing.names,
@@ -163,7 +169,7 @@ def map_database(
     database_path: str | Path,
     image_path: str | Path,
     output_path: str | Path,
-    options: MapperOptions | None = None,
+    options: MapperOptions | Mapping[str, Any] | None = None,
     *,
     overwrite: bool = False,
 ) -> dict[int, pycolmap.Reconstruction]:
@@ -184,17 +190,20 @@ def map_database(
         The database is locked, or the mapper cannot go on.
     """
     start = time.perf_counter()
+    for value, name in ((database_path, "database_path"), (image_path, "image_path"),
+                        (output_path, "output_path")):
+        check_path(value, name)
+    options = coerce_options(options, MapperOptions)
     database_path, image_path = Path(database_path), Path(image_path)
     check_database(database_path)
     if not image_path.is_dir():
         raise FileNotFoundError(f"no image folder at {image_path}")
-    options = options or MapperOptions()
     check_executor(options.distributed, None)
     folder = prepare_output(
         output_path, overwrite=overwrite, model_folders="",
         inputs={"database": database_path, "image folder": image_path},
     )
-    with pycolmap_log_to(folder / LOG_NAME):
+    with output_lock(folder), pycolmap_log_to(folder / LOG_NAME):
         result = _map_and_report(
             database_path, image_path, folder, "", options, recorded_options=options,
             start=start,

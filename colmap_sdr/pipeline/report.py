@@ -25,6 +25,7 @@ import numpy as np
 from ..colmap.output import PYCOLMAP_VERSION
 from ..colmap.refine import model_statistics
 from ..core.graph import induced_edge_mask
+from ..core.status import Status
 from ..evaluation.evaluate import CameraPoses, plot_top_view
 from ..locations.distributed import DistributedResult
 
@@ -59,6 +60,11 @@ class ModelReport:
     num_lines: int  # pairwise lines inside the component
     # Patches of the distributed SDR (section 3); 0 when one SDR located the whole model.
     num_patches: int = 0
+    # "good", or "suspect" when any of ``problems`` holds: no 3D points, a location solve that
+    # did not end SOLVED (iteration limit, PARTIAL, numerical error), or an SDR whose optimality
+    # certificate failed. A suspect model is written, but not reported like a good one.
+    verdict: str = "good"
+    problems: list[str] = dataclasses.field(default_factory=list)
 
 
 @dataclass(frozen=True)
@@ -101,6 +107,7 @@ def _model_report(index: int, model: RefinedModel, lines: LineStage) -> ModelRep
         method, gap, num_patches = result.method, result.spectral_gap, 0
         certified = result.certified
     counts = model_statistics(model.reconstruction)
+    problems = model_problems(counts.num_points3D, result.status, certified)
     return ModelReport(
         index=index,
         num_cameras_rigid=int(nodes.size),
@@ -114,7 +121,21 @@ def _model_report(index: int, model: RefinedModel, lines: LineStage) -> ModelRep
         certified=certified,
         num_lines=int(induced_edge_mask(lines.edges, nodes).sum()),
         num_patches=num_patches,
+        verdict="suspect" if problems else "good",
+        problems=problems,
     )
+
+
+def model_problems(num_points3D: int, location_status: Status, certified: bool | None) -> list[str]:
+    """Why a model should not be trusted like a good one (empty when nothing is wrong)."""
+    problems = []
+    if num_points3D == 0:
+        problems.append("no 3D points")
+    if location_status is not Status.SOLVED:
+        problems.append(f"the location solve ended {location_status.name}")
+    if certified is False:
+        problems.append("the SDR optimum is not certified")
+    return problems
 
 
 def _first_dropping_stage(
@@ -304,7 +325,7 @@ def report_text(report: Mapping[str, Any]) -> str:
             f"model {model['index']}: {model['num_reg_images']} images, {model['num_points3D']} "
             f"points, reprojection error {_number(model['mean_reprojection_error_px'])} px, "
             f"locations {model['location_method']} {model['location_status']}, spectral gap "
-            f"{_number(gap)} ({certified})"
+            f"{_number(gap)} ({certified}); {verdict_text(model)}"
         )
     if mapper["left_out_images"]:
         lines.append(f"left out {len(mapper['left_out_images'])} images:")
@@ -313,6 +334,13 @@ def report_text(report: Mapping[str, Any]) -> str:
         f"{name} {_number(seconds, '.1f')}" for name, seconds in report["timings_s"].items()
     ))
     return "\n".join(lines)
+
+
+def verdict_text(model: Mapping[str, Any]) -> str:
+    """``"good"``, or ``"SUSPECT: <problems>"`` for one model of a report."""
+    if model.get("verdict", "good") == "good":
+        return "good"
+    return "SUSPECT: " + "; ".join(model.get("problems", []))
 
 
 def _number(value: float | None, spec: str = ".4g") -> str:

@@ -1,0 +1,134 @@
+"""The command line under a hostile user (issue 11): one run per output folder, Ctrl-C and
+SIGTERM, file-system errors and unexpected exceptions end in one sentence and the right exit
+code, and a model that should not be trusted says so. The CLI cases run in a subprocess."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from filelock import FileLock
+from helpers import synthesize_database
+
+from colmap_sdr import cli
+from colmap_sdr.colmap.output import LOCK_NAME
+from colmap_sdr.core.status import Status
+from colmap_sdr.pipeline.report import model_problems
+
+COMMAND = [sys.executable, "-m", "colmap_sdr.cli", "--log_level", "WARNING"]
+
+
+def run(*args: str | Path) -> subprocess.CompletedProcess:
+    return subprocess.run([*COMMAND, *map(str, args)], capture_output=True, text=True, timeout=300)
+
+
+def one_sentence(err: str, *parts: str) -> None:
+    err = err.strip()
+    assert err.startswith("colmap-sdr:") and len(err.splitlines()) == 1, err
+    for part in parts:
+        assert part in err, err
+
+
+@pytest.fixture
+def database(tmp_path) -> Path:
+    path = tmp_path / "project" / "database.db"
+    path.parent.mkdir()
+    synthesize_database(path, relative_pose=True, num_frames=8, point2d_stddev_px=0.3)
+    (tmp_path / "images").mkdir()
+    return path
+
+
+def mapper_args(database: Path, output: Path, *extra: str) -> list[str | Path]:
+    return ["mapper", "--database_path", database, "--image_path", database.parent.parent / "images",
+            "--output_path", output, *extra]
+
+
+def test_a_second_run_into_a_busy_folder_is_refused(database, tmp_path):
+    output = tmp_path / "out"
+    output.mkdir()
+    with FileLock(output / LOCK_NAME, timeout=0):  # as the first run holds it
+        busy = run(*mapper_args(database, output, "--overwrite"))
+    assert busy.returncode == 2
+    one_sentence(busy.stderr, "another colmap-sdr run is writing to")
+    assert sorted(p.name for p in output.iterdir()) == [LOCK_NAME]
+    # Once the first run is done the folder is free again, and the lock file alone does not
+    # make it "not empty".
+    assert run(*mapper_args(database, output)).returncode == 0
+
+
+@pytest.mark.parametrize(("signum", "code", "word"), [(signal.SIGINT, 130, "interrupted"),
+                                                      (signal.SIGTERM, 143, "terminated")])
+def test_ctrl_c_and_sigterm_stop_with_one_sentence(signum, code, word):
+    # A location problem large enough to be still running after three seconds (minutes in all).
+    process = subprocess.Popen([*COMMAND, "demo", "--num_images", "1000"], stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True)
+    time.sleep(3.0)
+    process.send_signal(signum)
+    start = time.monotonic()
+    _, err = process.communicate(timeout=120)
+    assert process.returncode == code, err
+    one_sentence(err, word)
+    assert time.monotonic() - start < 60
+
+
+def test_an_output_folder_under_a_file_is_one_sentence(database, tmp_path):
+    (tmp_path / "a_file").write_text("not a folder")
+    result = run(*mapper_args(database, tmp_path / "a_file" / "out"))
+    assert result.returncode == 2
+    one_sentence(result.stderr, "a_file")
+
+
+def test_an_unwritable_json_path_is_one_sentence(database, tmp_path):
+    output = tmp_path / "out"
+    assert run(*mapper_args(database, output)).returncode == 0
+    # A folder where the JSON file should go: an OSError that is not a missing file.
+    (tmp_path / "errors.json").mkdir()
+    result = run("evaluate", "--reconstruction", output / "0", "--reference", output / "0",
+                 "--json_path", tmp_path / "errors.json")
+    assert result.returncode == 2
+    one_sentence(result.stderr, "errors.json", "is a directory")
+
+
+def test_an_unexpected_error_is_one_sentence_and_a_log(monkeypatch, capsys, tmp_path):
+    def broken(args):
+        raise RuntimeError("something no check foresaw")
+
+    parser = cli.build_parser()
+    monkeypatch.setattr(cli, "build_parser", lambda: parser)
+    monkeypatch.setattr(parser._subparsers._group_actions[0].choices["demo"], "_defaults",
+                        {"func": broken})
+    assert cli.main(["demo"]) == 1
+    err = capsys.readouterr().err
+    one_sentence(err, "unexpected RuntimeError: something no check foresaw", "the traceback is in")
+    log = Path(err.strip().rsplit(" ", 1)[-1])
+    assert "Traceback" in log.read_text() and "something no check foresaw" in log.read_text()
+    log.unlink()
+
+
+def test_a_suspect_model_is_not_reported_like_a_good_one(database, tmp_path):
+    # One ADM iteration cannot converge: the location solve ends at its iteration limit.
+    config = tmp_path / "one_iteration.toml"
+    config.write_text('[mapper.locations]\nsolver = "admm"\n[mapper.locations.admm]\nmax_iterations = 1\n')
+    output = tmp_path / "out"
+    result = run(*mapper_args(database, output, "--config", config))
+    assert result.returncode == 0
+    assert result.stdout.strip().splitlines()[-1] == (
+        "model 0 is SUSPECT: the location solve ended MAX_ITERATIONS")
+    model = json.loads((output / "report.json").read_text())["mapper"]["models"][0]
+    assert model["verdict"] == "suspect"
+    assert "SUSPECT" in (output / "report.txt").read_text()
+    good = run(*mapper_args(database, tmp_path / "good"))
+    assert "SUSPECT" not in good.stdout
+    assert json.loads((tmp_path / "good" / "report.json").read_text())["mapper"]["models"][0]["verdict"] == "good"
+
+
+def test_model_problems():
+    assert model_problems(10, Status.SOLVED, True) == []
+    assert model_problems(10, Status.SOLVED, None) == []  # LS: no certificate to fail
+    assert model_problems(0, Status.PARTIAL, False) == [
+        "no 3D points", "the location solve ended PARTIAL", "the SDR optimum is not certified"]
