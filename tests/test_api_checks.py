@@ -63,3 +63,34 @@ def test_reconstruct_refuses_bad_arguments_before_any_work(tmp_path):
     with pytest.raises(TypeError, match=r"options=\[1\] but expected ReconstructOptions"):
         reconstruct(tmp_path / "images", tmp_path / "out", [1])
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize(("table", "column"), [("images", "camera_id"), ("two_view_geometries", "qvec")])
+def test_a_database_missing_a_column_is_named(database, tmp_path, table, column):
+    import sqlite3
+    from contextlib import closing
+
+    with closing(sqlite3.connect(database)) as connection:
+        if column == "camera_id":  # SQLite cannot drop a column a foreign key uses: rebuild
+            connection.executescript(
+                "CREATE TABLE images2 AS SELECT image_id, name FROM images; DROP TABLE images; "
+                "ALTER TABLE images2 RENAME TO images;")
+        else:
+            connection.execute(f"ALTER TABLE {table} DROP COLUMN {column}")
+        connection.commit()
+    with pytest.raises(ValueError, match=f"its table {table} lacks the column.s. {column}"):
+        map_database(database, tmp_path / "images", tmp_path / "out")
+    assert not (tmp_path / "out").exists()
+
+
+def test_config_files_that_are_not_toml_name_the_file(tmp_path):
+    from colmap_sdr.pipeline.presets import build_options
+
+    latin1 = tmp_path / "latin1.toml"
+    latin1.write_bytes('[mapper]\n# café\n'.encode("latin-1"))
+    with pytest.raises(ValueError, match="latin1.toml is not UTF-8 text"):
+        build_options(config=latin1)
+    typo = tmp_path / "typo.toml"
+    typo.write_text("[mapper]\nba_refinements = \"five\"\n")
+    with pytest.raises(ValueError, match="mapper.ba_refinements='five' but expected an integer"):
+        build_options(config=typo)

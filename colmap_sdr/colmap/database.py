@@ -217,6 +217,16 @@ def _read(database: pycolmap.Database, options: ViewGraphOptions) -> ViewGraph:
 
 
 _REQUIRED_TABLES = ("cameras", "images", "keypoints", "matches", "two_view_geometries")
+# The columns pycolmap reads from those tables, in every COLMAP schema since 3.6 (the relative
+# pose qvec/tvec of a verified pair is what the mapper needs): a database without one of them
+# would fail deep inside pycolmap.
+_REQUIRED_COLUMNS = {
+    "cameras": ("camera_id", "model", "width", "height", "params"),
+    "images": ("image_id", "name", "camera_id"),
+    "keypoints": ("image_id", "rows", "cols", "data"),
+    "matches": ("pair_id", "rows", "cols", "data"),
+    "two_view_geometries": ("pair_id", "rows", "cols", "data", "config", "F", "E", "H", "qvec", "tvec"),
+}
 
 
 def _version_number(text: str) -> int:
@@ -258,6 +268,10 @@ def check_database(database_path: str | Path) -> None:
         with contextlib.closing(sqlite3.connect(uri, uri=True, timeout=1.0)) as connection:
             rows = connection.execute("SELECT name FROM sqlite_master WHERE type='table'")
             tables = {row[0] for row in rows}
+            columns = {
+                table: {row[1] for row in connection.execute(f"PRAGMA table_info({table})")}
+                for table in _REQUIRED_COLUMNS if table in tables
+            }
             # The header's copy of user_version lags behind changes still in the -wal file.
             theirs = connection.execute("PRAGMA user_version").fetchone()[0]
     except sqlite3.OperationalError as exc:
@@ -281,3 +295,10 @@ def check_database(database_path: str | Path) -> None:
             f"{path} is no COLMAP database pycolmap reads: it lacks the table(s) "
             f"{', '.join(missing)}"
         )
+    for table, needed in _REQUIRED_COLUMNS.items():
+        lacking = [c for c in needed if c not in columns[table]]
+        if lacking:
+            raise ValueError(
+                f"{path} is no COLMAP database pycolmap reads: its table {table} lacks the "
+                f"column(s) {', '.join(lacking)}"
+            )
