@@ -141,3 +141,16 @@ def test_a_refused_overwrite_keeps_the_old_results(images, tmp_path):
     # ... and the earlier models and report are still there, unchanged.
     after = state(output)
     assert {k: after.get(k) for k in results} == results
+
+
+def test_copies_left_by_a_killed_run_are_swept_from_the_output_folder(database, tmp_path):
+    # What SIGKILL leaves: the scratch folder with a private database copy. The next run into
+    # the folder removes it, and keeps its own copies there (not in the system temp folder)
+    # only while it runs.
+    output = tmp_path / "out"
+    stale = output / ".colmap-sdr-tmp" / "colmap_sdr_db_killed"
+    stale.mkdir(parents=True)
+    shutil.copy(database, stale / "database.db")
+    assert mapper(database, output).returncode == 0  # the leftovers alone do not fill the folder
+    assert not (output / ".colmap-sdr-tmp").exists()
+    assert (output / "0" / "images.bin").is_file()

@@ -14,11 +14,13 @@ migrates old schemas in place, so it is opened on a private copy.
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import logging
 import sqlite3
 import shutil
 import tempfile
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -39,6 +41,7 @@ from .two_view import (
 
 __all__ = [
     "ViewGraphOptions", "check_database", "copy_database", "essential_from_fundamental",
+    "scratch_directory", "scratch_folder_in",
     "pose_from_essential", "read_view_graph",
 ]
 
@@ -68,6 +71,33 @@ def _normalised_keypoints(database: pycolmap.Database, image, camera) -> np.ndar
     if keypoints.shape[0] == 0:
         return np.zeros((0, 2))
     return np.asarray(camera.cam_from_img(np.ascontiguousarray(keypoints[:, :2])), dtype=np.float64)
+
+
+# Where private database copies go: the system temp folder, or, while a run holds an output
+# folder, a scratch folder inside it (see :func:`scratch_folder_in`), so that a run killed with
+# SIGKILL leaves its copies where the next run into that folder sweeps them, not in /tmp.
+_SCRATCH: contextvars.ContextVar[Path | None] = contextvars.ContextVar("scratch", default=None)
+SCRATCH_NAME = ".colmap-sdr-tmp"
+
+
+@contextlib.contextmanager
+def scratch_folder_in(folder: Path) -> Iterator[Path]:
+    """Put this block's private copies in ``folder/.colmap-sdr-tmp`` (emptied first: what is
+    there was left by a run that was killed); removed at the end."""
+    scratch = folder / SCRATCH_NAME
+    shutil.rmtree(scratch, ignore_errors=True)
+    scratch.mkdir(parents=True)
+    token = _SCRATCH.set(scratch)
+    try:
+        yield scratch
+    finally:
+        _SCRATCH.reset(token)
+        shutil.rmtree(scratch, ignore_errors=True)
+
+
+def scratch_directory(prefix: str) -> tempfile.TemporaryDirectory:
+    """A temporary folder for a private copy, inside the current scratch folder if any."""
+    return tempfile.TemporaryDirectory(prefix=prefix, dir=_SCRATCH.get())
 
 
 def copy_database(path: Path, folder: Path) -> Path:
@@ -108,7 +138,7 @@ def read_view_graph(database_path: str | Path, options: ViewGraphOptions | None 
     if not path.is_file():
         raise FileNotFoundError(f"no COLMAP database at {path}")
     start = time.perf_counter()
-    with tempfile.TemporaryDirectory(prefix="colmap_sdr_db_") as folder:
+    with scratch_directory("colmap_sdr_db_") as folder:
         copy = copy_database(path, Path(folder))
         with pycolmap.Database.open(copy) as database:
             graph = _read(database, options)

@@ -12,6 +12,7 @@ from pathlib import Path
 import pycolmap
 
 from ..errors import ReconstructionError
+from .database import SCRATCH_NAME
 
 PYCOLMAP_VERSION: str = pycolmap.__version__  # for the run report
 
@@ -93,7 +94,9 @@ def check_output(output_path: str | Path, *, overwrite: bool) -> Path:
     folder = Path(output_path)
     if folder.exists() and not folder.is_dir():
         raise ValueError(f"--output_path {folder} is a file, not a folder")
-    if not overwrite and folder.is_dir() and any(e.name != LOCK_NAME for e in folder.iterdir()):
+    if not overwrite and folder.is_dir() and any(
+        e.name not in (LOCK_NAME, SCRATCH_NAME) for e in folder.iterdir()
+    ):
         raise ValueError(
             f"the output folder {folder} is not empty; pass --overwrite to replace the "
             "results in it (a database there is kept and reused)"

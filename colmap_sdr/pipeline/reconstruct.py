@@ -18,7 +18,7 @@ from pathlib import Path
 from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any
 
-from ..colmap.database import check_database
+from ..colmap.database import check_database, scratch_folder_in
 from ..colmap.features import (
     DatabaseSummary,
     ImageListing,
@@ -152,7 +152,7 @@ def reconstruct(
     listing = list_images(image_path, known=frozenset(database_image_names(database_path)))
     check_image_count(len(listing.names), image_path, options.mapper.min_num_images)
     folder = prepare_output(output_path, overwrite=overwrite, inputs={"image folder": image_path})
-    with output_lock(folder), pycolmap_log_to(folder / LOG_NAME):
+    with output_lock(folder), scratch_folder_in(folder), pycolmap_log_to(folder / LOG_NAME):
         summary = build_database(
             image_path, database_path, options.extraction, options.matching,
             min_num_images=options.mapper.min_num_images, image_names=listing.names,
@@ -203,7 +203,7 @@ def map_database(
         output_path, overwrite=overwrite, model_folders="",
         inputs={"database": database_path, "image folder": image_path},
     )
-    with output_lock(folder), pycolmap_log_to(folder / LOG_NAME):
+    with output_lock(folder), scratch_folder_in(folder), pycolmap_log_to(folder / LOG_NAME):
         result = _map_and_report(
             database_path, image_path, folder, "", options, recorded_options=options,
             start=start,
