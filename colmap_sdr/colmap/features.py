@@ -3,11 +3,17 @@ matching (exhaustive, sequential or vocabulary tree) and two-view verification w
 
 Re-running on a database reuses the features it holds; only images new to it are extracted, and
 pycolmap skips the pairs it has matched already.
+
+Same input, same database: with a ``random_seed`` (default 0) each RANSAC of the verification
+is seeded, whatever thread runs it, and new images are numbered in name order (the extraction
+threads number them as they finish; pair directions and the mapper's node order follow the ids).
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import sqlite3
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,6 +34,8 @@ IMAGE_SUFFIXES = frozenset(
 MATCHERS = ("exhaustive", "sequential", "vocabtree")
 
 DEVICES = ("auto", "cpu", "cuda")
+
+_CAMERA = int(pycolmap.SensorType.CAMERA)  # sensor_type of an image in frame_data, pose_priors
 
 
 @dataclass(kw_only=True)
@@ -212,6 +220,7 @@ def build_database(
     *,
     min_num_images: int = 3,
     image_names: tuple[str, ...] | None = None,
+    random_seed: int = 0,
 ) -> DatabaseSummary:
     """Extract, match and verify the images into a COLMAP database (created or extended).
 
@@ -230,6 +239,9 @@ def build_database(
         The least number of images the mapper needs (at least 3).
     image_names : tuple of str, optional
         Images to use, relative to ``image_path``; default every readable image there.
+    random_seed : int
+        Seed of the verification's RANSAC; new images are then numbered in name order, so two
+        runs write the same database. -1: unseeded, ids in the order extraction finished.
 
     Returns
     -------
@@ -243,6 +255,7 @@ def build_database(
     """
     extraction = extraction or ExtractionOptions()
     matching = matching or MatchingOptions()
+    check_random_seed(random_seed)
     database_path = Path(database_path)
     existing = database_image_names(database_path)
     if image_names is None:
@@ -258,11 +271,13 @@ def build_database(
     start = time.perf_counter()
     if new_names:
         _extract(image_path, database_path, new_names, extraction, existing)
+        if random_seed >= 0:
+            number_in_name_order(database_path, new_names)
     extraction_s = time.perf_counter() - start
     logger.info("extraction of %d new images (%d reused) ... done in %.1f s",
                 len(new_names), len(image_names) - len(new_names), extraction_s)
     start = time.perf_counter()
-    _match(database_path, matching)
+    _match(database_path, matching, random_seed)
     matching_s = time.perf_counter() - start
     with pycolmap.Database.open(database_path) as database:
         summary = DatabaseSummary(
@@ -299,6 +314,70 @@ def _num_verified_pairs(database: pycolmap.Database) -> int:
     failed = (pycolmap.TwoViewGeometryConfiguration.UNDEFINED,
               pycolmap.TwoViewGeometryConfiguration.DEGENERATE)
     return sum(1 for g in geometries if g.config not in failed and len(g.inlier_matches) > 0)
+
+
+def check_random_seed(random_seed: int) -> None:
+    """Raise ValueError unless ``random_seed`` is -1 (unseeded) or a seed in [0, 2**31)."""
+    check_number({"random_seed": random_seed}, "random_seed", low=-1, high=2**31 - 1,
+                 integer=True)
+
+
+def number_in_name_order(database_path: Path, names: list[str]) -> None:
+    """Renumber the images ``names`` (and their frames and pose priors) so that their ids, the
+    same set as before, follow the names' sorted order.
+
+    pycolmap writes an image, its frame and pose prior when an extraction thread finishes it,
+    in any order. Only rows of ``names`` move (they have no matches yet); frames holding several
+    images (rigs, which extraction does not write) leave the database alone.
+    """
+    camera = f"sensor_type = {_CAMERA}"
+    with contextlib.closing(sqlite3.connect(database_path)) as connection, connection:
+        connection.execute("CREATE TEMP TABLE new_names (name TEXT PRIMARY KEY)")
+        connection.executemany("INSERT OR IGNORE INTO new_names VALUES (?)", [(n,) for n in names])
+        rows = connection.execute(
+            f"SELECT i.name, i.image_id, d.frame_id FROM images i JOIN new_names USING (name) "
+            f"JOIN frame_data d ON d.data_id = i.image_id AND d.{camera} ORDER BY i.name"
+        ).fetchall()
+        single = {frame for frame, in connection.execute(
+            "SELECT frame_id FROM frame_data GROUP BY frame_id HAVING COUNT(*) = 1")}
+        if any(frame not in single for _, _, frame in rows):
+            logger.warning("%s: a frame holds several images; ids left as is", database_path)
+            return
+        old_ids = [image for _, image, _ in rows]  # in name order
+        images = dict(zip(old_ids, sorted(old_ids)))
+        frame_of = {image: frame for _, image, frame in rows}
+        frames = dict(zip((frame_of[i] for i in old_ids), sorted(frame_of.values())))
+        prior_of = dict(connection.execute(
+            f"SELECT p.corr_data_id, p.pose_prior_id FROM pose_priors p JOIN images i "
+            f"ON i.image_id = p.corr_data_id AND p.corr_{camera} JOIN new_names USING (name)"
+        ).fetchall())
+        priors = dict(zip((prior_of[i] for i in old_ids if i in prior_of),
+                          sorted(prior_of.values())))
+        if all(old == new for m in (images, frames, priors) for old, new in m.items()):
+            return
+        # Keys move in two passes, via ids past every used one; every WHERE hits an index.
+        shift = 1 + connection.execute(
+            "SELECT MAX((SELECT MAX(image_id) FROM images), (SELECT MAX(frame_id) FROM frames), "
+            "(SELECT IFNULL(MAX(pose_prior_id), 0) FROM pose_priors))").fetchone()[0]
+        for table, column, mapping, where in (
+            ("images", "image_id", images, ""),
+            ("keypoints", "image_id", images, ""),
+            ("descriptors", "image_id", images, ""),
+            ("frame_data", "data_id", images, f" AND {camera}"),
+            ("pose_priors", "corr_data_id", images, f" AND corr_{camera}"),
+            ("frames", "frame_id", frames, ""),
+            ("pose_priors", "pose_prior_id", priors, ""),
+        ):
+            moved = [(old, new) for old, new in mapping.items() if old != new]
+            sql = f"UPDATE {table} SET {column} = ? WHERE {column} = ?{where}"
+            connection.executemany(sql, [(old + shift, old) for old, _ in moved])
+            connection.executemany(sql, [(new, old + shift) for old, new in moved])
+        # Each of these frames holds its one image (checked above).
+        connection.executemany(
+            f"UPDATE frame_data SET frame_id = ? WHERE data_id = ? AND {camera}",
+            [(frames[frame_of[old]], images[old]) for old in old_ids],
+        )
+    logger.debug("numbered %d new images in name order", len(rows))
 
 
 def check_image_count(count: int, image_path: str | Path, min_num_images: int) -> int:
@@ -344,7 +423,7 @@ def _extract(image_path, database_path: Path, names: list[str], options: Extract
     )
 
 
-def _match(database_path: Path, options: MatchingOptions) -> None:
+def _match(database_path: Path, options: MatchingOptions, random_seed: int) -> None:
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = options.num_threads
     matching.guided_matching = options.guided_matching
@@ -353,6 +432,8 @@ def _match(database_path: Path, options: MatchingOptions) -> None:
     verification.compute_relative_pose = True
     verification.min_num_inliers = options.min_num_inliers
     verification.ransac.max_error = options.max_error_px
+    # Each RANSAC estimate reseeds its thread's generator from this (-1: from the OS).
+    verification.ransac.random_seed = random_seed
     common = dict(matching_options=matching, verification_options=verification,
                   device=_device(options.device))
     logger.info("matching (%s) ...", options.matcher)

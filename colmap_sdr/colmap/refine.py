@@ -49,9 +49,10 @@ def _progress(iterable, **kwargs):
 
 
 def triangulator_options(
-    overrides: Mapping[str, Any], **changes: Any
+    overrides: Mapping[str, Any], *, random_seed: int = -1, **changes: Any
 ) -> pycolmap.IncrementalTriangulatorOptions:
-    """pycolmap's triangulator options: ``overrides`` (its own names), then ``changes``.
+    """pycolmap's triangulator options: ``random_seed``, then ``overrides`` (its own names),
+    then ``changes``.
 
     Raises
     ------
@@ -59,7 +60,9 @@ def triangulator_options(
         An unknown name or a value of the wrong type in ``overrides``.
     """
     try:
-        return pycolmap.IncrementalTriangulatorOptions(**{**overrides, **changes})
+        return pycolmap.IncrementalTriangulatorOptions(
+            **{"random_seed": random_seed, **overrides, **changes}
+        )
     except (AttributeError, TypeError, ValueError) as exc:
         raise ValueError(f"triangulation={overrides!r} is not valid: {exc}") from None
 
@@ -85,6 +88,7 @@ def _mapper_options(options: MapperOptions) -> pycolmap.IncrementalMapperOptions
     mapper_options.filter_max_reproj_error = options.filter_max_reproj_error_px
     mapper_options.filter_min_tri_angle = options.filter_min_tri_angle_deg
     mapper_options.num_threads = options.num_threads
+    mapper_options.random_seed = options.random_seed
     return mapper_options
 
 
@@ -156,8 +160,12 @@ def triangulate_and_refine(
     """Tracks, triangulation and rounds of robust bundle adjustment, in place; then the
     database's unregistered frames and images, and unused cameras, are dropped.
 
-    ``timer(name)`` wraps the "triangulation" and "bundle_adjustment" steps.
+    ``timer(name)`` wraps the "triangulation" and "bundle_adjustment" steps. With
+    ``options.random_seed`` (not -1) every RANSAC is seeded (the triangulator's and mapper's
+    ``random_seed``) and so is the generator of this thread.
     """
+    if options.random_seed >= 0:
+        pycolmap.set_random_seed(options.random_seed)
     mapper = pycolmap.IncrementalMapper(cache)
     mapper.begin_reconstruction(reconstruction)
     mapper_options = _mapper_options(options)

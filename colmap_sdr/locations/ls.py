@@ -45,7 +45,10 @@ def solve_ls(problem: LocationProblem) -> tuple[np.ndarray, float]:
         # bottom of the rest. Rayleigh-Ritz on their centred part picks the minimiser.
         k = d + 4
         sigma = -1e-6 * lap.diagonal().mean()
-        _, vecs = spla.eigsh(lap.tocsc(), k=k, sigma=sigma, which="LM")
+        # ARPACK's own start vector is random (a new one per call): a fixed start keeps the
+        # solution the same to the last bit from run to run.
+        start = np.cos(np.arange(n * d) * 0.7 + 0.3)
+        _, vecs = spla.eigsh(lap.tocsc(), k=k, sigma=sigma, which="LM", v0=start)
         vecs = vecs - u @ (u.T @ vecs)
         # The translation eigenvectors vanish under the projection: keep the surviving span.
         q, sv, _ = np.linalg.svd(vecs, full_matrices=False)

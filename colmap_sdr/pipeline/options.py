@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 from ..colmap.database import ViewGraphOptions
-from ..colmap.features import ExtractionOptions, MatchingOptions
+from ..colmap.features import ExtractionOptions, MatchingOptions, check_random_seed
 from ..colmap.refine import LOSS_FUNCTIONS, triangulator_options
 from ..core.options import Options, check_bool, check_choice, check_number, check_positive
 from ..locations import LocationOptions
@@ -75,10 +75,19 @@ class MapperOptions(Options):
     # Overrides of pycolmap.IncrementalTriangulatorOptions (its own names; it rejects unknown
     # keys and wrong types).
     triangulation: dict[str, Any] = field(default_factory=dict)
-    # Threads for pycolmap's triangulation and bundle adjustment (-1: all cores).
+    # Threads for pycolmap's triangulation and bundle adjustment (-1: all cores). Ceres adds
+    # up a multi-threaded bundle adjustment's costs in any order, so two runs agree to round-off
+    # (~1e-14); 1 gives bit-identical models.
     num_threads: int = -1
     # Extract point colours from the image folder (needs the images to be readable).
     extract_colors: bool = True
+    # Seed of every randomized pycolmap step: the RANSAC of reconstruct's two-view verification
+    # (reconstruct passes it to build_database, which then also numbers the images in name
+    # order), of triangulation and of the mapper's estimators. Two runs on the same input give
+    # the same cameras. -1: unseeded, a fresh seed per RANSAC (COLMAP's default). The numerical
+    # stages are deterministic either way (their own seeds: locations.lowrank.random_seed,
+    # distributed.random_seed).
+    random_seed: int = 0
 
     def __post_init__(self) -> None:
         check_number(self, "min_num_images", low=3, integer=True)
@@ -94,12 +103,14 @@ class MapperOptions(Options):
         check_number(self, "ba_function_tolerance", "ba_max_refinement_change", low=0)
         check_bool(self, "ba_refine_focal_length", "ba_refine_principal_point",
                    "ba_refine_extra_params", "extract_colors")
+        check_random_seed(self.random_seed)
         # Fail at construction, not mid-run, on a bad triangulation override.
         self.triangulator_options()
 
     def triangulator_options(self, **changes: Any) -> pycolmap.IncrementalTriangulatorOptions:
-        """pycolmap's triangulator options: the ``triangulation`` overrides, then ``changes``."""
-        return triangulator_options(self.triangulation, **changes)
+        """pycolmap's triangulator options: ``random_seed``, the ``triangulation`` overrides,
+        then ``changes``."""
+        return triangulator_options(self.triangulation, random_seed=self.random_seed, **changes)
 
 
 @dataclass(kw_only=True)
