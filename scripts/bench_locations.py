@@ -191,6 +191,8 @@ def _scaling_child(n: int, solver: str, max_iterations: int, seed: int, queue: m
             "certified": result.certified,
             "nrmse": nrmse(result.locations, truth),
             "objective": result.objective,
+            # The proven bound on the optimality gap, relative to the objective (low-rank only).
+            "gap_bound": result.optimality_gap_bound / result.objective,
             "peak_mib": peak_rss_mib(),
             "base_mib": base,
         }
@@ -223,17 +225,20 @@ def scaling(seed: int, sizes: list[int]) -> None:
         rows.append([
             n, out["m"], solver, f"{out['seconds']:.2f}", out["iterations"], out["status"],
             "-" if out["certified"] is None else str(out["certified"]), f"{out['nrmse']:.4f}",
-            f"{out['objective']:.6g}", f"{out['peak_mib']:.0f}",
+            f"{out['objective']:.6g}",
+            "-" if np.isnan(out["gap_bound"]) else f"{out['gap_bound']:.1e}", f"{out['peak_mib']:.0f}",
         ])
         print(rows[-1], flush=True)
     header = ["n", "m", "solver", "seconds", "iterations", "status", "certified", "NRMSE",
-              "objective", "peak RSS MiB"]
+              "objective", "gap bound", "peak RSS MiB"]
     body = (
         "One SDR solve per row in a fresh process (peak RSS is that process's, Python and "
         "libraries included). Graph: `random_rigid_graph(n, min(n/4, 40), 3)` (one node pruned "
         "to degree 3); noise sigma = "
         "0.01, p = 0. 'iterations' are augmented-Lagrangian multiplier updates for lowrank and ADM "
-        "iterations for admm (capped at 5000 here).\n\n" + markdown_table(header, rows)
+        "iterations for admm (capped at 5000 here). 'gap bound': the low-rank solver's proven bound on "
+        "(objective - optimum) / objective (`optimality_gap_bound`, locations/certificate.py).\n\n"
+        + markdown_table(header, rows)
     )
     print(markdown_table(header, rows))
     write_section("scaling", "SDR solver scaling", body)

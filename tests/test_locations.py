@@ -16,6 +16,7 @@ from colmap_sdr.locations.ls import centroid_basis
 from colmap_sdr.locations import LocationProblem, SdrSolution, Status
 from colmap_sdr.locations.admm import solve_sdr_admm
 from colmap_sdr.locations.clarabel import solve_sdr_clarabel
+from colmap_sdr.locations.estimate import round_solution, spectral_gap
 from colmap_sdr.locations.lowrank import solve_sdr_lowrank
 from colmap_sdr.locations.synthetic import erdos_renyi_edges, noisy_directions, random_rigid_graph
 
@@ -192,6 +193,17 @@ def test_ls_minimises_2_2_over_centred_unit_vectors(n, rng):
     assert result.objective == pytest.approx(values[0], rel=1e-6)
     assert problem.cost(t) == pytest.approx(values[0], rel=1e-6)
     assert abs(float(np.sum(t * expected))) == pytest.approx(1.0, abs=1e-6)
+
+
+def test_ls_and_zero_solutions_report_no_spectral_gap(rng):
+    """LS has no T* and T* = 0 has no leading eigenvalue: the gap is NaN, not 1 (tight)."""
+    truth, edges = rigid_instance(rng, 12, average_degree=5)
+    result = estimate_locations(edges, exact_directions(truth, edges), 12, LocationOptions(method="ls"))
+    assert np.isnan(result.spectral_gap)
+    assert np.isnan(spectral_gap(round_solution(np.zeros((36, 2)), 12, 3)[1]))
+    assert np.isnan(spectral_gap(round_solution(np.zeros((36, 0)), 12, 3)[1]))
+    assert spectral_gap(np.array([2.0])) == 1.0  # a rank-1 factor is tight
+    assert spectral_gap(np.array([2.0, 0.5, 0.0])) == pytest.approx(0.75)
 
 
 def collapse_instance(

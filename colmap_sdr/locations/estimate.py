@@ -75,7 +75,7 @@ def estimate_locations(
             seconds=seconds,
             objective=cost,
             eigenvalues=np.array([1.0]),
-            spectral_gap=1.0,
+            spectral_gap=float("nan"),  # no T* to be tight or not
         )
     if options.solver == "clarabel":
         solution = solve_sdr_clarabel(problem, tolerance=options.clarabel_tolerance)
@@ -85,7 +85,7 @@ def estimate_locations(
         solution = solve_sdr_admm(problem, options.admm)
     locations, eigenvalues = round_solution(solution.factor, problem.num_nodes, problem.dim)
     top = eigenvalues[: options.num_eigenvalues]
-    gap = float((top[0] - top[1]) / top[0]) if top.size > 1 and top[0] > 0 else 1.0
+    gap = spectral_gap(eigenvalues)  # all of them: num_eigenvalues = 1 must not read as rank 1
     seconds = time.perf_counter() - start
     logger.info(
         "SDR (%s) on %d nodes, %d edges: %s after %d iterations in %.2f s, spectral gap %.4f",
@@ -113,7 +113,19 @@ def estimate_locations(
         dual_infeasibility=solution.dual_infeasibility,
         dual_objective=solution.dual_objective,
         certified=getattr(solution, "certified", None),
+        optimality_gap_bound=getattr(solution, "optimality_gap_bound", float("nan")),
     )
+
+
+def spectral_gap(eigenvalues: np.ndarray) -> float:
+    """(lambda_1 - lambda_2) / lambda_1 of descending eigenvalues: 1 for a rank-1 T*, NaN for
+    T* = 0 (no leading eigenvalue to compare with); a single eigenvalue (T* of rank 1 in a
+    1 x 1 Gram matrix) counts as rank 1."""
+    if eigenvalues.size == 0 or not eigenvalues[0] > 0:
+        return float("nan")
+    if eigenvalues.size == 1:
+        return 1.0
+    return float((eigenvalues[0] - eigenvalues[1]) / eigenvalues[0])
 
 
 def round_solution(factor: np.ndarray, num_nodes: int, dim: int) -> tuple[np.ndarray, np.ndarray]:

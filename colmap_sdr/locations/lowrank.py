@@ -17,6 +17,15 @@ assumed: Y Y^T solves (2.6) exactly when
 because then (T, z, S) is a primal-dual feasible pair with zero gap. When the smallest
 eigenvalue of S is negative, its eigenvector is a descent direction that a wider Y can take: we
 append it as a new column and continue (the standard Burer-Monteiro escape).
+
+Up to dn = 600 the test is a dense eigendecomposition of S. Above, an iterative eigensolver
+cannot certify (a stopped LOBPCG over-estimates lambda_min, so it could only ever err towards a
+false certificate); there PSD-ness within the tolerance is decided exactly, by a Cholesky or
+LDL^T factorisation of S + tol I (:mod:`.certificate`), and LOBPCG only supplies the escape
+directions once the factorisation has said S is not PSD (a negative Ritz value is a Rayleigh
+quotient, hence a proof of negative curvature, converged or not). Every solution also carries a
+proven bound on its optimality gap, from a dual feasible shrinkage of z
+(:func:`.certificate.gap_bound`, derived in that module's docstring).
 """
 
 from __future__ import annotations
@@ -30,8 +39,9 @@ import scipy.optimize as so
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from ..core.graph import signed_incidence, weighted_laplacian
+from ..core.graph import signed_incidence
 from ..core.status import Status
+from .certificate import dual_slack, gap_bound, laplacian_scale, slack_is_psd
 from .ls import DENSE_MAX_DIM, centroid_basis, lift_translations, solve_ls
 from .problem import LocationProblem, LowRankOptions, SdrSolution
 
@@ -42,9 +52,30 @@ logger = logging.getLogger(__name__)
 class LowRankSolution(SdrSolution):
     """An SDR solution with its optimality certificate."""
 
-    certified: bool = False  # the dual slack was PSD within tolerance at a KKT point
-    min_dual_slack_eigenvalue: float = float("nan")  # lambda_min(S) on the centred subspace
+    # lambda_min(S) >= -certificate_tolerance * ||L|| was proven (dense eigendecomposition or an
+    # exact factorisation) at a feasible point whose relative gap met gap_tolerance.
+    certified: bool = False
+    # lambda_min(S) on the centred subspace at the last check: exact up to dn = 600; above, the
+    # smallest Ritz value when LOBPCG ran (an upper bound), NaN when the factorisation alone
+    # decided.
+    min_dual_slack_eigenvalue: float = float("nan")
+    # A proven lower bound of lambda_min(S) at the last check (NaN when none was proven).
+    dual_slack_lower_bound: float = float("nan")
+    # Proven: Tr(L T') - p* <= this for the feasible rescaling T' = T / min_ij Tr(C^ij T) of the
+    # returned T (absolute; see certificate.gap_bound).
+    optimality_gap_bound: float = float("nan")
     rank: int = 0  # columns of Y at the end
+    multipliers: np.ndarray | None = None  # (m,) z >= 0 of (2.6b), the dual point certified
+
+
+@dataclass(frozen=True)
+class _SlackCheck:
+    """What one look at the dual slack S established."""
+
+    psd: bool | None  # lambda_min(S) >= -tau proven (None: the factorisation was inconclusive)
+    min_eig: float  # see LowRankSolution.min_dual_slack_eigenvalue
+    lower_bound: float  # see LowRankSolution.dual_slack_lower_bound
+    escapes: np.ndarray  # (dn, k) centred unit directions with Rayleigh quotient < -tau
 
 
 class _Objective:
@@ -83,28 +114,66 @@ class _Objective:
         return value, grad.ravel()
 
 
-def _dual_slack_min_eigen(
-    problem: LocationProblem, z: np.ndarray, y: np.ndarray, rng: np.random.Generator, count: int
-) -> tuple[np.ndarray, np.ndarray]:
-    """The ``count`` smallest eigenpairs of S = L - B*(z) off the translations, ascending."""
+def _check_dual_slack(
+    problem: LocationProblem, z: np.ndarray, y: np.ndarray, rng: np.random.Generator, count: int,
+    tau: float,
+) -> _SlackCheck:
+    """Whether lambda_min(S) >= -tau for S = L - B*(z) off the translations, and if not, up to
+    ``count`` escape directions."""
     n, d = problem.num_nodes, problem.dim
-    lap = problem.laplacian()
-    zlap = weighted_laplacian(n, problem.edges, z)
-    slack = (lap - sp.kron(zlap, sp.identity(d))).tocsr()
+    slack = dual_slack(problem, z)
     u = centroid_basis(n, d)
     size = n * d
     if size <= DENSE_MAX_DIM:
         vals, vecs = np.linalg.eigh(lift_translations(slack.toarray(), u))
-        return vals[:count], vecs[:, :count]
-    # Start from the range of Y (where S is ~0 at a KKT point) plus random directions, made
-    # orthonormal and centred; precondition with (L + eps I)^-1, which S differs from only on
-    # the few edges whose multipliers are nonzero.
+        vals, vecs = vals[:count], vecs[:, :count]
+        return _SlackCheck(psd=bool(vals[0] >= -tau), min_eig=float(vals[0]),
+                           lower_bound=float(vals[0]), escapes=vecs[:, vals < -tau])
+    # LOBPCG's start is drawn whether or not it runs, so that the generator (and with it every
+    # later escape) does not depend on which checks the factorisation settled alone.
+    x0 = _lobpcg_start(y, u, rng, count)
+    psd, direction = slack_is_psd(problem, z, tau)
+    if psd:
+        return _SlackCheck(psd=True, min_eig=float("nan"), lower_bound=-tau, escapes=np.empty((size, 0)))
+    vals, vecs = _lobpcg_min_eigen(problem, slack, x0, u, count)
+    if direction is not None and not np.any(vals < -tau):
+        # The factorisation found negative curvature that LOBPCG missed (stalled or stopped
+        # early): restart it from that direction, whose Rayleigh quotient is below -tau.
+        logger.debug("low-rank: LOBPCG missed the negative curvature the factorisation found")
+        start = np.linalg.qr(np.concatenate([direction[:, None], vecs], axis=1))[0]
+        vals, vecs = _lobpcg_min_eigen(problem, slack, start, u, count)
+        if not np.any(vals < -tau):
+            unit = direction / np.linalg.norm(direction)
+            vals, vecs = np.array([float(unit @ (slack @ unit))]), unit[:, None]
+    return _SlackCheck(psd=psd, min_eig=float(vals.min()), lower_bound=float("nan"),
+                       escapes=vecs[:, vals < -tau])
+
+
+def _lobpcg_start(y: np.ndarray, u: np.ndarray, rng: np.random.Generator, count: int) -> np.ndarray:
+    """The range of Y (where S is ~0 at a KKT point) plus random directions, orthonormal and
+    centred."""
+    size = y.shape[0]
     u_y, sv, _ = np.linalg.svd(y, full_matrices=False)
     basis = u_y[:, sv > 1e-6 * sv.max()]
     k = min(basis.shape[1] + count + 2, size // 4)
     x0 = np.concatenate([basis, rng.standard_normal((size, k - basis.shape[1]))], axis=1)
     x0 -= u @ (u.T @ x0)
-    x0, _ = np.linalg.qr(x0)
+    return np.linalg.qr(x0)[0]
+
+
+def _lobpcg_min_eigen(
+    problem: LocationProblem, slack: sp.csr_matrix, x0: np.ndarray, u: np.ndarray, count: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The ``count`` smallest Ritz pairs of S off the translations, ascending.
+
+    The values returned are the Rayleigh quotients of the vectors returned, so each bounds
+    lambda_min from above whether LOBPCG converged or not: a negative one proves negative
+    curvature, a positive one proves nothing (hence the factorisation test before).
+    """
+    size = slack.shape[0]
+    # Precondition with (L + eps I)^-1, which S differs from only on the few edges whose
+    # multipliers are nonzero.
+    lap = problem.laplacian()
     eps = 1e-6 * float(lap.diagonal().mean())
     factor = spla.splu((lap + eps * sp.identity(size)).tocsc())
     precond = spla.LinearOperator((size, size), matvec=factor.solve, matmat=factor.solve)
@@ -112,7 +181,13 @@ def _dual_slack_min_eigen(
         warnings.simplefilter("ignore")
         vals, vecs = spla.lobpcg(slack, x0, M=precond, Y=u, largest=False, tol=1e-9, maxiter=300)
     order = np.argsort(vals)[:count]
-    return vals[order], vecs[:, order]
+    vecs = vecs[:, order]
+    image = slack @ vecs
+    quotients = np.einsum("ik,ik->k", vecs, image) / np.einsum("ik,ik->k", vecs, vecs)
+    residuals = np.linalg.norm(image - vecs * quotients, axis=0) / np.linalg.norm(vecs, axis=0)
+    if residuals.max() > 1e-6 * laplacian_scale(problem):
+        logger.debug("low-rank: LOBPCG stopped unconverged (largest residual %.1e)", residuals.max())
+    return quotients, vecs
 
 
 def _polish_multipliers(
@@ -168,7 +243,7 @@ def solve_sdr_lowrank(problem: LocationProblem, options: LowRankOptions | None =
     n, d, m = problem.num_nodes, problem.dim, problem.num_edges
     objective = _Objective(problem)
     lap = problem.laplacian()
-    lap_scale = float(2.0 * (d - 1) * np.bincount(problem.edges.ravel(), minlength=n).max())
+    tau = options.certificate_tolerance * laplacian_scale(problem)  # lambda_min(S) >= -tau: PSD
 
     # Start from the LS solution scaled so that (nearly) every constraint holds: by its shortest
     # edge, but never more than 100x its median edge, so that one near-zero LS edge cannot blow
@@ -195,7 +270,7 @@ def solve_sdr_lowrank(problem: LocationProblem, options: LowRankOptions | None =
 
     status = Status.MAX_ITERATIONS
     certified = False
-    min_eig = float("nan")
+    min_eig = lower_bound = float("nan")
     violation_before = np.inf
     iteration = 0
     cost = np.nan
@@ -231,22 +306,30 @@ def solve_sdr_lowrank(problem: LocationProblem, options: LowRankOptions | None =
         # the dual slack now and then finds the negative curvature to escape along early.
         probe = feasible and iteration % options.curvature_check_every == 0
         if converged or probe:
-            vals, vecs = _dual_slack_min_eigen(problem, z, y, rng, options.escape_directions)
-            min_eig = float(vals[0])
-            threshold = -options.certificate_tolerance * lap_scale
-            if not converged and min_eig >= threshold:
+            check = _check_dual_slack(problem, z, y, rng, options.escape_directions, tau)
+            min_eig, lower_bound = check.min_eig, check.lower_bound
+            if check.psd:
+                if converged:
+                    certified = True
+                    status = Status.SOLVED
+                    break
                 # No negative curvature: keep refining the multipliers.
                 violation_before = violation
                 continue
-            if min_eig >= threshold:
-                certified = True
-                status = Status.SOLVED
-                break
+            if check.escapes.shape[1] == 0:
+                # Not proven PSD, yet no direction to escape along: the factorisation was
+                # inconclusive and LOBPCG found no negative curvature.
+                if converged:
+                    logger.warning("low-rank SDR: the certificate test was inconclusive")
+                    status = Status.NUMERICAL_ERROR
+                    break
+                violation_before = violation
+                continue
             if r >= options.max_rank:
                 logger.warning("low-rank SDR: rank limit %d reached without a certificate", r)
                 break
             # Escape the spurious stationary point along the negative curvature directions.
-            escape = vecs[:, vals < threshold][:, : options.max_rank - r]
+            escape = check.escapes[:, : options.max_rank - r]
             y = np.concatenate([y, 1e-2 * np.sqrt(cost / max(m, 1)) * escape], axis=1)
             # The multipliers are already good: restart the penalty low, where L-BFGS is fast.
             rho, violation_before = rho_start, np.inf
@@ -257,7 +340,11 @@ def solve_sdr_lowrank(problem: LocationProblem, options: LowRankOptions | None =
         violation_before = violation
 
     y = y - centroid_basis(n, d) @ (centroid_basis(n, d).T @ y)
-    norms = objective.parts(objective.differences(y))[1]
+    final_costs, norms, _ = objective.parts(objective.differences(y))
+    bound = float("nan")
+    if norms.min() > 0:
+        bound = gap_bound(problem, float(np.sum(final_costs)), float(norms.min()), z).gap
+    slack_eig = min_eig if np.isfinite(min_eig) else lower_bound
     return LowRankSolution(
         factor=y,
         status=status,
@@ -265,8 +352,11 @@ def solve_sdr_lowrank(problem: LocationProblem, options: LowRankOptions | None =
         objective=cost,
         dual_objective=float(np.sum(z)),
         primal_infeasibility=float(np.max(np.maximum(1.0 - norms, 0.0))),
-        dual_infeasibility=max(-min_eig, 0.0) if np.isfinite(min_eig) else float("nan"),
+        dual_infeasibility=max(-slack_eig, 0.0) if np.isfinite(slack_eig) else float("nan"),
         certified=certified,
         min_dual_slack_eigenvalue=min_eig,
+        dual_slack_lower_bound=lower_bound,
+        optimality_gap_bound=bound,
         rank=y.shape[1],
+        multipliers=z,
     )

@@ -193,8 +193,13 @@ class LocationResult:
     seconds: float
     objective: float  # Tr(L T*) for the SDR, the LS cost (2.2a) of the unit-norm solution for LS
     eigenvalues: np.ndarray  # leading eigenvalues of T* (SDR) or of the LS solution, descending
-    spectral_gap: float  # (lambda_1 - lambda_2) / lambda_1 of T*; 1 means rank 1 (tight)
+    # (lambda_1 - lambda_2) / lambda_1 of T*; 1 means rank 1 (tight). NaN where there is no
+    # T* to measure: the LS method, or a T* = 0 (no leading eigenvalue).
+    spectral_gap: float
     primal_infeasibility: float = 0.0
     dual_infeasibility: float = 0.0
     dual_objective: float = float("nan")
     certified: bool | None = None  # low-rank solver only: whether its optimality certificate held
+    # Low-rank solver only (NaN otherwise): a proven bound on Tr(L T') - p*, T' the returned T*
+    # scaled to be feasible (absolute, units of ``objective``; locations.certificate).
+    optimality_gap_bound: float = float("nan")

@@ -101,7 +101,9 @@ def _model_report(index: int, model: RefinedModel, lines: LineStage) -> ModelRep
     if isinstance(result, DistributedResult):
         gaps = [r.spectral_gap for r in result.patch_results]
         certificates = result.certified
-        method, gap, num_patches = "sdr-distributed", min(gaps, default=np.nan), len(gaps)
+        # The smallest gap of the patches that have one (an LS patch's is NaN).
+        gap = min((g for g in gaps if not math.isnan(g)), default=math.nan)
+        method, num_patches = "sdr-distributed", len(gaps)
         certified = None if None in certificates else all(certificates)
     else:
         method, gap, num_patches = result.method, result.spectral_gap, 0
