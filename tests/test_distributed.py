@@ -382,6 +382,64 @@ def test_a_patch_failing_every_try_is_dropped_after_the_retries(noisy_instance, 
     assert nrmse(result.locations[located], truth[located]) < 0.3
 
 
+class StatusOnPatch:
+    """Patch solver that solves every patch but reports ``status`` on the patch with the given
+    (normalised) directions, like an SDR that hit its iteration limit."""
+
+    def __init__(self, directions: np.ndarray, status: Status) -> None:
+        self.directions, self.status = directions, status
+
+    def __call__(self, edges, directions, num_nodes, options):
+        result = estimate_locations(edges, directions, num_nodes, options)
+        if directions.shape == self.directions.shape and np.allclose(directions, self.directions, rtol=0, atol=1e-12):
+            return dataclasses.replace(result, status=self.status)
+        return result
+
+
+def _patch_directions(edges: np.ndarray, directions: np.ndarray, patch: np.ndarray) -> np.ndarray:
+    """The directions the patch SDR sees: induced edges in input order, normalised."""
+    inside = directions[np.isin(edges[:, 0], patch) & np.isin(edges[:, 1], patch)]
+    return inside / np.linalg.norm(inside, axis=1, keepdims=True)
+
+
+@pytest.mark.parametrize("bad_status", [Status.MAX_ITERATIONS, Status.NUMERICAL_ERROR])
+def test_a_patch_that_did_not_solve_is_dropped_not_stitched(noisy_instance, serial_run, bad_status):
+    truth, edges, directions = noisy_instance
+    patch = serial_run.patches[-1]
+    solver = StatusOnPatch(_patch_directions(edges, directions, patch), bad_status)
+    result = estimate_locations_distributed(edges, directions, truth.shape[0], _serial(max_patch_size=30),
+                                            patch_solver=solver)
+    assert result.num_failed_patches == 1
+    assert not any(np.array_equal(p, patch) for p in result.patches)
+    # patch_results are those of the patches stitched, every one SOLVED.
+    assert len(result.patch_results) == len(result.patches)
+    assert all(r.status is Status.SOLVED for r in result.patch_results)
+    assert result.status is Status.PARTIAL
+    located = ~np.isnan(result.locations[:, 0])
+    np.testing.assert_array_equal(np.flatnonzero(~located), result.dropped)
+    # Nodes the other patches cover are still located, and well.
+    covered = np.unique(np.concatenate(result.patches))
+    np.testing.assert_array_equal(np.flatnonzero(located), covered)
+    assert nrmse(result.locations[located], truth[located]) < 0.3
+
+
+def test_a_stitching_that_did_not_solve_gives_no_locations(noisy_instance, monkeypatch):
+    truth, edges, directions = noisy_instance
+    n = truth.shape[0]
+    real = distributed.stitch_patches
+
+    def unsolved(*args, **kwargs):
+        return dataclasses.replace(real(*args, **kwargs), status=Status.MAX_ITERATIONS)
+
+    monkeypatch.setattr(distributed, "stitch_patches", unsolved)
+    result = estimate_locations_distributed(edges, directions, n, _serial(max_patch_size=30))
+    assert result.stitch_status is Status.MAX_ITERATIONS
+    assert result.status is Status.NUMERICAL_ERROR
+    assert np.all(np.isnan(result.locations))
+    np.testing.assert_array_equal(result.dropped, np.arange(n))
+    assert np.all(np.isnan(result.patch_scales))
+
+
 # --- bad input ---------------------------------------------------------------------------------
 
 

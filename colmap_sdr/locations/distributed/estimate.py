@@ -81,17 +81,19 @@ class DistributedResult:
     """Estimated locations of the distributed SDR and how they were obtained."""
 
     locations: np.ndarray  # (n, d), centred over the located nodes; NaN rows for ``dropped``
-    dropped: np.ndarray  # node ids outside every usable patch
+    dropped: np.ndarray  # node ids outside every usable patch (all of them when (3.3) failed)
     patches: list[np.ndarray]  # node ids of every patch that entered the stitching
     patch_signs: np.ndarray  # (P,) z^i from the EVM
-    patch_scales: np.ndarray  # (P,) c^i of (3.3), signed: z^i c^i
-    patch_results: list[LocationResult]  # the local SDR of every stitched patch
-    # SOLVED: every patch and the stitching solved, every node located; PARTIAL: some nodes are
-    # NaN (listed in ``dropped``); NUMERICAL_ERROR: the stitching program failed.
+    patch_scales: np.ndarray  # (P,) c^i of (3.3), signed: z^i c^i; NaN when (3.3) failed
+    patch_results: list[LocationResult]  # the local SDR of every stitched patch, all SOLVED
+    # SOLVED: every patch and the stitching solved, every node located; PARTIAL: some patches
+    # failed or some nodes are NaN (listed in ``dropped``); NUMERICAL_ERROR: the stitching
+    # program (3.3) did not solve, and every location is NaN.
     status: Status
     stitch_status: Status
     timings: dict[str, float]  # seconds per stage: partition, rigid_patches, patch_sdrs, signs, stitching
-    num_failed_patches: int = 0  # patches whose SDR raised on every try
+    # Patches left out: their SDR raised on every try, or ended in another status than SOLVED.
+    num_failed_patches: int = 0
 
     @property
     def certified(self) -> list[bool | None]:
@@ -101,6 +103,16 @@ class DistributedResult:
 
 # ------------------------------------------------------------------------------------------
 # the pipeline
+
+
+def _usable_patch(index: int, result: LocationResult | None) -> bool:
+    """Whether a patch SDR can be stitched: it returned, SOLVED, with finite locations."""
+    if result is None:
+        return False  # raised on every try; executors.run_with_retries logged it
+    if result.status is not Status.SOLVED or not np.all(np.isfinite(result.locations)):
+        logger.warning("patch %d: SDR ended %s; patch dropped", index, result.status.name)
+        return False
+    return True
 
 
 def _unit_rms(locations: np.ndarray) -> np.ndarray:
@@ -141,7 +153,8 @@ def estimate_locations_distributed(
     -------
     DistributedResult
         ``locations`` up to a global translation, scale and sign; rows of nodes outside every
-        usable patch are NaN and listed in ``dropped``.
+        usable patch (one whose SDR returned SOLVED) are NaN and listed in ``dropped``, and
+        every row is NaN when the stitching (3.3) did not solve.
 
     Examples
     --------
@@ -188,17 +201,16 @@ def estimate_locations_distributed(
     )
     timings["patch_sdrs"] = time.perf_counter() - start
     logger.info("patch SDRs ... done in %.2f s", timings["patch_sdrs"])
-    failed = sum(r is None for r in solved)
+    usable = [_usable_patch(i, r) for i, r in enumerate(solved)]
+    failed = usable.count(False)
+    results = [r for r, ok in zip(solved, usable) if ok]
     if failed:
         # A failed patch leaves the patch graph; recompute its connected part without it (the
         # largest component: extending patches now would mean solving new SDRs).
-        good = [p for p, r in zip(patches, solved) if r is not None]
-        results = [r for r in solved if r is not None]
-        kept, patch_edges = patch_graph(good, n)
+        good = [p for p, ok in zip(patches, usable) if ok]
         index = {tuple(p.tolist()): r for p, r in zip(good, results)}
-        patches = kept
-        solved = [index[tuple(p.tolist())] for p in patches]
-    results = [r for r in solved if r is not None]
+        patches, patch_edges = patch_graph(good, n)
+        results = [index[tuple(p.tolist())] for p in patches]
 
     start = time.perf_counter()
     coords = [_unit_rms(r.locations) for r in results]
@@ -208,13 +220,15 @@ def estimate_locations_distributed(
 
     start = time.perf_counter()
     locations = np.full((n, dim), np.nan)
+    scales = np.full(len(patches), np.nan)
+    stitch_status = Status.NUMERICAL_ERROR
     if patches:
         stitched = stitch_patches(patches, coords, signs, tolerance=options.stitch_tolerance)
-        located = stitched.locations - stitched.locations.mean(axis=0)
-        locations[stitched.nodes] = located
-        stitch_status, scales = stitched.status, stitched.scales * signs
-    else:
-        stitch_status, scales = Status.NUMERICAL_ERROR, np.empty(0)
+        stitch_status = stitched.status
+        # An unsolved (3.3) is no estimate: its iterate is not written as the locations.
+        if stitch_status is Status.SOLVED:
+            locations[stitched.nodes] = stitched.locations - stitched.locations.mean(axis=0)
+            scales = stitched.scales * signs
     timings["stitching"] = time.perf_counter() - start
     logger.info("stitching ... done in %.2f s: %s", timings["stitching"], stitch_status.name)
 
