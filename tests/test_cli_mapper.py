@@ -52,7 +52,8 @@ def test_reconstruct_cli_with_known_intrinsics(scene, tmp_path, capsys):
     camera = truth.cameras[min(truth.cameras)]
     params = ",".join(f"{v:g}" for v in camera.params)
     code = main(["--log_level", "WARNING", "reconstruct", str(images), "--output_path", str(output),
-                 "--single_camera", "--camera_params", params, "--preset", "small"])
+                 "--single_camera", "--camera_model", camera.model.name, "--camera_params", params,
+                 "--preset", "small"])
     assert code == 0
     out = capsys.readouterr().out
     assert f"model 0: {NUM_IMAGES} images" in out and "1 model(s)" in out

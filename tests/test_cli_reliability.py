@@ -132,3 +132,24 @@ def test_model_problems():
     assert model_problems(10, Status.SOLVED, None) == []  # LS: no certificate to fail
     assert model_problems(0, Status.PARTIAL, False) == [
         "no 3D points", "the location solve ended PARTIAL", "the SDR optimum is not certified"]
+
+
+@pytest.mark.parametrize(
+    ("params", "model", "message"),
+    [
+        ("700,700,400,266", None, "needs its camera_model (--camera_model): 4 numbers fit"),
+        ("700,700,400", "PINHOLE", "PINHOLE takes 4 comma-separated numbers (fx, fy, cx, cy)"),
+        ("700,nan,400,266", "PINHOLE", "holds a value that is not finite"),
+        ("700,700,400,inf", "PINHOLE", "holds a value that is not finite"),
+        ("-700,700,400,266", "PINHOLE", "must be positive"),
+        ("0,400,266,0", "SIMPLE_RADIAL", "must be positive"),
+    ],
+)
+def test_known_intrinsics_that_fit_no_model_are_refused_before_any_work(tmp_path, params, model, message):
+    images = tmp_path / "images"
+    images.mkdir()
+    args = ["reconstruct", images, "--output_path", tmp_path / "out", f"--camera_params={params}"]
+    result = run(*args, *(["--camera_model", model] if model else []))
+    assert result.returncode == 2
+    one_sentence(result.stderr, message)
+    assert not (tmp_path / "out").exists()

@@ -13,23 +13,24 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import sqlite3
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import pycolmap
-from tqdm import tqdm
 
 from ..core.options import Options, check_bool, check_choice, check_number, check_positive
 from ..errors import ReconstructionError
+from .images import IMAGE_SUFFIXES, ImageListing, check_image_count, list_images
 
 logger = logging.getLogger(__name__)
 
-IMAGE_SUFFIXES = frozenset(
-    {".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".ppm", ".pgm", ".pnm", ".webp"}
-)
+__all__ = [
+    "IMAGE_SUFFIXES", "DatabaseSummary", "ExtractionOptions", "ImageListing", "MatchingOptions",
+    "build_database", "check_image_count", "database_image_names", "list_images",
+]
 
 MATCHERS = ("exhaustive", "sequential", "vocabtree")
 
@@ -43,8 +44,9 @@ class ExtractionOptions(Options):
     """Image reading and SIFT extraction (pycolmap ``ImageReaderOptions`` and
     ``FeatureExtractionOptions``; names as COLMAP's flags)."""
 
-    # COLMAP camera model of the images, e.g. SIMPLE_RADIAL, PINHOLE, OPENCV.
-    camera_model: str = "SIMPLE_RADIAL"
+    # COLMAP camera model of the images, e.g. SIMPLE_RADIAL, PINHOLE, OPENCV; empty: SIMPLE_RADIAL,
+    # except that known camera_params must name their model (their count alone fits several).
+    camera_model: str = ""
     # One camera shared by all images (COLMAP's ImageReader.single_camera).
     single_camera: bool = False
     # Known intrinsics as COLMAP's comma-separated parameter list of camera_model (PINHOLE:
@@ -62,22 +64,49 @@ class ExtractionOptions(Options):
     def __post_init__(self) -> None:
         check_bool(self, "single_camera")
         models = set(pycolmap.CameraModelId.__members__) - {"INVALID"}
-        if not isinstance(self.camera_model, str) or self.camera_model not in models:
+        if not isinstance(self.camera_model, str) or (self.camera_model and self.camera_model not in models):
             raise ValueError(f"camera_model={self.camera_model!r} is not a COLMAP camera model")
         if self.camera_params:
-            probe = pycolmap.Camera.create_from_model_name(0, self.camera_model, 1.0, 1, 1)
-            expected = len(probe.params)
-            try:
-                values = [float(v) for v in self.camera_params.split(",")]
-            except ValueError:
-                values = []
-            if len(values) != expected:
-                raise ValueError(
-                    f"camera_params={self.camera_params!r} but {self.camera_model} takes "
-                    f"{expected} comma-separated numbers"
-                )
+            _check_camera_params(self.camera_params, self.camera_model)
         check_positive(self, "max_image_size_px", "max_num_features", integer=True)
         _check_threads_and_device(self)
+
+
+    @property
+    def model_name(self) -> str:
+        """The COLMAP camera model used: ``camera_model``, SIMPLE_RADIAL when empty."""
+        return self.camera_model or "SIMPLE_RADIAL"
+
+
+def _camera_probe(model: str) -> pycolmap.Camera:
+    return pycolmap.Camera.create_from_model_name(0, model, 1.0, 1, 1)
+
+
+def _check_camera_params(text: str, model: str) -> None:
+    """Refuse known intrinsics that do not fit ``model``: a count another model takes, values
+    that are not numbers or not finite, focal lengths that are not positive."""
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise ValueError(f"camera_params={text!r} but expected comma-separated numbers") from None
+    if not model:
+        fitting = [f"{m} ({_camera_probe(m).params_info})" for m in sorted(pycolmap.CameraModelId.__members__)
+                   if m != "INVALID" and len(_camera_probe(m).params) == len(values)]
+        raise ValueError(
+            f"camera_params={text!r} needs its camera_model (--camera_model): {len(values)} numbers "
+            f"fit {', '.join(fitting) or 'no COLMAP camera model'}"
+        )
+    probe = _camera_probe(model)
+    if len(values) != len(probe.params):
+        raise ValueError(
+            f"camera_params={text!r} but {model} takes {len(probe.params)} comma-separated "
+            f"numbers ({probe.params_info})"
+        )
+    if not all(math.isfinite(v) for v in values):
+        raise ValueError(f"camera_params={text!r} holds a value that is not finite")
+    focal = [values[i] for i in probe.focal_length_idxs()]
+    if any(f <= 0 for f in focal):
+        raise ValueError(f"camera_params={text!r} but the focal length(s) {focal} of {model} must be positive")
 
 
 @dataclass(kw_only=True)
@@ -128,70 +157,6 @@ def _check_threads_and_device(options: ExtractionOptions | MatchingOptions) -> N
     if options.num_threads == 0:
         raise ValueError(f"num_threads={options.num_threads} but expected -1 (all cores) or >= 1")
     check_choice(options, "device", DEVICES)
-
-
-@dataclass(frozen=True)
-class ImageListing:
-    """The images of a folder that decode, and the files skipped with why."""
-
-    names: tuple[str, ...]  # readable images, relative POSIX paths, sorted
-    skipped: tuple[tuple[str, str], ...]  # (relative path, reason) of every other file
-
-
-def list_images(image_path: str | Path, *, known: frozenset[str] = frozenset()) -> ImageListing:
-    """List the readable images below ``image_path`` (subfolders included).
-
-    A file whose ending is no image format, or that does not decode, is skipped with a warning.
-    Names in ``known`` (images a database already holds) are trusted without decoding them again.
-
-    Raises
-    ------
-    FileNotFoundError
-        The folder does not exist.
-    ReconstructionError
-        The folder holds no readable image.
-    """
-    import cv2
-
-    folder = Path(image_path)
-    if not folder.is_dir():
-        raise FileNotFoundError(f"no image folder at {folder}")
-    files = sorted(p for p in folder.rglob("*") if p.is_file() and not p.name.startswith("."))
-    names, skipped = [], []
-    # Our warning names each bad file; OpenCV's own messages about it would only repeat it.
-    log_level = cv2.utils.logging.getLogLevel()
-    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
-    try:
-        for path in tqdm(files, desc="checking images", unit="file", disable=None, leave=False):
-            name = path.relative_to(folder).as_posix()
-            if path.suffix.lower() not in IMAGE_SUFFIXES:
-                skipped.append((name, "not an image file"))
-            elif name not in known and not _decodes(path):
-                skipped.append((name, "cannot be decoded (corrupt or unsupported)"))
-            else:
-                names.append(name)
-    finally:
-        cv2.utils.logging.setLogLevel(log_level)
-    for name, reason in skipped:
-        logger.warning("skipping %s: %s", name, reason)
-    if not names:
-        what = f"{len(files)} files, none of them a readable image" if files else "no files"
-        raise ReconstructionError(f"the image folder {folder} holds {what}")
-    return ImageListing(names=tuple(names), skipped=tuple(skipped))
-
-
-def _decodes(path: Path) -> bool:
-    """Whether OpenCV decodes the file, read at an eighth of its size in grey.
-
-    A JPEG decodes at 1/8 scale in the DCT: measured on 20 images, 3 (3072 x 2048) to 4
-    (800 x 600) times faster than the full decode of ``pycolmap.Bitmap.read``; other formats
-    decode in full, PNG as fast as pycolmap. A file without a known header, or a truncated PNG,
-    fails. The bytes are read by numpy, so no path encoding can trip OpenCV's file reader.
-    """
-    import cv2
-
-    data = np.fromfile(path, dtype=np.uint8)
-    return data.size > 0 and cv2.imdecode(data, cv2.IMREAD_REDUCED_GRAYSCALE_8) is not None
 
 
 @dataclass(frozen=True)
@@ -380,16 +345,6 @@ def number_in_name_order(database_path: Path, names: list[str]) -> None:
     logger.debug("numbered %d new images in name order", len(rows))
 
 
-def check_image_count(count: int, image_path: str | Path, min_num_images: int) -> int:
-    """The least number of images the mapper needs; raises when ``count`` is below it."""
-    min_images = max(3, min_num_images)
-    if count < min_images:
-        raise ReconstructionError(
-            f"{image_path} holds {count} readable images but at least {min_images} are needed"
-        )
-    return min_images
-
-
 def database_image_names(database_path: Path) -> dict[str, int]:
     """Image name -> camera id of the images in an existing database (empty when none)."""
     if not database_path.exists():
@@ -406,7 +361,7 @@ def database_image_names(database_path: Path) -> dict[str, int]:
 def _extract(image_path, database_path: Path, names: list[str], options: ExtractionOptions,
              existing: dict[str, int]) -> None:
     reader = pycolmap.ImageReaderOptions()
-    reader.camera_model = options.camera_model
+    reader.camera_model = options.model_name
     reader.camera_params = options.camera_params
     if options.single_camera and len(set(existing.values())) == 1:
         # New images join the camera of the images extracted before.

@@ -16,7 +16,6 @@ from __future__ import annotations
 import contextlib
 import logging
 import sqlite3
-import tempfile
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,7 +25,7 @@ import numpy as np
 import pycolmap
 from tqdm import tqdm
 
-from .database import copy_database
+from .database import copy_database, scratch_directory
 
 if TYPE_CHECKING:
     from ..pipeline.options import MapperOptions
@@ -118,7 +117,7 @@ def load_database_cache(
 
     The cache holds everything in memory; the private copy it was read from is deleted.
     """
-    with tempfile.TemporaryDirectory(prefix="colmap_sdr_mapper_") as folder:
+    with scratch_directory("colmap_sdr_mapper_") as folder:
         copy = copy_database(database_path, Path(folder))
         _restrict_pairs(copy, keep_image_pairs)
         with pycolmap.Database.open(copy) as database:
