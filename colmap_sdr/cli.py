@@ -95,10 +95,14 @@ def _reconstruct_overrides(args: argparse.Namespace) -> dict:
 
 
 def _scheduler_overrides(args: argparse.Namespace) -> dict:
-    """``--scheduler``: the distributed SDR's patches go to that Dask scheduler."""
-    if args.scheduler is None:
-        return {}
-    return {"distributed": {"executor": "dask", "scheduler_address": args.scheduler}}
+    """``--scheduler`` (the distributed SDR's patches go to that Dask scheduler) and
+    ``--random_seed``, as overrides of the mapper's options."""
+    overrides: dict = {}
+    if args.scheduler is not None:
+        overrides["distributed"] = {"executor": "dask", "scheduler_address": args.scheduler}
+    if args.random_seed is not None:
+        overrides["random_seed"] = args.random_seed
+    return overrides
 
 
 def _reconstruct(args: argparse.Namespace) -> int:
@@ -143,7 +147,7 @@ def _mapper(args: argparse.Namespace) -> int:
     from .pipeline.presets import build_options
     from .pipeline.reconstruct import map_database
 
-    overrides = {"mapper": _scheduler_overrides(args)} if args.scheduler is not None else None
+    overrides = {"mapper": _scheduler_overrides(args)}
     options = build_options(args.preset, args.config, overrides).mapper
     models = map_database(args.database_path, args.image_path, args.output_path, options,
                           overwrite=args.overwrite)
@@ -177,6 +181,9 @@ def _add_options_flags(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--overwrite", action="store_true",
                         help="replace the results in a non-empty output folder "
                         "(a database there is reused)")
+    parser.add_argument("--random_seed", type=int, default=None,
+                        help="seed of every randomized step (RANSAC, triangulation, our solvers); "
+                        "the same seed gives the same cameras; -1: unseeded (default 0)")
     parser.add_argument("--scheduler", default=None, metavar="ADDRESS",
                         help="Dask scheduler (e.g. tcp://host:8786) that solves the patch SDRs "
                         "of rigid models larger than max_patch_size (default: a local process "

@@ -153,3 +153,26 @@ def test_known_intrinsics_that_fit_no_model_are_refused_before_any_work(tmp_path
     assert result.returncode == 2
     one_sentence(result.stderr, message)
     assert not (tmp_path / "out").exists()
+
+
+def test_two_reconstruct_runs_give_the_same_cameras(tmp_path):
+    # Same input, same output: the default random_seed seeds every RANSAC of the verification
+    # and of the mapper, so two runs on the same images agree to the last bit.
+    from colmap_sdr.colmap.scene import synthesize_scene
+    import numpy as np
+    import pycolmap
+
+    images = tmp_path / "images"
+    synthesize_scene(images, num_images=6, random_seed=21)
+    poses = []
+    for name in ("a", "b"):
+        assert run("reconstruct", images, "--output_path", tmp_path / name).returncode == 0
+        model = pycolmap.Reconstruction(tmp_path / name / "sparse" / "0")
+        poses.append({im.name: im.cam_from_world().matrix() for im in model.images.values()})
+    assert poses[0].keys() == poses[1].keys() and len(poses[0]) == 6
+    for image, pose in poses[0].items():
+        np.testing.assert_array_equal(pose, poses[1][image])
+    seeded = run("reconstruct", images, "--output_path", tmp_path / "c", "--random_seed", "7")
+    assert seeded.returncode == 0
+    report = json.loads((tmp_path / "c" / "report.json").read_text())
+    assert report["inputs"]["options"]["mapper"]["random_seed"] == 7

@@ -156,6 +156,7 @@ def reconstruct(
         summary = build_database(
             image_path, database_path, options.extraction, options.matching,
             min_num_images=options.mapper.min_num_images, image_names=listing.names,
+            random_seed=options.mapper.random_seed,
         )
         result = _map_and_report(
             database_path, image_path, folder, "sparse", options.mapper,
