@@ -1,5 +1,8 @@
+from pathlib import Path
+
 import numpy as np
 import pytest
+from helpers import synthesize_database
 
 
 @pytest.fixture(autouse=True)
@@ -18,3 +21,14 @@ def _seed_everything():
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(12345)
+
+
+@pytest.fixture
+def mapper_project(tmp_path) -> Path:
+    """A synthetic 8-image COLMAP database at ``tmp_path/project/database.db`` (0.3 px noise)
+    beside an empty ``tmp_path/images``: what ``colmap-sdr mapper`` tests run on."""
+    path = tmp_path / "project" / "database.db"
+    path.parent.mkdir()
+    synthesize_database(path, relative_pose=True, num_frames=8, point2d_stddev_px=0.3)
+    (tmp_path / "images").mkdir()
+    return path

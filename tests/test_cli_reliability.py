@@ -13,7 +13,6 @@ from pathlib import Path
 
 import pytest
 from filelock import FileLock
-from helpers import synthesize_database
 
 from colmap_sdr import cli
 from colmap_sdr.colmap.output import LOCK_NAME
@@ -34,21 +33,13 @@ def one_sentence(err: str, *parts: str) -> None:
         assert part in err, err
 
 
-@pytest.fixture
-def database(tmp_path) -> Path:
-    path = tmp_path / "project" / "database.db"
-    path.parent.mkdir()
-    synthesize_database(path, relative_pose=True, num_frames=8, point2d_stddev_px=0.3)
-    (tmp_path / "images").mkdir()
-    return path
-
-
 def mapper_args(database: Path, output: Path, *extra: str) -> list[str | Path]:
     return ["mapper", "--database_path", database, "--image_path", database.parent.parent / "images",
             "--output_path", output, *extra]
 
 
-def test_a_second_run_into_a_busy_folder_is_refused(database, tmp_path):
+def test_a_second_run_into_a_busy_folder_is_refused(mapper_project, tmp_path):
+    database = mapper_project
     output = tmp_path / "out"
     output.mkdir()
     with FileLock(output / LOCK_NAME, timeout=0):  # as the first run holds it
@@ -76,14 +67,16 @@ def test_ctrl_c_and_sigterm_stop_with_one_sentence(signum, code, word):
     assert time.monotonic() - start < 60
 
 
-def test_an_output_folder_under_a_file_is_one_sentence(database, tmp_path):
+def test_an_output_folder_under_a_file_is_one_sentence(mapper_project, tmp_path):
+    database = mapper_project
     (tmp_path / "a_file").write_text("not a folder")
     result = run(*mapper_args(database, tmp_path / "a_file" / "out"))
     assert result.returncode == 2
     one_sentence(result.stderr, "a_file")
 
 
-def test_an_unwritable_json_path_is_one_sentence(database, tmp_path):
+def test_an_unwritable_json_path_is_one_sentence(mapper_project, tmp_path):
+    database = mapper_project
     output = tmp_path / "out"
     assert run(*mapper_args(database, output)).returncode == 0
     # A folder where the JSON file should go: an OSError that is not a missing file.
@@ -110,7 +103,8 @@ def test_an_unexpected_error_is_one_sentence_and_a_log(monkeypatch, capsys, tmp_
     log.unlink()
 
 
-def test_a_suspect_model_is_not_reported_like_a_good_one(database, tmp_path):
+def test_a_suspect_model_is_not_reported_like_a_good_one(mapper_project, tmp_path):
+    database = mapper_project
     # One ADM iteration cannot converge: the location solve ends at its iteration limit.
     config = tmp_path / "one_iteration.toml"
     config.write_text('[mapper.locations]\nsolver = "admm"\n[mapper.locations.admm]\nmax_iterations = 1\n')

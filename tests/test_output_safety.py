@@ -38,15 +38,6 @@ def state(folder: Path) -> dict[str, str]:
     return {str(p.relative_to(folder)): digest(p) for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
-@pytest.fixture
-def database(tmp_path) -> Path:
-    path = tmp_path / "project" / "database.db"
-    path.parent.mkdir()
-    synthesize_database(path, relative_pose=True, num_frames=8, point2d_stddev_px=0.3)
-    (tmp_path / "images").mkdir()
-    return path
-
-
 def mapper(database: Path, output: Path, *extra: str, images: Path | None = None) -> subprocess.CompletedProcess:
     images = images or database.parent.parent / "images"
     return colmap_sdr("mapper", "--database_path", database, "--image_path", images,
@@ -63,7 +54,8 @@ def images(tmp_path_factory) -> Path:
 # --- mapper ------------------------------------------------------------------------------------
 
 
-def test_mapper_overwrite_keeps_the_users_digit_folders(database, tmp_path):
+def test_mapper_overwrite_keeps_the_users_digit_folders(mapper_project, tmp_path):
+    database = mapper_project
     output = tmp_path / "out"
     (output / "2024").mkdir(parents=True)
     (output / "2024" / "photos.txt").write_text("holiday")
@@ -80,7 +72,8 @@ def test_mapper_overwrite_keeps_the_users_digit_folders(database, tmp_path):
     assert "0/images.bin" in manifest and not any(f.startswith(("2024", "3/")) for f in manifest)
 
 
-def test_mapper_refuses_a_database_inside_a_model_folder(database, tmp_path):
+def test_mapper_refuses_a_database_inside_a_model_folder(mapper_project, tmp_path):
+    database = mapper_project
     output = tmp_path / "out"
     (output / "1").mkdir(parents=True)
     inside = output / "1" / "database.db"
@@ -91,7 +84,8 @@ def test_mapper_refuses_a_database_inside_a_model_folder(database, tmp_path):
     assert state(output) == before
 
 
-def test_mapper_removes_the_stale_models_of_its_earlier_run(database, tmp_path):
+def test_mapper_removes_the_stale_models_of_its_earlier_run(mapper_project, tmp_path):
+    database = mapper_project
     output = tmp_path / "out"
     assert mapper(database, output).returncode == 0
     # As if the earlier run had written two models: its manifest lists model 1 too.
@@ -143,7 +137,8 @@ def test_a_refused_overwrite_keeps_the_old_results(images, tmp_path):
     assert {k: after.get(k) for k in results} == results
 
 
-def test_copies_left_by_a_killed_run_are_swept_from_the_output_folder(database, tmp_path):
+def test_copies_left_by_a_killed_run_are_swept_from_the_output_folder(mapper_project, tmp_path):
+    database = mapper_project
     # What SIGKILL leaves: the scratch folder with a private database copy. The next run into
     # the folder removes it, and keeps its own copies there (not in the system temp folder)
     # only while it runs.
