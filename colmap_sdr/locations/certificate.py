@@ -41,7 +41,7 @@ T' = T / min_ij Tr(C^ij T) (feasible: centred, PSD, every repulsion constraint (
     alpha sum_ij z_ij  <=  p*  <=  Tr(L T'),   so   0 <= Tr(L T') - p* <= Tr(L T') - alpha sum z,
 
 which is the bound reported (absolute, in the units of the objective). alpha = 1 / (1 + delta)
-is tried for delta = 1e-8, 1e-6, 1e-4, 1e-2 (the bound loses delta * sum z); when none passes,
+is tried for delta = 1e-8, 1e-7, ..., 1e-2 (the bound loses delta * sum z); when none passes,
 alpha = 0 (S(0) = L is PSD) and the bound is Tr(L T') itself. It needs no estimate of mu or of
 Tr(T*), only the multipliers the solver has anyway.
 
@@ -73,8 +73,9 @@ logger = logging.getLogger(__name__)
 # thread, SuperLU's symmetric-mode LU 2.6 s (the Erdos-Renyi graph leaves little sparsity).
 # 4000 rows are 128 MB dense.
 DENSE_FACTOR_MAX_DIM = 4000
-# Multiplier shrinkages tried for the dual bound, smallest loss first.
-GAP_BOUND_SHRINKAGES = (1e-8, 1e-6, 1e-4, 1e-2)
+# Multiplier shrinkages delta tried for the dual bound, smallest loss first; the first usually
+# passes at a certified point (it needs delta >~ -lambda_min(S) / mu).
+GAP_BOUND_SHRINKAGES = (1e-8, 1e-7, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2)
 
 
 def dual_slack(problem: LocationProblem, z: np.ndarray) -> sp.csr_matrix:
@@ -127,7 +128,8 @@ def positive_definite(
     if size <= dense_max_dim:
         from threadpoolctl import threadpool_limits
 
-        dense = matrix.toarray() if sp.issparse(matrix) else np.array(matrix, dtype=np.float64)
+        # Fortran order, so that potrf factors in place instead of copying (72 MB at dn = 3000).
+        dense = matrix.toarray(order="F") if sp.issparse(matrix) else np.array(matrix, dtype=np.float64, order="F")
         # One BLAS thread: potrf gains little from a second one and loses 5-15x when the cores
         # are busy (measured at dn = 3000 on 2 cores: 0.25 s on one thread; 1.6-6.5 s on two).
         with threadpool_limits(limits=1, user_api="blas"):
