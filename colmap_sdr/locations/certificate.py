@@ -28,7 +28,9 @@ still take its escape directions from LOBPCG.
 
 The gap bound
 -------------
-``S(z) >= -tau`` is not a dual feasible point. Shrinking the multipliers makes one: since
+``S(z) >= -tau`` is not a dual feasible point. It does give ``p* >= sum z - tau Tr(T*)``
+(``Tr(L T*) = Tr(S T*) + sum z_ij Tr(C^ij T*)``), but that needs the trace of the unknown
+optimum T*, not of the returned T. Shrinking the multipliers avoids it: since
 ``S(alpha z) = alpha S(z) + (1 - alpha) L`` and L is positive definite on U^perp for a parallel
 rigid graph with noisy lines (``mu = lambda_min(L|U^perp) > 0``: the cost of the LS solution
 (2.2)), ``S(alpha z) >= 0`` as soon as ``(1 - alpha) mu >= alpha max(-lambda_min(S), 0)``.
@@ -49,8 +51,9 @@ Rounding
 --------
 A floating-point factorisation that ends with positive pivots is exact for ``A + E`` with
 ``||E||`` of the order of ``size * u * ||A||`` (u the unit round-off). Every tested matrix is
-shifted down by :func:`rounding_margin` (about 1e-10 of ||L|| at dn = 3000), far below the
-certificate tolerance, so a positive verdict is not an artefact of rounding.
+shifted down by :func:`rounding_margin` (3e-12 times the bound 2 (d - 1) max-degree on
+||L|| at dn = 3000), far below the certificate tolerance (1e-7 times it), so a positive verdict
+is not an artefact of rounding.
 """
 
 from __future__ import annotations
@@ -73,8 +76,8 @@ logger = logging.getLogger(__name__)
 # thread, SuperLU's symmetric-mode LU 2.6 s (the Erdos-Renyi graph leaves little sparsity).
 # 4000 rows are 128 MB dense.
 DENSE_FACTOR_MAX_DIM = 4000
-# Multiplier shrinkages delta tried for the dual bound, smallest loss first; the first usually
-# passes at a certified point (it needs delta >~ -lambda_min(S) / mu).
+# Multiplier shrinkages delta tried for the dual bound, smallest loss first (a pass needs about
+# delta >= -lambda_min(S) / mu; 1e-8 to 1e-5 on the scaling benchmark, n = 50 .. 1000).
 GAP_BOUND_SHRINKAGES = (1e-8, 1e-7, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2)
 
 
@@ -176,7 +179,8 @@ def slack_is_psd(
     """Whether lambda_min(S(z)) >= -tolerance on the centred subspace: ``S + tolerance I`` PD.
 
     Returns the verdict of :func:`positive_definite` (None: inconclusive) and, when False, a
-    centred direction x with ``x^T S x <= -tolerance ||x||^2`` if the factorisation gave one.
+    centred direction x with ``x^T S x <= -(tolerance - margin) ||x||^2`` (margin the
+    :func:`rounding_margin`) if the factorisation gave one.
     """
     slack = dual_slack(problem, z)
     size = slack.shape[0]
