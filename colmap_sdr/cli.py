@@ -88,13 +88,13 @@ def _reconstruct_overrides(args: argparse.Namespace) -> dict:
         # Known intrinsics stay fixed in bundle adjustment (COLMAP's ba_refine_* off).
         mapper.update({name: False for name in (
             "ba_refine_focal_length", "ba_refine_principal_point", "ba_refine_extra_params")})
-    mapper.update(_scheduler_overrides(args))
+    mapper.update(_mapper_flag_overrides(args))
     if mapper:
         overrides["mapper"] = mapper
     return overrides
 
 
-def _scheduler_overrides(args: argparse.Namespace) -> dict:
+def _mapper_flag_overrides(args: argparse.Namespace) -> dict:
     """``--scheduler`` (the distributed SDR's patches go to that Dask scheduler) and
     ``--random_seed``, as overrides of the mapper's options."""
     overrides: dict = {}
@@ -147,7 +147,7 @@ def _mapper(args: argparse.Namespace) -> int:
     from .pipeline.presets import build_options
     from .pipeline.reconstruct import map_database
 
-    overrides = {"mapper": _scheduler_overrides(args)}
+    overrides = {"mapper": _mapper_flag_overrides(args)}
     options = build_options(args.preset, args.config, overrides).mapper
     models = map_database(args.database_path, args.image_path, args.output_path, options,
                           overwrite=args.overwrite)
