@@ -21,6 +21,7 @@ from colmap_sdr.colmap.database import check_database
 from colmap_sdr.colmap.features import ExtractionOptions, MatchingOptions, build_database, list_images
 from colmap_sdr.colmap.output import pycolmap_log_to
 from colmap_sdr.colmap.scene import synthesize_scene
+from colmap_sdr.colmap.provenance import record_path
 from colmap_sdr.pipeline.options import ReconstructOptions
 from colmap_sdr.pipeline.reconstruct import reconstruct
 from helpers import STRECHA, digest
@@ -84,7 +85,7 @@ def test_report_and_log_are_written(first_run):
     assert not list(output.glob(".pycolmap.log.*"))
 
 
-def test_rerun_reuses_features_and_matches(first_run, scene, monkeypatch):
+def test_rerun_reuses_features_and_matches(first_run, scene):
     output, _, truth = first_run
     images, _ = scene
     database = output / "database.db"
@@ -92,17 +93,14 @@ def test_rerun_reuses_features_and_matches(first_run, scene, monkeypatch):
         keypoints = {im.name: np.asarray(db.read_keypoints(im.image_id))
                      for im in db.read_all_images()}
         pairs = db.num_verified_image_pairs()
-
-    def no_extraction(*args, **kwargs):
-        raise AssertionError("features were extracted again")
-
-    monkeypatch.setattr(pycolmap, "extract_features", no_extraction)
     # Without --overwrite the finished folder is refused, and nothing in it changes.
     before = digest(output / "report.json")
     with pytest.raises(ValueError, match="not empty; pass --overwrite"):
         reconstruct(images, output)
     assert digest(output / "report.json") == before
-    models = reconstruct(images, output, ReconstructOptions(), overwrite=True)
+    # The same settings as the first run (its fixture): nothing is extracted or matched again.
+    options = ReconstructOptions(extraction=ExtractionOptions(single_camera=True))
+    models = reconstruct(images, output, options, overwrite=True)
     with pycolmap.Database.open(database) as db:
         assert db.num_images() == NUM_IMAGES and db.num_verified_image_pairs() == pairs
         for image in db.read_all_images():
@@ -355,19 +353,21 @@ def test_fountain_p11_from_images(tmp_path):
     assert result.max_rotation_error_deg < 0.5
 
 
-def test_sequential_matching_pairs_only_neighbours(first_run, scene, tmp_path, monkeypatch):
-    """The features of the first run, matched again sequentially with overlap 2: only images at
-    most two apart in name order are paired, and nothing is extracted again."""
+def test_sequential_matching_pairs_only_neighbours(first_run, scene, tmp_path):
+    """The features of the first run, matched again sequentially with overlap 2: the changed
+    matching settings drop the old pairs, only images at most two apart in name order are
+    paired, and nothing is extracted again."""
     output, _, _ = first_run
     images, _ = scene
     database = tmp_path / "database.db"
     shutil.copy(output / "database.db", database)
-    with pycolmap.Database.open(database) as db:
-        db.clear_matches()
-        db.clear_two_view_geometries()
-    monkeypatch.setattr(pycolmap, "extract_features", lambda *a, **k: pytest.fail("extracted"))
-    options = build_options(
-        overrides={"matching": {"matcher": "sequential", "sequential_overlap": 2}})
+    shutil.copy(record_path(output / "database.db"), record_path(database))
+    # The extraction settings the database holds now (earlier tests rerun the shared folder).
+    held = json.loads(record_path(database).read_text())["extraction"]
+    options = build_options(overrides={
+        "extraction": {"single_camera": held["single_camera"]},
+        "matching": {"matcher": "sequential", "sequential_overlap": 2},
+    })
     summary = build_database(images, database, options.extraction, options.matching)
     with pycolmap.Database.open(database) as db:
         by_name = sorted(db.read_all_images(), key=lambda im: im.name)

@@ -11,6 +11,7 @@ import numpy as np
 import pycolmap
 import pytest
 
+from colmap_sdr.colmap.provenance import record_path
 from colmap_sdr.colmap.features import build_database, number_in_name_order
 from colmap_sdr.colmap.scene import synthesize_scene
 from colmap_sdr.pipeline.mapper import run_mapper
@@ -77,8 +78,9 @@ def table_rows(database_path: Path) -> dict[str, list[tuple]]:
 
 def matching_only_copy(database_path: Path, target: Path) -> Path:
     """A copy of a database with its features but no matches, so that a build_database run on
-    it only matches and verifies."""
+    it only matches and verifies (its record of how it was built goes with it)."""
     shutil.copyfile(database_path, target)
+    shutil.copyfile(record_path(database_path), record_path(target))
     with sqlite3.connect(target) as connection:
         connection.execute("DELETE FROM matches")
         connection.execute("DELETE FROM two_view_geometries")

@@ -2,7 +2,8 @@
 matching (exhaustive, sequential or vocabulary tree) and two-view verification with relative poses.
 
 Re-running on a database reuses the features it holds; only images new to it are extracted, and
-pycolmap skips the pairs it has matched already.
+pycolmap skips the pairs it has matched already. What changed since the database was built
+(settings, image content) is applied first (:mod:`colmap_sdr.colmap.provenance`).
 
 Same input, same database: with a ``random_seed`` (default 0) each RANSAC of the verification
 is seeded, whatever thread runs it, and new images are numbered in name order (the extraction
@@ -23,7 +24,10 @@ import pycolmap
 
 from ..core.options import Options, check_bool, check_choice, check_number, check_positive
 from ..errors import ReconstructionError
+from .child import run_in_child
 from .images import IMAGE_SUFFIXES, ImageListing, check_image_count, list_images
+from .output import active_log_base
+from .provenance import apply_changes, plan_changes, write_record
 
 logger = logging.getLogger(__name__)
 
@@ -189,8 +193,10 @@ def build_database(
 ) -> DatabaseSummary:
     """Extract, match and verify the images into a COLMAP database (created or extended).
 
-    Images the database holds already keep their features; pairs it has matched already are
-    skipped by pycolmap. Verification stores each pair's relative pose ``cam2_from_cam1``.
+    Images the database holds already keep their features and pairs it has matched already are
+    skipped, unless the settings or the image changed since (then they are extracted or matched
+    again: :mod:`colmap_sdr.colmap.provenance`). Verification stores each pair's relative pose
+    ``cam2_from_cam1``.
 
     Parameters
     ----------
@@ -216,7 +222,10 @@ def build_database(
     ------
     ReconstructionError
         Fewer images than the mapper needs, the database holds images not among
-        ``image_names``, or no pair passed the verification.
+        ``image_names`` or holds images but no record of how it was built, pycolmap stopped
+        (a crash in C++), or no pair passed the verification.
+    ValueError
+        A vocabulary tree this pycolmap cannot read.
     """
     extraction = extraction or ExtractionOptions()
     matching = matching or MatchingOptions()
@@ -226,23 +235,36 @@ def build_database(
     if image_names is None:
         image_names = list_images(image_path, known=frozenset(existing)).names
     min_images = check_image_count(len(image_names), image_path, min_num_images)
-    stale = sorted(set(existing) - set(image_names))
+    stale = sorted(set(database_image_names(database_path, extracted_only=False)) - set(image_names))
     if stale:
         raise ReconstructionError(
             f"{database_path} holds {len(stale)} images not in {image_path} (e.g. {stale[0]}); "
             "delete it or choose another output folder"
         )
+    if matching.matcher == "vocabtree":
+        check_vocab_tree(matching.vocab_tree_path)
+    # Everything is checked; only now may stale rows go (colmap.provenance).
+    changes, record = plan_changes(database_path, Path(image_path), list(image_names),
+                                   extraction, matching, random_seed)
+    apply_changes(database_path, changes)
+    write_record(database_path, record)
+    if changes.any:
+        existing = database_image_names(database_path)
     new_names = [name for name in image_names if name not in existing]
     start = time.perf_counter()
     if new_names:
-        _extract(image_path, database_path, new_names, extraction, existing)
+        logger.info("extracting SIFT features of %d images ...", len(new_names))
+        run_in_child(_extract, image_path, database_path, new_names, extraction, existing,
+                     what="feature extraction", log_base=active_log_base())
         if random_seed >= 0:
             number_in_name_order(database_path, new_names)
     extraction_s = time.perf_counter() - start
     logger.info("extraction of %d new images (%d reused) ... done in %.1f s",
                 len(new_names), len(image_names) - len(new_names), extraction_s)
     start = time.perf_counter()
-    _match(database_path, matching, random_seed)
+    logger.info("matching (%s) ...", matching.matcher)
+    run_in_child(_match, database_path, matching, random_seed,
+                 what=f"matching ({matching.matcher})", log_base=active_log_base())
     matching_s = time.perf_counter() - start
     with pycolmap.Database.open(database_path) as database:
         summary = DatabaseSummary(
@@ -270,6 +292,40 @@ def build_database(
             f"{matching.min_num_inliers} inliers; the images may not overlap"
         )
     return summary
+
+
+def _read_vocab_tree(path: str) -> tuple[int, int]:
+    """Visual words and descriptor length of a vocabulary tree (run in a child process)."""
+    index = pycolmap.VisualIndex.read(path)
+    return index.num_visual_words(), index.desc_dim()
+
+
+def check_vocab_tree(path: str | Path) -> None:
+    """Read the vocabulary tree once before any work, in a child process (a tree holds up to
+    hundreds of MB, and pycolmap's matcher aborts the process on one it cannot read).
+
+    Raises
+    ------
+    ValueError
+        Not a vocabulary tree this pycolmap reads (a legacy flann-based tree, another file), or
+        one for descriptors other than SIFT's 128.
+    """
+    try:
+        num_words, dimension = run_in_child(_read_vocab_tree, str(path),
+                                            what="reading the vocabulary tree")
+    except (ValueError, RuntimeError, ReconstructionError) as exc:
+        legacy = " (a legacy flann-based tree? COLMAP's vocab_tree_upgrader converts one)" \
+            if "flann" in str(exc) else ""
+        raise ValueError(
+            f"--vocab_tree_path {path} is not a vocabulary tree this pycolmap "
+            f"{pycolmap.__version__} can read{legacy}"
+        ) from None
+    if dimension != 128:
+        raise ValueError(
+            f"--vocab_tree_path {path} indexes {dimension}-dimensional descriptors, but SIFT's "
+            "are 128-dimensional"
+        )
+    logger.info("vocabulary tree %s: %d visual words", path, num_words)
 
 
 def _num_verified_pairs(database: pycolmap.Database) -> int:
@@ -345,21 +401,26 @@ def number_in_name_order(database_path: Path, names: list[str]) -> None:
     logger.debug("numbered %d new images in name order", len(rows))
 
 
-def database_image_names(database_path: Path) -> dict[str, int]:
-    """Image name -> camera id of the images in an existing database (empty when none)."""
+def database_image_names(database_path: Path, *, extracted_only: bool = True) -> dict[str, int]:
+    """Image name -> camera id of the images in an existing database (empty when none).
+
+    ``extracted_only``: only images with keypoints and descriptors (one without was interrupted
+    mid-extraction and is extracted again).
+    """
     if not database_path.exists():
         return {}
     with pycolmap.Database.open(database_path) as database:
-        # An image without keypoints was interrupted mid-extraction: extract it again.
         return {
             image.name: image.camera_id
             for image in database.read_all_images()
-            if database.exists_keypoints(image.image_id)
+            if not extracted_only or (database.exists_keypoints(image.image_id)
+                                      and database.exists_descriptors(image.image_id))
         }
 
 
 def _extract(image_path, database_path: Path, names: list[str], options: ExtractionOptions,
              existing: dict[str, int]) -> None:
+    """pycolmap's extraction of ``names`` (run in a child process: colmap.child)."""
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = options.model_name
     reader.camera_params = options.camera_params
@@ -371,7 +432,6 @@ def _extract(image_path, database_path: Path, names: list[str], options: Extract
     extraction.num_threads = options.num_threads
     extraction.sift.max_num_features = options.max_num_features
     mode = pycolmap.CameraMode.SINGLE if options.single_camera else pycolmap.CameraMode.AUTO
-    logger.info("extracting SIFT features of %d images ...", len(names))
     pycolmap.extract_features(
         database_path, image_path, image_names=names, camera_mode=mode,
         reader_options=reader, extraction_options=extraction, device=_device(options.device),
@@ -379,6 +439,7 @@ def _extract(image_path, database_path: Path, names: list[str], options: Extract
 
 
 def _match(database_path: Path, options: MatchingOptions, random_seed: int) -> None:
+    """pycolmap's matching and verification (run in a child process: colmap.child)."""
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = options.num_threads
     matching.guided_matching = options.guided_matching
@@ -391,7 +452,6 @@ def _match(database_path: Path, options: MatchingOptions, random_seed: int) -> N
     verification.ransac.random_seed = random_seed
     common = dict(matching_options=matching, verification_options=verification,
                   device=_device(options.device))
-    logger.info("matching (%s) ...", options.matcher)
     if options.matcher == "exhaustive":
         pycolmap.match_exhaustive(database_path, **common)
     elif options.matcher == "sequential":

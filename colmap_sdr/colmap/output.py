@@ -26,6 +26,15 @@ LOCK_NAME = ".colmap-sdr.lock"
 # Files of a run's report besides the models.
 REPORT_ENTRIES = ("report.json", "report.txt", "cameras.png", LOG_NAME)
 
+# glog's destination is process-wide state; this mirrors it, so that a child process running a
+# pycolmap stage (colmap.child) can log to the same file.
+_active_log_bases: list[str] = []
+
+
+def active_log_base() -> str | None:
+    """The glog file base of the innermost :func:`pycolmap_log_to` block, or None."""
+    return _active_log_bases[-1] if _active_log_bases else None
+
 
 @contextlib.contextmanager
 def pycolmap_log_to(path: str | Path) -> Iterator[Path]:
@@ -44,9 +53,11 @@ def pycolmap_log_to(path: str | Path) -> Iterator[Path]:
     # The INFO file holds every severity; no separate WARNING/ERROR files.
     glog.set_log_destination(glog.WARNING, "")
     glog.set_log_destination(glog.ERROR, "")
+    _active_log_bases.append(str(base))
     try:
         yield path
     finally:
+        _active_log_bases.pop()
         # An empty destination closes the file and stops file logging.
         glog.set_log_destination(glog.INFO, "")
         glog.alsologtostderr, glog.logtostderr = saved
