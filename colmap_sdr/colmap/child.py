@@ -3,7 +3,7 @@ stop them within a second and a crash in C++ (SIGABRT on a bad file) becomes one
 
 A signal reaches Python only when the C++ call it interrupts returns: extraction or matching
 would run to its end (tens of seconds to hours) after Ctrl-C. Here the parent waits for the
-child, sees the signal at once and terminates the child; SQLite rolls back the child's
+child, sees the signal at once and kills the child; SQLite rolls back the child's
 unfinished transaction, so the database stays consistent and a rerun resumes from what it holds.
 
 The child is a fresh interpreter started with :mod:`subprocess`, not a :mod:`multiprocessing`
@@ -15,6 +15,7 @@ a private temporary folder.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import pickle
 import signal
@@ -28,9 +29,6 @@ from ..errors import ReconstructionError
 from .database import scratch_directory
 
 logger = logging.getLogger(__name__)
-
-# How long a child has to exit after SIGTERM before it is killed.
-_TERMINATE_GRACE_S = 2.0
 
 # Ctrl-C goes to the whole process group: the child ignores it from its first line on (the
 # parent decides and stops it), so it never prints a KeyboardInterrupt traceback of its own.
@@ -106,17 +104,21 @@ def run_in_child(function: Callable[..., Any], *args: Any, what: str,
     with scratch_directory("colmap_sdr_child_") as folder:
         request, result = Path(folder) / "request.pkl", Path(folder) / "result.pkl"
         request.write_bytes(pickle.dumps((function, args, None if log_base is None else str(log_base))))
-        child = subprocess.Popen([sys.executable, "-c", _BOOT, str(request), str(result)])
+        with contextlib.ExitStack() as stack:
+            # With a log capture, the child's stderr (glog's errors, a C++ stack dump) goes to
+            # the log too, as a piece the capture merges: the terminal keeps one sentence.
+            stderr = None if log_base is None else stack.enter_context(
+                open(f"{log_base}~stderr", "ab"))
+            child = subprocess.Popen([sys.executable, "-c", _BOOT, str(request), str(result)],
+                                     stderr=stderr)
         try:
             returncode = child.wait()
         except BaseException:
             logger.info("stopping %s ...", what)
-            child.terminate()
-            try:
-                child.wait(_TERMINATE_GRACE_S)
-            except subprocess.TimeoutExpired:
-                child.kill()
-                child.wait()
+            # SIGKILL, not SIGTERM: glog's failure handler would print a stack dump for
+            # SIGTERM, and SQLite survives either (its journal rolls the transaction back).
+            child.kill()
+            child.wait()
             raise
         if returncode != 0 or not result.is_file():
             where = "its log above" if log_base is None else "pycolmap.log in the output folder"

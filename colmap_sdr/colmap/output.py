@@ -69,8 +69,13 @@ def pycolmap_log_to(path: str | Path) -> Iterator[Path]:
 
 
 @contextlib.contextmanager
-def output_lock(folder: Path) -> Iterator[None]:
+def output_lock(folder: Path, run_files: tuple[str, ...] = (LOG_NAME,)) -> Iterator[None]:
     """Hold ``folder`` for this run (a file lock); a second run into it is refused at once.
+
+    In a folder without earlier results the run is marked unfinished until
+    :func:`write_manifest` records its results: ``run_files``, the names of what the run writes
+    before them (its database, pycolmap's log), are then all a failed run leaves, and the same
+    command is accepted again without ``overwrite``.
 
     Raises
     ------
@@ -88,6 +93,9 @@ def output_lock(folder: Path) -> Iterator[None]:
             "another output folder"
         ) from None
     try:
+        if not (folder / MANIFEST_NAME).exists():
+            names = sorted({*_unfinished_files(folder)[1:], *run_files})
+            (folder / UNFINISHED_NAME).write_text(json.dumps({"files": names}, indent=1) + "\n")
         yield
     finally:
         lock.release()
@@ -105,14 +113,34 @@ def check_output(output_path: str | Path, *, overwrite: bool) -> Path:
     folder = Path(output_path)
     if folder.exists() and not folder.is_dir():
         raise ValueError(f"--output_path {folder} is a file, not a folder")
+    # Besides the lock and scratch folder, glog's pieces of a killed run's log (merged into the
+    # log by the next run) and what an unfinished run left do not count.
+    leftovers = {LOCK_NAME, SCRATCH_NAME, *_unfinished_files(folder)} if folder.is_dir() else set()
     if not overwrite and folder.is_dir() and any(
-        e.name not in (LOCK_NAME, SCRATCH_NAME) for e in folder.iterdir()
+        e.name not in leftovers and not e.name.startswith(f".{LOG_NAME}.") for e in folder.iterdir()
     ):
         raise ValueError(
             f"the output folder {folder} is not empty; pass --overwrite to replace the "
             "results in it (a database there is kept and reused)"
         )
     return folder
+
+
+# Written when a run starts in a folder without earlier results, removed when it succeeds: a run
+# that fails leaves only the files listed there (its database, pycolmap's log), and the same
+# command is then accepted without --overwrite and resumes.
+UNFINISHED_NAME = ".colmap-sdr-unfinished.json"
+
+
+def _unfinished_files(folder: Path) -> tuple[str, ...]:
+    """The names an unfinished run left in ``folder`` (with the marker itself), or ()."""
+    try:
+        names = json.loads((folder / UNFINISHED_NAME).read_text())["files"]
+    except (OSError, ValueError, KeyError, TypeError, UnicodeDecodeError):
+        return ()
+    if not isinstance(names, list):
+        return ()
+    return (UNFINISHED_NAME, *(n for n in names if isinstance(n, str) and "/" not in n))
 
 
 def prepare_output(
@@ -243,6 +271,8 @@ def write_manifest(folder: Path, files: Iterable[Path]) -> Path:
     names = sorted({Path(f).resolve().relative_to(folder.resolve()).as_posix() for f in files})
     path = folder / MANIFEST_NAME
     path.write_text(json.dumps({"files": names}, indent=1) + "\n")
+    # The run is complete: its folder now needs --overwrite again.
+    (folder / UNFINISHED_NAME).unlink(missing_ok=True)
     return path
 
 

@@ -142,3 +142,36 @@ def signed_incidence(num_nodes: int, edges: np.ndarray) -> sp.csr_matrix:
     rows = np.repeat(np.arange(m), 2)
     vals = np.tile([1.0, -1.0], m)
     return sp.csr_matrix((vals, (rows, edges.ravel())), shape=(m, num_nodes))
+
+
+def minimum_spanning_forest_edges(num_nodes: int, edges: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Indices of the edges of a minimum spanning forest under the given edge weights.
+
+    Parameters
+    ----------
+    num_nodes : int
+    edges : ndarray of int, shape (m, 2)
+        Undirected edges, no pair twice (as :func:`validate_edges` checks).
+    weights : ndarray, shape (m,)
+        Finite weights; only their order matters.
+
+    Returns
+    -------
+    ndarray of int64
+        Sorted edge indices: one spanning tree per connected component.
+    """
+    weights = np.asarray(weights, dtype=np.float64)
+    if edges.shape[0] == 0:
+        return np.zeros(0, dtype=np.int64)
+    # csgraph reads an explicit zero as a missing edge: shifting every weight above zero keeps
+    # the order, and every spanning tree has the same edge count, so the tree is the same.
+    shifted = weights - weights.min() + 1.0
+    lo = np.minimum(edges[:, 0], edges[:, 1])
+    hi = np.maximum(edges[:, 0], edges[:, 1])
+    graph = sp.csr_matrix((shifted, (lo, hi)), shape=(num_nodes, num_nodes))
+    tree = csgraph.minimum_spanning_tree(graph).tocoo()
+    keys = lo * num_nodes + hi
+    order = np.argsort(keys)
+    a, b = tree.row.astype(np.int64), tree.col.astype(np.int64)
+    found = order[np.searchsorted(keys[order], np.minimum(a, b) * num_nodes + np.maximum(a, b))]
+    return np.sort(found).astype(np.int64)

@@ -14,6 +14,18 @@ The eigenvector method (EVM, the seed's reference [3]): the 3n x 3n matrix ``H``
 rotations ``X = [R_1; ...; R_n]`` and the block degree matrix ``D`` when the measurements are
 exact, so the three leading eigenvectors of ``D^-1/2 H D^-1/2`` span ``D^1/2 X`` up to a global
 3x3 orthogonal factor (the gauge). Each 3x3 block, projected onto SO(3), gives a rotation.
+
+Outliers (issue 12). The seed's rules (MEAN_STD, FRACTION, THRESHOLD) remove edges for good and
+keep the largest component of what is left; on a graph whose relative rotations are all a few
+degrees off (dino) MEAN_STD keeps cutting the tail of the noise and the graph falls apart. The
+default rule, ROBUST, re-reads every edge of the component at each pass against a threshold
+tied to a robust noise estimate (median + k MAD of the residual angles, never below a floor),
+lets a pass remove at most a fraction of the inliers (the worst first) and re-admit edges that
+fit again, and never removes an edge of the minimum-residual spanning tree, so the graph stays
+connected; it stops when the inlier set no longer changes. The IRLS refinement of
+:mod:`colmap_sdr.motion.rotation_refine` (Geman-McClure by default) then polishes the rotations
+on all edges of the component, and the edges whose final residual exceeds the same robust
+threshold are the outliers.
 """
 
 from __future__ import annotations
@@ -21,14 +33,16 @@ from __future__ import annotations
 import enum
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
-import scipy.linalg as sla
-import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
-from ..core.graph import induced_edge_mask, largest_connected_component, validate_edges
+from ..core.graph import (
+    induced_edge_mask,
+    largest_connected_component,
+    minimum_spanning_forest_edges,
+    validate_edges,
+)
 from ..core.options import Options, check_enum, check_number, check_positive
 from ..core.so3 import (
     aligned_rotation_errors_deg,
@@ -38,12 +52,21 @@ from ..core.so3 import (
     rotation_angles_deg,
 )
 from ..core.status import Status
+from .evm import _chordal_errors, _local_edges, eigenvector_method
+from .rotation_refine import (
+    RobustLoss,
+    RotationRefineOptions,
+    refine_rotations,
+    robust_threshold_deg,
+)
 
 logger = logging.getLogger(__name__)
 
 # The SO(3) helpers live in core.so3 and stay importable from here.
 __all__ = [
     "OutlierRule",
+    "RobustLoss",
+    "RotationRefineOptions",
     "RotationIteration",
     "RotationOptions",
     "RotationResult",
@@ -55,15 +78,15 @@ __all__ = [
     "rotation_angles_deg",
 ]
 
-# Up to this matrix size (50 cameras) a dense symmetric eigensolver is as fast as ARPACK
-# (measured; beyond it, multi-threaded dense BLAS loses badly on a busy machine) and always
-# converges.
-_DENSE_EIGEN_MAX_SIZE = 150
 
 
 class OutlierRule(enum.Enum):
     """How an iteration of section 4.1 flags outlier edges from their consistency errors."""
 
+    # error > max(min_outlier_error_deg, median + num_mad * 1.4826 MAD), re-read on every edge
+    # at each pass, at most max_pass_removed_fraction of the inliers removed per pass, the
+    # minimum-residual spanning tree always kept (issue 12; the default)
+    ROBUST = "robust"
     MEAN_STD = "mean_std"  # error > mean + num_std * std ("significantly larger than the mean")
     FRACTION = "fraction"  # the outlier_fraction of edges with the largest errors
     THRESHOLD = "threshold"  # error above max_consistency_error_deg
@@ -84,10 +107,16 @@ class RotationStop(enum.Enum):
 
 @dataclass(kw_only=True)
 class RotationOptions(Options):
-    """Options of the iterative EVM of seed section 4.1."""
+    """Options of the iterative EVM of seed section 4.1 and of its robust refinement."""
 
     # Rule that flags outlier edges at each iteration.
-    outlier_rule: OutlierRule = OutlierRule.MEAN_STD
+    outlier_rule: OutlierRule = OutlierRule.ROBUST
+    # k of the ROBUST rule and of the final inlier test after the refinement: residual angles
+    # above median + k * 1.4826 MAD (and above min_outlier_error_deg) are outliers.
+    num_mad: float = 3.0
+    # ROBUST rule: one pass removes at most this fraction of the current inlier edges (the
+    # largest residuals first), so one pass on a badly started EVM cannot shred the graph.
+    max_pass_removed_fraction: float = 0.1
     # k of the MEAN_STD rule: edges with error > mean + k * std are outliers.
     num_std: float = 2.0
     # Fraction of the current edges removed per iteration by the FRACTION rule.
@@ -105,11 +134,14 @@ class RotationOptions(Options):
     max_removed_fraction: float = 0.5
     # Relative tolerance of the sparse eigensolver.
     eigen_tolerance: float = 1e-10
+    # IRLS refinement after the EVM passes (refine.enabled=False skips it).
+    refine: RotationRefineOptions = field(default_factory=RotationRefineOptions)
 
     def __post_init__(self) -> None:
         # A member, not its value string: from_dict converts TOML strings by the type hint.
         check_enum(self, "outlier_rule", OutlierRule, values=False)
-        check_positive(self, "num_std", "max_consistency_error_deg", "eigen_tolerance")
+        check_positive(self, "num_std", "num_mad", "max_consistency_error_deg", "eigen_tolerance")
+        check_number(self, "max_pass_removed_fraction", low=0, high=1, low_open=True)
         check_number(self, "outlier_fraction", low=0, high=1, low_open=True, high_open=True)
         check_number(self, "max_removed_fraction", low=0, high=1, high_open=True)
         check_number(self, "min_outlier_error_deg", "settle_relative_tolerance", low=0)
@@ -124,6 +156,8 @@ class RotationIteration:
     num_edges: int  # edges of G_R^k
     mean_error_deg: float  # mean consistency error of those edges against this pass's rotations
     num_flagged: int  # edges this pass flagged as outliers (removed unless the loop stopped)
+    threshold_deg: float = float("nan")  # ROBUST rule: this pass's outlier threshold
+    num_readmitted: int = 0  # ROBUST rule: outliers of earlier passes that fit again
 
 
 @dataclass(frozen=True)
@@ -132,89 +166,28 @@ class RotationResult:
 
     rotations: np.ndarray  # (n, 3, 3); world frame = first kept camera; NaN outside kept_nodes
     kept_nodes: np.ndarray  # (n_kept,) int64, sorted node ids of the final graph
-    # (m_kept,) int64, indices into the input edges of the graph the final EVM pass used (when
-    # the loop stops because the errors settled, that pass's flagged edges are still in it)
+    # (m_kept,) int64, indices into the input edges judged inliers: after the refinement those
+    # whose final residual is within the robust threshold (plus a spanning tree), else the
+    # graph the final EVM pass used (when the loop stops because the errors settled, that
+    # pass's flagged edges are still in it)
     inlier_edges: np.ndarray
     consistency_errors_deg: np.ndarray  # (m,) angle of R_j R_i^T R_rel^T; NaN if a node was dropped
-    status: Status  # SOLVED when the loop converged, MAX_ITERATIONS when a budget stopped it
-    stop_reason: RotationStop  # which budget, or CONVERGED
+    # SOLVED when the EVM loop converged and the refinement (if run) converged; else
+    # MAX_ITERATIONS (a budget stopped one of them) or NUMERICAL_ERROR (the refinement broke)
+    status: Status
+    stop_reason: RotationStop  # why the EVM loop stopped: which budget, or CONVERGED
     iterations: int  # EVM passes run
     history: tuple[RotationIteration, ...]
     eigenvalues: np.ndarray  # (4,) leading eigenvalues of D^-1/2 H D^-1/2 at the last pass
     seconds: float
+    refine_iterations: int = 0  # IRLS iterations (0: refinement off)
+    refine_status: Status | None = None  # None when the refinement is off
+    inlier_threshold_deg: float = float("nan")  # final robust threshold (refinement on)
 
     @property
     def spectral_gap(self) -> float:
         """Gap between the third and fourth eigenvalue: near 0 means an ill-posed synchronization."""
         return float(self.eigenvalues[2] - self.eigenvalues[3])
-
-
-def _chordal_errors(rotations: np.ndarray, edges: np.ndarray, relative: np.ndarray) -> np.ndarray:
-    """Seed 4.1 consistency errors ``||R_j R_i^T - R_rel||_F`` per edge."""
-    predicted = rotations[edges[:, 1]] @ np.swapaxes(rotations[edges[:, 0]], 1, 2)
-    return np.linalg.norm((predicted - relative).reshape(-1, 9), axis=1)
-
-
-def _local_edges(nodes: np.ndarray, edges: np.ndarray) -> np.ndarray:
-    """Edges renumbered to positions in the sorted node array ``nodes``."""
-    return np.searchsorted(nodes, edges)
-
-
-def eigenvector_method(
-    num_nodes: int, edges: np.ndarray, relative_rotations: np.ndarray, *, tolerance: float = 1e-10
-) -> tuple[np.ndarray, np.ndarray]:
-    """One pass of the eigenvector method on a connected graph.
-
-    Parameters
-    ----------
-    num_nodes : int
-    edges : ndarray of int64, shape (m, 2)
-        Edge (i, j) carries ``relative_rotations[e] = R_j R_i^T`` (COLMAP's cam2_from_cam1).
-    relative_rotations : ndarray, shape (m, 3, 3)
-    tolerance : float
-        Relative tolerance of the sparse eigensolver.
-
-    Returns
-    -------
-    rotations : ndarray, shape (num_nodes, 3, 3)
-        ``cam_from_world`` rotations, up to a global rotation of the world frame.
-    eigenvalues : ndarray, shape (4,)
-        Leading eigenvalues of ``D^-1/2 H D^-1/2`` (the first three are 1 for exact data).
-    """
-    i, j = edges[:, 0], edges[:, 1]
-    # Block (i, j) of H is R_i R_j^T = R_rel^T; block (j, i) is R_rel.
-    a, b = np.meshgrid(np.arange(3), np.arange(3), indexing="ij")
-    rows_ij = (3 * i[:, None, None] + a).ravel()
-    cols_ij = (3 * j[:, None, None] + b).ravel()
-    values_ij = np.swapaxes(relative_rotations, 1, 2).ravel()
-    rows = np.concatenate([rows_ij, cols_ij])
-    cols = np.concatenate([cols_ij, rows_ij])
-    # H_ji = (H_ij)^T: the same values at transposed positions.
-    values = np.concatenate([values_ij, values_ij])
-    degree = np.bincount(edges.ravel(), minlength=num_nodes).astype(np.float64)
-    scale = np.repeat(1.0 / np.sqrt(degree), 3)
-    values = values * scale[rows] * scale[cols]
-    size = 3 * num_nodes
-    if size <= _DENSE_EIGEN_MAX_SIZE:
-        dense = np.zeros((size, size))
-        np.add.at(dense, (rows, cols), values)
-        # Only the four largest eigenpairs are needed (the subset driver skips the rest).
-        count = min(4, size)
-        eigenvalues, vectors = sla.eigh(dense, subset_by_index=[size - count, size - 1])
-        order = np.argsort(eigenvalues)[::-1]
-    else:
-        matrix = sp.csr_matrix((values, (rows, cols)), shape=(size, size))
-        # A deterministic start keeps the result reproducible.
-        start = np.cos(np.arange(size) * 0.7 + 0.3)
-        eigenvalues, vectors = spla.eigsh(matrix, k=4, which="LA", tol=tolerance, v0=start,
-                                          maxiter=max(1000, 20 * size))
-        order = np.argsort(eigenvalues)[::-1]
-    eigenvalues, vectors = eigenvalues[order], vectors[:, order[:3]]
-    blocks = (vectors * scale[:, None]).reshape(num_nodes, 3, 3)
-    # The eigenvectors fix X only up to O(3); a reflection would make every block improper.
-    if np.sum(np.linalg.det(blocks)) < 0:
-        blocks[:, :, 2] *= -1.0
-    return project_to_so3(blocks), eigenvalues
 
 
 def _flag_outliers(errors: np.ndarray, options: RotationOptions) -> np.ndarray:

@@ -39,6 +39,7 @@ from ..colmap.output import (
     replace_previous_outputs,
     write_manifest,
 )
+from ..colmap.provenance import record_path
 from ..core.options import check_path, coerce_options
 from ..locations.distributed.executors import check_executor
 from .mapper import MapperResult, run_mapper
@@ -151,8 +152,12 @@ def reconstruct(
     database_path = check_output(output_path, overwrite=overwrite) / DATABASE_NAME
     listing = list_images(image_path, known=frozenset(database_image_names(database_path)))
     check_image_count(len(listing.names), image_path, options.mapper.min_num_images)
+    # A failed run leaves its database (with its record and SQLite's side files) and the log;
+    # the same command then resumes from them.
+    run_files = (DATABASE_NAME, record_path(database_path).name, LOG_NAME,
+                 *(DATABASE_NAME + side for side in ("-journal", "-wal", "-shm")))
     folder = prepare_output(output_path, overwrite=overwrite, inputs={"image folder": image_path})
-    with output_lock(folder), scratch_folder_in(folder), pycolmap_log_to(folder / LOG_NAME):
+    with output_lock(folder, run_files), scratch_folder_in(folder), pycolmap_log_to(folder / LOG_NAME):
         summary = build_database(
             image_path, database_path, options.extraction, options.matching,
             min_num_images=options.mapper.min_num_images, image_names=listing.names,

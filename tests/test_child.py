@@ -1,0 +1,93 @@
+"""pycolmap's C++ stages run in a child process (colmap.child): results and exceptions come
+back, a crash in C++ becomes one sentence, Ctrl-C stops the child at once; a vocabulary tree is
+read before any work."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import pytest
+
+from colmap_sdr.colmap.child import run_in_child
+from colmap_sdr.colmap.features import check_vocab_tree
+from colmap_sdr.errors import ReconstructionError
+
+COMMAND = [sys.executable, "-m", "colmap_sdr.cli", "--log_level", "WARNING"]
+
+
+def test_the_result_and_the_exception_come_back():
+    assert run_in_child(divmod, 17, 5, what="arithmetic") == (3, 2)
+    with pytest.raises(ValueError, match="invalid literal"):
+        run_in_child(int, "seventeen", what="parsing")
+
+
+def test_a_crash_in_the_child_is_one_sentence():
+    with pytest.raises(ReconstructionError, match=r"stopped during aborting \(SIGABRT\)"):
+        run_in_child(os.abort, what="aborting")
+
+
+def test_ctrl_c_stops_a_child_that_ignores_it(tmp_path):
+    # The child sleeps 60 s and ignores SIGINT (as a C++ call does in effect); the parent
+    # must stop it and pass the KeyboardInterrupt on within a few seconds.
+    script = tmp_path / "waiter.py"
+    script.write_text(textwrap.dedent("""
+        import time
+        from colmap_sdr.colmap.child import run_in_child
+        try:
+            run_in_child(time.sleep, 60, what="sleeping")
+        except KeyboardInterrupt:
+            print("interrupted")
+    """))
+    process = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
+    time.sleep(3.0)
+    process.send_signal(signal.SIGINT)
+    start = time.monotonic()
+    out, _ = process.communicate(timeout=30)
+    assert out.strip() == "interrupted"
+    assert time.monotonic() - start < 5
+
+
+def write_vocab_tree(path: Path) -> Path:
+    index = pycolmap.VisualIndex.create(128, 64)
+    options = pycolmap.VisualIndex.BuildOptions()
+    options.num_visual_words, options.num_iterations, options.num_rounds = 16, 2, 1
+    descriptors = np.random.default_rng(0).random((2000, 128)).astype(np.float32)
+    index.build(options, pycolmap.FeatureDescriptorsFloat(pycolmap.FeatureExtractorType.SIFT,
+                                                          descriptors))
+    index.write(path)
+    return path
+
+
+def test_vocabulary_trees_are_read_before_use(tmp_path):
+    check_vocab_tree(write_vocab_tree(tmp_path / "tree.bin"))
+    legacy = tmp_path / "legacy.bin"
+    legacy.write_bytes(np.random.default_rng(1).bytes(5000))
+    with pytest.raises(ValueError, match="is not a vocabulary tree this pycolmap .* legacy flann"):
+        check_vocab_tree(legacy)
+
+
+def test_a_bad_vocabulary_tree_is_one_sentence_before_extraction(tmp_path):
+    images = tmp_path / "images"
+    images.mkdir()
+    rng = np.random.default_rng(0)
+    for k in range(3):
+        pixels = rng.integers(0, 256, (240, 320), dtype=np.uint8)
+        pycolmap.Bitmap.from_array(pixels).write(images / f"noise{k}.png")
+    tree = tmp_path / "tree.bin"
+    tree.write_bytes(b"not a tree")
+    output = tmp_path / "out"
+    run = subprocess.run([*COMMAND, "reconstruct", images, "--output_path", output,
+                          "--matcher", "vocabtree", "--vocab_tree_path", tree],
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 2, run.stderr
+    last = run.stderr.strip().splitlines()[-1]
+    assert last.startswith("colmap-sdr: error:") and "is not a vocabulary tree" in last
+    assert not (output / "database.db").exists()  # refused before extraction
