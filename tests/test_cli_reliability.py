@@ -170,3 +170,54 @@ def test_two_reconstruct_runs_give_the_same_cameras(tmp_path):
     assert seeded.returncode == 0
     report = json.loads((tmp_path / "c" / "report.json").read_text())
     assert report["inputs"]["options"]["mapper"]["random_seed"] == 7
+
+
+@pytest.mark.parametrize("damage", ["no keypoints", "keypoints cut short"])
+def test_matches_past_an_images_keypoints_are_one_sentence(mapper_project, tmp_path, damage):
+    import sqlite3
+
+    import numpy as np
+
+    from helpers import digest
+
+    database = mapper_project
+    with sqlite3.connect(database) as connection:
+        if damage == "no keypoints":
+            connection.execute("DELETE FROM keypoints WHERE image_id = 1")
+        else:
+            rows, cols, data = connection.execute(
+                "SELECT rows, cols, data FROM keypoints WHERE image_id = 2").fetchone()
+            kept = np.frombuffer(data, dtype=np.float32).reshape(rows, cols)[:5]
+            connection.execute("UPDATE keypoints SET rows = 5, data = ? WHERE image_id = 2",
+                               (kept.tobytes(),))
+    connection.close()
+    before = digest(database)
+    result = run(*mapper_args(database, tmp_path / "out"))
+    assert result.returncode == 2, result.stderr
+    one_sentence(result.stderr, "the database is inconsistent", "keypoints")
+    assert digest(database) == before
+
+
+@pytest.fixture
+def read_only_folder(tmp_path):
+    """A folder on a read-only bind mount (needs the rights to mount; skipped without them)."""
+    source, mount = tmp_path / "source", tmp_path / "read_only"
+    source.mkdir()
+    mount.mkdir()
+    bind = subprocess.run(["mount", "--bind", source, mount], capture_output=True)
+    if bind.returncode != 0:
+        pytest.skip("cannot bind-mount here (not root?)")
+    try:
+        if subprocess.run(["mount", "-o", "remount,bind,ro", mount], capture_output=True).returncode:
+            pytest.skip("cannot remount read-only here")
+        yield mount
+    finally:
+        subprocess.run(["umount", mount], capture_output=True)
+
+
+@pytest.mark.parametrize("where", [".", "out"])
+def test_a_read_only_output_is_one_sentence(mapper_project, read_only_folder, where):
+    output = read_only_folder / where
+    result = run(*mapper_args(mapper_project, output))
+    assert result.returncode == 2
+    one_sentence(result.stderr, "read-only file system")

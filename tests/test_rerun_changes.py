@@ -131,6 +131,35 @@ def test_a_database_without_its_record_is_refused_and_kept(built, images, tmp_pa
     assert rows(database) == before
 
 
+def test_single_camera_with_mixed_image_sizes_is_one_sentence(images, tmp_path):
+    folder = tmp_path / "images"
+    shutil.copytree(images, folder)
+    first = sorted(folder.iterdir())[0]
+    pixels = np.asarray(pycolmap.Bitmap.read(first, False).to_array())
+    pycolmap.Bitmap.from_array(pixels[:500, :700].copy()).write(folder / "zz_cropped.png")
+    with pytest.raises(ReconstructionError, match=r"--single_camera needs images of one size, "
+                       r"but 1 of the images \(e.g. zz_cropped.png, 700 x 500 px\) differ"):
+        build_database(folder, tmp_path / "database.db", ExtractionOptions(single_camera=True))
+
+
+def test_a_symlinked_models_folder_is_followed_and_kept(images, tmp_path):
+    """OUT/sparse a symbolic link (models on another disk): the models are written there, a
+    rerun with --overwrite replaces them, the link and the user's other files stay."""
+    target = tmp_path / "elsewhere"
+    target.mkdir()
+    (target / "keep.txt").write_text("mine")
+    output = tmp_path / "out"
+    output.mkdir()
+    (output / "sparse").symlink_to(target)
+    # The folder holds the link, so even the first run needs --overwrite.
+    for _ in range(2):
+        run = subprocess.run([*COMMAND, "reconstruct", images, "--output_path", output, "--overwrite"],
+                             capture_output=True, text=True, timeout=300)
+        assert run.returncode == 0, run.stderr
+        assert pycolmap.Reconstruction(target / "0").num_reg_images() == NUM_IMAGES
+    assert (output / "sparse").is_symlink() and (target / "keep.txt").read_text() == "mine"
+
+
 def test_a_failed_first_run_leaves_a_folder_the_same_command_accepts(tmp_path):
     # Three images of noise: extraction works, no pair verifies, the run fails after the
     # database was written.

@@ -154,6 +154,19 @@ def read_view_graph(database_path: str | Path, options: ViewGraphOptions | None 
     return graph
 
 
+def _check_match_indices(indices: np.ndarray, num_keypoints: int, name: str,
+                         pair: tuple[str, str]) -> None:
+    """Refuse matches that point past an image's keypoints (features changed after matching,
+    or a database written by hand): pycolmap's triangulation would read past the end too."""
+    if indices.size and (indices.min() < 0 or indices.max() >= num_keypoints):
+        bad = int(indices.max() if indices.max() >= num_keypoints else indices.min())
+        raise ReconstructionError(
+            f"the database is inconsistent: the verified pair {pair[0]} / {pair[1]} refers to "
+            f"keypoint {bad} of {name}, which has {num_keypoints} keypoints (were its features "
+            "changed after matching?); match it again"
+        )
+
+
 def _read(database: pycolmap.Database, options: ViewGraphOptions) -> ViewGraph:
     cameras = {camera.camera_id: camera for camera in database.read_all_cameras()}
     images = sorted(database.read_all_images(), key=lambda image: image.image_id)
@@ -197,6 +210,9 @@ def _read(database: pycolmap.Database, options: ViewGraphOptions) -> ViewGraph:
             swapped = True
         else:
             swapped = False
+        for node, column in ((i, 0), (j, 1)):
+            _check_match_indices(matches[:, column], points_of(node).shape[0], images[node].name,
+                                 (images[i].name, images[j].name))
         p1 = points_of(i)[matches[:, 0]]
         p2 = points_of(j)[matches[:, 1]]
         finite = np.all(np.isfinite(p1), axis=1) & np.all(np.isfinite(p2), axis=1)

@@ -25,7 +25,7 @@ import pycolmap
 from ..core.options import Options, check_bool, check_choice, check_number, check_positive
 from ..errors import ReconstructionError
 from .child import run_in_child
-from .images import IMAGE_SUFFIXES, ImageListing, check_image_count, list_images
+from .images import IMAGE_SUFFIXES, ImageListing, check_image_count, image_size_px, list_images
 from .output import active_log_base
 from .provenance import apply_changes, plan_changes, write_record
 
@@ -259,6 +259,8 @@ def build_database(
         if random_seed >= 0:
             number_in_name_order(database_path, new_names)
     extraction_s = time.perf_counter() - start
+    if new_names:
+        _check_extracted(image_path, database_path, new_names, extraction)
     logger.info("extraction of %d new images (%d reused) ... done in %.1f s",
                 len(new_names), len(image_names) - len(new_names), extraction_s)
     start = time.perf_counter()
@@ -292,6 +294,40 @@ def build_database(
             f"{matching.min_num_inliers} inliers; the images may not overlap"
         )
     return summary
+
+
+def _check_extracted(image_path, database_path: Path, names: list[str],
+                     extraction: ExtractionOptions) -> None:
+    """Say which of ``names`` pycolmap left out, and why where it is known.
+
+    pycolmap skips an image it cannot use with a line in its log only; with one camera for all
+    images (``single_camera``) that is every image whose size differs from the camera's.
+
+    Raises
+    ------
+    ReconstructionError
+        ``single_camera`` with images of another size than the shared camera.
+    """
+    held = database_image_names(database_path)
+    missing = [name for name in names if name not in held]
+    if not missing:
+        return
+    if extraction.single_camera and held:
+        with pycolmap.Database.open(database_path) as database:
+            camera = database.read_camera(next(iter(held.values())))
+        shared = (camera.width, camera.height)
+        sizes = {name: image_size_px(Path(image_path) / name) for name in missing}
+        other = [name for name in missing if sizes[name] != shared]
+        if other:
+            width, height = sizes[other[0]]
+            raise ReconstructionError(
+                f"--single_camera needs images of one size, but {len(other)} of the images "
+                f"(e.g. {other[0]}, {width} x {height} px) differ from the shared camera's "
+                f"{shared[0]} x {shared[1]} px; drop --single_camera or remove those images"
+            )
+    where = "pycolmap.log in the output folder" if active_log_base() else "pycolmap's log"
+    logger.warning("pycolmap extracted no features from %d of %d images (e.g. %s); %s says why",
+                   len(missing), len(names), missing[0], where)
 
 
 def _read_vocab_tree(path: str) -> tuple[int, int]:

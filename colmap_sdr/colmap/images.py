@@ -86,6 +86,16 @@ def _decodes(path: Path) -> bool:
     return data.size > 0 and cv2.imdecode(data, cv2.IMREAD_REDUCED_GRAYSCALE_8) is not None
 
 
+def image_size_px(path: str | Path) -> tuple[int, int]:
+    """Width and height of an image file (a full decode; for the few images that need it)."""
+    import cv2
+
+    image = cv2.imdecode(np.fromfile(path, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise ReconstructionError(f"{path} cannot be decoded (corrupt or unsupported)")
+    return int(image.shape[1]), int(image.shape[0])
+
+
 def check_image_count(count: int, image_path: str | Path, min_num_images: int) -> int:
     """The least number of images the mapper needs; raises when ``count`` is below it."""
     min_images = max(3, min_num_images)

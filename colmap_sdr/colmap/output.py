@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 
@@ -224,9 +225,10 @@ def previous_outputs(folder: Path, *, model_folders: str = "sparse") -> list[Pat
                 f"{manifest} is damaged, so colmap-sdr cannot tell its own files from yours; "
                 "remove the old results by hand or choose another output folder"
             ) from None
-        files = [folder / name for name in names if isinstance(name, str)]
-        # A hand-edited manifest may not point outside the folder.
-        return [f for f in files if folder.resolve() in f.resolve().parents or f.is_symlink()]
+        # A hand-edited manifest may not point outside the folder ("..", absolute paths); a
+        # symbolic link in it (OUT/sparse on another disk) is followed, as writing followed it.
+        return [folder / name for name in names
+                if isinstance(name, str) and _lexically_inside(name)]
     try:
         report = json.loads((folder / "report.json").read_text())
         num_models = int(report["mapper"]["num_models"]) if "colmap_sdr_version" in report else 0
@@ -236,6 +238,11 @@ def previous_outputs(folder: Path, *, model_folders: str = "sparse") -> list[Pat
     files = [folder / name for name in REPORT_ENTRIES]
     files += [root / str(k) / name for k in range(num_models) for name in sorted(MODEL_FILES)]
     return [f for f in files if f.is_file()]
+
+
+def _lexically_inside(name: str) -> bool:
+    parts = Path(name).parts
+    return bool(parts) and not Path(name).is_absolute() and ".." not in parts
 
 
 def replace_previous_outputs(folder: Path, *, model_folders: str = "sparse") -> int:
@@ -252,7 +259,8 @@ def replace_previous_outputs(folder: Path, *, model_folders: str = "sparse") -> 
             path.unlink()
     for parent in sorted({p.parent for p in files}, key=lambda p: len(p.parts), reverse=True):
         while parent != folder and folder in parent.parents:
-            if not parent.is_dir() or any(parent.iterdir()):
+            # A symbolic link (OUT/sparse elsewhere) stays, as does a folder with content.
+            if parent.is_symlink() or not parent.is_dir() or any(parent.iterdir()):
                 break
             parent.rmdir()
             parent = parent.parent
@@ -268,7 +276,10 @@ def replace_previous_outputs(folder: Path, *, model_folders: str = "sparse") -> 
 
 def write_manifest(folder: Path, files: Iterable[Path]) -> Path:
     """Record the files this run wrote in ``folder`` (paths relative to it)."""
-    names = sorted({Path(f).resolve().relative_to(folder.resolve()).as_posix() for f in files})
+    # Lexical paths, not resolved ones: a file written through a symbolic link in the folder is
+    # listed by its path in the folder.
+    base = os.path.abspath(folder)
+    names = sorted({Path(os.path.relpath(os.path.abspath(f), base)).as_posix() for f in files})
     path = folder / MANIFEST_NAME
     path.write_text(json.dumps({"files": names}, indent=1) + "\n")
     # The run is complete: its folder now needs --overwrite again.
