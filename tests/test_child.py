@@ -91,3 +91,30 @@ def test_a_bad_vocabulary_tree_is_one_sentence_before_extraction(tmp_path):
     last = run.stderr.strip().splitlines()[-1]
     assert last.startswith("colmap-sdr: error:") and "is not a vocabulary tree" in last
     assert not (output / "database.db").exists()  # refused before extraction
+
+
+@pytest.mark.parametrize(("signum", "expected"), [(signal.SIGINT, KeyboardInterrupt),
+                                                  (signal.SIGTERM, LookupError)])
+def test_a_signal_swallowed_inside_the_block_is_delivered_after_it(signum, expected):
+    """A call that catches the exception the signal raised (as pycolmap's bundle adjustment
+    did) does not lose the signal: the previous handler gets it when the block ends."""
+    from colmap_sdr.colmap.child import signals_kept
+
+    def on_sigterm(number, frame):
+        raise LookupError("terminated")
+
+    previous = signal.signal(signal.SIGTERM, on_sigterm)
+    went_on = []
+    try:
+        with pytest.raises(expected):
+            with signals_kept():
+                try:
+                    signal.raise_signal(signum)
+                    time.sleep(0.1)
+                except KeyboardInterrupt:
+                    pass  # swallowed, as inside pycolmap
+                went_on.append(True)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    assert went_on == [True]
+    assert signal.getsignal(signal.SIGTERM) is previous

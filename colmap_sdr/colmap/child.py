@@ -1,5 +1,6 @@
-"""pycolmap's long C++ calls (extraction, matching) in a child process, so that Ctrl-C and SIGTERM
-stop them within a second and a crash in C++ (SIGABRT on a bad file) becomes one sentence.
+"""pycolmap's long C++ calls and signals: extraction and matching in a child process, so that
+Ctrl-C and SIGTERM stop them within a second and a crash in C++ (SIGABRT on a bad file) becomes
+one sentence; bundle adjustment in this process with the signal kept (:func:`signals_kept`).
 
 A signal reaches Python only when the C++ call it interrupts returns: extraction or matching
 would run to its end (tens of seconds to hours) after Ctrl-C. Here the parent waits for the
@@ -17,11 +18,13 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import pickle
 import signal
 import subprocess
 import sys
-from collections.abc import Callable
+import threading
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -63,6 +66,55 @@ def child_main(request_path: str, result_path: str) -> None:
     except Exception:  # noqa: BLE001 - an exception or result that does not pickle
         payload = pickle.dumps((False, RuntimeError(f"{type(outcome[1]).__name__}: {outcome[1]}")))
     Path(result_path).write_bytes(payload)
+
+
+@contextlib.contextmanager
+def signals_kept() -> Iterator[None]:
+    """Deliver a Ctrl-C or SIGTERM that arrives during the block once it ends, even if a
+    pycolmap call in it swallowed the exception.
+
+    A signal that arrives while pycolmap's bundle adjustment runs is handled when the solve
+    returns (measured on dino: a 46 s round ran to its end), and the exception raised then did
+    not always come out of the call: the caller went on to the next round, Ctrl-C was lost. Here
+    the signal is recorded, and the handler installed before is called with it as the block
+    ends (a ``KeyboardInterrupt``, the CLI's SIGTERM exception). Outside the main thread
+    signals cannot be handled and the block runs as it is.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    received: list[int] = []
+    # An ignored signal stays ignored (SIGINT in a background job of a script).
+    previous = {s: h for s in (signal.SIGINT, signal.SIGTERM)
+                if (h := signal.getsignal(s)) != signal.SIG_IGN}
+
+    def record(signum: int, frame: object) -> None:
+        received.append(signum)
+        raise KeyboardInterrupt  # what stops pycolmap's solver at its next check
+
+    for signum in previous:
+        signal.signal(signum, record)
+    try:
+        yield
+    except KeyboardInterrupt:
+        if not received:
+            raise
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+    if received:
+        _deliver(received[0], previous[received[0]])
+
+
+def _deliver(signum: int, handler: Any) -> None:
+    """Act on ``signum`` as ``handler`` (what ``signal.getsignal`` returned) would have."""
+    if callable(handler):
+        handler(signum, None)
+    elif handler == signal.SIG_DFL:
+        if signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        signal.signal(signum, signal.SIG_DFL)
+        os.kill(os.getpid(), signum)
 
 
 def _cause(returncode: int) -> str:

@@ -25,6 +25,7 @@ import numpy as np
 import pycolmap
 from tqdm import tqdm
 
+from .child import signals_kept
 from .database import copy_database, scratch_directory
 
 if TYPE_CHECKING:
@@ -184,7 +185,9 @@ def triangulate_and_refine(
     with timer("bundle_adjustment"):
         for round_index in _progress(range(options.ba_refinements), desc="bundle adjustment"):
             before = reconstruction.compute_num_observations()
-            if not mapper.adjust_global_bundle(mapper_options, ba_options):
+            with signals_kept():
+                converged = mapper.adjust_global_bundle(mapper_options, ba_options)
+            if not converged:
                 logger.warning("bundle adjustment round %d did not converge", round_index + 1)
             reconstruction.normalize()
             changed = mapper.complete_and_merge_tracks(triangulator)
@@ -202,7 +205,8 @@ def triangulate_and_refine(
             if options.ba_refinements:
                 # The last round's filtering and new tracks moved the minimum: polish, so that
                 # the reported errors are of a bundle-adjusted model.
-                mapper.adjust_global_bundle(mapper_options, ba_options)
+                with signals_kept():
+                    mapper.adjust_global_bundle(mapper_options, ba_options)
                 mapper.filter_points(mapper_options)
         mapper.filter_frames(mapper_options)
         reconstruction.normalize()
