@@ -1,0 +1,418 @@
+"""Our mapper, GLOMAP and COLMAP's incremental mapper on the real collections (issue 12).
+
+One database per set is built once and cached in ``data/<set>/database.db`` (``data/`` is
+git-ignored): SIFT, two-view verification with relative poses, random_seed 0.
+
+============================  ==================================  ========================
+set                           intrinsics                          matching
+============================  ==================================  ========================
+``templeSparseRing``          one PINHOLE camera, K of *_par.txt  exhaustive
+``templeSparseRing-noK``      COLMAP's default (SIMPLE_RADIAL,    exhaustive
+                              one camera per image, no params)
+``fountain-P11``              one PINHOLE camera, images/K.txt    exhaustive
+``Herz-Jesus-P25``            one PINHOLE camera, images/K.txt    exhaustive
+``kitti-clip_1``              one PINHOLE camera, calib.txt P0    sequential (overlap 10)
+``dino``                      one PINHOLE camera, K of *_par.txt  exhaustive
+============================  ==================================  ========================
+
+(the Strecha databases are ``scripts/build_strecha_database.py``'s). Each mapper --
+``colmap_sdr.pipeline.mapper.run_mapper`` + ``write_models`` (= ``colmap_sdr.global_mapping``),
+``pycolmap.global_mapping`` (GLOMAP) and ``pycolmap.incremental_mapping`` -- runs in a child
+process on its own snapshot of the database in a temporary folder, with default options,
+random_seed 0 and the same number of threads; only the mapper call (models written included) is
+timed. A mapper that raises or crashes becomes a row "failed: ...".
+
+Measured per run: registered images (largest model / all models / images of the set), number of
+models, median and max camera-centre error and median rotation error after the least-squares
+similarity of the largest model's registered centres to the ground truth
+(``colmap_sdr.evaluation.evaluate.evaluate_reconstruction``), and the mapper's wall time. KITTI's
+ground truth is ``poses.txt`` (camera-to-world [R | C] per frame); Middlebury's the *_par.txt
+cameras, Strecha's the gt_dense_cameras.
+
+Usage, from the repository root (under the shared benchmark lock)::
+
+    flock /tmp/colmap_sdr_bench.lock python scripts/bench_real.py    # everything, BENCHMARKS.md
+    python scripts/bench_real.py --sets templeSparseRing dino --mappers ours glomap --no_write
+    python scripts/bench_real.py --rebuild --sets kitti-clip_1    # rebuild that database
+
+The BENCHMARKS.md section "Real collections (issue 12)" is rewritten after every set, so an
+interrupted run keeps the sets it finished.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing
+import os
+import shutil
+import sqlite3
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _benchmarks import markdown_table, write_section  # noqa: E402
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+DATASETS = REPO_ROOT.parent / "shared" / "datasets"
+MAPPERS = ("ours", "glomap", "incremental")
+MAPPER_LABELS = {"ours": "colmap-sdr", "glomap": "pycolmap.global_mapping (GLOMAP)",
+                 "incremental": "pycolmap.incremental_mapping"}
+
+
+@dataclass(frozen=True)
+class SetSpec:
+    """One benchmark set: where its images and ground truth are and how its database is built."""
+
+    name: str
+    folder: Path  # dataset folder; the set is skipped when it is missing
+    images: Path
+    kind: str  # "strecha", "middlebury", "middlebury-noK" or "kitti"
+
+
+SETS = {s.name: s for s in (
+    SetSpec("templeSparseRing", DATASETS / "middlebury/templeSparseRing",
+            DATASETS / "middlebury/templeSparseRing", "middlebury"),
+    SetSpec("templeSparseRing-noK", DATASETS / "middlebury/templeSparseRing",
+            DATASETS / "middlebury/templeSparseRing", "middlebury-noK"),
+    SetSpec("fountain-P11", DATASETS / "strecha/fountain-P11",
+            DATASETS / "strecha/fountain-P11/images", "strecha"),
+    SetSpec("Herz-Jesus-P25", DATASETS / "strecha/Herz-Jesus-P25",
+            DATASETS / "strecha/Herz-Jesus-P25/images", "strecha"),
+    SetSpec("kitti-clip_1", DATASETS / "kitti/clip_1", DATASETS / "kitti/clip_1/image_l", "kitti"),
+    SetSpec("dino", DATASETS / "middlebury/dino", DATASETS / "middlebury/dino", "middlebury"),
+)}
+
+
+def middlebury_pinhole(folder: Path) -> str:
+    """The one PINHOLE camera ``fx,fy,cx,cy`` of a Middlebury set, checked shared by all images.
+
+    Parameters
+    ----------
+    folder : Path
+        Set folder holding exactly one ``*_par.txt``.
+
+    Returns
+    -------
+    str
+        COLMAP's comma-separated parameter list.
+
+    Raises
+    ------
+    ValueError
+        The images do not share one K, or K has skew.
+    """
+    (par,) = sorted(folder.glob("*_par.txt"))
+    ks = {tuple(line.split()[1:10]) for line in par.read_text().splitlines()[1:] if line.strip()}
+    if len(ks) != 1:
+        raise ValueError(f"{par} holds {len(ks)} different K; one shared camera is needed")
+    k = np.array(ks.pop(), dtype=np.float64).reshape(3, 3)
+    if k[0, 1] != 0:
+        raise ValueError(f"{par}: K has skew {k[0, 1]}, which PINHOLE cannot hold")
+    return ",".join(f"{v:g}" for v in (k[0, 0], k[1, 1], k[0, 2], k[1, 2]))
+
+
+def kitti_pinhole(folder: Path) -> str:
+    """PINHOLE ``fx,fy,cx,cy`` of the left camera from the first line (P0) of ``calib.txt``."""
+    p0 = np.array((folder / "calib.txt").read_text().split("\n")[0].split()[-12:], dtype=np.float64)
+    return ",".join(f"{v:g}" for v in (p0[0], p0[5], p0[2], p0[6]))
+
+
+def build_database(spec: SetSpec, output: Path, threads: int) -> None:
+    """Build the database of ``spec`` into ``output`` (via a temporary folder, renamed when done).
+
+    Parameters
+    ----------
+    spec : SetSpec
+    output : Path
+        ``data/<set>/database.db``.
+    threads : int
+        Extraction and matching threads.
+    """
+    from colmap_sdr.colmap.features import ExtractionOptions, MatchingOptions
+    from colmap_sdr.colmap.features import build_database as build
+
+    building = output.parent / ".building"
+    shutil.rmtree(building, ignore_errors=True)
+    building.mkdir(parents=True)
+    partial = building / "database.db"
+    if spec.kind == "strecha":
+        from build_strecha_database import build_database as build_strecha
+        build_strecha(spec.folder, partial)
+    else:
+        camera = {"camera_model": "PINHOLE", "single_camera": True}
+        if spec.kind == "middlebury":
+            camera["camera_params"] = middlebury_pinhole(spec.folder)
+        elif spec.kind == "kitti":
+            camera["camera_params"] = kitti_pinhole(spec.folder)
+        else:  # unknown intrinsics: COLMAP's defaults
+            camera = {}
+        matcher = "sequential" if spec.kind == "kitti" else "exhaustive"
+        build(spec.images, partial,
+              ExtractionOptions(**camera, num_threads=threads, device="cpu"),
+              MatchingOptions(matcher=matcher, num_threads=threads, device="cpu"), random_seed=0)
+    partial.replace(output)
+    shutil.rmtree(building, ignore_errors=True)
+
+
+def load_ground_truth(spec: SetSpec):
+    """Reference cameras (``CameraPoses``) of a set.
+
+    KITTI's ``poses.txt`` gives the camera-to-world ``[R | C]`` of each frame of ``image_l``
+    (sorted by name); COLMAP's ``cam_from_world`` is ``(R^T, -R^T C)``.
+    """
+    from colmap_sdr.core.so3 import project_to_so3
+    from colmap_sdr.evaluation.evaluate import CameraPoses, load_reference
+
+    if spec.kind != "kitti":
+        return load_reference(spec.folder)
+    names = sorted(p.name for p in spec.images.iterdir() if p.suffix.lower() == ".png")
+    rows = np.loadtxt(spec.folder / "poses.txt").reshape(-1, 3, 4)
+    if len(rows) != len(names):
+        raise ValueError(f"poses.txt holds {len(rows)} poses for {len(names)} images")
+    poses = {}
+    for name, pose in zip(names, rows):
+        rotation = project_to_so3(pose[:, :3].T)
+        poses[name] = (rotation, -rotation @ pose[:, 3])
+    return CameraPoses.from_poses(poses)
+
+
+def snapshot(database: Path, copy: Path) -> None:
+    """A consistent copy of a SQLite database (the backup API), even while another reads it."""
+    with sqlite3.connect(f"file:{database}?mode=ro", uri=True) as source, \
+            sqlite3.connect(copy) as target:
+        source.backup(target)
+    source.close()
+    target.close()
+
+
+def run_one(mapper: str, database: str, images: str, output: str, threads: int, queue) -> None:
+    """Child process: run one mapper, write its models to ``output/<k>``, report the seconds.
+
+    Puts ``("ok", seconds)`` or ``("failed", one line)`` on ``queue``.
+    """
+    try:
+        import pycolmap
+        pycolmap.logging.minloglevel = 1  # warnings and errors only
+        if mapper == "ours":
+            from colmap_sdr.colmap.output import write_models
+            from colmap_sdr.pipeline.mapper import run_mapper
+            from colmap_sdr.pipeline.options import MapperOptions
+            options = MapperOptions(num_threads=threads, random_seed=0)
+            start = time.perf_counter()
+            write_models(run_mapper(database, images, options).reconstructions, output)
+        else:
+            options = (pycolmap.GlobalPipelineOptions() if mapper == "glomap"
+                       else pycolmap.IncrementalPipelineOptions())
+            options.random_seed = 0
+            options.num_threads = threads
+            call = pycolmap.global_mapping if mapper == "glomap" else pycolmap.incremental_mapping
+            start = time.perf_counter()
+            call(database, images, output, options)
+        queue.put(("ok", time.perf_counter() - start))
+    except BaseException as exc:  # noqa: BLE001 - every failure becomes a row
+        text = (str(exc).strip().splitlines() or [""])[0]
+        queue.put(("failed", f"{type(exc).__name__}: {text}"[:160]))
+
+
+def run_mapper_on_copy(mapper: str, database: Path, images: Path, work: Path,
+                       threads: int) -> tuple[list, float | None, str]:
+    """Run ``mapper`` in a child process on a private copy of ``database``.
+
+    Returns
+    -------
+    models : list of pycolmap.Reconstruction
+        Largest first.
+    seconds : float or None
+        Wall time of the mapper call; None when it failed.
+    failure : str
+        Empty, or one line saying why it failed.
+    """
+    import pycolmap
+
+    folder = work / mapper
+    output = folder / "sparse"
+    output.mkdir(parents=True)
+    snapshot(database, folder / "database.db")
+    context = multiprocessing.get_context("spawn")
+    queue = context.Queue()
+    child = context.Process(target=run_one, args=(mapper, str(folder / "database.db"),
+                                                  str(images), str(output), threads, queue))
+    child.start()
+    status = None
+    while status is None:
+        try:
+            status = queue.get(timeout=5)
+        except Exception:  # queue.Empty: still running, unless the child died
+            if not child.is_alive():
+                status = ("failed", f"child process exited with code {child.exitcode}")
+    child.join()
+    if status[0] == "failed":
+        return [], None, status[1]
+    folders = [p for p in output.iterdir() if p.is_dir() and p.name.isdigit()]
+    models = [pycolmap.Reconstruction(p) for p in folders]
+    models.sort(key=lambda r: r.num_reg_images(), reverse=True)
+    return models, status[1], ""
+
+
+@dataclass
+class Run:
+    """One mapper on one set: the numbers of the table."""
+
+    set_name: str
+    mapper: str
+    num_images: int
+    largest: int = 0
+    all_models: int = 0
+    models: int = 0
+    median_m: float = float("nan")
+    max_m: float = float("nan")
+    rotation_deg: float = float("nan")
+    seconds: float | None = None
+    failure: str = ""
+
+
+def bench_set(spec: SetSpec, mappers: list[str], threads: int, rebuild: bool) -> list[Run]:
+    """Build (or reuse) the database of ``spec`` and run and evaluate every mapper on it."""
+    from colmap_sdr.evaluation.evaluate import evaluate_reconstruction
+
+    database = REPO_ROOT / "data" / spec.name / "database.db"
+    if rebuild or not database.exists():
+        database.parent.mkdir(parents=True, exist_ok=True)
+        print(f"{spec.name}: building {database} ...", flush=True)
+        start = time.perf_counter()
+        build_database(spec, database, threads)
+        print(f"{spec.name}: database built in {time.perf_counter() - start:.0f} s", flush=True)
+    reference = load_ground_truth(spec)
+    runs = []
+    with tempfile.TemporaryDirectory(prefix=f"bench_real_{spec.name}_") as work:
+        for mapper in mappers:
+            run = Run(spec.name, mapper, len(reference))
+            print(f"{spec.name}: {mapper} ...", flush=True)
+            try:
+                models, run.seconds, run.failure = run_mapper_on_copy(
+                    mapper, database, spec.images, Path(work), threads)
+                run.models = len(models)
+                if models:
+                    run.largest = models[0].num_reg_images()
+                    run.all_models = sum(m.num_reg_images() for m in models)
+                    e = evaluate_reconstruction(models[0], reference)
+                    run.median_m, run.max_m = e.median_centre_error_m, e.max_centre_error_m
+                    run.rotation_deg = e.median_rotation_error_deg
+                elif not run.failure:
+                    run.failure = "no model"
+            except Exception as exc:  # noqa: BLE001 - one failed run is a row, not a crash
+                run.failure = f"{type(exc).__name__}: {(str(exc).splitlines() or [''])[0]}"[:160]
+            print(f"{spec.name}: {mapper}: {row(run)}", flush=True)
+            runs.append(run)
+    return runs
+
+
+def row(run: Run) -> list[object]:
+    """The table row of one run."""
+    seconds = "" if run.seconds is None else f"{run.seconds:.1f}"
+    if run.failure:
+        return [run.set_name, MAPPER_LABELS[run.mapper], f"failed: {run.failure}",
+                run.models or "", "", "", "", seconds]
+    return [run.set_name, MAPPER_LABELS[run.mapper],
+            f"{run.largest} / {run.all_models} / {run.num_images}", run.models,
+            f"{run.median_m:.3g}", f"{run.max_m:.3g}", f"{run.rotation_deg:.3g}", seconds]
+
+
+def verdicts(runs: list[Run]) -> list[str]:
+    """The issue's targets for our mapper against GLOMAP on one set, with the numbers."""
+    by = {r.mapper: r for r in runs}
+    ours, glomap = by.get("ours"), by.get("glomap")
+    if ours is None:
+        return []
+    name = ours.set_name
+    lines = []
+    if name == "dino" and not ours.failure:
+        ok = ours.rotation_deg <= 0.3
+        lines.append(f"{name}: median rotation error <= 0.3 deg: {'met' if ok else 'NOT met'} "
+                     f"({ours.rotation_deg:.3g} deg)")
+    if glomap is None or glomap.failure:
+        return lines + [f"{name}: no GLOMAP run to compare with"
+                        + (f" ({glomap.failure})" if glomap else "")]
+    if ours.failure:
+        return lines + [f"{name}: our mapper failed ({ours.failure}); GLOMAP registered "
+                        f"{glomap.largest} in {glomap.models} model(s)"]
+    ok = ours.largest >= glomap.largest and (glomap.models != 1 or ours.models == 1)
+    lines.append(f"{name}: registered at least GLOMAP's, one model where it has one: "
+                 f"{'met' if ok else 'NOT met'} (ours {ours.largest} in {ours.models} model(s), "
+                 f"GLOMAP {glomap.largest} in {glomap.models})")
+    ok = ours.median_m <= glomap.median_m
+    lines.append(f"{name}: median centre error no worse than GLOMAP's: {'met' if ok else 'NOT met'} "
+                 f"({ours.median_m:.3g} vs {glomap.median_m:.3g})")
+    ok = ours.seconds <= glomap.seconds
+    lines.append(f"{name}: mapper time no more than GLOMAP's: {'met' if ok else 'NOT met'} "
+                 f"({ours.seconds:.1f} s vs {glomap.seconds:.1f} s)")
+    return lines
+
+
+def report(all_runs: list[Run], skipped: list[str], pending: list[str], threads: int) -> str:
+    """The BENCHMARKS.md section body: what was run, the table and the targets."""
+    header = ["set", "mapper", "registered (largest / all models / images)", "models",
+              "centre err median", "centre err max", "rot err median deg", "mapper s"]
+    checks = []
+    for name in dict.fromkeys(r.set_name for r in all_runs):
+        checks += verdicts([r for r in all_runs if r.set_name == name])
+    notes = [f"- skipped: {s}" for s in skipped]
+    if pending:
+        notes.append("- not run (the run stopped before them): " + ", ".join(pending))
+    return (
+        "One database per set (`data/<set>/database.db`, SIFT, verified relative poses, "
+        "random_seed 0; known intrinsics as one shared PINHOLE camera, except "
+        "templeSparseRing-noK: COLMAP's default camera, one per image, no parameters; KITTI "
+        "matched sequentially, the others exhaustively). Every mapper ran in a child process "
+        f"on its own copy, default options, random_seed 0, {threads} threads; mapper seconds "
+        "exclude the database build and include writing the models. Errors of the largest "
+        "model after the least-squares similarity of its registered centres to the ground "
+        "truth, in metres (Strecha, KITTI: scenes of tens of metres; Middlebury: an object of "
+        "about 10 cm); rotation errors in the aligned frame. One run each, on a machine shared "
+        "with other jobs, so the seconds are noisy.\n\n"
+        + markdown_table(header, [row(r) for r in all_runs])
+        + "\n\nTargets of issue 12 (ours against GLOMAP):\n\n"
+        + "\n".join(f"- {line}" for line in checks)
+        + ("\n\n" + "\n".join(notes) if notes else "")
+    )
+
+
+def main() -> None:
+    """Parse the options, run the sets in order and write the section after each one."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--sets", nargs="+", default=list(SETS), choices=list(SETS))
+    parser.add_argument("--mappers", nargs="+", default=list(MAPPERS), choices=MAPPERS)
+    parser.add_argument("--rebuild", action="store_true", help="rebuild the sets' databases")
+    parser.add_argument("--num_threads", type=int, default=os.cpu_count(),
+                        help="threads of every mapper and of the database builds")
+    parser.add_argument("--no_write", action="store_true", help="print only, leave BENCHMARKS.md")
+    args = parser.parse_args()
+    import pycolmap
+    pycolmap.logging.minloglevel = 1
+
+    all_runs, skipped = [], []
+    for k, name in enumerate(args.sets):
+        spec = SETS[name]
+        if not spec.folder.is_dir():
+            print(f"{name}: skipped, no dataset folder at {spec.folder}", flush=True)
+            skipped.append(f"{name} (no dataset folder at {spec.folder})")
+            continue
+        try:
+            all_runs += bench_set(spec, args.mappers, args.num_threads, args.rebuild)
+        except Exception as exc:  # noqa: BLE001 - a set whose database or truth fails is skipped
+            line = f"{type(exc).__name__}: {(str(exc).splitlines() or [''])[0]}"
+            print(f"{name}: skipped, {line}", flush=True)
+            skipped.append(f"{name} ({line})")
+        body = report(all_runs, skipped, args.sets[k + 1:], args.num_threads)
+        if not args.no_write:
+            write_section("real-collections", "Real collections (issue 12)", body)
+    print(body)
+
+
+if __name__ == "__main__":
+    main()
