@@ -7,15 +7,22 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from colmap_sdr.core.status import Status
+from colmap_sdr.motion import evm
 from colmap_sdr.motion import rotations as rot
 from colmap_sdr.motion.rotations import (
     OutlierRule,
     RotationOptions,
+    RotationRefineOptions,
     RotationStop,
     aligned_rotation_errors_deg,
     eigenvector_method,
     estimate_rotations,
 )
+
+
+# The seed's single EVM pass (its reference [3]), without the robust refinement.
+NO_REFINE = RotationRefineOptions(enabled=False)
+SINGLE_PASS = RotationOptions(max_iterations=1, refine=NO_REFINE)
 
 
 def random_graph(rng: np.random.Generator, n: int, m: int) -> np.ndarray:
@@ -96,14 +103,17 @@ def test_noisy_measurements_within_noise(rng):
     "options",
     [
         RotationOptions(),
-        RotationOptions(outlier_rule=OutlierRule.FRACTION, outlier_fraction=0.1),
-        RotationOptions(outlier_rule=OutlierRule.THRESHOLD, max_consistency_error_deg=15.0),
+        RotationOptions(refine=NO_REFINE),
+        RotationOptions(outlier_rule=OutlierRule.MEAN_STD, refine=NO_REFINE),
+        RotationOptions(outlier_rule=OutlierRule.FRACTION, outlier_fraction=0.1, refine=NO_REFINE),
+        RotationOptions(outlier_rule=OutlierRule.THRESHOLD, max_consistency_error_deg=15.0,
+                        refine=NO_REFINE),
     ],
-    ids=["mean_std", "fraction", "threshold"],
+    ids=["default", "robust_rule", "mean_std", "fraction", "threshold"],
 )
 def test_iterative_evm_removes_outliers_and_beats_single_pass(rng, options):
     truth, edges, relative, outliers = corrupted_problem(rng)
-    single = estimate_rotations(truth.shape[0], edges, relative, RotationOptions(max_iterations=1))
+    single = estimate_rotations(truth.shape[0], edges, relative, SINGLE_PASS)
     robust = estimate_rotations(truth.shape[0], edges, relative, options)
     assert robust.status is Status.SOLVED and robust.stop_reason is RotationStop.CONVERGED
     assert robust.iterations > 1
@@ -134,7 +144,7 @@ def test_aligned_errors_remove_the_gauge(rng):
 
 def test_history_records_each_pass(rng):
     truth, edges, relative, outliers = corrupted_problem(rng)
-    result = estimate_rotations(truth.shape[0], edges, relative)
+    result = estimate_rotations(truth.shape[0], edges, relative, RotationOptions(refine=NO_REFINE))
     assert len(result.history) == result.iterations
     assert result.history[0].num_edges == edges.shape[0]
     assert result.history[-1].num_edges == result.inlier_edges.size
@@ -168,7 +178,7 @@ def test_sparse_and_dense_eigensolvers_agree(rng, monkeypatch):
     edges = random_graph(rng, n, 1500)
     relative = perturb(rng, relative_of(truth, edges), 2.0)
     sparse, sparse_values = eigenvector_method(n, edges, relative)
-    monkeypatch.setattr(rot, "_DENSE_EIGEN_MAX_SIZE", 10 * n)
+    monkeypatch.setattr(evm, "_DENSE_EIGEN_MAX_SIZE", 10 * n)
     dense, dense_values = eigenvector_method(n, edges, relative)
     np.testing.assert_allclose(sparse_values, dense_values, atol=1e-8)
     assert aligned_errors_deg(sparse, dense, np.arange(n)).max() < 1e-5
@@ -211,6 +221,9 @@ def test_bad_input_raises(edges, relative, message):
         {"max_removed_fraction": 1.0},
         {"outlier_rule": "mean_std"},
         {"min_outlier_error_deg": -1.0},
+        {"num_mad": 0.0},
+        {"max_pass_removed_fraction": 0.0},
+        {"max_pass_removed_fraction": 1.5},
     ],
 )
 def test_bad_options_raise(kwargs):

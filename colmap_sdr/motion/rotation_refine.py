@@ -56,20 +56,33 @@ class RotationRefineOptions(Options):
     # Run the refinement (False returns the EVM's rotations and inlier edges as they are).
     enabled: bool = True
     loss: RobustLoss = RobustLoss.GEMAN_MCCLURE
-    # Scale s of the loss: residuals well below it weigh about 1. 5 degrees is the value
-    # Chatterjee & Govindu's code and GLOMAP use; relative rotations of real pairs are off by a
-    # few degrees, so a smaller scale would start treating the clean edges as outliers.
-    loss_scale_deg: float = 5.0
+    # Scale s of the loss (residuals well below it weigh about 1), fixed; None ties it to the
+    # noise: noise_scale_multiple times the noise level read off the starting residuals of
+    # the EVM's inlier edges (below). A fixed scale near the noise level down-weights the
+    # clean tail (5 degrees, GLOMAP's value, raised the error of a 5-degree-noise synthetic
+    # graph from 1.47 to 1.95 degrees after the EVM).
+    loss_scale_deg: float | None = None
+    # With loss_scale_deg None: s = this multiple of the per-axis noise level sigma, estimated
+    # as median residual angle / 1.538 (the median of the angle of an isotropic Gaussian
+    # rotation vector with per-axis deviation sigma); about Tukey's 95 %-efficiency constant.
+    noise_scale_multiple: float = 4.0
+    # ... and never below this angle, so a nearly exact start still has a working loss.
+    min_loss_scale_deg: float = 0.5
     # L_HALF: residuals below this angle weigh as this angle does (its weight has a pole at 0).
     min_residual_deg: float = 0.01
     max_iterations: int = 100
-    # Converged when no rotation moves by more than this angle in one iteration.
-    step_tolerance_deg: float = 1e-4
+    # Converged when the root mean square of the cameras' update angles of one iteration is
+    # below this angle (Theia and GLOMAP test an average step of 1e-3 rad, 0.057 deg; a few
+    # cameras far off the others keep moving by tenths of a degree for dozens of iterations
+    # on a noisy graph, which a maximum would wait for).
+    step_tolerance_deg: float = 1e-3
 
     def __post_init__(self) -> None:
         check_bool(self, "enabled")
         check_enum(self, "loss", RobustLoss, values=False)
-        check_positive(self, "loss_scale_deg", "min_residual_deg", "step_tolerance_deg")
+        check_number(self, "loss_scale_deg", low=0, low_open=True, optional=True)
+        check_positive(self, "noise_scale_multiple", "min_loss_scale_deg", "min_residual_deg",
+                       "step_tolerance_deg")
         check_number(self, "max_iterations", low=1, integer=True)
 
 
@@ -82,7 +95,8 @@ class RefineResult:
     weights: np.ndarray  # (m,) IRLS weight of every edge at the last iteration
     iterations: int
     status: Status  # SOLVED when the step fell below step_tolerance_deg
-    last_step_deg: float  # largest rotation update of the last iteration
+    last_step_deg: float  # root mean square of the cameras' update angles, last iteration
+    loss_scale_deg: float  # the loss scale s used
 
 
 def robust_threshold_deg(errors_deg: np.ndarray, num_mad: float, floor_deg: float) -> float:
@@ -118,11 +132,46 @@ def residual_vectors(rotations: np.ndarray, edges: np.ndarray, relative: np.ndar
     """Rotation vectors (radians) of ``R_rel (R_j R_i^T)^T`` per edge, shape (m, 3)."""
     # R_rel (R_j R_i^T)^T = R_rel R_i R_j^T
     error = relative @ rotations[edges[:, 0]] @ np.swapaxes(rotations[edges[:, 1]], 1, 2)
-    return Rotation.from_matrix(error).as_rotvec()
+    # The logarithm from the skew part (sin(theta) times the axis) and the trace (cos(theta)):
+    # atan2 keeps small angles accurate; near 180 degrees the axis is poor, but an edge that far
+    # off weighs nothing under a robust loss. Five times faster than scipy's Rotation here.
+    skew = 0.5 * np.stack([error[:, 2, 1] - error[:, 1, 2], error[:, 0, 2] - error[:, 2, 0],
+                           error[:, 1, 0] - error[:, 0, 1]], axis=1)
+    sine = np.linalg.norm(skew, axis=1)
+    cosine = 0.5 * (np.trace(error, axis1=1, axis2=2) - 1.0)
+    angle = np.arctan2(sine, cosine)
+    factor = np.where(sine > 1e-12, angle / np.maximum(sine, 1e-300), 1.0)
+    return skew * factor[:, None]
 
 
-def _weights(angles_deg: np.ndarray, options: RotationRefineOptions) -> np.ndarray:
-    scale = options.loss_scale_deg
+# Median of the norm of a 3D Gaussian vector with unit per-axis deviation (chi with 3 degrees
+# of freedom): the angle of a rotation vector of per-axis noise sigma has median 1.538 sigma.
+_CHI3_MEDIAN = 1.5382
+
+
+def loss_scale_deg(residuals_deg: np.ndarray, options: RotationRefineOptions) -> float:
+    """The loss scale s: the fixed ``options.loss_scale_deg``, or one tied to the noise.
+
+    Parameters
+    ----------
+    residuals_deg : ndarray
+        Residual angles of edges believed clean (the EVM's inliers), in degrees.
+    options : RotationRefineOptions
+
+    Returns
+    -------
+    float
+        ``loss_scale_deg`` when set, else ``max(min_loss_scale_deg, noise_scale_multiple *
+        median(residuals_deg) / 1.538)``.
+    """
+    if options.loss_scale_deg is not None:
+        return float(options.loss_scale_deg)
+    sigma = float(np.median(residuals_deg)) / _CHI3_MEDIAN if np.size(residuals_deg) else 0.0
+    return max(options.min_loss_scale_deg, options.noise_scale_multiple * sigma)
+
+
+def _weights(angles_deg: np.ndarray, options: RotationRefineOptions, scale: float) -> np.ndarray:
+    """IRLS weight rho'(t) / t of each residual angle, normalised to 1 at t = 0 (GM)."""
     if options.loss is RobustLoss.GEMAN_MCCLURE:
         return (scale**2 / (angles_deg**2 + scale**2)) ** 2
     if options.loss is RobustLoss.L_HALF:
@@ -130,18 +179,54 @@ def _weights(angles_deg: np.ndarray, options: RotationRefineOptions) -> np.ndarr
     return np.ones_like(angles_deg)
 
 
-def _jacobian(rotations: np.ndarray, edges: np.ndarray, num_nodes: int) -> sp.csr_matrix:
-    """(3m x 3n) matrix of ``r_e ~ x_j - R_j R_i^T x_i`` for every edge e = (i, j)."""
-    m = edges.shape[0]
+def _weighted_step(rotations: np.ndarray, edges: np.ndarray, weights: np.ndarray,
+                   residual: np.ndarray, anchor: int) -> np.ndarray:
+    """argmin_x sum_e w_e ||x_j - M_e x_i - r_e||^2 with ``x_anchor = 0``, ``M_e = R_j R_i^T``.
+
+    The normal equations are assembled block by block: edge e = (i, j) adds ``w I`` to the
+    diagonal blocks of i and j (``M^T M = I``), ``-w M^T`` to block (i, j), ``-w M`` to block
+    (j, i), and ``-w M^T r`` and ``w r`` to the right-hand side. They are solved by conjugate
+    gradients: on a densely matched scene a sparse LU fills in (dino: 0.1 s a solve), while CG
+    with the diagonal preconditioner (the diagonal blocks are multiples of I: the weighted
+    degrees) needs a few dozen sparse products.
+    """
+    n = rotations.shape[0]
     i, j = edges[:, 0], edges[:, 1]
     adjoint = rotations[j] @ np.swapaxes(rotations[i], 1, 2)
     a, b = np.meshgrid(np.arange(3), np.arange(3), indexing="ij")
-    row_block = 3 * np.arange(m)[:, None, None] + a
-    rows = np.concatenate([(3 * np.arange(m)[:, None] + np.arange(3)).ravel(), row_block.ravel()])
-    cols = np.concatenate([(3 * j[:, None] + np.arange(3)).ravel(),
-                           (3 * i[:, None, None] + b).ravel()])
-    values = np.concatenate([np.ones(3 * m), -adjoint.ravel()])
-    return sp.csr_matrix((values, (rows, cols)), shape=(3 * m, 3 * num_nodes))
+    block_ij = -weights[:, None, None] * np.swapaxes(adjoint, 1, 2)
+    rows = np.concatenate([(3 * i[:, None, None] + a).ravel(), (3 * j[:, None, None] + a).ravel()])
+    cols = np.concatenate([(3 * j[:, None, None] + b).ravel(), (3 * i[:, None, None] + b).ravel()])
+    values = np.concatenate([block_ij.ravel(), np.swapaxes(block_ij, 1, 2).ravel()])
+    degree = np.bincount(edges.ravel(), weights=np.repeat(weights, 2), minlength=n)
+    rhs = np.zeros((n, 3))
+    weighted = weights[:, None] * residual
+    for axis in range(3):
+        rhs[:, axis] += np.bincount(j, weights=weighted[:, axis], minlength=n)
+        rhs[:, axis] -= np.bincount(
+            i, weights=np.einsum("ek,ek->e", adjoint[:, :, axis], weighted), minlength=n)
+    # The gauge: the anchor's rows and columns become those of the identity, its step 0.
+    off_anchor = (rows // 3 != anchor) & (cols // 3 != anchor)
+    degree[anchor] = 1.0
+    rhs[anchor] = 0.0
+    # A tiny ridge keeps the system positive definite when every edge into a node weighs
+    # numerically nothing (Geman-McClure far beyond its scale).
+    diagonal = np.repeat(degree + 1e-12 * degree.max(), 3)
+    size = 3 * n
+    normal = sp.csr_matrix(
+        (np.concatenate([values[off_anchor], diagonal]),
+         (np.concatenate([rows[off_anchor], np.arange(size)]),
+          np.concatenate([cols[off_anchor], np.arange(size)]))),
+        shape=(size, size),
+    )
+    preconditioner = sp.diags(1.0 / diagonal)
+    # The step needs no more digits than the IRLS weights it comes from.
+    solution, info = spla.cg(normal, rhs.ravel(), rtol=1e-8, atol=0.0, maxiter=10 * size,
+                             M=preconditioner)
+    if info != 0:
+        # CG did not reach the tolerance (a very ill-conditioned graph): solve it exactly.
+        solution = spla.spsolve(normal.tocsc(), rhs.ravel())
+    return solution.reshape(n, 3)
 
 
 def refine_rotations(
@@ -149,6 +234,8 @@ def refine_rotations(
     edges: np.ndarray,
     relative_rotations: np.ndarray,
     options: RotationRefineOptions | None = None,
+    *,
+    reference: np.ndarray | None = None,
 ) -> RefineResult:
     """IRLS refinement of rotations on a connected graph (Chatterjee & Govindu's IRLS step).
 
@@ -165,6 +252,9 @@ def refine_rotations(
     relative_rotations : ndarray, shape (m, 3, 3)
         COLMAP's ``cam2_from_cam1`` rotation ``R_j R_i^T`` of each edge.
     options : RotationRefineOptions, optional
+    reference : ndarray of bool, shape (m,), optional
+        Edges believed clean (the EVM's inliers), whose starting residuals set the loss scale
+        when ``options.loss_scale_deg`` is None; default all edges.
 
     Returns
     -------
@@ -175,26 +265,21 @@ def refine_rotations(
     n = current.shape[0]
     edges = np.asarray(edges, dtype=np.int64)
     anchor = int(np.argmax(np.bincount(edges.ravel(), minlength=n)))
-    free = np.setdiff1d(np.arange(3 * n), 3 * anchor + np.arange(3))
+    start = np.degrees(np.linalg.norm(residual_vectors(current, edges, relative_rotations), axis=1))
+    scale = loss_scale_deg(start if reference is None else start[reference], options)
     status, step_deg, iteration = Status.MAX_ITERATIONS, np.inf, 0
     for iteration in range(1, options.max_iterations + 1):
         residual = residual_vectors(current, edges, relative_rotations)
-        weights = _weights(np.degrees(np.linalg.norm(residual, axis=1)), options)
-        jacobian = _jacobian(current, edges, n)[:, free]
-        weighted = jacobian.T.multiply(np.repeat(weights, 3)[None, :]).tocsr()
-        normal = (weighted @ jacobian).tocsc()
-        # A tiny ridge keeps the system positive definite when the weights of the edges into a
-        # node all vanish numerically (Geman-McClure far beyond its scale).
-        normal = normal + sp.identity(normal.shape[0], format="csc") * 1e-12 * normal.diagonal().max()
-        step = np.zeros(3 * n)
-        step[free] = spla.spsolve(normal, weighted @ residual.ravel())
+        weights = _weights(np.degrees(np.linalg.norm(residual, axis=1)), options, scale)
+        step = _weighted_step(current, edges, weights, residual, anchor)
         if not np.all(np.isfinite(step)):
             status = Status.NUMERICAL_ERROR
             break
-        step = step.reshape(n, 3)
         current = Rotation.from_rotvec(step).as_matrix() @ current
-        step_deg = float(np.degrees(np.linalg.norm(step, axis=1).max()))
-        logger.debug("rotation IRLS: iteration %d, largest step %.2e deg", iteration, step_deg)
+        angles = np.degrees(np.linalg.norm(step, axis=1))
+        step_deg = float(np.sqrt(np.mean(angles**2)))
+        logger.debug("rotation IRLS: iteration %d, step rms %.2e deg, max %.2e deg", iteration,
+                     step_deg, angles.max())
         if step_deg < options.step_tolerance_deg:
             status = Status.SOLVED
             break
@@ -203,8 +288,9 @@ def refine_rotations(
     return RefineResult(
         rotations=current,
         residuals_deg=angles,
-        weights=_weights(angles, options),
+        weights=_weights(angles, options, scale),
         iterations=iteration,
         status=status,
         last_step_deg=step_deg,
+        loss_scale_deg=scale,
     )

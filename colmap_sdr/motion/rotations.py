@@ -265,18 +265,81 @@ def estimate_rotations(
     if bad.size:
         raise ValueError(f"relative_rotations[{bad[0]}] is not a rotation matrix")
 
-    active = np.arange(m)
     nodes = largest_connected_component(num_nodes, edges)
-    active = active[induced_edge_mask(edges, nodes, num_nodes)]
+    active = np.flatnonzero(induced_edge_mask(edges, nodes, num_nodes))
     budget = int(np.floor(options.max_removed_fraction * m))
+    passes = _robust_passes if options.outlier_rule is OutlierRule.ROBUST else _seed_passes
+    nodes, active, local_rotations, eigenvalues, history, stop = passes(
+        nodes, active, edges, relative, options, budget
+    )
+    status = stop.status
+    refined = None
+    if options.refine.enabled:
+        # Every edge of the kept nodes takes part: the robust loss, not the EVM's cut, decides
+        # how much an edge counts, and an edge the passes removed may fit the refined rotations.
+        component = np.flatnonzero(induced_edge_mask(edges, nodes, num_nodes))
+        reference = np.isin(component, active)
+        refined = refine_rotations(local_rotations, _local_edges(nodes, edges[component]),
+                                   relative[component], options.refine, reference=reference)
+        local_rotations = refined.rotations
+        keep, threshold = _final_inliers(refined.residuals_deg, reference,
+                                         nodes.size, _local_edges(nodes, edges[component]),
+                                         options, budget - (m - component.size))
+        active = component[keep]
+        if refined.status is not Status.SOLVED:
+            status = refined.status
+
+    rotations = np.full((num_nodes, 3, 3), np.nan)
+    # Fix the gauge (the EVM leaves a global rotation free, and an arbitrary one, since the
+    # leading eigenspace is degenerate): the world frame is the first kept camera's frame.
+    rotations[nodes] = local_rotations @ local_rotations[0].T
+    consistency = np.full(m, np.nan)
+    inside = induced_edge_mask(edges, nodes, num_nodes)
+    predicted = rotations[edges[inside, 1]] @ np.swapaxes(rotations[edges[inside, 0]], 1, 2)
+    consistency[inside] = rotation_angles_deg(predicted, relative[inside])
+    seconds = time.perf_counter() - start_time
+    if stop is not RotationStop.CONVERGED and options.max_iterations > 1:
+        logger.warning("rotations: stopped with status %s after %d passes", stop.name, len(history))
+    if refined is not None and refined.status is not Status.SOLVED:
+        logger.warning("rotations: refinement ended with status %s after %d iterations",
+                       refined.status.name, refined.iterations)
+    logger.info("rotations: %d of %d nodes, %d of %d edges kept ... done in %.2f s",
+                nodes.size, num_nodes, active.size, m, seconds)
+    return RotationResult(
+        rotations=rotations,
+        kept_nodes=nodes.astype(np.int64),
+        inlier_edges=np.sort(active).astype(np.int64),
+        consistency_errors_deg=consistency,
+        status=status,
+        stop_reason=stop,
+        iterations=len(history),
+        history=tuple(history),
+        eigenvalues=np.asarray(eigenvalues, dtype=np.float64),
+        seconds=seconds,
+        refine_iterations=0 if refined is None else refined.iterations,
+        refine_status=None if refined is None else refined.status,
+        inlier_threshold_deg=float("nan") if refined is None else threshold,
+    )
+
+
+def _evm_pass(nodes, active, edges, relative, options):
+    """One EVM on the graph (nodes, edges[active]): local rotations, eigenvalues, local edges."""
+    local = _local_edges(nodes, edges[active])
+    local_rotations, eigenvalues = eigenvector_method(
+        nodes.size, local, relative[active], tolerance=options.eigen_tolerance
+    )
+    return local_rotations, eigenvalues, local
+
+
+def _seed_passes(nodes, active, edges, relative, options, budget):
+    """The seed's loop (MEAN_STD, FRACTION, THRESHOLD): flagged edges go for good, and the
+    largest connected component of what is left is the next graph G_R^{k+1}."""
+    m = edges.shape[0]
     history: list[RotationIteration] = []
     stop = RotationStop.MAX_ITERATIONS
     previous_mean = None
     for iteration in range(options.max_iterations):
-        local = _local_edges(nodes, edges[active])
-        local_rotations, eigenvalues = eigenvector_method(
-            nodes.size, local, relative[active], tolerance=options.eigen_tolerance
-        )
+        local_rotations, eigenvalues, local = _evm_pass(nodes, active, edges, relative, options)
         errors = _chordal_errors(local_rotations, local, relative[active])
         mean = float(errors.mean())
         flagged = _flag_outliers(errors, options)
@@ -302,34 +365,74 @@ def estimate_rotations(
         if remaining.size == 0:
             stop = RotationStop.MAX_REMOVED
             break
-        # G_R^{k+1}: the largest connected component of what is left.
         component = nodes[largest_connected_component(nodes.size, _local_edges(nodes, edges[remaining]))]
         previous_mean = mean
         nodes = component
-        active = remaining[induced_edge_mask(edges[remaining], nodes, num_nodes)]
+        active = remaining[induced_edge_mask(edges[remaining], nodes)]
+    return nodes, active, local_rotations, eigenvalues, history, stop
 
-    rotations = np.full((num_nodes, 3, 3), np.nan)
-    # Fix the gauge (the EVM leaves a global rotation free, and an arbitrary one, since the
-    # leading eigenspace is degenerate): the world frame is the first kept camera's frame.
-    rotations[nodes] = local_rotations @ local_rotations[0].T
-    consistency = np.full(m, np.nan)
-    inside = induced_edge_mask(edges, nodes, num_nodes)
-    predicted = rotations[edges[inside, 1]] @ np.swapaxes(rotations[edges[inside, 0]], 1, 2)
-    consistency[inside] = rotation_angles_deg(predicted, relative[inside])
-    seconds = time.perf_counter() - start_time
-    if stop is not RotationStop.CONVERGED and options.max_iterations > 1:
-        logger.warning("rotations: stopped with status %s after %d passes", stop.name, len(history))
-    logger.info("rotations: %d of %d nodes, %d of %d edges kept ... done in %.2f s",
-                nodes.size, num_nodes, active.size, m, seconds)
-    return RotationResult(
-        rotations=rotations,
-        kept_nodes=nodes.astype(np.int64),
-        inlier_edges=np.sort(active).astype(np.int64),
-        consistency_errors_deg=consistency,
-        status=stop.status,
-        stop_reason=stop,
-        iterations=len(history),
-        history=tuple(history),
-        eigenvalues=np.asarray(eigenvalues, dtype=np.float64),
-        seconds=seconds,
-    )
+
+def _robust_passes(nodes, active, edges, relative, options, budget):
+    """The ROBUST loop: every edge of the component is re-read at each pass (an outlier of an
+    earlier pass that fits again comes back), the threshold follows the noise of the current
+    inliers, a pass removes at most max_pass_removed_fraction of them, and the spanning tree
+    of least residuals is never cut, so the node set stays the whole component."""
+    m = edges.shape[0]
+    component = active
+    local_all = _local_edges(nodes, edges[component])
+    inlier = np.ones(component.size, dtype=bool)
+    history: list[RotationIteration] = []
+    stop = RotationStop.MAX_ITERATIONS
+    for iteration in range(options.max_iterations):
+        local_rotations, eigenvalues, _ = _evm_pass(nodes, component[inlier], edges, relative,
+                                                    options)
+        errors = angle_deg_from_chordal(_chordal_errors(local_rotations, local_all,
+                                                        relative[component]))
+        keep, threshold = _robust_update(errors, inlier, nodes.size, local_all, options)
+        removed, readmitted = int(np.sum(inlier & ~keep)), int(np.sum(~inlier & keep))
+        history.append(RotationIteration(
+            num_nodes=int(nodes.size), num_edges=int(inlier.sum()),
+            mean_error_deg=float(errors[inlier].mean()), num_flagged=removed,
+            threshold_deg=threshold, num_readmitted=readmitted,
+        ))
+        logger.debug("rotations: pass %d, %d edges, threshold %.2f deg, %d out, %d back",
+                     iteration + 1, inlier.sum(), threshold, removed, readmitted)
+        if removed == 0 and readmitted == 0:
+            stop = RotationStop.CONVERGED
+            break
+        if iteration + 1 == options.max_iterations:
+            break
+        if m - int(keep.sum()) > budget:
+            stop = RotationStop.MAX_REMOVED
+            break
+        inlier = keep
+    return nodes, component[inlier], local_rotations, eigenvalues, history, stop
+
+
+def _robust_update(errors_deg, inlier, num_nodes, local_edges, options):
+    """The ROBUST rule's next inlier mask over the component's edges, and its threshold."""
+    threshold = robust_threshold_deg(errors_deg[inlier], options.num_mad,
+                                     options.min_outlier_error_deg)
+    keep = errors_deg <= threshold
+    # Least residuals first: the tree keeps the most trusted path to every camera.
+    keep[minimum_spanning_forest_edges(num_nodes, local_edges, errors_deg)] = True
+    leaving = np.flatnonzero(inlier & ~keep)
+    cap = int(np.floor(options.max_pass_removed_fraction * inlier.sum()))
+    if leaving.size > cap:
+        # The worst `cap` go; the others stay for the next pass to judge on better rotations.
+        keep[leaving[np.argsort(errors_deg[leaving])[: leaving.size - cap]]] = True
+    return keep, threshold
+
+
+def _final_inliers(residuals_deg, reference, num_nodes, local_edges, options, budget):
+    """Inlier mask after the refinement: residual within the robust threshold of the EVM's
+    inliers (``reference``), or on the least-residual spanning tree; within the removal
+    budget (the smallest residuals of the rest are kept when it binds)."""
+    threshold = robust_threshold_deg(residuals_deg[reference], options.num_mad,
+                                     options.min_outlier_error_deg)
+    keep = residuals_deg <= threshold
+    keep[minimum_spanning_forest_edges(num_nodes, local_edges, residuals_deg)] = True
+    leaving = np.flatnonzero(~keep)
+    if leaving.size > max(budget, 0):
+        keep[leaving[np.argsort(residuals_deg[leaving])[: leaving.size - max(budget, 0)]]] = True
+    return keep, threshold
