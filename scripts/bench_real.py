@@ -34,6 +34,7 @@ Usage, from the repository root (under the shared benchmark lock)::
     flock /tmp/colmap_sdr_bench.lock python scripts/bench_real.py    # everything, BENCHMARKS.md
     python scripts/bench_real.py --sets templeSparseRing dino --mappers ours glomap --no_write
     python scripts/bench_real.py --rebuild --sets kitti-clip_1    # rebuild that database
+    python scripts/bench_real.py --commit 87cf21b                 # colmap_sdr of a commit
 
 The BENCHMARKS.md section "Real collections (issue 12)" is rewritten after every set, so an
 interrupted run keeps the sets it finished.
@@ -42,11 +43,14 @@ interrupted run keeps the sets it finished.
 from __future__ import annotations
 
 import argparse
+import io
 import multiprocessing
 import os
 import shutil
 import sqlite3
+import subprocess
 import sys
+import tarfile
 import tempfile
 import time
 from dataclasses import dataclass
@@ -354,7 +358,38 @@ def verdicts(runs: list[Run]) -> list[str]:
     return lines
 
 
-def report(all_runs: list[Run], skipped: list[str], pending: list[str], threads: int) -> str:
+def use_commit(revision: str, folder: Path) -> str:
+    """Export ``colmap_sdr/`` of ``revision`` into ``folder`` and import it from there.
+
+    The mapper children (spawned) inherit ``sys.path``, so they run that commit's code too,
+    whatever others change in the working tree meanwhile. Returns the short commit id.
+    """
+    git = ["git", "-C", str(REPO_ROOT)]
+    sha = subprocess.run([*git, "rev-parse", "--short", f"{revision}^{{commit}}"], check=True,
+                         capture_output=True, text=True).stdout.strip()
+    archive = subprocess.run([*git, "archive", sha, "colmap_sdr"], check=True,
+                             capture_output=True).stdout
+    with tarfile.open(fileobj=io.BytesIO(archive)) as tar:
+        tar.extractall(folder)
+    sys.path.insert(0, str(folder))
+    return sha
+
+
+def code_version(commit: str | None) -> str:
+    """Which ``colmap_sdr`` ran: an exported commit, or the working tree (HEAD, dirty or not)."""
+    if commit:
+        return f"colmap_sdr of commit {commit} (exported with git archive)"
+    git = ["git", "-C", str(REPO_ROOT)]
+    head = subprocess.run([*git, "rev-parse", "--short", "HEAD"], capture_output=True,
+                          text=True).stdout.strip()
+    dirty = subprocess.run([*git, "status", "--porcelain", "--", "colmap_sdr"],
+                           capture_output=True, text=True).stdout.strip()
+    return (f"colmap_sdr of the working tree at HEAD {head}"
+            + (", with uncommitted changes" if dirty else ""))
+
+
+def report(all_runs: list[Run], skipped: list[str], pending: list[str], threads: int,
+           version: str) -> str:
     """The BENCHMARKS.md section body: what was run, the table and the targets."""
     header = ["set", "mapper", "registered (largest / all models / images)", "models",
               "centre err median", "centre err max", "rot err median deg", "mapper s"]
@@ -363,7 +398,7 @@ def report(all_runs: list[Run], skipped: list[str], pending: list[str], threads:
         checks += verdicts([r for r in all_runs if r.set_name == name])
     notes = [f"- skipped: {s}" for s in skipped]
     if pending:
-        notes.append("- not run (the run stopped before them): " + ", ".join(pending))
+        notes.append("- not run (not reached yet, or the run stopped): " + ", ".join(pending))
     return (
         "One database per set (`data/<set>/database.db`, SIFT, verified relative poses, "
         "random_seed 0; known intrinsics as one shared PINHOLE camera, except "
@@ -374,7 +409,7 @@ def report(all_runs: list[Run], skipped: list[str], pending: list[str], threads:
         "model after the least-squares similarity of its registered centres to the ground "
         "truth, in metres (Strecha, KITTI: scenes of tens of metres; Middlebury: an object of "
         "about 10 cm); rotation errors in the aligned frame. One run each, on a machine shared "
-        "with other jobs, so the seconds are noisy.\n\n"
+        f"with other jobs, so the seconds are noisy. {version}.\n\n"
         + markdown_table(header, [row(r) for r in all_runs])
         + "\n\nTargets of issue 12 (ours against GLOMAP):\n\n"
         + "\n".join(f"- {line}" for line in checks)
@@ -390,8 +425,12 @@ def main() -> None:
     parser.add_argument("--rebuild", action="store_true", help="rebuild the sets' databases")
     parser.add_argument("--num_threads", type=int, default=os.cpu_count(),
                         help="threads of every mapper and of the database builds")
+    parser.add_argument("--commit", help="run colmap_sdr of this commit (default: the working tree)")
     parser.add_argument("--no_write", action="store_true", help="print only, leave BENCHMARKS.md")
     args = parser.parse_args()
+    source = tempfile.TemporaryDirectory(prefix="bench_real_source_")
+    commit = use_commit(args.commit, Path(source.name)) if args.commit else None
+    version = code_version(commit)
     import pycolmap
     pycolmap.logging.minloglevel = 1
 
@@ -408,10 +447,11 @@ def main() -> None:
             line = f"{type(exc).__name__}: {(str(exc).splitlines() or [''])[0]}"
             print(f"{name}: skipped, {line}", flush=True)
             skipped.append(f"{name} ({line})")
-        body = report(all_runs, skipped, args.sets[k + 1:], args.num_threads)
+        body = report(all_runs, skipped, args.sets[k + 1:], args.num_threads, version)
         if not args.no_write:
             write_section("real-collections", "Real collections (issue 12)", body)
     print(body)
+    source.cleanup()
 
 
 if __name__ == "__main__":
