@@ -157,14 +157,15 @@ def test_disconnected_view_graph_gives_separate_models(tmp_path):
 
 def test_non_rigid_hinge_gives_models_and_reports_left_out_images(tmp_path):
     # One pair joins the groups: the graph is connected, but the two rigid bodies can scale
-    # against each other about it (not parallel rigid).
+    # against each other about it (not parallel rigid). Without resection, two models.
     database, truth, group_a, group_b = split_scene(tmp_path, 9, hinge=True)
-    result = run_mapper(database, tmp_path)
+    alone = MapperOptions(register_left_out=False)
+    result = run_mapper(database, tmp_path, alone)
     assert result.report.rigid_component_sizes == [9, 3, 2]
     models = [sorted(r.reg_image_ids()) for r in result.reconstructions.values()]
     assert models == [group_a, group_b]
 
-    result = run_mapper(database, tmp_path, MapperOptions(min_num_images=4))
+    result = run_mapper(database, tmp_path, MapperOptions(min_num_images=4, register_left_out=False))
     assert list(result.reconstructions) == [0]
     names = {truth.image(k).name for k in group_b}
     assert {e["image_name"] for e in result.report.left_out_images} == names
@@ -173,6 +174,21 @@ def test_non_rigid_hinge_gives_models_and_reports_left_out_images(tmp_path):
 
     with pytest.raises(ReconstructionError, match="parallel rigid component"):
         run_mapper(database, tmp_path, MapperOptions(min_num_images=10))
+
+
+def test_a_hinged_group_joins_the_main_model_by_resection(tmp_path):
+    # The same scene with resection (the default): the hinge pair's points register the
+    # second group's cameras in the main model, and nothing is left out.
+    database, truth, group_a, group_b = split_scene(tmp_path, 9, hinge=True)
+    for options in (MapperOptions(), MapperOptions(min_num_images=4)):
+        result = run_mapper(database, tmp_path, options)
+        assert [sorted(r.reg_image_ids()) for r in result.reconstructions.values()] == [
+            sorted(group_a + group_b)]
+        assert result.report.left_out_images == []
+        by = {e["image_name"]: e["posed_by"] for e in result.report.posed_images}
+        assert {truth.image(k).name for k in group_b} == {n for n, h in by.items() if h == "resection"}
+        rotation, centre = errors(result.reconstructions[0], truth)
+        assert rotation.max() < 0.2 and centre.max() < 0.02
 
 
 def test_too_few_images_or_pairs(tmp_path):

@@ -138,7 +138,8 @@ def test_cameras_outside_every_usable_patch_leave_the_model(band_scene, tmp_path
     # The mapper passes no patch solver: the default one, estimate_locations, is replaced where
     # the patch SDRs look it up (the serial executor runs them in this process).
     monkeypatch.setattr(executors, "estimate_locations", first_call_fails)
-    options = MapperOptions(distributed=dataclasses.replace(distributed(10), max_retries=0))
+    options = MapperOptions(distributed=dataclasses.replace(distributed(10), max_retries=0),
+                            register_left_out=False)
     result = run_mapper(database, tmp_path, options)
     left_out = [e for e in result.report.left_out_images
                 if "outside every usable patch" in e["reason"]]
@@ -149,5 +150,30 @@ def test_cameras_outside_every_usable_patch_leave_the_model(band_scene, tmp_path
                   for k in result.reconstructions[0].reg_image_ids()}
     assert registered.isdisjoint(e["image_name"] for e in left_out)
     assert set(result.sdr_locations) == registered
+    rotation, _ = errors(result.reconstructions[0], truth)
+    assert rotation.max() < 0.2
+
+
+def test_cameras_outside_every_usable_patch_are_registered_by_resection(band_scene, tmp_path,
+                                                                       monkeypatch):
+    # The same failed patch; with resection (the default) its cameras join the model.
+    calls = []
+
+    def first_call_fails(edges, directions, num_nodes, options):
+        calls.append(num_nodes)
+        if len(calls) == 3:
+            raise RuntimeError("lost worker")
+        return estimate_locations(edges, directions, num_nodes, options)
+
+    database, truth = band_scene
+    monkeypatch.setattr(executors, "estimate_locations", first_call_fails)
+    options = MapperOptions(distributed=dataclasses.replace(distributed(10), max_retries=0))
+    result = run_mapper(database, tmp_path, options)
+    assert result.report.left_out_images == []
+    assert result.report.num_reg_images == NUM_IMAGES
+    by = {e["image_name"]: e["posed_by"] for e in result.report.posed_images}
+    resected = {name for name, how in by.items() if how == "resection"}
+    assert resected and resected.isdisjoint(result.sdr_locations)
+    assert {how for name, how in by.items() if name not in resected} == {"sdr-distributed"}
     rotation, _ = errors(result.reconstructions[0], truth)
     assert rotation.max() < 0.2

@@ -155,14 +155,22 @@ def triangulate_and_refine(
     reconstruction: pycolmap.Reconstruction,
     options: MapperOptions,
     *,
+    candidates: Iterable[int] = (),
     timer: Timer = _untimed,
-) -> None:
-    """Tracks, triangulation and rounds of robust bundle adjustment, in place; then the
-    database's unregistered frames and images, and unused cameras, are dropped.
+) -> set[int]:
+    """Tracks, triangulation and rounds of robust bundle adjustment, in place; then the images
+    ``candidates`` that see enough of the model's points are registered by resection
+    (:func:`register_by_resection`); last, the database's unregistered frames and images, and
+    unused cameras, are dropped.
 
-    ``timer(name)`` wraps the "triangulation" and "bundle_adjustment" steps. With
+    ``timer(name)`` wraps the "triangulation", "bundle_adjustment" and "resection" steps. With
     ``options.random_seed`` (not -1) every RANSAC is seeded (the triangulator's and mapper's
     ``random_seed``) and so is the generator of this thread.
+
+    Returns
+    -------
+    set of int
+        The image ids of ``candidates`` registered in the refined model.
     """
     if options.random_seed >= 0:
         pycolmap.set_random_seed(options.random_seed)
@@ -208,10 +216,63 @@ def triangulate_and_refine(
                 with signals_kept():
                     mapper.adjust_global_bundle(mapper_options, ba_options)
                 mapper.filter_points(mapper_options)
-        mapper.filter_frames(mapper_options)
-        reconstruction.normalize()
+    candidates = set(map(int, candidates))
+    if candidates:
+        with timer("resection"):
+            register_by_resection(mapper, candidates, options, mapper_options, ba_options,
+                                  triangulator)
+    mapper.filter_frames(mapper_options)
+    reconstruction.normalize()
     mapper.end_reconstruction(False)
     reconstruction.tear_down()
+    return {i for i in candidates if reconstruction.exists_image(i)
+            and reconstruction.image(i).has_pose}
+
+
+def register_by_resection(
+    mapper: pycolmap.IncrementalMapper,
+    candidates: set[int],
+    options: MapperOptions,
+    mapper_options: pycolmap.IncrementalMapperOptions,
+    ba_options: pycolmap.BundleAdjustmentOptions,
+    triangulator: pycolmap.IncrementalTriangulatorOptions,
+) -> int:
+    """Register the unregistered images of ``candidates`` that see the model's points, as COLMAP's
+    incremental mapper registers its next images: absolute pose by RANSAC on the 2D-3D matches
+    of their tracks, refined (``abs_pose_*`` of ``mapper_options``: 30 inliers, 25 %); their
+    tracks are then triangulated. After each round that adds an image, one global bundle
+    adjustment, track completion, retriangulation and filtering; at most
+    ``options.max_resection_rounds`` rounds.
+
+    Returns
+    -------
+    int
+        Images registered (some may be dropped again by the final frame filter).
+    """
+    reconstruction = mapper.reconstruction
+    added_in_all = 0
+    for round_index in range(options.max_resection_rounds):
+        added = 0
+        # Best first: pycolmap ranks unregistered images by how many of the model's points
+        # they see, and how spread in the image.
+        for image_id in mapper.find_next_images(mapper_options, False):
+            if image_id not in candidates or reconstruction.image(image_id).has_pose:
+                continue
+            if mapper.register_next_image(mapper_options, image_id):
+                mapper.triangulate_image(triangulator, image_id)
+                added += 1
+        if not added:
+            break
+        added_in_all += added
+        with signals_kept():
+            mapper.adjust_global_bundle(mapper_options, ba_options)
+        reconstruction.normalize()
+        mapper.complete_and_merge_tracks(triangulator)
+        mapper.retriangulate(triangulator)
+        mapper.filter_points(mapper_options)
+        logger.info("resection round %d: %d images registered, %d in the model",
+                    round_index + 1, added, reconstruction.num_reg_images())
+    return added_in_all
 
 
 def extract_colors(

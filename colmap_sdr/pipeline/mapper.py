@@ -132,6 +132,10 @@ class RefinedModel:
 
     reconstruction: pycolmap.Reconstruction
     located: LocatedModel
+    # Nodes posed by the location stage (the located ones a larger model had not registered),
+    # and nodes registered by resection, both as the refined model holds them.
+    located_nodes: np.ndarray
+    resected_nodes: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -139,7 +143,8 @@ class RefinementStage:
     """The output models, largest first, and the cameras bundle adjustment deregistered."""
 
     models: tuple[RefinedModel, ...]
-    left_out: dict[int, str]  # node -> reason
+    left_out: dict[int, str]  # node -> reason, of located nodes no model holds
+    registered: np.ndarray  # (k,) nodes registered in some model, sorted
 
 
 def refinement_stage(
@@ -152,46 +157,81 @@ def refinement_stage(
     *,
     timer: Timer | None = None,
 ) -> RefinementStage:
-    """Posed, triangulated and bundle-adjusted reconstructions of the located models; a model
-    left with fewer than min_num_images registered images is dropped.
+    """Posed, triangulated and bundle-adjusted reconstructions of the located models, largest
+    first; a model left with fewer than min_num_images registered images is dropped.
+
+    With ``options.register_left_out``, each model then registers by resection every image with
+    verified pairs that no larger model holds: the images the global stages left out and those
+    of smaller models. A smaller model keeps only its images no larger model registered, and
+    is merged (dropped) when fewer than ``min_num_images`` remain.
 
     ``timer(name)``, a context manager factory, times "database_cache", "triangulation",
-    "bundle_adjustment" and "colors".
+    "bundle_adjustment", "resection" and "colors".
     """
     timer = timer or _StageTimer()
-    inlier_pairs = view_graph.image_ids[view_graph.edges[rotations.inlier_edges]]
-    names = {view_graph.image_names[k] for model in locations.models for k in model.nodes}
+    ids = view_graph.image_ids
+    in_model = np.zeros(view_graph.num_nodes, dtype=bool)
+    for model in locations.models:
+        in_model[model.nodes] = True
+    outside = ~in_model
+    # Tracks come from the rotation-inlier pairs, plus every pair of an image outside the
+    # located models: all such an image has, and what resection needs to see the points.
+    touching = np.flatnonzero(outside[view_graph.edges].any(axis=1)) if options.register_left_out \
+        else np.zeros(0, dtype=np.int64)
+    pairs = np.union1d(rotations.inlier_edges, touching).astype(np.int64)
+    has_pair = np.zeros(view_graph.num_nodes, dtype=bool)
+    has_pair[view_graph.edges[pairs].ravel()] = True
+    names = {view_graph.image_names[k] for k in np.flatnonzero(has_pair | in_model)}
     with timer("database_cache"):
-        cache = load_database_cache(database_path, inlier_pairs, names)
+        cache = load_database_cache(database_path, ids[view_graph.edges[pairs]], names)
+    node_of = {int(image_id): k for k, image_id in enumerate(ids)}
+    registered = np.zeros(view_graph.num_nodes, dtype=bool)  # in an earlier (larger) model
     refined = []
     for model in locations.models:
+        keep = ~registered[model.nodes]
+        nodes = model.nodes[keep]
+        if nodes.size < options.min_num_images:
+            logger.info("a %d-camera model joined the larger models by resection (%d of its "
+                        "cameras left); merged", model.nodes.size, nodes.size)
+            continue
         reconstruction = posed_reconstruction(
-            cache, view_graph.image_ids[model.nodes], rotations.rotations[model.nodes],
-            model.centres,
+            cache, ids[nodes], rotations.rotations[nodes], model.centres[keep],
         )
-        triangulate_and_refine(cache, reconstruction, options, timer=timer)
+        candidates = ()
+        if options.register_left_out:
+            free = has_pair & ~registered
+            free[nodes] = False
+            candidates = ids[free]
+        resected = triangulate_and_refine(
+            cache, reconstruction, options, candidates=candidates, timer=timer)
         if reconstruction.num_reg_images() < options.min_num_images:
             logger.warning(
                 "a %d-camera model kept only %d images after bundle adjustment; dropped",
-                model.nodes.size, reconstruction.num_reg_images(),
+                nodes.size, reconstruction.num_reg_images(),
             )
             continue
         if options.extract_colors:
             extract_colors(reconstruction, image_path, timer=timer)
-        refined.append(RefinedModel(reconstruction=reconstruction, located=model))
+        held = np.array(sorted(node_of[i] for i in reconstruction.reg_image_ids()), dtype=np.int64)
+        registered[held] = True
+        resected_nodes = np.array(sorted(node_of[i] for i in resected), dtype=np.int64)
+        refined.append(RefinedModel(
+            reconstruction=reconstruction, located=model,
+            located_nodes=np.setdiff1d(np.intersect1d(held, nodes), resected_nodes),
+            resected_nodes=resected_nodes,
+        ))
     if not refined:
         raise ReconstructionError(
             f"bundle adjustment left no model with {options.min_num_images} registered images; "
             "check the matches (too few well-triangulated points)"
         )
-    registered = {i for model in refined for i in model.reconstruction.reg_image_ids()}
     return RefinementStage(
         models=tuple(refined),
         left_out={
             int(node): "deregistered after bundle adjustment: too few well-triangulated points"
-            for model in locations.models for node in model.nodes
-            if int(view_graph.image_ids[node]) not in registered
+            for model in locations.models for node in model.nodes if not registered[node]
         },
+        registered=np.flatnonzero(registered),
     )
 
 

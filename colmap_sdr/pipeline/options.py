@@ -68,6 +68,14 @@ class MapperOptions(Options):
     filter_max_reproj_error_px: float = 4.0
     # Points whose rays meet at a smaller angle are removed after each round.
     filter_min_tri_angle_deg: float = 1.5
+    # After bundle adjustment, register by absolute pose against the model's points the images
+    # the global stages left out (rotation outliers, outside every rigid component or usable
+    # patch, only degenerate lines) and those of smaller models, as COLMAP's incremental mapper
+    # registers its next images; each round adds what it can, then bundle-adjusts, until none
+    # is added. A smaller model whose images all join a larger one is merged into it.
+    register_left_out: bool = True
+    # At most this many rounds of registration and bundle adjustment per model.
+    max_resection_rounds: int = 10
     # Largest angle (degrees) between a ray and its triangulated point when tracks are first
     # made from the SDR poses, before any bundle adjustment; later rounds use the
     # triangulation table's (tighter) values.
@@ -91,6 +99,7 @@ class MapperOptions(Options):
 
     def __post_init__(self) -> None:
         check_number(self, "min_num_images", low=3, integer=True)
+        check_number(self, "max_resection_rounds", low=1, integer=True)
         check_number(self, "max_num_models", "ba_max_num_iterations", low=1, integer=True)
         check_number(self, "ba_refinements", low=0, integer=True)
         loss = self.ba_loss_function
@@ -102,7 +111,7 @@ class MapperOptions(Options):
         check_number(self, "filter_min_tri_angle_deg", low=0, high=90, high_open=True)
         check_number(self, "ba_function_tolerance", "ba_max_refinement_change", low=0)
         check_bool(self, "ba_refine_focal_length", "ba_refine_principal_point",
-                   "ba_refine_extra_params", "extract_colors")
+                   "ba_refine_extra_params", "extract_colors", "register_left_out")
         check_random_seed(self.random_seed)
         # Fail at construction, not mid-run, on a bad triangulation override.
         self.triangulator_options()

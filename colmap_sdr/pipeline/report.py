@@ -46,6 +46,7 @@ class ModelReport:
     index: int  # key of the model in MapperResult.reconstructions
     num_cameras_rigid: int  # cameras of the rigid component given to the SDR
     num_reg_images: int  # images registered in the final model
+    num_resected: int  # of those, registered by resection after bundle adjustment
     num_points3D: int
     num_observations: int
     mean_reprojection_error_px: float
@@ -90,6 +91,9 @@ class MapperReport:
     models: list[ModelReport]
     timings_s: dict[str, float]  # seconds per stage, and "total"
     left_out_images: list[dict[str, str]]  # {"image_name", "reason"} of images in no model
+    # {"image_name", "model", "posed_by"} of every registered image; posed_by is the model's
+    # location method ("sdr", "sdr-distributed", "ls") or "resection".
+    posed_images: list[dict[str, Any]] = dataclasses.field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain types only (json.dump-able)."""
@@ -114,6 +118,7 @@ def _model_report(index: int, model: RefinedModel, lines: LineStage) -> ModelRep
         index=index,
         num_cameras_rigid=int(nodes.size),
         num_reg_images=counts.num_reg_images,
+        num_resected=int(model.resected_nodes.size),
         num_points3D=counts.num_points3D,
         num_observations=counts.num_observations,
         mean_reprojection_error_px=counts.mean_reprojection_error_px,
@@ -201,12 +206,22 @@ def mapper_report(
         **locations.left_out,
         **refined.left_out,
     }
+    # A node resection (or a larger model) registered is not left out, whatever dropped it.
+    for node in refined.registered:
+        reasons.pop(int(node), None)
     left_out = [
         {"image_name": view_graph.image_names[k], "reason": reasons[k]} for k in sorted(reasons)
     ]
     for entry in left_out:
         logger.info("left out %s: %s", entry["image_name"], entry["reason"])
     models = [_model_report(index, model, lines) for index, model in enumerate(refined.models)]
+    posed = sorted(
+        (int(node), index, how)
+        for index, (model, report) in enumerate(zip(refined.models, models))
+        for nodes, how in ((model.located_nodes, report.location_method),
+                           (model.resected_nodes, "resection"))
+        for node in nodes
+    )
     main = models[0]
     return MapperReport(
         num_images=view_graph.num_nodes,
@@ -228,6 +243,8 @@ def mapper_report(
         models=models,
         timings_s=timings_s,
         left_out_images=left_out,
+        posed_images=[{"image_name": view_graph.image_names[node], "model": index,
+                       "posed_by": how} for node, index, how in posed],
     )
 
 
@@ -323,8 +340,10 @@ def report_text(report: Mapping[str, Any]) -> str:
         gap = model["spectral_gap"]
         certified = {True: "certified", False: "not certified", None: "no certificate"}[
             model["certified"]]
+        resected = model.get("num_resected") or 0
         lines.append(
-            f"model {model['index']}: {model['num_reg_images']} images, {model['num_points3D']} "
+            f"model {model['index']}: {model['num_reg_images']} images"
+            f"{f' ({resected} by resection)' if resected else ''}, {model['num_points3D']} "
             f"points, reprojection error {_number(model['mean_reprojection_error_px'])} px, "
             f"locations {model['location_method']} {model['location_status']}, spectral gap "
             f"{_number(gap)} ({certified}); {verdict_text(model)}"

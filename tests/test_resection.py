@@ -1,0 +1,88 @@
+"""Cameras the global stages leave out are registered by resection after bundle adjustment, and
+a smaller model whose cameras the larger one registers is merged into it (issue 12)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pycolmap
+import pytest
+
+from colmap_sdr.pipeline.mapper import run_mapper
+from colmap_sdr.pipeline.options import MapperOptions
+
+from helpers import delete_pairs, errors, synthesize_database
+
+NUM_FRAMES = 10
+
+
+@pytest.fixture
+def weakly_attached(tmp_path):
+    """A synthetic scene whose last camera keeps one verified pair: no parallel rigid component
+    holds a camera of degree one, so the global stages cannot locate it, yet its one pair gives
+    it hundreds of matches to the model's points."""
+    path = tmp_path / "database.db"
+    truth = synthesize_database(path, relative_pose=True, num_frames=NUM_FRAMES,
+                                point2d_stddev_px=0.5)
+    with pycolmap.Database.open(path) as database:
+        ids = sorted(image.image_id for image in database.read_all_images())
+    victim = ids[-1]
+    delete_pairs(path, [(other, victim) for other in ids[1:-1]])
+    (tmp_path / "images").mkdir()
+    return path, tmp_path / "images", truth, victim
+
+
+def posed_by(result, name: str) -> str | None:
+    return next((e["posed_by"] for e in result.report.posed_images if e["image_name"] == name),
+                None)
+
+
+def test_a_camera_only_resection_can_register(weakly_attached):
+    database, images, truth, victim = weakly_attached
+    name = truth.image(victim).name
+    alone = run_mapper(database, images, MapperOptions(extract_colors=False,
+                                                       register_left_out=False))
+    assert alone.reconstructions[0].num_reg_images() == NUM_FRAMES - 1
+    assert [e["image_name"] for e in alone.report.left_out_images] == [name]
+    assert "rigid component" in alone.report.left_out_images[0]["reason"]
+
+    result = run_mapper(database, images, MapperOptions(extract_colors=False))
+    model = result.reconstructions[0]
+    assert len(result.reconstructions) == 1 and model.num_reg_images() == NUM_FRAMES
+    assert result.report.left_out_images == []
+    assert posed_by(result, name) == "resection"
+    assert result.report.models[0].num_resected == 1
+    assert sum(e["posed_by"] == "sdr" for e in result.report.posed_images) == NUM_FRAMES - 1
+    rotation, centre = errors(model, truth)
+    assert np.max(rotation) < 0.5
+    # Centre errors in scene units (the synthetic scene is a few units across).
+    assert np.max(centre) < 0.05
+
+
+def test_a_smaller_model_is_merged_by_resection(tmp_path):
+    """Two rigid halves joined only by pairs that no rigid component spans: the line graph
+    splits them into two models, and the larger one registers the other's cameras."""
+    path = tmp_path / "database.db"
+    truth = synthesize_database(path, relative_pose=True, num_frames=NUM_FRAMES,
+                                point2d_stddev_px=0.5)
+    ids = sorted(truth.reg_image_ids())
+    first, second = ids[:6], ids[6:]
+    # Between the halves only a path of single pairs (each camera of the second half keeps one
+    # pair into the first), which is not parallel rigid: a hinge per camera.
+    cut = [(a, b) for a in first for b in second if not (a == first[-1] and b == second[0])]
+    delete_pairs(path, cut)
+    (tmp_path / "images").mkdir()
+    apart = run_mapper(path, tmp_path / "images", MapperOptions(extract_colors=False,
+                                                                register_left_out=False))
+    assert len(apart.reconstructions) == 2
+    merged = run_mapper(path, tmp_path / "images", MapperOptions(extract_colors=False))
+    assert len(merged.reconstructions) == 1
+    assert merged.reconstructions[0].num_reg_images() == NUM_FRAMES
+    rotation, centre = errors(merged.reconstructions[0], truth)
+    assert np.max(rotation) < 0.5 and np.max(centre) < 0.05
+
+
+def test_resection_options_are_checked():
+    with pytest.raises(ValueError, match="max_resection_rounds"):
+        MapperOptions(max_resection_rounds=0)
+    with pytest.raises((TypeError, ValueError), match="register_left_out"):
+        MapperOptions(register_left_out="yes")
