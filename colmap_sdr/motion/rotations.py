@@ -83,13 +83,13 @@ __all__ = [
 class OutlierRule(enum.Enum):
     """How an iteration of section 4.1 flags outlier edges from their consistency errors."""
 
+    MEAN_STD = "mean_std"  # error > mean + num_std * std ("significantly larger than the mean")
+    FRACTION = "fraction"  # the outlier_fraction of edges with the largest errors
+    THRESHOLD = "threshold"  # error above max_consistency_error_deg
     # error > max(min_outlier_error_deg, median + num_mad * 1.4826 MAD), re-read on every edge
     # at each pass, at most max_pass_removed_fraction of the inliers removed per pass, the
     # minimum-residual spanning tree always kept (issue 12; the default)
     ROBUST = "robust"
-    MEAN_STD = "mean_std"  # error > mean + num_std * std ("significantly larger than the mean")
-    FRACTION = "fraction"  # the outlier_fraction of edges with the largest errors
-    THRESHOLD = "threshold"  # error above max_consistency_error_deg
 
 
 class RotationStop(enum.Enum):
