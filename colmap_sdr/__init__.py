@@ -29,6 +29,8 @@ _PUBLIC = {
     "RotationResult": "motion.rotations",
     "RotationStop": "motion.rotations",
     "OutlierRule": "motion.rotations",
+    "RotationRefineOptions": "motion.rotations",
+    "RobustLoss": "motion.rotations",
     "estimate_rotations": "motion.rotations",
     "LineOptions": "motion.lines",
     "LineResult": "motion.lines",
@@ -104,7 +106,15 @@ if TYPE_CHECKING:  # static checkers and IDEs see the names eagerly
     from .locations.problem import AdmmOptions, LocationOptions, LocationProblem, LocationResult, LowRankOptions
     from .motion.lines import LineOptions, LineResult, LineSolver, estimate_lines
     from .motion.rigidity import is_parallel_rigid, maximal_rigid_components, parallel_rigidity_matrix
-    from .motion.rotations import OutlierRule, RotationOptions, RotationResult, RotationStop, estimate_rotations
+    from .motion.rotations import (
+        OutlierRule,
+        RobustLoss,
+        RotationOptions,
+        RotationRefineOptions,
+        RotationResult,
+        RotationStop,
+        estimate_rotations,
+    )
     from .pipeline.mapper import MapperResult, global_mapping, run_mapper
     from .pipeline.options import MapperOptions, ReconstructOptions
     from .pipeline.reconstruct import map_database, reconstruct

@@ -43,15 +43,19 @@ class RotationStage:
     inlier_edges: np.ndarray  # (m_kept,) int64 rows of ViewGraph.edges kept
     in_large_part: np.ndarray  # (n,) bool, node in a part of at least min_num_images images
     num_outlier_edges: int  # edges of those parts removed as rotation outliers
-    status: Status  # of the largest part
-    stop_reason: RotationStop  # of the largest part
+    status: Status  # of the largest part (its EVM passes and refinement)
+    stop_reason: RotationStop  # of the largest part's EVM passes
 
 
 def rotation_stage(view_graph: ViewGraph, options: MapperOptions) -> RotationStage:
-    """The iterative EVM (section 4.1) on each connected part with enough images.
+    """Robust rotations (section 4.1 and issue 12) on each connected part with enough images.
 
-    The EVM needs a connected graph; parts the view graph falls into are separate models
-    (each with its own gauge), as COLMAP's mappers return them.
+    :func:`estimate_rotations` with ``options.rotations``: by default the iterative EVM with
+    the ROBUST outlier rule (which keeps each part connected) and the Geman-McClure IRLS
+    refinement; ``inlier_edges`` are the edges whose final residual is within the robust
+    threshold, which the lines stage reads. The EVM needs a connected graph; parts the view
+    graph falls into are separate models (each with its own gauge), as COLMAP's mappers
+    return them.
     """
     n = view_graph.num_nodes
     edges = view_graph.edges
