@@ -45,11 +45,13 @@ from _benchmarks import markdown_table, write_section  # noqa: E402
 from bench_rotations import reconstruction_from_database  # noqa: E402
 
 from colmap_sdr.colmap.database import ViewGraphOptions, read_view_graph  # noqa: E402
+from colmap_sdr.core.graph import connected_components  # noqa: E402
 from colmap_sdr.core.so3 import aligned_rotation_errors_deg, rotation_angles_deg  # noqa: E402
 from colmap_sdr.evaluation.datasets import (  # noqa: E402
     load_middlebury_ground_truth,
     load_strecha_ground_truth,
 )
+from colmap_sdr.motion.evm import eigenvector_method  # noqa: E402
 from colmap_sdr.motion.rotations import (  # noqa: E402
     OutlierRule,
     RotationOptions,
@@ -139,8 +141,25 @@ def scene_rows(scene: str) -> tuple[list[list[object]], str]:
     add("pycolmap.run_rotation_averaging", rotations, valid, seconds, "")
     note = (f"{scene}: relative rotations against the ground truth: median "
             f"{np.median(edge_errors):.2f} deg, {100 * np.mean(edge_errors > 5):.1f} % > 5 deg, "
-            f"{100 * np.mean(edge_errors > 30):.1f} % > 30 deg")
+            f"{100 * np.mean(edge_errors > 30):.1f} % > 30 deg. {oracle_note(graph, edge_errors, truth)}")
     return rows, note
+
+
+def oracle_note(graph, edge_errors: np.ndarray, truth: np.ndarray) -> str:
+    """What perfect outlier knowledge would give: the graph of the edges within 5 and 10 degrees
+    of the ground truth, and one EVM pass on the 10-degree one when it is connected."""
+    parts = []
+    for cut in (5.0, 10.0):
+        good = edge_errors < cut
+        count, _ = connected_components(graph.num_nodes, graph.edges[good])
+        parts.append(f"edges within {cut:g} deg of the truth: {good.sum()}, {count} component(s)")
+    if count == 1:
+        rotations, _ = eigenvector_method(graph.num_nodes, graph.edges[good],
+                                          graph.relative_rotations[good])
+        errors = aligned_rotation_errors_deg(rotations, truth)
+        parts.append(f"one EVM pass on those (oracle): median / mean / max {np.median(errors):.2f}"
+                     f" / {errors.mean():.2f} / {errors.max():.2f} deg")
+    return "; ".join(parts)
 
 
 def main() -> None:
