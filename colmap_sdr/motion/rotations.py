@@ -95,7 +95,9 @@ class OutlierRule(enum.Enum):
 class RotationStop(enum.Enum):
     """Why the outlier-removal iterations of section 4.1 stopped (beside the result's Status)."""
 
-    CONVERGED = "converged"  # no edge flagged, or the consistency errors settled: SOLVED
+    # no edge flagged (ROBUST: the inlier set unchanged by a pass), or the consistency errors
+    # settled (the seed's rules): SOLVED
+    CONVERGED = "converged"
     MAX_ITERATIONS = "max_iterations"  # max_iterations EVM passes without settling
     MAX_REMOVED = "max_removed"  # removing more edges would exceed max_removed_fraction
 
@@ -124,11 +126,13 @@ class RotationOptions(Options):
     # THRESHOLD rule: edges whose rotation disagrees by more than this angle are outliers.
     max_consistency_error_deg: float = 5.0
     # Edges that agree within this angle are never flagged: without a floor the MEAN_STD and
-    # FRACTION rules keep cutting the tail of a clean error distribution.
+    # FRACTION rules keep cutting the tail of a clean error distribution (the ROBUST rule's
+    # threshold and the final inlier test never go below it either).
     min_outlier_error_deg: float = 2.0
     # Maximum number of EVM passes (1 gives the single-pass EVM of the seed's reference [3]).
     max_iterations: int = 20
-    # Stop when the mean consistency error changes by less than this fraction between passes.
+    # The seed's rules: stop when the mean consistency error changes by less than this
+    # fraction between passes (the ROBUST rule stops when its inlier set no longer changes).
     settle_relative_tolerance: float = 0.01
     # Never remove more than this fraction of the input edges in total.
     max_removed_fraction: float = 0.5
