@@ -12,10 +12,8 @@ threads number them as they finish; pair directions and the mapper's node order 
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import math
-import sqlite3
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,22 +23,23 @@ import pycolmap
 from ..core.options import Options, check_bool, check_choice, check_number, check_positive
 from ..errors import ReconstructionError
 from .child import run_in_child
+from .numbering import number_in_name_order
 from .images import IMAGE_SUFFIXES, ImageListing, check_image_count, image_size_px, list_images
 from .output import active_log_base
 from .provenance import apply_changes, plan_changes, write_record
+from .vocab_tree import check_vocab_tree
 
 logger = logging.getLogger(__name__)
 
 __all__ = [
     "IMAGE_SUFFIXES", "DatabaseSummary", "ExtractionOptions", "ImageListing", "MatchingOptions",
-    "build_database", "check_image_count", "database_image_names", "list_images",
+    "build_database", "check_image_count", "check_vocab_tree", "database_image_names",
+    "list_images", "number_in_name_order",
 ]
 
 MATCHERS = ("exhaustive", "sequential", "vocabtree")
 
 DEVICES = ("auto", "cpu", "cuda")
-
-_CAMERA = int(pycolmap.SensorType.CAMERA)  # sensor_type of an image in frame_data, pose_priors
 
 
 @dataclass(kw_only=True)
@@ -330,40 +329,6 @@ def _check_extracted(image_path, database_path: Path, names: list[str],
                    len(missing), len(names), missing[0], where)
 
 
-def _read_vocab_tree(path: str) -> tuple[int, int]:
-    """Visual words and descriptor length of a vocabulary tree (run in a child process)."""
-    index = pycolmap.VisualIndex.read(path)
-    return index.num_visual_words(), index.desc_dim()
-
-
-def check_vocab_tree(path: str | Path) -> None:
-    """Read the vocabulary tree once before any work, in a child process (a tree holds up to
-    hundreds of MB, and pycolmap's matcher aborts the process on one it cannot read).
-
-    Raises
-    ------
-    ValueError
-        Not a vocabulary tree this pycolmap reads (a legacy flann-based tree, another file), or
-        one for descriptors other than SIFT's 128.
-    """
-    try:
-        num_words, dimension = run_in_child(_read_vocab_tree, str(path),
-                                            what="reading the vocabulary tree")
-    except (ValueError, RuntimeError, ReconstructionError) as exc:
-        legacy = " (a legacy flann-based tree? COLMAP's vocab_tree_upgrader converts one)" \
-            if "flann" in str(exc) else ""
-        raise ValueError(
-            f"--vocab_tree_path {path} is not a vocabulary tree this pycolmap "
-            f"{pycolmap.__version__} can read{legacy}"
-        ) from None
-    if dimension != 128:
-        raise ValueError(
-            f"--vocab_tree_path {path} indexes {dimension}-dimensional descriptors, but SIFT's "
-            "are 128-dimensional"
-        )
-    logger.info("vocabulary tree %s: %d visual words", path, num_words)
-
-
 def _num_verified_pairs(database: pycolmap.Database) -> int:
     """Pairs with a two-view model and inlier matches (pycolmap's num_verified_image_pairs also
     counts the rows verification wrote for failed pairs)."""
@@ -377,64 +342,6 @@ def check_random_seed(random_seed: int) -> None:
     """Raise ValueError unless ``random_seed`` is -1 (unseeded) or a seed in [0, 2**31)."""
     check_number({"random_seed": random_seed}, "random_seed", low=-1, high=2**31 - 1,
                  integer=True)
-
-
-def number_in_name_order(database_path: Path, names: list[str]) -> None:
-    """Renumber the images ``names`` (and their frames and pose priors) so that their ids, the
-    same set as before, follow the names' sorted order.
-
-    pycolmap writes an image, its frame and pose prior when an extraction thread finishes it,
-    in any order. Only rows of ``names`` move (they have no matches yet); frames holding several
-    images (rigs, which extraction does not write) leave the database alone.
-    """
-    camera = f"sensor_type = {_CAMERA}"
-    with contextlib.closing(sqlite3.connect(database_path)) as connection, connection:
-        connection.execute("CREATE TEMP TABLE new_names (name TEXT PRIMARY KEY)")
-        connection.executemany("INSERT OR IGNORE INTO new_names VALUES (?)", [(n,) for n in names])
-        rows = connection.execute(
-            f"SELECT i.name, i.image_id, d.frame_id FROM images i JOIN new_names USING (name) "
-            f"JOIN frame_data d ON d.data_id = i.image_id AND d.{camera} ORDER BY i.name"
-        ).fetchall()
-        single = {frame for frame, in connection.execute(
-            "SELECT frame_id FROM frame_data GROUP BY frame_id HAVING COUNT(*) = 1")}
-        if any(frame not in single for _, _, frame in rows):
-            logger.warning("%s: a frame holds several images; ids left as is", database_path)
-            return
-        old_ids = [image for _, image, _ in rows]  # in name order
-        images = dict(zip(old_ids, sorted(old_ids)))
-        frame_of = {image: frame for _, image, frame in rows}
-        frames = dict(zip((frame_of[i] for i in old_ids), sorted(frame_of.values())))
-        prior_of = dict(connection.execute(
-            f"SELECT p.corr_data_id, p.pose_prior_id FROM pose_priors p JOIN images i "
-            f"ON i.image_id = p.corr_data_id AND p.corr_{camera} JOIN new_names USING (name)"
-        ).fetchall())
-        priors = dict(zip((prior_of[i] for i in old_ids if i in prior_of),
-                          sorted(prior_of.values())))
-        if all(old == new for m in (images, frames, priors) for old, new in m.items()):
-            return
-        # Keys move in two passes, via ids past every used one; every WHERE hits an index.
-        shift = 1 + connection.execute(
-            "SELECT MAX((SELECT MAX(image_id) FROM images), (SELECT MAX(frame_id) FROM frames), "
-            "(SELECT IFNULL(MAX(pose_prior_id), 0) FROM pose_priors))").fetchone()[0]
-        for table, column, mapping, where in (
-            ("images", "image_id", images, ""),
-            ("keypoints", "image_id", images, ""),
-            ("descriptors", "image_id", images, ""),
-            ("frame_data", "data_id", images, f" AND {camera}"),
-            ("pose_priors", "corr_data_id", images, f" AND corr_{camera}"),
-            ("frames", "frame_id", frames, ""),
-            ("pose_priors", "pose_prior_id", priors, ""),
-        ):
-            moved = [(old, new) for old, new in mapping.items() if old != new]
-            sql = f"UPDATE {table} SET {column} = ? WHERE {column} = ?{where}"
-            connection.executemany(sql, [(old + shift, old) for old, _ in moved])
-            connection.executemany(sql, [(new, old + shift) for old, new in moved])
-        # Each of these frames holds its one image (checked above).
-        connection.executemany(
-            f"UPDATE frame_data SET frame_id = ? WHERE data_id = ? AND {camera}",
-            [(frames[frame_of[old]], images[old]) for old in old_ids],
-        )
-    logger.debug("numbered %d new images in name order", len(rows))
 
 
 def database_image_names(database_path: Path, *, extracted_only: bool = True) -> dict[str, int]:

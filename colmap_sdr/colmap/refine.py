@@ -150,12 +150,47 @@ def posed_reconstruction(
     return reconstruction
 
 
+def pose_graph(image_pairs: np.ndarray, rotations: np.ndarray, translations: np.ndarray,
+               num_matches: np.ndarray) -> pycolmap.PoseGraph:
+    """pycolmap's pose graph of COLMAP image id pairs (m, 2) with their relative poses
+    cam2_from_cam1 (rotations (m, 3, 3), unit translations (m, 3)) and inlier counts."""
+    graph = pycolmap.PoseGraph()
+    for (a, b), rotation, translation, count in zip(image_pairs, rotations, translations,
+                                                    num_matches):
+        edge = pycolmap.PoseGraphEdge(pycolmap.Rigid3d(pycolmap.Rotation3d(rotation), translation))
+        edge.num_matches = int(count)
+        graph.add_edge(int(a), int(b), edge)
+    return graph
+
+
+def position_with_points(
+    reconstruction: pycolmap.Reconstruction, graph: pycolmap.PoseGraph, options: MapperOptions
+) -> bool:
+    """Camera centres and points again from the model's tracks, the rotations held: GLOMAP's
+    global positioning (``pycolmap.run_global_positioning``, point-to-camera directions with a
+    robust loss, from random positions).
+
+    Directions between cameras alone leave the spacing along a line of nearly collinear
+    centres (forward motion) unobserved; the points' directions from each camera fix it.
+    """
+    positioner = pycolmap.GlobalPositionerOptions()
+    positioner.use_gpu = False
+    positioner.random_seed = options.random_seed
+    positioner.refine_sensor_from_rig = False
+    with signals_kept():
+        solved = pycolmap.run_global_positioning(positioner, graph, reconstruction)
+    if not solved:
+        logger.warning("global positioning from the points failed; the SDR centres are kept")
+    return bool(solved)
+
+
 def triangulate_and_refine(
     cache: pycolmap.DatabaseCache,
     reconstruction: pycolmap.Reconstruction,
     options: MapperOptions,
     *,
     candidates: Iterable[int] = (),
+    reposition: pycolmap.PoseGraph | None = None,
     timer: Timer = _untimed,
 ) -> set[int]:
     """Tracks, triangulation and rounds of robust bundle adjustment, in place; then the images
@@ -163,7 +198,12 @@ def triangulate_and_refine(
     (:func:`register_by_resection`); last, the database's unregistered frames and images, and
     unused cameras, are dropped.
 
-    ``timer(name)`` wraps the "triangulation", "bundle_adjustment" and "resection" steps. With
+    With ``reposition`` (the model's pose graph), the centres are solved again from the tracks
+    after triangulation (:func:`position_with_points`), for location problems the SDR leaves
+    ill-posed or unfinished.
+
+    ``timer(name)`` wraps the "triangulation", "positioning", "bundle_adjustment" and
+    "resection" steps. With
     ``options.random_seed`` (not -1) every RANSAC is seeded (the triangulator's and mapper's
     ``random_seed``) and so is the generator of this thread.
 
@@ -190,6 +230,12 @@ def triangulate_and_refine(
         mapper.complete_and_merge_tracks(first)
         logger.info("triangulation: %d points, %d observations", reconstruction.num_points3D(),
                     reconstruction.compute_num_observations())
+    if reposition is not None:
+        with timer("positioning"):
+            if position_with_points(reconstruction, reposition, options):
+                # The points moved with the cameras: tracks are completed and checked again.
+                mapper.complete_and_merge_tracks(first)
+                mapper.retriangulate(first)
     with timer("bundle_adjustment"):
         for round_index in _progress(range(options.ba_refinements), desc="bundle adjustment"):
             before = reconstruction.compute_num_observations()

@@ -1,0 +1,66 @@
+"""Is a located model's location problem well posed and solved? (issue 12)
+
+Directions alone fix camera centres up to one scale only when the line graph is parallel rigid
+and the centres are in general position. Nearly collinear centres (forward motion, corridors,
+drone strips) make the spacing along the line unobservable in practice: every line is nearly
+parallel to the path, and the SDR's T* gains a near-degenerate direction. The same caution holds
+for a solve that ended at its iteration limit, PARTIAL (distributed: patches lost) or with a
+failed certificate. Such a model's centres are solved again from the points before bundle
+adjustment (:func:`colmap_sdr.colmap.refine.position_with_points`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..core.status import Status
+from ..locations.distributed import DistributedResult
+from .stages import LocatedModel
+
+
+@dataclass(frozen=True)
+class Conditioning:
+    """How far one model's location result can be trusted."""
+
+    # Second over first singular value of the centred centres: 0 on a line, 1 for a round
+    # cloud (NaN with fewer than three cameras).
+    collinearity: float
+    problems: tuple[str, ...]  # empty when the centres are in general position and certified
+
+    @property
+    def ill_posed(self) -> bool:
+        return bool(self.problems)
+
+
+def collinearity(centres: np.ndarray) -> float:
+    """Second over first singular value of the centred ``centres`` (k, 3)."""
+    if centres.shape[0] < 3:
+        return float("nan")
+    singular = np.linalg.svd(centres - centres.mean(axis=0), compute_uv=False)
+    return float(singular[1] / singular[0]) if singular[0] > 0 else float("nan")
+
+
+def assess_location(model: LocatedModel, collinear_ratio_max: float) -> Conditioning:
+    """The problems of ``model``'s location result, each as a short phrase.
+
+    Parameters
+    ----------
+    model : LocatedModel
+    collinear_ratio_max : float
+        Centres whose :func:`collinearity` is below this count as nearly collinear.
+    """
+    ratio = collinearity(model.centres)
+    problems = []
+    if np.isfinite(ratio) and ratio < collinear_ratio_max:
+        problems.append(f"nearly collinear centres (singular value ratio {ratio:.3g})")
+    result = model.result
+    if result.status is not Status.SOLVED:
+        problems.append(f"the location solve ended {result.status.name}")
+    certified = result.certified
+    if isinstance(result, DistributedResult):
+        certified = None if None in certified else all(certified)
+    if certified is False:
+        problems.append("the SDR optimum is not certified")
+    return Conditioning(collinearity=ratio, problems=tuple(problems))
