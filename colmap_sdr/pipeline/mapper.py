@@ -36,6 +36,7 @@ from typing import TYPE_CHECKING, Any, Iterator
 
 import numpy as np
 
+from ..colmap.calibration import FocalCalibration, calibrated_database
 from ..colmap.database import read_view_graph
 from ..colmap.output import write_models
 from ..colmap.refine import (
@@ -285,8 +286,19 @@ def run_mapper(
     # A cluster the run cannot reach (no address, no dask) is refused before any work, even
     # though only models above max_patch_size would use it.
     check_executor(options.distributed, client if options.distributed.executor == "dask" else None)
-    start = time.perf_counter()
+    # Cameras without a focal prior are calibrated on a private copy, which the whole run reads.
+    with calibrated_database(database_path, enabled=options.calibrate_unknown_focal,
+                             random_seed=options.random_seed) as calibration:
+        return _run_stages(calibration, image_path, options, client)
+
+
+def _run_stages(calibration: FocalCalibration, image_path: Path, options: MapperOptions,
+                client: Any | None) -> MapperResult:
+    database_path = calibration.database_path
+    start = time.perf_counter() - calibration.seconds
     stage = _StageTimer()
+    if calibration.seconds:
+        stage.seconds["focal_calibration"] = calibration.seconds
     with stage("view_graph"):
         view_graph = view_graph_stage(database_path, options)
     with stage("rotations"):
@@ -303,6 +315,7 @@ def run_mapper(
     report = mapper_report(
         view_graph, rotations, lines, rigidity, locations, refined, options.min_num_images,
         timings_s={**stage.seconds, "total": time.perf_counter() - start},
+        focal_calibration=calibration.to_dict(),
     )
     logger.info(
         "mapper: %d model(s), %d of %d images registered ... done in %.2f s",

@@ -40,6 +40,11 @@ class MapperOptions(Options):
     # (section 3) when locations.method is "sdr"; its patch SDRs take the [locations] settings,
     # which replace the table's own `local`.
     distributed: DistributedOptions = field(default_factory=DistributedOptions)
+    # Cameras without a focal-length prior (no EXIF: COLMAP guessed 1.2 * max(width, height))
+    # get a focal length estimated from the pairs' fundamental matrices before the rays are
+    # read (pycolmap.calibrate_view_graph, on a private copy of the database); the whole run
+    # maps from that copy. No effect when every camera has a prior.
+    calibrate_unknown_focal: bool = True
     # Models with fewer cameras are not reconstructed (3 is the least a rigid component of
     # lines can hold beyond a single edge).
     min_num_images: int = 3
@@ -112,6 +117,7 @@ class MapperOptions(Options):
         check_number(self, "ba_function_tolerance", "ba_max_refinement_change", low=0)
         check_bool(self, "ba_refine_focal_length", "ba_refine_principal_point",
                    "ba_refine_extra_params", "extract_colors", "register_left_out")
+        check_bool(self, "calibrate_unknown_focal")
         check_random_seed(self.random_seed)
         # Fail at construction, not mid-run, on a bad triangulation override.
         self.triangulator_options()

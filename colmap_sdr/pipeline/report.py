@@ -94,6 +94,10 @@ class MapperReport:
     # {"image_name", "model", "posed_by"} of every registered image; posed_by is the model's
     # location method ("sdr", "sdr-distributed", "ls") or "resection".
     posed_images: list[dict[str, Any]] = dataclasses.field(default_factory=list)
+    # The focal-length calibration of cameras without a prior before the view graph was read
+    # (colmap.calibration.FocalCalibration.to_dict: status, per camera focal_before_px and
+    # focal_after_px, pairs upgraded and rejected); empty when not asked for.
+    focal_calibration: dict[str, Any] = dataclasses.field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain types only (json.dump-able)."""
@@ -193,6 +197,7 @@ def mapper_report(
     min_num_images: int,
     *,
     timings_s: dict[str, float],
+    focal_calibration: dict[str, Any] | None = None,
 ) -> MapperReport:
     """The report of one mapper run from its stage results; logs every left-out image.
 
@@ -245,6 +250,7 @@ def mapper_report(
         left_out_images=left_out,
         posed_images=[{"image_name": view_graph.image_names[node], "model": index,
                        "posed_by": how} for node, index, how in posed],
+        focal_calibration=dict(focal_calibration or {}),
     )
 
 
