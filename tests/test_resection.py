@@ -86,3 +86,43 @@ def test_resection_options_are_checked():
         MapperOptions(max_resection_rounds=0)
     with pytest.raises((TypeError, ValueError), match="register_left_out"):
         MapperOptions(register_left_out="yes")
+
+
+def test_collinear_centres_are_detected():
+    from colmap_sdr.core.status import Status
+    from colmap_sdr.pipeline.conditioning import assess_location, collinearity
+    from colmap_sdr.pipeline.stages import LocatedModel
+
+    rng = np.random.default_rng(0)
+    road = np.c_[np.linspace(0, 50, 20), 0.2 * rng.standard_normal(20), np.zeros(20)]
+    cloud = rng.standard_normal((20, 3))
+    assert collinearity(road) < 0.02 and collinearity(cloud) > 0.3
+
+    class Solved:  # the fields assess_location reads of a location result
+        status, certified = Status.SOLVED, True
+
+    model = LocatedModel(nodes=np.arange(20), centres=road, unlocated=np.zeros(0, int),
+                         result=Solved())
+    problems = assess_location(model, collinear_ratio_max=0.05).problems
+    assert len(problems) == 1 and problems[0].startswith("nearly collinear")
+    model = LocatedModel(nodes=np.arange(20), centres=cloud, unlocated=np.zeros(0, int),
+                         result=Solved())
+    assert not assess_location(model, collinear_ratio_max=0.05).ill_posed
+
+
+def test_the_fallback_positions_cameras_from_the_points(weakly_attached):
+    """Every model counted as ill-posed (collinear_ratio_max = 1): the centres are solved again
+    from the tracks before bundle adjustment, and the model is as accurate; with the fallback
+    off the doubt stays on the verdict."""
+    database, images, truth, _ = weakly_attached
+    result = run_mapper(database, images, MapperOptions(extract_colors=False,
+                                                        collinear_ratio_max=1.0))
+    report = result.report.models[0]
+    assert report.repositioned and report.verdict == "good"
+    assert report.location_problems and report.location_problems[0].startswith("nearly collinear")
+    rotation, centre = errors(result.reconstructions[0], truth)
+    assert np.max(rotation) < 0.5 and np.max(centre) < 0.05
+    kept = run_mapper(database, images, MapperOptions(extract_colors=False, collinear_ratio_max=1.0,
+                                                      location_fallback="none"))
+    assert not kept.report.models[0].repositioned
+    assert kept.report.models[0].verdict == "suspect"

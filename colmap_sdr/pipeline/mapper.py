@@ -43,12 +43,15 @@ from ..colmap.refine import (
     Timer,
     extract_colors,
     load_database_cache,
+    pose_graph,
     posed_reconstruction,
     triangulate_and_refine,
 )
+from ..core.graph import induced_edge_mask
 from ..core.view_graph import ViewGraph
 from ..locations.distributed.executors import check_executor
 from ..errors import ReconstructionError
+from .conditioning import Conditioning, assess_location
 from .options import MapperOptions
 from .report import MapperReport, ModelReport, mapper_report
 from .stages import (
@@ -137,6 +140,8 @@ class RefinedModel:
     # and nodes registered by resection, both as the refined model holds them.
     located_nodes: np.ndarray
     resected_nodes: np.ndarray
+    conditioning: Conditioning  # of the location result
+    repositioned: bool = False  # centres solved again from the points (location_fallback)
 
 
 @dataclass(frozen=True)
@@ -198,13 +203,25 @@ def refinement_stage(
         reconstruction = posed_reconstruction(
             cache, ids[nodes], rotations.rotations[nodes], model.centres[keep],
         )
+        conditioning = assess_location(model, options.collinear_ratio_max)
+        reposition = None
+        if conditioning.ill_posed and options.location_fallback == "points":
+            logger.warning("a %d-camera model: %s; its centres are solved again from the points",
+                           nodes.size, "; ".join(conditioning.problems))
+            inside = induced_edge_mask(view_graph.edges[rotations.inlier_edges], nodes)
+            edges = rotations.inlier_edges[inside]
+            reposition = pose_graph(ids[view_graph.edges[edges]],
+                                    view_graph.relative_rotations[edges],
+                                    view_graph.relative_translations[edges],
+                                    view_graph.num_inliers[edges])
         candidates = ()
         if options.register_left_out:
             free = has_pair & ~registered
             free[nodes] = False
             candidates = ids[free]
         resected = triangulate_and_refine(
-            cache, reconstruction, options, candidates=candidates, timer=timer)
+            cache, reconstruction, options, candidates=candidates, reposition=reposition,
+            timer=timer)
         if reconstruction.num_reg_images() < options.min_num_images:
             logger.warning(
                 "a %d-camera model kept only %d images after bundle adjustment; dropped",
@@ -219,7 +236,8 @@ def refinement_stage(
         refined.append(RefinedModel(
             reconstruction=reconstruction, located=model,
             located_nodes=np.setdiff1d(np.intersect1d(held, nodes), resected_nodes),
-            resected_nodes=resected_nodes,
+            resected_nodes=resected_nodes, conditioning=conditioning,
+            repositioned=reposition is not None,
         ))
     if not refined:
         raise ReconstructionError(

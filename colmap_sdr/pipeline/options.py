@@ -81,6 +81,14 @@ class MapperOptions(Options):
     register_left_out: bool = True
     # At most this many rounds of registration and bundle adjustment per model.
     max_resection_rounds: int = 10
+    # A model's centres count as nearly collinear (forward motion, a corridor, a drone strip:
+    # the spacing along the line is not observable from directions alone) when the second
+    # singular value of the centred SDR centres is below this fraction of the first.
+    collinear_ratio_max: float = 0.05
+    # For a model with nearly collinear centres, or whose location solve did not end SOLVED
+    # and certified: "points" solves its centres again from the tracks before bundle
+    # adjustment (GLOMAP's global positioning, our rotations held); "none" keeps the SDR's.
+    location_fallback: str = "points"
     # Largest angle (degrees) between a ray and its triangulated point when tracks are first
     # made from the SDR poses, before any bundle adjustment; later rounds use the
     # triangulation table's (tighter) values.
@@ -105,6 +113,8 @@ class MapperOptions(Options):
     def __post_init__(self) -> None:
         check_number(self, "min_num_images", low=3, integer=True)
         check_number(self, "max_resection_rounds", low=1, integer=True)
+        check_number(self, "collinear_ratio_max", low=0, high=1)
+        check_choice(self, "location_fallback", ("points", "none"))
         check_number(self, "max_num_models", "ba_max_num_iterations", low=1, integer=True)
         check_number(self, "ba_refinements", low=0, integer=True)
         loss = self.ba_loss_function

@@ -66,6 +66,13 @@ class ModelReport:
     # certificate failed. A suspect model is written, but not reported like a good one.
     verdict: str = "good"
     problems: list[str] = dataclasses.field(default_factory=list)
+    # Second over first singular value of the centred SDR centres (0: on a line).
+    collinearity: float = float("nan")
+    # What made the location result doubtful (nearly collinear centres, an unfinished or
+    # uncertified solve), and whether the centres were then solved again from the points
+    # (location_fallback "points"), which takes those problems off the verdict.
+    location_problems: list[str] = dataclasses.field(default_factory=list)
+    repositioned: bool = False
 
 
 @dataclass(frozen=True)
@@ -118,6 +125,11 @@ def _model_report(index: int, model: RefinedModel, lines: LineStage) -> ModelRep
         certified = result.certified
     counts = model_statistics(model.reconstruction)
     problems = model_problems(counts.num_points3D, result.status, certified)
+    if model.repositioned:
+        # The exported centres come from the points, not from the doubtful SDR solve.
+        problems = [p for p in problems if p == "no 3D points"]
+    else:
+        problems += [p for p in model.conditioning.problems if p not in problems]
     return ModelReport(
         index=index,
         num_cameras_rigid=int(nodes.size),
@@ -134,6 +146,9 @@ def _model_report(index: int, model: RefinedModel, lines: LineStage) -> ModelRep
         num_patches=num_patches,
         verdict="suspect" if problems else "good",
         problems=problems,
+        collinearity=model.conditioning.collinearity,
+        location_problems=list(model.conditioning.problems),
+        repositioned=model.repositioned,
     )
 
 
@@ -352,7 +367,9 @@ def report_text(report: Mapping[str, Any]) -> str:
             f"{f' ({resected} by resection)' if resected else ''}, {model['num_points3D']} "
             f"points, reprojection error {_number(model['mean_reprojection_error_px'])} px, "
             f"locations {model['location_method']} {model['location_status']}, spectral gap "
-            f"{_number(gap)} ({certified}); {verdict_text(model)}"
+            f"{_number(gap)} ({certified})"
+            f"{'; centres solved again from the points' if model.get('repositioned') else ''}; "
+            f"{verdict_text(model)}"
         )
     if mapper["left_out_images"]:
         lines.append(f"left out {len(mapper['left_out_images'])} images:")
