@@ -126,3 +126,15 @@ def test_the_fallback_positions_cameras_from_the_points(weakly_attached):
                                                       location_fallback="none"))
     assert not kept.report.models[0].repositioned
     assert kept.report.models[0].verdict == "suspect"
+
+
+def test_parallel_lines_skip_the_sdr():
+    from colmap_sdr.pipeline.stages import line_alignment
+
+    rng = np.random.default_rng(1)
+    road = np.c_[np.ones(30), 0.01 * rng.standard_normal((30, 2))] * rng.choice([-1, 1], (30, 1))
+    road /= np.linalg.norm(road, axis=1, keepdims=True)
+    ring = rng.standard_normal((30, 3))
+    ring /= np.linalg.norm(ring, axis=1, keepdims=True)
+    assert line_alignment(road) > 0.999 and line_alignment(ring) < 0.6
+    assert np.isnan(line_alignment(np.zeros((0, 3))))

@@ -42,7 +42,8 @@ def collinearity(centres: np.ndarray) -> float:
     return float(singular[1] / singular[0]) if singular[0] > 0 else float("nan")
 
 
-def assess_location(model: LocatedModel, collinear_ratio_max: float) -> Conditioning:
+def assess_location(model: LocatedModel, collinear_ratio_max: float,
+                    parallel_lines_min: float = 1.0) -> Conditioning:
     """The problems of ``model``'s location result, each as a short phrase.
 
     Parameters
@@ -50,9 +51,15 @@ def assess_location(model: LocatedModel, collinear_ratio_max: float) -> Conditio
     model : LocatedModel
     collinear_ratio_max : float
         Centres whose :func:`collinearity` is below this count as nearly collinear.
+    parallel_lines_min : float
+        An LS result on lines at least this aligned (``LocatedModel.line_alignment``) was
+        chosen for them instead of the SDR, and says so.
     """
     ratio = collinearity(model.centres)
     problems = []
+    if getattr(model.result, "method", "") == "ls" and model.line_alignment >= parallel_lines_min:
+        problems.append(f"nearly parallel lines ({model.line_alignment:.4f} of their scatter on "
+                        "one axis): the SDR was skipped for an LS start")
     if np.isfinite(ratio) and ratio < collinear_ratio_max:
         problems.append(f"nearly collinear centres (singular value ratio {ratio:.3g})")
     result = model.result

@@ -203,7 +203,8 @@ def refinement_stage(
         reconstruction = posed_reconstruction(
             cache, ids[nodes], rotations.rotations[nodes], model.centres[keep],
         )
-        conditioning = assess_location(model, options.collinear_ratio_max)
+        conditioning = assess_location(model, options.collinear_ratio_max,
+                                       options.parallel_lines_min)
         reposition = None
         if conditioning.ill_posed and options.location_fallback == "points":
             logger.warning("a %d-camera model: %s; its centres are solved again from the points",

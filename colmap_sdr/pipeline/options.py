@@ -85,6 +85,11 @@ class MapperOptions(Options):
     # the spacing along the line is not observable from directions alone) when the second
     # singular value of the centred SDR centres is below this fraction of the first.
     collinear_ratio_max: float = 0.05
+    # Lines this aligned (the share of their scatter on its main axis; 1: all parallel) mark
+    # a forward-moving model before any solve: with location_fallback "points" its SDR is
+    # skipped for an LS start. Measured: kitti/clip_1 0.99995, the Strecha and Middlebury
+    # scenes 0.57 to 0.87.
+    parallel_lines_min: float = 0.99
     # For a model with nearly collinear centres, or whose location solve did not end SOLVED
     # and certified: "points" solves its centres again from the tracks before bundle
     # adjustment (GLOMAP's global positioning, our rotations held); "none" keeps the SDR's.
@@ -113,7 +118,7 @@ class MapperOptions(Options):
     def __post_init__(self) -> None:
         check_number(self, "min_num_images", low=3, integer=True)
         check_number(self, "max_resection_rounds", low=1, integer=True)
-        check_number(self, "collinear_ratio_max", low=0, high=1)
+        check_number(self, "collinear_ratio_max", "parallel_lines_min", low=0, high=1)
         check_choice(self, "location_fallback", ("points", "none"))
         check_number(self, "max_num_models", "ba_max_num_iterations", low=1, integer=True)
         check_number(self, "ba_refinements", low=0, integer=True)

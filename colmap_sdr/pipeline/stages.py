@@ -203,6 +203,9 @@ class LocatedModel:
     centres: np.ndarray  # (k, 3) their centres, sign fixed by the lines
     unlocated: np.ndarray  # node ids a distributed run left outside every usable patch
     result: LocationResult | DistributedResult
+    # Share of the lines' scatter sum d d^T along its main axis: 1 when every line is parallel
+    # (forward motion), about 1/2 or less for cameras around an object.
+    line_alignment: float = float("nan")
 
 
 @dataclass(frozen=True)
@@ -269,6 +272,15 @@ def locate_rigid_model(
     inside = induced_edge_mask(lines.edges, nodes)
     local = np.searchsorted(nodes, lines.edges[inside])
     directions = lines.directions[inside]
+    alignment = line_alignment(directions)
+    if alignment >= options.parallel_lines_min and options.location_fallback == "points":
+        # Directions along one axis leave the spacing along it free: the SDR cannot recover
+        # it (measured on kitti/clip_1: minutes to its iteration limit, uncertified) and the
+        # centres are solved again from the points anyway; LS gives the start in milliseconds.
+        logger.warning("a %d-camera model: its lines are nearly parallel (%.4f of their scatter "
+                       "on one axis); LS start, centres from the points", nodes.size, alignment)
+        options = dataclasses.replace(
+            options, locations=dataclasses.replace(options.locations, method="ls"))
     result = locate_model(local, directions, nodes.size, options, client=client)
     if result.status is not Status.SOLVED:
         logger.warning("locations of a %d-camera model: %s", nodes.size, result.status.name)
@@ -278,8 +290,17 @@ def locate_rigid_model(
     voting = located[local].all(axis=1)
     centres = orient_by_lines(result.locations, local[voting], directions[voting])
     return LocatedModel(
-        nodes=nodes[located], centres=centres[located], unlocated=nodes[~located], result=result
+        nodes=nodes[located], centres=centres[located], unlocated=nodes[~located], result=result,
+        line_alignment=alignment,
     )
+
+
+def line_alignment(directions: np.ndarray) -> float:
+    """Largest eigenvalue of sum d d^T over its trace, for unit directions (m, 3); NaN for none."""
+    if directions.shape[0] == 0:
+        return float("nan")
+    scatter = np.linalg.eigvalsh(directions.T @ directions)
+    return float(scatter[-1] / scatter.sum())
 
 
 def location_stage(
