@@ -1,26 +1,18 @@
 """Our mapper, GLOMAP and COLMAP's incremental mapper on the real collections (issue 12).
 
 One database per set is built once and cached in ``data/<set>/database.db`` (``data/`` is
-git-ignored): SIFT, two-view verification with relative poses, random_seed 0.
+git-ignored): SIFT, two-view verification with relative poses, random_seed 0, exhaustive matching
+except ``kitti-clip_1`` (sequential, overlap 10). Known intrinsics are one shared PINHOLE camera
+(Strecha ``images/K.txt``, the Middlebury ``*_par.txt`` K checked equal for all images, KITTI's
+``calib.txt`` P0); ``templeSparseRing-noK`` has COLMAP's default camera (SIMPLE_RADIAL, one per
+image, no parameters). The Strecha databases are ``scripts/build_strecha_database.py``'s.
 
-============================  ==================================  ========================
-set                           intrinsics                          matching
-============================  ==================================  ========================
-``templeSparseRing``          one PINHOLE camera, K of *_par.txt  exhaustive
-``templeSparseRing-noK``      COLMAP's default (SIMPLE_RADIAL,    exhaustive
-                              one camera per image, no params)
-``fountain-P11``              one PINHOLE camera, images/K.txt    exhaustive
-``Herz-Jesus-P25``            one PINHOLE camera, images/K.txt    exhaustive
-``kitti-clip_1``              one PINHOLE camera, calib.txt P0    sequential (overlap 10)
-``dino``                      one PINHOLE camera, K of *_par.txt  exhaustive
-============================  ==================================  ========================
-
-(the Strecha databases are ``scripts/build_strecha_database.py``'s). Each mapper --
-``colmap_sdr.pipeline.mapper.run_mapper`` + ``write_models`` (= ``colmap_sdr.global_mapping``),
-``pycolmap.global_mapping`` (GLOMAP) and ``pycolmap.incremental_mapping`` -- runs in a child
-process on its own snapshot of the database in a temporary folder, with default options,
-random_seed 0 and the same number of threads; only the mapper call (models written included) is
-timed. A mapper that raises or crashes becomes a row "failed: ...".
+Each mapper -- ``colmap_sdr.pipeline.mapper.run_mapper`` + ``write_models`` (=
+``colmap_sdr.global_mapping``), ``pycolmap.global_mapping`` (GLOMAP) and
+``pycolmap.incremental_mapping`` -- runs in a child process on its own snapshot of the database in
+a temporary folder, with default options, random_seed 0 and the same number of threads; only the
+mapper call (models written included) is timed. A mapper that raises or crashes becomes a row
+"failed: ...".
 
 Measured per run: registered images (largest model / all models / images of the set), number of
 models, median and max camera-centre error and median rotation error after the least-squares
@@ -36,8 +28,9 @@ Usage, from the repository root (under the shared benchmark lock)::
     python scripts/bench_real.py --rebuild --sets kitti-clip_1    # rebuild that database
     python scripts/bench_real.py --commit 87cf21b                 # colmap_sdr of a commit
 
-The BENCHMARKS.md section "Real collections (issue 12)" is rewritten after every set, so an
-interrupted run keeps the sets it finished.
+The BENCHMARKS.md section "Real collections (issue 12)" is rewritten after every set with the
+sets of this invocation (so an interrupted run keeps the sets it finished, and ``--sets`` replaces
+the whole table).
 """
 
 from __future__ import annotations
@@ -53,6 +46,7 @@ import sys
 import tarfile
 import tempfile
 import time
+from contextlib import closing
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -93,17 +87,7 @@ SETS = {s.name: s for s in (
 
 
 def middlebury_pinhole(folder: Path) -> str:
-    """The one PINHOLE camera ``fx,fy,cx,cy`` of a Middlebury set, checked shared by all images.
-
-    Parameters
-    ----------
-    folder : Path
-        Set folder holding exactly one ``*_par.txt``.
-
-    Returns
-    -------
-    str
-        COLMAP's comma-separated parameter list.
+    """PINHOLE ``fx,fy,cx,cy`` of the one ``*_par.txt`` K of a Middlebury set.
 
     Raises
     ------
@@ -117,13 +101,13 @@ def middlebury_pinhole(folder: Path) -> str:
     k = np.array(ks.pop(), dtype=np.float64).reshape(3, 3)
     if k[0, 1] != 0:
         raise ValueError(f"{par}: K has skew {k[0, 1]}, which PINHOLE cannot hold")
-    return ",".join(f"{v:g}" for v in (k[0, 0], k[1, 1], k[0, 2], k[1, 2]))
+    return ",".join(f"{v:.10g}" for v in (k[0, 0], k[1, 1], k[0, 2], k[1, 2]))
 
 
 def kitti_pinhole(folder: Path) -> str:
     """PINHOLE ``fx,fy,cx,cy`` of the left camera from the first line (P0) of ``calib.txt``."""
     p0 = np.array((folder / "calib.txt").read_text().split("\n")[0].split()[-12:], dtype=np.float64)
-    return ",".join(f"{v:g}" for v in (p0[0], p0[5], p0[2], p0[6]))
+    return ",".join(f"{v:.10g}" for v in (p0[0], p0[5], p0[2], p0[6]))
 
 
 def build_database(spec: SetSpec, output: Path, threads: int) -> None:
@@ -185,13 +169,16 @@ def load_ground_truth(spec: SetSpec):
     return CameraPoses.from_poses(poses)
 
 
+def one_line(exc: BaseException) -> str:
+    """``Type: first line of the message``, at most 160 characters, for a table cell."""
+    return f"{type(exc).__name__}: {(str(exc).strip().splitlines() or [''])[0]}"[:160]
+
+
 def snapshot(database: Path, copy: Path) -> None:
     """A consistent copy of a SQLite database (the backup API), even while another reads it."""
-    with sqlite3.connect(f"file:{database}?mode=ro", uri=True) as source, \
-            sqlite3.connect(copy) as target:
+    with closing(sqlite3.connect(f"file:{database}?mode=ro", uri=True)) as source, \
+            closing(sqlite3.connect(copy)) as target:
         source.backup(target)
-    source.close()
-    target.close()
 
 
 def run_one(mapper: str, database: str, images: str, output: str, threads: int, queue) -> None:
@@ -219,8 +206,7 @@ def run_one(mapper: str, database: str, images: str, output: str, threads: int, 
             call(database, images, output, options)
         queue.put(("ok", time.perf_counter() - start))
     except BaseException as exc:  # noqa: BLE001 - every failure becomes a row
-        text = (str(exc).strip().splitlines() or [""])[0]
-        queue.put(("failed", f"{type(exc).__name__}: {text}"[:160]))
+        queue.put(("failed", one_line(exc)))
 
 
 def run_mapper_on_copy(mapper: str, database: Path, images: Path, work: Path,
@@ -310,7 +296,7 @@ def bench_set(spec: SetSpec, mappers: list[str], threads: int, rebuild: bool) ->
                 elif not run.failure:
                     run.failure = "no model"
             except Exception as exc:  # noqa: BLE001 - one failed run is a row, not a crash
-                run.failure = f"{type(exc).__name__}: {(str(exc).splitlines() or [''])[0]}"[:160]
+                run.failure = one_line(exc)
             print(f"{spec.name}: {mapper}: {row(run)}", flush=True)
             runs.append(run)
     return runs
@@ -409,7 +395,9 @@ def report(all_runs: list[Run], skipped: list[str], pending: list[str], threads:
         "model after the least-squares similarity of its registered centres to the ground "
         "truth, in metres (Strecha, KITTI: scenes of tens of metres; Middlebury: an object of "
         "about 10 cm); rotation errors in the aligned frame. One run each, on a machine shared "
-        f"with other jobs, so the seconds are noisy. {version}.\n\n"
+        "with other jobs, so the seconds are noisy. kitti-clip_1's centres are nearly collinear "
+        "(60 m ahead, about 1.5 m sideways), so the alignment's roll about the driving direction "
+        f"is poorly determined and its rotation errors mostly measure the alignment. {version}.\n\n"
         + markdown_table(header, [row(r) for r in all_runs])
         + "\n\nTargets of issue 12 (ours against GLOMAP):\n\n"
         + "\n".join(f"- {line}" for line in checks)
@@ -444,7 +432,7 @@ def main() -> None:
         try:
             all_runs += bench_set(spec, args.mappers, args.num_threads, args.rebuild)
         except Exception as exc:  # noqa: BLE001 - a set whose database or truth fails is skipped
-            line = f"{type(exc).__name__}: {(str(exc).splitlines() or [''])[0]}"
+            line = one_line(exc)
             print(f"{name}: skipped, {line}", flush=True)
             skipped.append(f"{name} ({line})")
         body = report(all_runs, skipped, args.sets[k + 1:], args.num_threads, version)
