@@ -151,6 +151,7 @@ class RefinementStage:
     models: tuple[RefinedModel, ...]
     left_out: dict[int, str]  # node -> reason, of located nodes no model holds
     registered: np.ndarray  # (k,) nodes registered in some model, sorted
+    resection_tried: bool = False  # left-out images were offered to resection
 
 
 def refinement_stage(
@@ -192,6 +193,7 @@ def refinement_stage(
         cache = load_database_cache(database_path, ids[view_graph.edges[pairs]], names)
     node_of = {int(image_id): k for k, image_id in enumerate(ids)}
     registered = np.zeros(view_graph.num_nodes, dtype=bool)  # in an earlier (larger) model
+    merged: list[int] = []  # nodes of models merged into larger ones that those did not take
     refined = []
     for model in locations.models:
         keep = ~registered[model.nodes]
@@ -199,6 +201,7 @@ def refinement_stage(
         if nodes.size < options.min_num_images:
             logger.info("a %d-camera model joined the larger models by resection (%d of its "
                         "cameras left); merged", model.nodes.size, nodes.size)
+            merged += nodes.tolist()
             continue
         reconstruction = posed_reconstruction(
             cache, ids[nodes], rotations.rotations[nodes], model.centres[keep],
@@ -248,10 +251,14 @@ def refinement_stage(
     return RefinementStage(
         models=tuple(refined),
         left_out={
-            int(node): "deregistered after bundle adjustment: too few well-triangulated points"
-            for model in locations.models for node in model.nodes if not registered[node]
+            **{int(node): "deregistered after bundle adjustment: too few well-triangulated points"
+               for model in locations.models for node in model.nodes if not registered[node]},
+            **{int(node): "its rigid model merged into a larger one by resection, which this "
+                          "camera sees too few points of to join"
+               for node in merged if not registered[node]},
         },
         registered=np.flatnonzero(registered),
+        resection_tried=options.register_left_out,
     )
 
 

@@ -224,8 +224,12 @@ def mapper_report(
             view_graph, rotations, lines, [m.nodes for m in locations.models], min_num_images
         ),
         **locations.left_out,
-        **refined.left_out,
     }
+    if refined.resection_tried:
+        reasons = {k: f"{why}; resection did not register it either (too few matches to a "
+                      "model's points)" if not why.startswith("no verified") else why
+                   for k, why in reasons.items()}
+    reasons.update(refined.left_out)
     # A node resection (or a larger model) registered is not left out, whatever dropped it.
     for node in refined.registered:
         reasons.pop(int(node), None)
