@@ -133,7 +133,11 @@ def run_variant(variant: str, database: Path, images: Path,
         finally:
             module._MIN_OBSERVABILITY = limit
         models = list(result.reconstructions.values())
-        calibration = result.report.focal_calibration
+        calibration = dict(result.report.focal_calibration)
+        # The SDR's centres of the main model before bundle adjustment (its own frame).
+        located = [e["image_name"] for e in result.report.posed_images
+                   if e["model"] == 0 and e["posed_by"] != "resection"]
+        calibration["sdr"] = (located, np.array([result.sdr_locations[n] for n in located]))
     else:
         if variant == "glomap-calibrated":
             options = pycolmap.ViewGraphCalibrationOptions()
@@ -171,16 +175,16 @@ def main() -> None:
 
     import pycolmap
 
-    from colmap_sdr.evaluation.evaluate import evaluate_reconstruction
+    from colmap_sdr.evaluation.evaluate import CameraPoses, evaluate_reconstruction
 
     pycolmap.logging.minloglevel = 1
     images, truth_path, k_path = SETS[args.set]
     reference = reference_of(truth_path)
     print(f"{args.set}: true focal {true_focal_px(k_path):.1f} px; {len(reference)} images\n")
     print("| database | mapper | calibration (observability) | reg. (largest) | models | "
-          "median centre err | median rot. err (deg) | calibrated focal (px) | "
-          "final focal (px) | s |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "median centre err | median rot. err (deg) | SDR centre err before BA | "
+          "calibrated focal (px) | final focal (px) | s |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for database in args.databases:
         name = f"{database}{' (stripped)' if args.strip else ''}"
         for variant in args.variants:
@@ -199,11 +203,16 @@ def main() -> None:
             calibrated_text = (f"{np.median(calibrated):.0f} (median of {len(calibrated)})"
                                if calibrated else "-")
             status = calibration.get("status", "-")
-            if calibration.get("observability") is not None and "observability" in calibration:
+            if status in ("calibrated", "unobservable") and "observability" in calibration:
                 status += f" ({calibration['observability']:.2f})"
             row = f"| {name} | {variant} | {status} |"
+            sdr = "-"
+            if "sdr" in calibration and len(calibration["sdr"][0]) >= 3:
+                names, centres = calibration["sdr"]
+                error = evaluate_reconstruction(CameraPoses(names, centres), reference)
+                sdr = f"{error.median_centre_error_m:.4f}"
             if not models:
-                print(f"{row} 0 | 0 | - | - | {calibrated_text} | - | {seconds:.0f} |")
+                print(f"{row} 0 | 0 | - | - | {sdr} | {calibrated_text} | - | {seconds:.0f} |")
                 continue
             largest = models[0]
             result = evaluate_reconstruction(largest, reference)
@@ -211,7 +220,8 @@ def main() -> None:
             focal = np.median([largest.cameras[c].mean_focal_length() for c in registered])
             print(f"{row} {largest.num_reg_images()} / {len(reference)} | {len(models)} | "
                   f"{result.median_centre_error_m:.4f} | "
-                  f"{result.median_rotation_error_deg:.2f} | {calibrated_text} | {focal:.0f} | "
+                  f"{result.median_rotation_error_deg:.2f} | {sdr} | {calibrated_text} | "
+                  f"{focal:.0f} | "
                   f"{seconds:.0f} |", flush=True)
 
 

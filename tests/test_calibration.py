@@ -4,6 +4,7 @@ reads it (issue 12, deliverable 4; colmap_sdr/colmap/calibration.py)."""
 from __future__ import annotations
 
 import logging
+import os
 from pathlib import Path
 
 import numpy as np
@@ -11,6 +12,7 @@ import pycolmap
 import pytest
 from scipy.spatial.transform import Rotation
 
+from colmap_sdr.colmap import calibration as calibration_module
 from colmap_sdr.colmap.calibration import calibrated_database, cameras_without_focal_prior
 from colmap_sdr.pipeline.mapper import run_mapper
 from colmap_sdr.pipeline.options import MapperOptions
@@ -191,15 +193,66 @@ def test_a_failed_calibration_maps_from_the_input(unknown_focal, monkeypatch, ca
     def fail(*args, **kwargs):
         raise RuntimeError("Check failed: camera")
 
-    monkeypatch.setattr(pycolmap, "calibrate_view_graph", fail)
+    # pycolmap's calibration runs in a child process (colmap_sdr.colmap.child.run_in_child).
+    monkeypatch.setattr(calibration_module, "run_in_child", fail)
     with caplog.at_level(logging.WARNING, logger="colmap_sdr.colmap.calibration"):
         with calibrated_database(path) as calibration:
             assert calibration.database_path == path
     assert calibration.status == "failed" and "Check failed" in calibration.message
     assert "focal calibration failed" in caplog.text
-    monkeypatch.setattr(pycolmap, "calibrate_view_graph", lambda *a, **k: False)
+    monkeypatch.setattr(calibration_module, "run_in_child", lambda *a, **k: False)
     with calibrated_database(path) as calibration:
         assert calibration.database_path == path and calibration.status == "failed"
+
+
+def test_a_crash_in_the_child_is_a_failed_calibration(unknown_focal, monkeypatch):
+    path, _ = unknown_focal
+    # The child process imports _crash from this file.
+    here = str(Path(__file__).resolve().parent)
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(filter(None, [here, os.environ.get(
+        "PYTHONPATH")])))
+    monkeypatch.setattr(calibration_module, "_calibrate_view_graph", _crash)
+    with calibrated_database(path) as calibration:
+        assert calibration.database_path == path
+    assert calibration.status == "failed" and "SIGSEGV" in calibration.message
+
+
+def test_a_signal_during_calibration_is_not_a_failure(unknown_focal, monkeypatch):
+    path, _ = unknown_focal
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(calibration_module, "run_in_child", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        with calibrated_database(path):
+            pass
+
+
+def _crash(database_path: str, random_seed: int) -> bool:
+    import signal
+
+    os.kill(os.getpid(), signal.SIGSEGV)
+    return True
+
+
+def test_matches_past_the_keypoints_are_left_to_the_view_graph(unknown_focal, tmp_path):
+    # pycolmap's calibration would read past the keypoints (a segmentation fault).
+    import shutil
+    import sqlite3
+
+    path = tmp_path / "database.db"
+    shutil.copyfile(unknown_focal[0], path)
+    with sqlite3.connect(path) as connection:
+        rows, cols, data = connection.execute(
+            "SELECT rows, cols, data FROM keypoints WHERE image_id = 2").fetchone()
+        kept = np.frombuffer(data, dtype=np.float32).reshape(rows, cols)[:5]
+        connection.execute("UPDATE keypoints SET rows = 5, data = ? WHERE image_id = 2",
+                           (kept.tobytes(),))
+    connection.close()
+    with calibrated_database(path) as calibration:
+        assert calibration.database_path == path
+    assert calibration.status == "skipped" and "past the keypoints" in calibration.message
 
 
 def test_the_option_is_checked():

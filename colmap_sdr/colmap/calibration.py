@@ -49,7 +49,9 @@ from typing import Any
 import numpy as np
 import pycolmap
 
+from .child import run_in_child, signals_kept
 from .database import copy_database, scratch_directory
+from .output import active_log_base
 
 __all__ = ["FocalCalibration", "calibrated_database", "cameras_without_focal_prior"]
 
@@ -66,8 +68,9 @@ class FocalCalibration:
 
     database_path: Path  # the database to map from: the calibrated copy, or the input
     # "not needed" (every camera has a focal prior), "disabled", "calibrated", "failed"
-    # (pycolmap's calibration raised or returned False) or "unobservable" (the pairs do not
-    # see the focal length: the estimate is not used, the input is mapped).
+    # (pycolmap's calibration raised or returned False), "unobservable" (the pairs do not
+    # see the focal length: the estimate is not used, the input is mapped) or "skipped"
+    # (matches that refer past an image's keypoints, which the view graph then refuses).
     status: str
     # {"camera_id", "focal_before_px", "focal_after_px"} per camera without a focal prior.
     cameras: list[dict[str, Any]] = field(default_factory=list)
@@ -77,7 +80,7 @@ class FocalCalibration:
     # Rise of the pairs' median essential-manifold residual when the estimated focal lengths
     # are scaled by 1.5 or 1 / 1.5 (the smaller); below 2 the estimate is "unobservable".
     observability: float = float("nan")
-    message: str = ""  # the error of a failed calibration
+    message: str = ""  # why calibration failed or was skipped
     seconds: float = 0.0
 
     def to_dict(self) -> dict[str, Any]:
@@ -166,6 +169,32 @@ def _observability(pairs: list[_Pair], focal_lengths: dict[int, float],
     return float(min(rises))
 
 
+def _match_past_keypoints(database: pycolmap.Database) -> str:
+    """The first pair whose matches or inlier matches refer past an image's keypoints, as
+    "name1 / name2", else "". pycolmap's calibration reads them unchecked (a crash)."""
+    images = {image.image_id: image for image in database.read_all_images()}
+    counts = {i: int(database.num_keypoints_for_image(i)) for i in images}
+    pair_ids, matches = database.read_all_matches()
+    geometry_ids, geometries = database.read_two_view_geometries()
+    pairs = zip([*pair_ids, *geometry_ids], [*matches, *(g.inlier_matches for g in geometries)])
+    for pair_id, indices in pairs:
+        indices = np.asarray(indices, dtype=np.int64).reshape(-1, 2)
+        ids = pycolmap.pair_id_to_image_pair(pair_id)
+        if indices.size and any(
+            i not in counts or indices[:, k].min() < 0 or indices[:, k].max() >= counts[i]
+            for k, i in enumerate(ids)
+        ):
+            return " / ".join(images[i].name if i in images else f"image {i}" for i in ids)
+    return ""
+
+
+def _calibrate_view_graph(database_path: str, random_seed: int) -> bool:
+    """pycolmap's calibration of the database at ``database_path`` (in the child process)."""
+    options = pycolmap.ViewGraphCalibrationOptions()
+    options.random_seed = random_seed
+    return bool(pycolmap.calibrate_view_graph(database_path, options))
+
+
 def _focal_lengths(database: pycolmap.Database) -> dict[int, float]:
     return {
         camera.camera_id: float(camera.mean_focal_length())
@@ -220,15 +249,28 @@ def _calibrate(path: Path, copy: Path, unknown: list[int], random_seed: int,
     with pycolmap.Database.open(copy) as database:
         before, configs_before = _focal_lengths(database), _configs(database)
         pairs = _fundamental_pairs(database)
-    options = pycolmap.ViewGraphCalibrationOptions()
-    options.random_seed = random_seed
+        inconsistent = _match_past_keypoints(database)
+    if inconsistent:
+        # Reading the view graph refuses such a database with the reason; no warning here.
+        logger.info("focal calibration: the matches of %s refer past an image's keypoints; "
+                    "not calibrated", inconsistent)
+        return FocalCalibration(database_path=path, status="skipped",
+                                message=f"matches of {inconsistent} past the keypoints",
+                                seconds=time.perf_counter() - start)
     logger.info("focal calibration: %d camera(s) without a focal-length prior, calibrating a "
                 "copy of %s", len(unknown), path)
-    try:
-        succeeded = pycolmap.calibrate_view_graph(copy, options)
-        message = "" if succeeded else "pycolmap.calibrate_view_graph returned False"
-    except Exception as exc:  # pycolmap raises RuntimeError, ValueError, ... from C++ checks
-        succeeded, message = False, f"{type(exc).__name__}: {exc}"
+    # In a child process, as extraction and matching: Ctrl-C and SIGTERM stop it at once (the
+    # C++ call would run to its end), a crash in C++ is a failed calibration. A signal is
+    # delivered after the block, so that the handler's exception (the CLI's SIGTERM one) is not
+    # taken for a failed calibration.
+    with signals_kept():
+        try:
+            succeeded = bool(run_in_child(_calibrate_view_graph, str(copy), random_seed,
+                                          what="focal calibration",
+                                          log_base=active_log_base()))
+            message = "" if succeeded else "pycolmap.calibrate_view_graph returned False"
+        except Exception as exc:  # RuntimeError, ValueError from C++ checks; a crash
+            succeeded, message = False, f"{type(exc).__name__}: {exc}"
     seconds = time.perf_counter() - start
     epipolar = [p for p, c in configs_before.items() if c in (_UNCALIBRATED, _CALIBRATED)]
     if not succeeded:
