@@ -105,9 +105,11 @@ def test_an_unexpected_error_is_one_sentence_and_a_log(monkeypatch, capsys, tmp_
 
 def test_a_suspect_model_is_not_reported_like_a_good_one(mapper_project, tmp_path):
     database = mapper_project
-    # One ADM iteration cannot converge: the location solve ends at its iteration limit.
+    # One ADM iteration cannot converge: the location solve ends at its iteration limit, and
+    # with the fallback off (it would solve the centres again from the points) the doubt stays.
     config = tmp_path / "one_iteration.toml"
-    config.write_text('[mapper.locations]\nsolver = "admm"\n[mapper.locations.admm]\nmax_iterations = 1\n')
+    config.write_text('[mapper]\nlocation_fallback = "none"\n[mapper.locations]\nsolver = "admm"\n'
+                      '[mapper.locations.admm]\nmax_iterations = 1\n')
     output = tmp_path / "out"
     result = run(*mapper_args(database, output, "--config", config))
     assert result.returncode == 0
