@@ -1,0 +1,62 @@
+"""The hard real collections of issue 12, end to end on their cached databases (slow).
+
+The databases are those of ``scripts/bench_real.py`` (``data/<set>/database.db``, built on its
+first run); a test is skipped when its database is not there. The bounds leave a margin over
+what BENCHMARKS.md ("Real collections (issue 12)") measured.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from colmap_sdr.evaluation.datasets import load_middlebury_ground_truth
+from colmap_sdr.evaluation.evaluate import evaluate_reconstruction
+from colmap_sdr.evaluation.poses import CameraPoses
+from colmap_sdr.pipeline.mapper import run_mapper
+from colmap_sdr.pipeline.options import MapperOptions
+
+from helpers import REPO_ROOT
+
+DATASETS = REPO_ROOT.parent / "shared" / "datasets"
+
+pytestmark = pytest.mark.slow
+
+
+def database_of(name: str):
+    path = REPO_ROOT / "data" / name / "database.db"
+    if not path.is_file():
+        pytest.skip(f"{path} is built by scripts/bench_real.py")
+    return path
+
+
+def test_dino_gives_one_accurate_model_of_every_view():
+    """363 views of an untextured object: one model, every view, GLOMAP's accuracy (measured
+    363 / 363, median centre error 1.55 mm, rotation 0.158 deg; GLOMAP 1.80 mm, 0.192 deg)."""
+    folder = DATASETS / "middlebury" / "dino"
+    result = run_mapper(database_of("dino"), folder, MapperOptions(extract_colors=False))
+    assert len(result.reconstructions) == 1
+    model = result.reconstructions[0]
+    assert model.num_reg_images() >= 360
+    truth = CameraPoses.from_poses(load_middlebury_ground_truth(folder / "dino_par.txt"))
+    errors = evaluate_reconstruction(model, truth)
+    assert np.median(errors.centre_errors_m) < 0.0025
+    assert np.median(errors.rotation_errors_deg) < 0.3
+
+
+def test_kitti_forward_driving_gives_one_model_of_every_frame():
+    """51 frames of forward driving (nearly collinear centres): one model with every frame
+    (measured 51 / 51, median centre error 23.6 mm; GLOMAP 21.8 mm)."""
+    folder = DATASETS / "kitti" / "clip_1"
+    result = run_mapper(database_of("kitti-clip_1"), folder / "image_l",
+                        MapperOptions(extract_colors=False))
+    assert len(result.reconstructions) == 1
+    model = result.reconstructions[0]
+    assert model.num_reg_images() == 51
+    report = result.report.models[0]
+    assert report.repositioned and report.location_problems
+    names = sorted(p.name for p in (folder / "image_l").iterdir())
+    poses = np.loadtxt(folder / "poses.txt").reshape(-1, 3, 4)
+    truth = CameraPoses.from_centres({name: poses[k][:, 3] for k, name in enumerate(names)})
+    errors = evaluate_reconstruction(model, truth)
+    assert np.median(errors.centre_errors_m) < 0.035
