@@ -47,7 +47,12 @@ def test_ctrl_c_stops_a_child_that_ignores_it(tmp_path):
             print("interrupted")
     """))
     process = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
-    time.sleep(3.0)
+    # Signal once the child runs (on a loaded machine the imports alone can take seconds).
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not subprocess.run(
+            ["pgrep", "-P", str(process.pid)], capture_output=True).stdout.strip():
+        time.sleep(0.2)
+    time.sleep(0.5)
     process.send_signal(signal.SIGINT)
     start = time.monotonic()
     out, _ = process.communicate(timeout=30)

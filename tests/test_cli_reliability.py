@@ -55,10 +55,14 @@ def test_a_second_run_into_a_busy_folder_is_refused(mapper_project, tmp_path):
 @pytest.mark.parametrize(("signum", "code", "word"), [(signal.SIGINT, 130, "interrupted"),
                                                       (signal.SIGTERM, 143, "terminated")])
 def test_ctrl_c_and_sigterm_stop_with_one_sentence(signum, code, word):
-    # A location problem large enough to be still running after three seconds (minutes in all).
+    # A location problem large enough to take minutes; the signal comes once it has started
+    # (the demo prints its problem first; on a loaded machine the imports alone take seconds).
     process = subprocess.Popen([*COMMAND, "demo", "--num_images", "1000"], stdout=subprocess.PIPE,
                                stderr=subprocess.PIPE, text=True)
-    time.sleep(3.0)
+    for line in process.stdout:
+        if line.startswith("Synthetic problem"):
+            break
+    time.sleep(1.0)
     process.send_signal(signum)
     start = time.monotonic()
     _, err = process.communicate(timeout=120)

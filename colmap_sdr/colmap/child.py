@@ -156,21 +156,24 @@ def run_in_child(function: Callable[..., Any], *args: Any, what: str,
     with scratch_directory("colmap_sdr_child_") as folder:
         request, result = Path(folder) / "request.pkl", Path(folder) / "result.pkl"
         request.write_bytes(pickle.dumps((function, args, None if log_base is None else str(log_base))))
-        with contextlib.ExitStack() as stack:
-            # With a log capture, the child's stderr (glog's errors, a C++ stack dump) goes to
-            # the log too, as a piece the capture merges: the terminal keeps one sentence.
-            stderr = None if log_base is None else stack.enter_context(
-                open(f"{log_base}~stderr", "ab"))
-            child = subprocess.Popen([sys.executable, "-c", _BOOT, str(request), str(result)],
-                                     stderr=stderr)
+        child = None
         try:
+            with contextlib.ExitStack() as stack:
+                # With a log capture, the child's stderr (glog's errors, a C++ stack dump) goes
+                # to the log too, as a piece the capture merges: the terminal keeps one sentence.
+                stderr = None if log_base is None else stack.enter_context(
+                    open(f"{log_base}~stderr", "ab"))
+                child = subprocess.Popen([sys.executable, "-c", _BOOT, str(request), str(result)],
+                                         stdin=subprocess.DEVNULL, stderr=stderr)
             returncode = child.wait()
         except BaseException:
-            logger.info("stopping %s ...", what)
-            # SIGKILL, not SIGTERM: glog's failure handler would print a stack dump for
-            # SIGTERM, and SQLite survives either (its journal rolls the transaction back).
-            child.kill()
-            child.wait()
+            # Also a signal that came while the child was being started: none may outlive us.
+            if child is not None:
+                logger.info("stopping %s ...", what)
+                # SIGKILL, not SIGTERM: glog's failure handler would print a stack dump for
+                # SIGTERM, and SQLite survives either (its journal rolls the transaction back).
+                child.kill()
+                child.wait()
             raise
         if returncode != 0 or not result.is_file():
             where = "its log above" if log_base is None else "pycolmap.log in the output folder"
