@@ -1,8 +1,13 @@
+import signal
 from pathlib import Path
 
 import numpy as np
 import pytest
 from helpers import synthesize_database
+
+# A suite started in the background of a script (nohup ... &) inherits SIGINT ignored, and so
+# would every process a test starts; the Ctrl-C tests need Python's own handler.
+signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture(autouse=True)
