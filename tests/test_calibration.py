@@ -258,3 +258,18 @@ def test_matches_past_the_keypoints_are_left_to_the_view_graph(unknown_focal, tm
 def test_the_option_is_checked():
     with pytest.raises((TypeError, ValueError), match="calibrate_unknown_focal"):
         MapperOptions(calibrate_unknown_focal="yes")
+
+
+def test_report_text_names_the_focal_calibration():
+    from colmap_sdr.pipeline.report import report_text
+
+    mapper = {"num_images": 3, "num_verified_pairs": 3, "num_rotation_nodes": 3,
+              "rotation_outlier_edges": 0, "num_lines": 3, "num_degenerate_lines": 0,
+              "rigid_component_sizes": [3], "models": [], "left_out_images": []}
+    report = {"database": {}, "skipped_files": [], "timings_s": {}, "mapper": mapper}
+    mapper["focal_calibration"] = {"status": "calibrated", "cameras": [
+        {"camera_id": 1, "focal_before_px": 1228.8, "focal_after_px": 1597.2}]}
+    assert "focal calibration (1 cameras without a prior): calibrated; 1229 -> 1597 px" in \
+        report_text(report)
+    mapper["focal_calibration"] = {"status": "not needed", "cameras": []}
+    assert "focal calibration" not in report_text(report)
