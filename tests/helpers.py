@@ -75,3 +75,28 @@ def errors(reconstruction: pycolmap.Reconstruction, truth: pycolmap.Reconstructi
 def digest(path: Path) -> str:
     """SHA-256 of a file's bytes."""
     return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def write_noise_images(folder: Path, count: int = 3) -> Path:
+    """``count`` 320 x 240 images of uniform noise in ``folder`` (created): SIFT finds features,
+    no pair verifies."""
+    folder.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(0)
+    for k in range(count):
+        pixels = rng.integers(0, 256, (240, 320), dtype=np.uint8)
+        pycolmap.Bitmap.from_array(pixels).write(folder / f"noise{k}.png")
+    return folder
+
+
+def cut_keypoints(path: Path, image_id: int, keep: int) -> None:
+    """Keep only the first ``keep`` keypoints of an image, its matches untouched (a database
+    whose matches point past the keypoints)."""
+    import sqlite3
+
+    with sqlite3.connect(path) as connection:
+        rows, cols, data = connection.execute(
+            "SELECT rows, cols, data FROM keypoints WHERE image_id = ?", (image_id,)).fetchone()
+        kept = np.frombuffer(data, dtype=np.float32).reshape(rows, cols)[:keep]
+        connection.execute("UPDATE keypoints SET rows = ?, data = ? WHERE image_id = ?",
+                           (keep, kept.tobytes(), image_id))
+    connection.close()

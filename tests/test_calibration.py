@@ -17,7 +17,7 @@ from colmap_sdr.colmap.calibration import calibrated_database, cameras_without_f
 from colmap_sdr.pipeline.mapper import run_mapper
 from colmap_sdr.pipeline.options import MapperOptions
 
-from helpers import digest, errors
+from helpers import cut_keypoints, digest, errors
 
 WIDTH, HEIGHT = 1024, 768
 GUESS_PX = 1.2 * max(WIDTH, HEIGHT)  # COLMAP's focal length without a prior: 1228.8 px
@@ -239,17 +239,10 @@ def _crash(database_path: str, random_seed: int) -> bool:
 def test_matches_past_the_keypoints_are_left_to_the_view_graph(unknown_focal, tmp_path):
     # pycolmap's calibration would read past the keypoints (a segmentation fault).
     import shutil
-    import sqlite3
 
     path = tmp_path / "database.db"
     shutil.copyfile(unknown_focal[0], path)
-    with sqlite3.connect(path) as connection:
-        rows, cols, data = connection.execute(
-            "SELECT rows, cols, data FROM keypoints WHERE image_id = 2").fetchone()
-        kept = np.frombuffer(data, dtype=np.float32).reshape(rows, cols)[:5]
-        connection.execute("UPDATE keypoints SET rows = 5, data = ? WHERE image_id = 2",
-                           (kept.tobytes(),))
-    connection.close()
+    cut_keypoints(path, 2, keep=5)
     with calibrated_database(path) as calibration:
         assert calibration.database_path == path
     assert calibration.status == "skipped" and "past the keypoints" in calibration.message

@@ -20,6 +20,8 @@ from colmap_sdr.colmap.child import run_in_child
 from colmap_sdr.colmap.features import check_vocab_tree
 from colmap_sdr.errors import ReconstructionError
 
+from helpers import write_noise_images
+
 COMMAND = [sys.executable, "-m", "colmap_sdr.cli", "--log_level", "WARNING"]
 
 
@@ -80,12 +82,7 @@ def test_vocabulary_trees_are_read_before_use(tmp_path):
 
 
 def test_a_bad_vocabulary_tree_is_one_sentence_before_extraction(tmp_path):
-    images = tmp_path / "images"
-    images.mkdir()
-    rng = np.random.default_rng(0)
-    for k in range(3):
-        pixels = rng.integers(0, 256, (240, 320), dtype=np.uint8)
-        pycolmap.Bitmap.from_array(pixels).write(images / f"noise{k}.png")
+    images = write_noise_images(tmp_path / "images")
     tree = tmp_path / "tree.bin"
     tree.write_bytes(b"not a tree")
     output = tmp_path / "out"

@@ -182,21 +182,15 @@ def test_two_reconstruct_runs_give_the_same_cameras(tmp_path):
 def test_matches_past_an_images_keypoints_are_one_sentence(mapper_project, tmp_path, damage):
     import sqlite3
 
-    import numpy as np
-
-    from helpers import digest
+    from helpers import cut_keypoints, digest
 
     database = mapper_project
-    with sqlite3.connect(database) as connection:
-        if damage == "no keypoints":
+    if damage == "no keypoints":
+        with sqlite3.connect(database) as connection:
             connection.execute("DELETE FROM keypoints WHERE image_id = 1")
-        else:
-            rows, cols, data = connection.execute(
-                "SELECT rows, cols, data FROM keypoints WHERE image_id = 2").fetchone()
-            kept = np.frombuffer(data, dtype=np.float32).reshape(rows, cols)[:5]
-            connection.execute("UPDATE keypoints SET rows = 5, data = ? WHERE image_id = 2",
-                               (kept.tobytes(),))
-    connection.close()
+        connection.close()
+    else:
+        cut_keypoints(database, 2, keep=5)
     before = digest(database)
     result = run(*mapper_args(database, tmp_path / "out"))
     assert result.returncode == 2, result.stderr

@@ -122,22 +122,28 @@ def test_mapper_cli_solves_the_patches_on_a_dask_scheduler(band_scene, tmp_path,
     assert rotation.max() < 0.2
 
 
-def test_cameras_outside_every_usable_patch_leave_the_model(band_scene, tmp_path, monkeypatch):
-    # One patch's SDR (the third of four, at an end of the band) fails with no retry: its
-    # cameras that no other patch covers are NaN in the distributed result and must be
-    # reported as left out, not posed.
+def third_patch_fails():
+    """A patch solver whose third call fails (the third of four patches, at an end of the
+    band), the others solved by estimate_locations."""
     calls = []
 
-    def first_call_fails(edges, directions, num_nodes, options):
+    def solve(edges, directions, num_nodes, options):
         calls.append(num_nodes)
         if len(calls) == 3:
             raise RuntimeError("lost worker")
         return estimate_locations(edges, directions, num_nodes, options)
 
+    return solve
+
+
+def test_cameras_outside_every_usable_patch_leave_the_model(band_scene, tmp_path, monkeypatch):
+    # One patch's SDR (the third of four, at an end of the band) fails with no retry: its
+    # cameras that no other patch covers are NaN in the distributed result and must be
+    # reported as left out, not posed.
     database, truth = band_scene
     # The mapper passes no patch solver: the default one, estimate_locations, is replaced where
     # the patch SDRs look it up (the serial executor runs them in this process).
-    monkeypatch.setattr(executors, "estimate_locations", first_call_fails)
+    monkeypatch.setattr(executors, "estimate_locations", third_patch_fails())
     options = MapperOptions(distributed=dataclasses.replace(distributed(10), max_retries=0),
                             register_left_out=False)
     result = run_mapper(database, tmp_path, options)
@@ -157,16 +163,8 @@ def test_cameras_outside_every_usable_patch_leave_the_model(band_scene, tmp_path
 def test_cameras_outside_every_usable_patch_are_registered_by_resection(band_scene, tmp_path,
                                                                        monkeypatch):
     # The same failed patch; with resection (the default) its cameras join the model.
-    calls = []
-
-    def first_call_fails(edges, directions, num_nodes, options):
-        calls.append(num_nodes)
-        if len(calls) == 3:
-            raise RuntimeError("lost worker")
-        return estimate_locations(edges, directions, num_nodes, options)
-
     database, truth = band_scene
-    monkeypatch.setattr(executors, "estimate_locations", first_call_fails)
+    monkeypatch.setattr(executors, "estimate_locations", third_patch_fails())
     options = MapperOptions(distributed=dataclasses.replace(distributed(10), max_retries=0))
     result = run_mapper(database, tmp_path, options)
     assert result.report.left_out_images == []

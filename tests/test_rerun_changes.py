@@ -20,6 +20,8 @@ from colmap_sdr.colmap.provenance import record_path
 from colmap_sdr.colmap.scene import synthesize_scene
 from colmap_sdr.errors import ReconstructionError
 
+from helpers import write_noise_images
+
 NUM_IMAGES = 6
 COMMAND = [sys.executable, "-m", "colmap_sdr.cli", "--log_level", "WARNING"]
 
@@ -163,12 +165,7 @@ def test_a_symlinked_models_folder_is_followed_and_kept(images, tmp_path):
 def test_a_failed_first_run_leaves_a_folder_the_same_command_accepts(tmp_path):
     # Three images of noise: extraction works, no pair verifies, the run fails after the
     # database was written.
-    images = tmp_path / "images"
-    images.mkdir()
-    rng = np.random.default_rng(0)
-    for k in range(3):
-        pixels = rng.integers(0, 256, (240, 320), dtype=np.uint8)
-        pycolmap.Bitmap.from_array(pixels).write(images / f"noise{k}.png")
+    images = write_noise_images(tmp_path / "images")
     output = tmp_path / "out"
     runs = [subprocess.run([*COMMAND, "reconstruct", images, "--output_path", output],
                            capture_output=True, text=True, timeout=300) for _ in range(2)]
