@@ -4,6 +4,8 @@ read before any work."""
 
 from __future__ import annotations
 
+import copy
+import logging
 import os
 import signal
 import subprocess
@@ -120,3 +122,71 @@ def test_a_signal_swallowed_inside_the_block_is_delivered_after_it(signum, expec
         signal.signal(signal.SIGTERM, previous)
     assert went_on == [True]
     assert signal.getsignal(signal.SIGTERM) is previous
+
+
+def test_the_refinement_runs_in_a_child_whose_log_reaches_the_caller(tmp_path, caplog):
+    # Bundle adjustment is one C++ call per round (tens of seconds on a few hundred images);
+    # only in another process can Ctrl-C stop it at once. Its log lines come back as records.
+    from colmap_sdr.pipeline.mapper import run_mapper
+
+    from helpers import synthesize
+
+    synthesize(tmp_path / "database.db", point2d_stddev_px=0.5)
+    with caplog.at_level(logging.INFO, logger="colmap_sdr"):
+        result = run_mapper(tmp_path / "database.db", tmp_path)
+    rounds = [r for r in caplog.records if r.getMessage().startswith("bundle adjustment round")]
+    assert rounds and all(r.process != os.getpid() for r in rounds)
+    assert {r.name for r in rounds} == {"colmap_sdr.colmap.refine"}
+    assert result.report.timings_s["bundle_adjustment"] > 0  # the child's timer came back
+    assert result.reconstructions[0].num_reg_images() == 12
+
+
+def test_ctrl_c_while_the_refinement_runs_stops_its_child(tmp_path):
+    # The child's call (a stand-in for a bundle-adjustment round) ignores SIGINT and sleeps;
+    # Ctrl-C must reach the caller within seconds and leave no process behind.
+    script = tmp_path / "refiner.py"
+    script.write_text(textwrap.dedent("""
+        import os, sys, time
+        from colmap_sdr.colmap.child import started_child
+        with started_child() as child:
+            child.run(print, "ready", what="warming up")
+            try:
+                child.run(time.sleep, 60, what="triangulation and bundle adjustment")
+            except KeyboardInterrupt:
+                print("interrupted", child._process is None, flush=True)
+    """))
+    process = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
+    assert process.stdout.readline().strip() == "ready"
+    time.sleep(1.0)
+    children = subprocess.run(["pgrep", "-P", str(process.pid)], capture_output=True,
+                              text=True).stdout.split()
+    assert len(children) == 1  # one child served both calls
+    process.send_signal(signal.SIGINT)
+    start = time.monotonic()
+    out, _ = process.communicate(timeout=30)
+    assert out.strip() == "interrupted True"
+    assert time.monotonic() - start < 5
+    assert not os.path.exists(f"/proc/{children[0]}")
+
+
+def test_a_dead_child_is_replaced_at_the_next_call():
+    from colmap_sdr.colmap.child import started_child
+
+    with started_child() as child:
+        with pytest.raises(ReconstructionError, match="SIGABRT"):
+            child.run(os.abort, what="aborting")
+        assert child.run(divmod, 9, 4, what="arithmetic") == (2, 1)
+
+
+def test_reconstructions_travel_between_processes_exactly(tmp_path):
+    from helpers import synthesize
+
+    truth = synthesize(tmp_path / "database.db", point2d_stddev_px=0.5)
+    # copy.copy pickles and unpickles here; the child's result comes back the same way.
+    back = run_in_child(copy.copy, truth, what="copying")
+    assert back.num_reg_images() == truth.num_reg_images()
+    assert back.num_points3D() == truth.num_points3D()
+    for image_id, image in truth.images.items():
+        assert np.array_equal(back.images[image_id].cam_from_world().matrix(),
+                              image.cam_from_world().matrix())
+    assert back.compute_mean_reprojection_error() == truth.compute_mean_reprojection_error()

@@ -7,6 +7,11 @@ what BENCHMARKS.md ("Real collections (issue 12)") measured.
 
 from __future__ import annotations
 
+import signal
+import subprocess
+import sys
+import time
+
 import numpy as np
 import pytest
 
@@ -16,7 +21,7 @@ from colmap_sdr.evaluation.poses import CameraPoses
 from colmap_sdr.pipeline.mapper import run_mapper
 from colmap_sdr.pipeline.options import MapperOptions
 
-from helpers import REPO_ROOT
+from helpers import REPO_ROOT, digest
 
 DATASETS = REPO_ROOT.parent / "shared" / "datasets"
 
@@ -60,3 +65,35 @@ def test_kitti_forward_driving_gives_one_model_of_every_frame():
     truth = CameraPoses.from_centres({name: poses[k][:, 3] for k, name in enumerate(names)})
     errors = evaluate_reconstruction(model, truth)
     assert np.median(errors.centre_errors_m) < 0.035
+
+
+@pytest.mark.parametrize(("signum", "returncode"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_a_signal_during_bundle_adjustment_stops_the_mapper_at_once(tmp_path, signum,
+                                                                    returncode):
+    """Ctrl-C or SIGTERM while dino's bundle adjustment runs (one C++ call of 30 to 45 s per
+    round, measured) ends the run within seconds, with one sentence and the input untouched."""
+    database = database_of("dino")
+    before = digest(database)
+    output = tmp_path / "out"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "colmap_sdr.cli", "mapper", "--database_path", database,
+         "--image_path", DATASETS / "middlebury" / "dino", "--output_path", output],
+        stderr=subprocess.PIPE, text=True)
+    seen = []
+    for line in process.stderr:
+        seen.append(line)
+        if "stage triangulation ... done" in line:
+            break
+    time.sleep(3.0)  # inside the first round
+    process.send_signal(signum)
+    start = time.monotonic()
+    _, rest = process.communicate(timeout=120)
+    err = "".join(seen) + rest
+    assert time.monotonic() - start < 5, err
+    assert process.returncode == returncode, err
+    assert "bundle_adjustment ... done" not in err
+    assert rest.strip().splitlines()[-1].startswith("colmap-sdr: "), err
+    assert digest(database) == before
+    assert not list(output.glob("[0-9]*"))  # no model written
+    assert subprocess.run(["pgrep", "-f", "colmap_sdr.colmap.child"], capture_output=True,
+                          text=True).stdout.strip() == ""

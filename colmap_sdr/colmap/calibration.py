@@ -49,7 +49,7 @@ from typing import Any
 import numpy as np
 import pycolmap
 
-from .child import run_in_child, signals_kept
+from .child import Child, run_in_child, signals_kept
 from .database import copy_database, scratch_directory
 from .output import active_log_base
 
@@ -209,7 +209,8 @@ def _configs(database: pycolmap.Database) -> dict[int, int]:
 
 @contextlib.contextmanager
 def calibrated_database(
-    database_path: str | Path, *, enabled: bool = True, random_seed: int = 0
+    database_path: str | Path, *, enabled: bool = True, random_seed: int = 0,
+    child: Child | None = None,
 ) -> Iterator[FocalCalibration]:
     """The database to map from: a calibrated private copy when some camera lacks a focal prior.
 
@@ -221,6 +222,9 @@ def calibrated_database(
         False maps from the input as it is (status "disabled").
     random_seed : int
         Seed of the re-verification's RANSAC (-1: unseeded).
+    child : Child, optional
+        A started child process to calibrate in (the mapper's, which refines later); by default
+        a new one.
 
     Yields
     ------
@@ -241,11 +245,11 @@ def calibrated_database(
     start = time.perf_counter()
     with scratch_directory("colmap_sdr_calibration_") as folder:
         copy = copy_database(path, Path(folder))
-        yield _calibrate(path, copy, unknown, random_seed, start)
+        yield _calibrate(path, copy, unknown, random_seed, start, child)
 
 
 def _calibrate(path: Path, copy: Path, unknown: list[int], random_seed: int,
-               start: float) -> FocalCalibration:
+               start: float, child: Child | None) -> FocalCalibration:
     with pycolmap.Database.open(copy) as database:
         before, configs_before = _focal_lengths(database), _configs(database)
         pairs = _fundamental_pairs(database)
@@ -265,9 +269,11 @@ def _calibrate(path: Path, copy: Path, unknown: list[int], random_seed: int,
     # taken for a failed calibration.
     with signals_kept():
         try:
-            succeeded = bool(run_in_child(_calibrate_view_graph, str(copy), random_seed,
-                                          what="focal calibration",
-                                          log_base=active_log_base()))
+            call = (_calibrate_view_graph, str(copy), random_seed)
+            succeeded = bool(
+                child.run(*call, what="focal calibration") if child is not None
+                else run_in_child(*call, what="focal calibration", log_base=active_log_base())
+            )
             message = "" if succeeded else "pycolmap.calibrate_view_graph returned False"
         except Exception as exc:  # RuntimeError, ValueError from C++ checks; a crash
             succeeded, message = False, f"{type(exc).__name__}: {exc}"

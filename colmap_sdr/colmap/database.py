@@ -41,7 +41,7 @@ from .two_view import (
 
 __all__ = [
     "ViewGraphOptions", "check_database", "copy_database", "essential_from_fundamental",
-    "scratch_directory", "scratch_folder_in",
+    "current_scratch_folder", "scratch_directory", "scratch_folder_at", "scratch_folder_in",
     "pose_from_essential", "read_view_graph",
 ]
 
@@ -87,12 +87,27 @@ def scratch_folder_in(folder: Path) -> Iterator[Path]:
     scratch = folder / SCRATCH_NAME
     shutil.rmtree(scratch, ignore_errors=True)
     scratch.mkdir(parents=True)
+    try:
+        with scratch_folder_at(scratch):
+            yield scratch
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def scratch_folder_at(scratch: Path | None) -> Iterator[None]:
+    """Put this block's private copies in the existing folder ``scratch`` (None: the system's
+    temporary folder); a child process takes its parent's scratch folder this way."""
     token = _SCRATCH.set(scratch)
     try:
-        yield scratch
+        yield
     finally:
         _SCRATCH.reset(token)
-        shutil.rmtree(scratch, ignore_errors=True)
+
+
+def current_scratch_folder() -> Path | None:
+    """The scratch folder private copies go to now (None: the system's temporary folder)."""
+    return _SCRATCH.get()
 
 
 def scratch_directory(prefix: str) -> tempfile.TemporaryDirectory:

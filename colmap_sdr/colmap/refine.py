@@ -7,8 +7,9 @@ the kept (rotation-inlier) pairs only; rounds of robust bundle adjustment, filte
 high-error observations and retriangulation follow; the model is normalised. The input database
 is never written: the cache is read from a private, pruned copy.
 
-The options are the refinement fields of :class:`colmap_sdr.pipeline.options.MapperOptions`;
-stage timing is the caller's (``timer``), so this module knows nothing of the pipeline.
+The options are the refinement fields of :class:`colmap_sdr.pipeline.options.MapperOptions`
+(:class:`RefineSettings`); stage timing is the caller's (``timer``), so this module knows nothing
+of the pipeline.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import sqlite3
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import pycolmap
@@ -27,9 +28,6 @@ from tqdm import tqdm
 
 from .child import signals_kept
 from .database import copy_database, scratch_directory
-
-if TYPE_CHECKING:
-    from ..pipeline.options import MapperOptions
 
 logger = logging.getLogger(__name__)
 
@@ -39,7 +37,7 @@ LOSS_FUNCTIONS = tuple(name.lower() for name in pycolmap.LossFunctionType.__memb
 Timer = Callable[[str], contextlib.AbstractContextManager]
 
 
-def _untimed(name: str) -> contextlib.AbstractContextManager:
+def untimed(name: str) -> contextlib.AbstractContextManager:
     return contextlib.nullcontext()
 
 
@@ -67,7 +65,39 @@ def triangulator_options(
         raise ValueError(f"triangulation={overrides!r} is not valid: {exc}") from None
 
 
-def _bundle_adjustment_options(options: MapperOptions) -> pycolmap.BundleAdjustmentOptions:
+@dataclass(frozen=True, kw_only=True)
+class RefineSettings:
+    """The refinement fields of :class:`colmap_sdr.pipeline.options.MapperOptions` (documented
+    and checked there; :meth:`~colmap_sdr.pipeline.options.MapperOptions.refine_settings`),
+    without the numerical stages' options: what the refinement's child process needs."""
+
+    min_num_images: int
+    ba_refinements: int
+    ba_max_refinement_change: float
+    ba_max_num_iterations: int
+    ba_function_tolerance: float
+    ba_loss_function: str
+    ba_loss_scale_px: float
+    ba_refine_focal_length: bool
+    ba_refine_principal_point: bool
+    ba_refine_extra_params: bool
+    filter_max_reproj_error_px: float
+    filter_min_tri_angle_deg: float
+    register_left_out: bool
+    max_resection_rounds: int
+    initial_max_angle_error_deg: float
+    triangulation: Mapping[str, Any]
+    num_threads: int
+    extract_colors: bool
+    random_seed: int
+
+    def triangulator_options(self, **changes: Any) -> pycolmap.IncrementalTriangulatorOptions:
+        """pycolmap's triangulator options: ``random_seed``, the ``triangulation`` overrides,
+        then ``changes``."""
+        return triangulator_options(self.triangulation, random_seed=self.random_seed, **changes)
+
+
+def _bundle_adjustment_options(options: RefineSettings) -> pycolmap.BundleAdjustmentOptions:
     ba = pycolmap.BundleAdjustmentOptions()
     ba.print_summary = False
     ba.refine_focal_length = options.ba_refine_focal_length
@@ -83,7 +113,7 @@ def _bundle_adjustment_options(options: MapperOptions) -> pycolmap.BundleAdjustm
     return ba
 
 
-def _mapper_options(options: MapperOptions) -> pycolmap.IncrementalMapperOptions:
+def _mapper_options(options: RefineSettings) -> pycolmap.IncrementalMapperOptions:
     mapper_options = pycolmap.IncrementalMapperOptions()
     mapper_options.filter_max_reproj_error = options.filter_max_reproj_error_px
     mapper_options.filter_min_tri_angle = options.filter_min_tri_angle_deg
@@ -164,7 +194,7 @@ def pose_graph(image_pairs: np.ndarray, rotations: np.ndarray, translations: np.
 
 
 def position_with_points(
-    reconstruction: pycolmap.Reconstruction, graph: pycolmap.PoseGraph, options: MapperOptions
+    reconstruction: pycolmap.Reconstruction, graph: pycolmap.PoseGraph, options: RefineSettings
 ) -> bool:
     """Camera centres and points again from the model's tracks, the rotations held: GLOMAP's
     global positioning (``pycolmap.run_global_positioning``, point-to-camera directions with a
@@ -187,11 +217,11 @@ def position_with_points(
 def triangulate_and_refine(
     cache: pycolmap.DatabaseCache,
     reconstruction: pycolmap.Reconstruction,
-    options: MapperOptions,
+    options: RefineSettings,
     *,
     candidates: Iterable[int] = (),
     reposition: pycolmap.PoseGraph | None = None,
-    timer: Timer = _untimed,
+    timer: Timer = untimed,
 ) -> set[int]:
     """Tracks, triangulation and rounds of robust bundle adjustment, in place; then the images
     ``candidates`` that see enough of the model's points are registered by resection
@@ -278,7 +308,7 @@ def triangulate_and_refine(
 def register_by_resection(
     mapper: pycolmap.IncrementalMapper,
     candidates: set[int],
-    options: MapperOptions,
+    options: RefineSettings,
     mapper_options: pycolmap.IncrementalMapperOptions,
     ba_options: pycolmap.BundleAdjustmentOptions,
     triangulator: pycolmap.IncrementalTriangulatorOptions,
@@ -322,7 +352,7 @@ def register_by_resection(
 
 
 def extract_colors(
-    reconstruction: pycolmap.Reconstruction, image_path: Path, *, timer: Timer = _untimed
+    reconstruction: pycolmap.Reconstruction, image_path: Path, *, timer: Timer = untimed
 ) -> bool:
     """Colour the points from the image folder; False (nothing done) when the folder holds none
     of the model's images (pycolmap would warn once per missing one)."""

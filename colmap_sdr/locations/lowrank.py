@@ -35,7 +35,6 @@ import warnings
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.optimize as so
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
@@ -217,6 +216,8 @@ def _polish_multipliers(
     vals = np.concatenate([flat, -flat], axis=1).ravel()
     system = sp.csr_matrix((vals, (rows, cols)), shape=(n * d * r, count))
     target = (lap @ y).ravel()
+    import scipy.optimize as so  # see solve_sdr_lowrank
+
     fit = so.lsq_linear(system, target, bounds=(0.0, np.inf), method="trf", tol=1e-12,
                         lsmr_tol="auto", max_iter=200)
     polished = fit.x
@@ -238,6 +239,9 @@ def solve_sdr_lowrank(problem: LocationProblem, options: LowRankOptions | None =
     LowRankSolution
         ``factor`` Y with T* = Y Y^T; ``certified`` tells whether the dual certificate held.
     """
+    # Imported here: half a second, which the refinement's child process would pay for nothing.
+    import scipy.optimize as so
+
     options = options or LowRankOptions()
     rng = np.random.default_rng(options.random_seed)
     n, d, m = problem.num_nodes, problem.dim, problem.num_edges

@@ -19,8 +19,9 @@ to 5 are numerical (:mod:`.stages`); 1 and 6 go through pycolmap (:mod:`colmap_s
    cheirality-oriented directions. A model with more cameras than
    ``distributed.max_patch_size`` is located by the distributed SDR (seed section 3, Table 1
    step 9'); cameras outside every usable patch leave the model.
-6. :func:`refinement_stage` -> :class:`RefinementStage`: triangulation and rounds of robust
-   bundle adjustment by pycolmap (:mod:`colmap_sdr.colmap.refine`).
+6. :func:`refinement_stage` -> :class:`RefinementStage`: triangulation, rounds of robust
+   bundle adjustment and resection by pycolmap (:mod:`.refinement`), in a child process started
+   before stage 1 so that Ctrl-C stops it at once and its start-up overlaps stages 1 to 5.
 
 The input database is never written: everything reads private copies.
 """
@@ -29,30 +30,23 @@ from __future__ import annotations
 
 import logging
 import time
-from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Iterator
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ..colmap import refine_models
 from ..colmap.calibration import FocalCalibration, calibrated_database
+from ..colmap.child import Child, started_child
 from ..colmap.database import read_view_graph
-from ..colmap.output import write_models
-from ..colmap.refine import (
-    Timer,
-    extract_colors,
-    load_database_cache,
-    pose_graph,
-    posed_reconstruction,
-    triangulate_and_refine,
-)
-from ..core.graph import induced_edge_mask
+from ..colmap.output import active_log_base, write_models
+from ..core.timing import StageTimer
 from ..core.view_graph import ViewGraph
-from ..locations.distributed.executors import check_executor
 from ..errors import ReconstructionError
-from .conditioning import Conditioning, assess_location
+from ..locations.distributed.executors import check_executor
 from .options import MapperOptions
+from .refinement import RefinedModel, RefinementStage, refinement_stage
 from .report import MapperReport, ModelReport, mapper_report
 from .stages import (
     LineStage,
@@ -95,21 +89,6 @@ class MapperResult:
     sdr_locations: dict[str, np.ndarray]
 
 
-class _StageTimer:
-    """``with timer("name"):`` adds the block's seconds to ``timer.seconds["name"]`` and logs."""
-
-    def __init__(self) -> None:
-        self.seconds: dict[str, float] = {}
-
-    @contextmanager
-    def __call__(self, name: str) -> Iterator[None]:
-        start = time.perf_counter()
-        yield
-        seconds = time.perf_counter() - start
-        self.seconds[name] = self.seconds.get(name, 0.0) + seconds
-        logger.info("stage %s ... done in %.2f s", name, seconds)
-
-
 # ------------------------------------------------------------------------------------------
 # 1. view graph
 
@@ -124,142 +103,6 @@ def view_graph_stage(database_path: Path, options: MapperOptions) -> ViewGraph:
             f"{options.min_num_images} are needed; check the matcher settings"
         )
     return view_graph
-
-
-# ------------------------------------------------------------------------------------------
-# 6. triangulation and bundle adjustment
-
-
-@dataclass(frozen=True)
-class RefinedModel:
-    """One output model: the refined reconstruction and the located model it came from."""
-
-    reconstruction: pycolmap.Reconstruction
-    located: LocatedModel
-    # Nodes posed by the location stage (the located ones a larger model had not registered),
-    # and nodes registered by resection, both as the refined model holds them.
-    located_nodes: np.ndarray
-    resected_nodes: np.ndarray
-    conditioning: Conditioning  # of the location result
-    repositioned: bool = False  # centres solved again from the points (location_fallback)
-
-
-@dataclass(frozen=True)
-class RefinementStage:
-    """The output models, largest first, and the cameras bundle adjustment deregistered."""
-
-    models: tuple[RefinedModel, ...]
-    left_out: dict[int, str]  # node -> reason, of located nodes no model holds
-    registered: np.ndarray  # (k,) nodes registered in some model, sorted
-    resection_tried: bool = False  # left-out images were offered to resection
-
-
-def refinement_stage(
-    database_path: Path,
-    image_path: Path,
-    view_graph: ViewGraph,
-    rotations: RotationStage,
-    locations: LocationStage,
-    options: MapperOptions,
-    *,
-    timer: Timer | None = None,
-) -> RefinementStage:
-    """Posed, triangulated and bundle-adjusted reconstructions of the located models, largest
-    first; a model left with fewer than min_num_images registered images is dropped.
-
-    With ``options.register_left_out``, each model then registers by resection every image with
-    verified pairs that no larger model holds: the images the global stages left out and those
-    of smaller models. A smaller model keeps only its images no larger model registered, and
-    is merged (dropped) when fewer than ``min_num_images`` remain.
-
-    ``timer(name)``, a context manager factory, times "database_cache", "triangulation",
-    "bundle_adjustment", "resection" and "colors".
-    """
-    timer = timer or _StageTimer()
-    ids = view_graph.image_ids
-    in_model = np.zeros(view_graph.num_nodes, dtype=bool)
-    for model in locations.models:
-        in_model[model.nodes] = True
-    outside = ~in_model
-    # Tracks come from the rotation-inlier pairs, plus every pair of an image outside the
-    # located models: all such an image has, and what resection needs to see the points.
-    touching = np.flatnonzero(outside[view_graph.edges].any(axis=1)) if options.register_left_out \
-        else np.zeros(0, dtype=np.int64)
-    pairs = np.union1d(rotations.inlier_edges, touching).astype(np.int64)
-    has_pair = np.zeros(view_graph.num_nodes, dtype=bool)
-    has_pair[view_graph.edges[pairs].ravel()] = True
-    names = {view_graph.image_names[k] for k in np.flatnonzero(has_pair | in_model)}
-    with timer("database_cache"):
-        cache = load_database_cache(database_path, ids[view_graph.edges[pairs]], names)
-    node_of = {int(image_id): k for k, image_id in enumerate(ids)}
-    registered = np.zeros(view_graph.num_nodes, dtype=bool)  # in an earlier (larger) model
-    merged: list[int] = []  # nodes of models merged into larger ones that those did not take
-    refined = []
-    for model in locations.models:
-        keep = ~registered[model.nodes]
-        nodes = model.nodes[keep]
-        if nodes.size < options.min_num_images:
-            logger.info("a %d-camera model joined the larger models by resection (%d of its "
-                        "cameras left); merged", model.nodes.size, nodes.size)
-            merged += nodes.tolist()
-            continue
-        reconstruction = posed_reconstruction(
-            cache, ids[nodes], rotations.rotations[nodes], model.centres[keep],
-        )
-        conditioning = assess_location(model, options.collinear_ratio_max,
-                                       options.parallel_lines_min)
-        reposition = None
-        if conditioning.ill_posed and options.location_fallback == "points":
-            logger.warning("a %d-camera model: %s; its centres are solved again from the points",
-                           nodes.size, "; ".join(conditioning.problems))
-            inside = induced_edge_mask(view_graph.edges[rotations.inlier_edges], nodes)
-            edges = rotations.inlier_edges[inside]
-            reposition = pose_graph(ids[view_graph.edges[edges]],
-                                    view_graph.relative_rotations[edges],
-                                    view_graph.relative_translations[edges],
-                                    view_graph.num_inliers[edges])
-        candidates = ()
-        if options.register_left_out:
-            free = has_pair & ~registered
-            free[nodes] = False
-            candidates = ids[free]
-        resected = triangulate_and_refine(
-            cache, reconstruction, options, candidates=candidates, reposition=reposition,
-            timer=timer)
-        if reconstruction.num_reg_images() < options.min_num_images:
-            logger.warning(
-                "a %d-camera model kept only %d images after bundle adjustment; dropped",
-                nodes.size, reconstruction.num_reg_images(),
-            )
-            continue
-        if options.extract_colors:
-            extract_colors(reconstruction, image_path, timer=timer)
-        held = np.array(sorted(node_of[i] for i in reconstruction.reg_image_ids()), dtype=np.int64)
-        registered[held] = True
-        resected_nodes = np.array(sorted(node_of[i] for i in resected), dtype=np.int64)
-        refined.append(RefinedModel(
-            reconstruction=reconstruction, located=model,
-            located_nodes=np.setdiff1d(np.intersect1d(held, nodes), resected_nodes),
-            resected_nodes=resected_nodes, conditioning=conditioning,
-            repositioned=reposition is not None,
-        ))
-    if not refined:
-        raise ReconstructionError(
-            f"bundle adjustment left no model with {options.min_num_images} registered images; "
-            "check the matches (too few well-triangulated points)"
-        )
-    return RefinementStage(
-        models=tuple(refined),
-        left_out={
-            **{int(node): "deregistered after bundle adjustment: too few well-triangulated points"
-               for model in locations.models for node in model.nodes if not registered[node]},
-            **{int(node): "its rigid model merged into a larger one by resection, which this "
-                          "camera sees too few points of to join"
-               for node in merged if not registered[node]},
-        },
-        registered=np.flatnonzero(registered),
-        resection_tried=options.register_left_out,
-    )
 
 
 # ------------------------------------------------------------------------------------------
@@ -312,17 +155,21 @@ def run_mapper(
     # A cluster the run cannot reach (no address, no dask) is refused before any work, even
     # though only models above max_patch_size would use it.
     check_executor(options.distributed, client if options.distributed.executor == "dask" else None)
-    # Cameras without a focal prior are calibrated on a private copy, which the whole run reads.
-    with calibrated_database(database_path, enabled=options.calibrate_unknown_focal,
-                             random_seed=options.random_seed) as calibration:
-        return _run_stages(calibration, image_path, options, client)
+    # One child process calibrates and refines; started first, its start-up overlaps the
+    # database checks and the numerical stages.
+    with started_child(active_log_base(), preload=(refine_models.__name__,)) as refiner:
+        # Cameras without a focal prior are calibrated on a private copy, which the whole run
+        # reads.
+        with calibrated_database(database_path, enabled=options.calibrate_unknown_focal,
+                                 random_seed=options.random_seed, child=refiner) as calibration:
+            return _run_stages(calibration, image_path, options, client, refiner)
 
 
 def _run_stages(calibration: FocalCalibration, image_path: Path, options: MapperOptions,
-                client: Any | None) -> MapperResult:
+                client: Any | None, refiner: Child) -> MapperResult:
     database_path = calibration.database_path
     start = time.perf_counter() - calibration.seconds
-    stage = _StageTimer()
+    stage = StageTimer()
     if calibration.seconds:
         stage.seconds["focal_calibration"] = calibration.seconds
     with stage("view_graph"):
@@ -335,9 +182,8 @@ def _run_stages(calibration: FocalCalibration, image_path: Path, options: Mapper
         rigidity = rigidity_stage(lines, view_graph.num_nodes, options)
     with stage("locations"):
         locations = location_stage(view_graph, lines, rigidity, options, client=client)
-    refined = refinement_stage(
-        database_path, image_path, view_graph, rotations, locations, options, timer=stage
-    )
+    refined = refinement_stage(database_path, image_path, view_graph, rotations, locations,
+                               options, timer=stage, child=refiner)
     report = mapper_report(
         view_graph, rotations, lines, rigidity, locations, refined, options.min_num_images,
         timings_s={**stage.seconds, "total": time.perf_counter() - start},

@@ -6,12 +6,12 @@ configuration files are read by :mod:`.presets`.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import TYPE_CHECKING, Any
 
 from ..colmap.database import ViewGraphOptions
 from ..colmap.features import ExtractionOptions, MatchingOptions, check_random_seed
-from ..colmap.refine import LOSS_FUNCTIONS, triangulator_options
+from ..colmap.refine import LOSS_FUNCTIONS, RefineSettings, triangulator_options
 from ..core.options import Options, check_bool, check_choice, check_number, check_positive
 from ..locations import LocationOptions
 from ..locations.distributed import DistributedOptions
@@ -141,6 +141,10 @@ class MapperOptions(Options):
         """pycolmap's triangulator options: ``random_seed``, the ``triangulation`` overrides,
         then ``changes``."""
         return triangulator_options(self.triangulation, random_seed=self.random_seed, **changes)
+
+    def refine_settings(self) -> RefineSettings:
+        """The refinement's fields alone (the refinement's child process reads no other)."""
+        return RefineSettings(**{f.name: getattr(self, f.name) for f in fields(RefineSettings)})
 
 
 @dataclass(kw_only=True)

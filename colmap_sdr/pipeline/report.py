@@ -33,7 +33,8 @@ if TYPE_CHECKING:
     import pycolmap
 
     from ..core.view_graph import ViewGraph
-    from .mapper import MapperResult, RefinedModel, RefinementStage
+    from .mapper import MapperResult
+    from .refinement import RefinedModel, RefinementStage
     from .stages import LineStage, LocationStage, RigidityStage, RotationStage
 
 logger = logging.getLogger(__name__)

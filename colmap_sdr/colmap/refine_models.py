@@ -1,0 +1,166 @@
+"""Every located model to a refined reconstruction in one call: the mapper's stage 6 as the
+refinement's child process runs it (:mod:`colmap_sdr.colmap.child`).
+
+The call gets a :class:`RefinementJob` (arrays and :class:`~.refine.RefineSettings` only, so the
+child imports pycolmap and numpy, not the numerical stages) and returns a
+:class:`RefinementOutcome`. Models go largest first; each then registers by resection every image
+with verified pairs that no larger model holds (``register_left_out``). A smaller model keeps only
+its images no larger model registered, and is merged (dropped) when fewer than
+``min_num_images`` remain.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+
+from ..core.timing import StageTimer
+from .refine import (
+    RefineSettings,
+    Timer,
+    untimed,
+    extract_colors,
+    load_database_cache,
+    pose_graph,
+    posed_reconstruction,
+    triangulate_and_refine,
+)
+
+__all__ = ["ModelToRefine", "RefinedReconstruction", "RefinementJob", "RefinementOutcome",
+           "refine_models", "refine_models_timed"]
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ModelToRefine:
+    """One located model: its cameras and their centres."""
+
+    nodes: np.ndarray  # (k,) sorted node ids
+    centres: np.ndarray  # (k, 3)
+    # Solve the centres again from the tracks first (location_fallback "points" on an
+    # ill-posed or unfinished location problem).
+    reposition: bool = False
+
+
+@dataclass(frozen=True)
+class RefinementJob:
+    """What the refinement reads besides the database: nodes are view-graph nodes, node ``k``
+    the image ``image_ids[k]``."""
+
+    database_path: Path
+    image_path: Path  # for point colours
+    image_ids: np.ndarray  # (n,) COLMAP image ids
+    image_names: tuple[str, ...]  # (n,)
+    rotations: np.ndarray  # (n, 3, 3) cam_from_world, NaN where none
+    track_pairs: np.ndarray  # (p, 2) node pairs whose inlier matches make the tracks
+    # Rotation-inlier pairs with their relative poses cam2_from_cam1 and inlier counts, for
+    # repositioning.
+    pose_pairs: np.ndarray  # (q, 2)
+    relative_rotations: np.ndarray  # (q, 3, 3)
+    relative_translations: np.ndarray  # (q, 3)
+    num_inliers: np.ndarray  # (q,)
+    models: tuple[ModelToRefine, ...]  # largest first
+    settings: RefineSettings
+
+
+@dataclass(frozen=True)
+class RefinedReconstruction:
+    """One output model and the located model it came from."""
+
+    reconstruction: pycolmap.Reconstruction
+    model_index: int  # into RefinementJob.models
+    located_nodes: np.ndarray  # nodes posed by the location stage, as the model holds them
+    resected_nodes: np.ndarray  # nodes registered by resection
+    repositioned: bool
+
+
+@dataclass(frozen=True)
+class RefinementOutcome:
+    """The output models, largest first, and where the other located cameras went."""
+
+    models: tuple[RefinedReconstruction, ...]
+    registered: np.ndarray  # (k,) nodes registered in some model, sorted
+    merged: np.ndarray  # nodes of models merged into larger ones that those did not take
+    seconds: dict[str, float]  # per refinement step, when timed (refine_models_timed)
+
+
+def _reposition_graph(job: RefinementJob, nodes: np.ndarray) -> pycolmap.PoseGraph:
+    inside = np.isin(job.pose_pairs, nodes).all(axis=1)
+    return pose_graph(job.image_ids[job.pose_pairs[inside]], job.relative_rotations[inside],
+                      job.relative_translations[inside], job.num_inliers[inside])
+
+
+def refine_models(job: RefinementJob, timer: Timer = untimed) -> RefinementOutcome:
+    """Posed, triangulated, bundle-adjusted and resection-extended reconstructions of the job's
+    models, largest first; a model left with fewer than ``min_num_images`` registered images is
+    dropped.
+
+    ``timer(name)``, a context manager factory, times "database_cache", "triangulation",
+    "positioning", "bundle_adjustment", "resection" and "colors".
+    """
+    settings = job.settings
+    num_nodes = job.image_ids.shape[0]
+    ids = job.image_ids
+    in_model = np.zeros(num_nodes, dtype=bool)
+    for model in job.models:
+        in_model[model.nodes] = True
+    has_pair = np.zeros(num_nodes, dtype=bool)
+    has_pair[job.track_pairs.ravel()] = True
+    names = {job.image_names[k] for k in np.flatnonzero(has_pair | in_model)}
+    with timer("database_cache"):
+        cache = load_database_cache(job.database_path, ids[job.track_pairs], names)
+    node_of = {int(image_id): k for k, image_id in enumerate(ids)}
+    registered = np.zeros(num_nodes, dtype=bool)  # in an earlier (larger) model
+    merged: list[int] = []
+    refined = []
+    for index, model in enumerate(job.models):
+        keep = ~registered[model.nodes]
+        nodes = model.nodes[keep]
+        if nodes.size < settings.min_num_images:
+            logger.info("a %d-camera model joined the larger models by resection (%d of its "
+                        "cameras left); merged", model.nodes.size, nodes.size)
+            merged += nodes.tolist()
+            continue
+        reconstruction = posed_reconstruction(cache, ids[nodes], job.rotations[nodes],
+                                              model.centres[keep])
+        candidates = ()
+        if settings.register_left_out:
+            free = has_pair & ~registered
+            free[nodes] = False
+            candidates = ids[free]
+        reposition = _reposition_graph(job, nodes) if model.reposition else None
+        resected = triangulate_and_refine(
+            cache, reconstruction, settings, candidates=candidates, reposition=reposition,
+            timer=timer)
+        if reconstruction.num_reg_images() < settings.min_num_images:
+            logger.warning(
+                "a %d-camera model kept only %d images after bundle adjustment; dropped",
+                nodes.size, reconstruction.num_reg_images(),
+            )
+            continue
+        if settings.extract_colors:
+            extract_colors(reconstruction, job.image_path, timer=timer)
+        held = np.array(sorted(node_of[i] for i in reconstruction.reg_image_ids()), dtype=np.int64)
+        registered[held] = True
+        resected_nodes = np.array(sorted(node_of[i] for i in resected), dtype=np.int64)
+        refined.append(RefinedReconstruction(
+            reconstruction=reconstruction, model_index=index,
+            located_nodes=np.setdiff1d(np.intersect1d(held, nodes), resected_nodes),
+            resected_nodes=resected_nodes, repositioned=reposition is not None,
+        ))
+    return RefinementOutcome(models=tuple(refined), registered=np.flatnonzero(registered),
+                             merged=np.array(merged, dtype=np.int64), seconds={})
+
+
+def refine_models_timed(job: RefinementJob) -> RefinementOutcome:
+    """:func:`refine_models` with its own stage timer, whose seconds come back in the outcome
+    (the call of the refinement's child process)."""
+    timer = StageTimer()
+    outcome = refine_models(job, timer)
+    return RefinementOutcome(models=outcome.models, registered=outcome.registered,
+                             merged=outcome.merged, seconds=timer.seconds)

@@ -1,0 +1,31 @@
+"""Stage timing: ``with timer("name"):`` blocks, summed per name and logged."""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
+
+logger = logging.getLogger(__name__)
+
+
+class StageTimer:
+    """``with timer("name"):`` adds the block's seconds to ``timer.seconds["name"]`` and logs
+    "stage name ... done in N s"."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+
+    @contextmanager
+    def __call__(self, name: str) -> Iterator[None]:
+        start = time.perf_counter()
+        yield
+        seconds = time.perf_counter() - start
+        self.add({name: seconds})
+        logger.info("stage %s ... done in %.2f s", name, seconds)
+
+    def add(self, seconds: Mapping[str, float]) -> None:
+        """Add seconds timed elsewhere (another process's timer), per name."""
+        for name, value in seconds.items():
+            self.seconds[name] = self.seconds.get(name, 0.0) + value
