@@ -14,6 +14,7 @@ from scipy.spatial.transform import Rotation
 
 from colmap_sdr.colmap import calibration as calibration_module
 from colmap_sdr.colmap.calibration import calibrated_database, cameras_without_focal_prior
+from colmap_sdr.evaluation.alignment import align_similarity
 from colmap_sdr.pipeline.mapper import run_mapper
 from colmap_sdr.pipeline.options import MapperOptions
 
@@ -134,6 +135,15 @@ def test_calibration_estimates_the_focal_on_a_copy(unknown_focal, caplog):
     assert "camera 1 focal 1228.8 ->" in caplog.text
 
 
+def sdr_centre_error(result, truth: pycolmap.Reconstruction) -> float:
+    """Median distance of the location stage's centres to the true ones, after a similarity."""
+    names = sorted(result.sdr_locations)
+    source = np.array([result.sdr_locations[name] for name in names])
+    target = np.array([truth.find_image_with_name(name).projection_center() for name in names])
+    aligned = align_similarity(source, target).apply(source)
+    return float(np.median(np.linalg.norm(aligned - target, axis=1)))
+
+
 def test_the_mapper_maps_from_the_calibrated_copy(unknown_focal, runs):
     _, truth = unknown_focal
     calibrated, guessed, before, after = runs
@@ -145,8 +155,11 @@ def test_the_mapper_maps_from_the_calibrated_copy(unknown_focal, runs):
     assert report["cameras"][0]["focal_after_px"] == pytest.approx(TRUE_FOCAL_PX, rel=0.03)
     assert "focal_calibration" in calibrated.report.timings_s
     assert guessed.report.focal_calibration["status"] == "disabled"
-    # The rotations of the calibrated run are those of the truth; the guess bends them.
-    assert np.median(rotation) < 0.5 * np.median(rotation_guessed)
+    # The calibrated run's rays are right before any bundle adjustment: its SDR centres are
+    # much closer to the truth than the guess's (bundle adjustment, refining the focal length,
+    # brings the guessed run to the truth as well). Measured: 0.006 against 0.10.
+    assert sdr_centre_error(calibrated, truth) < 0.5 * sdr_centre_error(guessed, truth)
+    assert np.median(rotation) < 1.2 * np.median(rotation_guessed)
     assert np.max(rotation) < 0.5, rotation
     # Bundle adjustment ends at the true focal length from the calibrated start.
     focal = calibrated.reconstructions[0].cameras[1].focal_length

@@ -41,7 +41,7 @@ def untimed(name: str) -> contextlib.AbstractContextManager:
     return contextlib.nullcontext()
 
 
-def _progress(iterable, **kwargs):
+def _progress(iterable=None, **kwargs):
     """A tqdm bar when INFO logging is on and stderr is a terminal (tqdm's disable=None)."""
     return tqdm(iterable, disable=None if logger.isEnabledFor(logging.INFO) else True, **kwargs)
 
@@ -223,10 +223,18 @@ def triangulate_and_refine(
     reposition: pycolmap.PoseGraph | None = None,
     timer: Timer = untimed,
 ) -> set[int]:
-    """Tracks, triangulation and rounds of robust bundle adjustment, in place; then the images
-    ``candidates`` that see enough of the model's points are registered by resection
-    (:func:`register_by_resection`); last, the database's unregistered frames and images, and
-    unused cameras, are dropped.
+    """Tracks, triangulation and rounds of robust bundle adjustment, in place, with the images
+    ``candidates`` that see enough of the model's points registered by resection between the
+    rounds (:func:`register_by_resection`); last, the database's unregistered frames and images,
+    and unused cameras, are dropped.
+
+    Each round is one global bundle adjustment, then track completion and merging,
+    retriangulation, filtering, and one pass of resection: an image registered there is
+    adjusted with the whole model by the next round, so resection costs no bundle adjustment
+    of its own. The rounds stop early once a round changed fewer than
+    ``ba_max_refinement_change`` of the observations and registered no image. Images still
+    being added when the ``ba_refinements`` rounds are spent get up to ``max_resection_rounds``
+    more rounds.
 
     With ``reposition`` (the model's pose graph), the centres are solved again from the tracks
     after triangulation (:func:`position_with_points`), for location problems the SDR leaves
@@ -266,37 +274,47 @@ def triangulate_and_refine(
                 # The points moved with the cameras: tracks are completed and checked again.
                 mapper.complete_and_merge_tracks(first)
                 mapper.retriangulate(first)
-    with timer("bundle_adjustment"):
-        for round_index in _progress(range(options.ba_refinements), desc="bundle adjustment"):
+    candidates = set(map(int, candidates))
+    # Rounds that register images but would exceed ba_refinements: at most this many.
+    extra_rounds = options.max_resection_rounds if candidates else 0
+    adjusted = False  # the model as it stands has been bundle-adjusted
+    round_index = 0
+    bar = _progress(total=options.ba_refinements, desc="bundle adjustment")
+    while round_index < options.ba_refinements + extra_rounds:
+        with timer("bundle_adjustment"):
             before = reconstruction.compute_num_observations()
             with signals_kept():
                 converged = mapper.adjust_global_bundle(mapper_options, ba_options)
+            round_index += 1
+            bar.update()
             if not converged:
-                logger.warning("bundle adjustment round %d did not converge", round_index + 1)
+                logger.warning("bundle adjustment round %d did not converge", round_index)
             reconstruction.normalize()
             changed = mapper.complete_and_merge_tracks(triangulator)
             changed += mapper.retriangulate(triangulator)
             changed += mapper.filter_points(mapper_options)
-            logger.info(
-                "bundle adjustment round %d: %d points, %d observations (%d changed), "
-                "mean error %.3f px", round_index + 1, reconstruction.num_points3D(),
-                reconstruction.compute_num_observations(), changed,
-                reconstruction.compute_mean_reprojection_error(),
-            )
-            if before and changed / before < options.ba_max_refinement_change:
-                break
-        else:
-            if options.ba_refinements:
-                # The last round's filtering and new tracks moved the minimum: polish, so that
-                # the reported errors are of a bundle-adjusted model.
-                with signals_kept():
-                    mapper.adjust_global_bundle(mapper_options, ba_options)
-                mapper.filter_points(mapper_options)
-    candidates = set(map(int, candidates))
-    if candidates:
-        with timer("resection"):
-            register_by_resection(mapper, candidates, options, mapper_options, ba_options,
-                                  triangulator)
+        added = 0
+        if candidates - set(reconstruction.reg_image_ids()):
+            with timer("resection"):
+                added = register_by_resection(mapper, candidates, mapper_options, triangulator)
+        logger.info(
+            "bundle adjustment round %d: %d points, %d observations (%d changed), "
+            "mean error %.3f px%s", round_index, reconstruction.num_points3D(),
+            reconstruction.compute_num_observations(), changed,
+            reconstruction.compute_mean_reprojection_error(),
+            f"; {added} image(s) registered by resection" if added else "",
+        )
+        settled = bool(before) and changed / before < options.ba_max_refinement_change
+        adjusted = settled and not added
+        if adjusted or (round_index >= options.ba_refinements and not added):
+            break
+    bar.close()
+    if options.ba_refinements and not adjusted:
+        # The last round's filtering, new tracks or images moved the minimum: polish, so that
+        # the reported errors are of a bundle-adjusted model.
+        with timer("bundle_adjustment"), signals_kept():
+            mapper.adjust_global_bundle(mapper_options, ba_options)
+            mapper.filter_points(mapper_options)
     mapper.filter_frames(mapper_options)
     reconstruction.normalize()
     mapper.end_reconstruction(False)
@@ -308,17 +326,14 @@ def triangulate_and_refine(
 def register_by_resection(
     mapper: pycolmap.IncrementalMapper,
     candidates: set[int],
-    options: RefineSettings,
     mapper_options: pycolmap.IncrementalMapperOptions,
-    ba_options: pycolmap.BundleAdjustmentOptions,
     triangulator: pycolmap.IncrementalTriangulatorOptions,
 ) -> int:
     """Register the unregistered images of ``candidates`` that see the model's points, as COLMAP's
     incremental mapper registers its next images: absolute pose by RANSAC on the 2D-3D matches
     of their tracks, refined (``abs_pose_*`` of ``mapper_options``: 30 inliers, 25 %); their
-    tracks are then triangulated. After each round that adds an image, one global bundle
-    adjustment, track completion, retriangulation and filtering; at most
-    ``options.max_resection_rounds`` rounds.
+    tracks are then triangulated. One pass over the candidates, best first; the caller
+    bundle-adjusts.
 
     Returns
     -------
@@ -326,29 +341,19 @@ def register_by_resection(
         Images registered (some may be dropped again by the final frame filter).
     """
     reconstruction = mapper.reconstruction
-    added_in_all = 0
-    for round_index in range(options.max_resection_rounds):
-        added = 0
-        # Best first: pycolmap ranks unregistered images by how many of the model's points
-        # they see, and how spread in the image.
-        for image_id in mapper.find_next_images(mapper_options, False):
-            if image_id not in candidates or reconstruction.image(image_id).has_pose:
-                continue
-            if mapper.register_next_image(mapper_options, image_id):
-                mapper.triangulate_image(triangulator, image_id)
-                added += 1
-        if not added:
-            break
-        added_in_all += added
-        with signals_kept():
-            mapper.adjust_global_bundle(mapper_options, ba_options)
-        reconstruction.normalize()
-        mapper.complete_and_merge_tracks(triangulator)
-        mapper.retriangulate(triangulator)
-        mapper.filter_points(mapper_options)
-        logger.info("resection round %d: %d images registered, %d in the model",
-                    round_index + 1, added, reconstruction.num_reg_images())
-    return added_in_all
+    added = 0
+    # Best first: pycolmap ranks unregistered images by how many of the model's points they
+    # see, and how spread in the image.
+    for image_id in mapper.find_next_images(mapper_options, False):
+        if image_id not in candidates or reconstruction.image(image_id).has_pose:
+            continue
+        if mapper.register_next_image(mapper_options, image_id):
+            mapper.triangulate_image(triangulator, image_id)
+            added += 1
+    if added:
+        logger.info("resection: %d images registered, %d in the model", added,
+                    reconstruction.num_reg_images())
+    return added
 
 
 def extract_colors(

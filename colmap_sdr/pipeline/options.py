@@ -51,7 +51,7 @@ class MapperOptions(Options):
     # At most this many models (disjoint rigid components), largest first.
     max_num_models: int = 50
     # Rounds of global bundle adjustment, each followed by track completion and merging,
-    # filtering and retriangulation.
+    # filtering, retriangulation and (register_left_out) one pass of resection.
     ba_refinements: int = 5
     # Stop the rounds early once fewer than this fraction of observations changed in a round
     # (COLMAP's ba_global_max_refinement_change).
@@ -59,7 +59,9 @@ class MapperOptions(Options):
     # Ceres iterations per bundle adjustment.
     ba_max_num_iterations: int = 100
     # Ceres stops when the cost decreases by less than this fraction in an iteration.
-    ba_function_tolerance: float = 1e-6
+    # COLMAP's global mapper uses 1e-5. Measured on dino: 1e-6 took 207 Ceres iterations over
+    # the rounds, 1e-5 took 123, and both gave 1.5-1.6 mm and 0.16 deg.
+    ba_function_tolerance: float = 1e-5
     # Robust loss of the reprojection residuals: "cauchy", "soft_l1", "huber" or "trivial".
     ba_loss_function: str = "cauchy"
     # Scale of the robust loss in pixels: residuals beyond it are down-weighted.
@@ -79,7 +81,7 @@ class MapperOptions(Options):
     # registers its next images; each round adds what it can, then bundle-adjusts, until none
     # is added. A smaller model whose images all join a larger one is merged into it.
     register_left_out: bool = True
-    # At most this many rounds of registration and bundle adjustment per model.
+    # Rounds beyond ba_refinements while resection still registers images, at most.
     max_resection_rounds: int = 10
     # A model's centres count as nearly collinear (forward motion, a corridor, a drone strip:
     # the spacing along the line is not observable from directions alone) when the second
