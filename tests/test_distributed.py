@@ -6,7 +6,9 @@ import dataclasses
 import logging
 import os
 import re
+import subprocess
 import sys
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -494,3 +496,32 @@ def test_bad_input_raises(rng):
         stitch_patches([np.arange(3)], [], np.ones(1))
     with pytest.raises(ValueError, match="pairwise.shape"):
         synchronize_signs(3, np.array([[0, 1]]), np.ones(2))
+
+
+def test_the_process_pool_runs_an_unguarded_script_once(tmp_path):
+    # A user's script without `if __name__ == "__main__":`. The pool's start method is chosen
+    # (fork where there is one): spawn and forkserver would import the script again in every
+    # worker, run its solve there, and break the pool.
+    script = tmp_path / "unguarded.py"
+    script.write_text(textwrap.dedent("""
+        import numpy as np
+        from colmap_sdr import DistributedOptions, estimate_locations_distributed
+        from colmap_sdr.locations.synthetic import noisy_directions, random_rigid_graph
+
+        print("top level", flush=True)
+        rng = np.random.default_rng(7)
+        truth = rng.normal(size=(60, 3))
+        edges = random_rigid_graph(60, 18, 6, rng)
+        directions = noisy_directions(truth, edges, 0.01, 0.0, rng)
+        options = DistributedOptions(max_patch_size=30, executor="process", num_workers=2,
+                                     show_progress=False, max_retries=0)
+        result = estimate_locations_distributed(edges, directions, 60, options)
+        print(result.status.name, len(result.patch_results), flush=True)
+    """))
+    run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                         timeout=300)
+    assert run.returncode == 0, run.stderr
+    lines = run.stdout.split("\n")
+    assert lines.count("top level") == 1, run.stdout
+    status, patches = lines[1].split()
+    assert status == "SOLVED" and int(patches) >= 2, run.stdout

@@ -14,6 +14,7 @@ import concurrent.futures as cf
 import contextlib
 import functools
 import logging
+import multiprocessing
 import os
 from collections.abc import Iterator
 from typing import TYPE_CHECKING, Any, Callable
@@ -169,6 +170,22 @@ def check_executor(options: DistributedOptions, client: Any | None) -> None:
         _dask_client_class()
 
 
+def _pool_context() -> multiprocessing.context.BaseContext:
+    """The process pool's start method, chosen rather than left to the Python version (3.14
+    moves Linux's default from fork to forkserver).
+
+    "fork" where the platform has it: a worker starts as a copy of this process, with the
+    solver already imported, and no user script is imported again (spawn and forkserver run
+    the main module once more in every worker, so an unguarded script that calls the mapper
+    would start it again there). Forking is safe here because when the location stage runs
+    this process has no threads but its BLAS pool, which OpenBLAS re-creates after a fork:
+    pycolmap's calls join their threads before they return, and the refinement's pycolmap work
+    runs in its own child process (:mod:`colmap_sdr.colmap.child`). Elsewhere "spawn".
+    """
+    methods = multiprocessing.get_all_start_methods()
+    return multiprocessing.get_context("fork" if "fork" in methods else "spawn")
+
+
 @contextlib.contextmanager
 def _executors(
     options: DistributedOptions, client: Any | None, num_tasks: int
@@ -181,7 +198,8 @@ def _executors(
         yield SerialExecutor, 1
     elif kind == "process":
         workers = min(options.num_workers or os.cpu_count() or 1, num_tasks)
-        yield functools.partial(cf.ProcessPoolExecutor, max_workers=workers), None
+        yield functools.partial(cf.ProcessPoolExecutor, max_workers=workers,
+                                mp_context=_pool_context()), None
     else:
         own = client is None
         if own:
