@@ -37,16 +37,13 @@ from __future__ import annotations
 
 import argparse
 import io
-import multiprocessing
 import os
 import shutil
-import sqlite3
 import subprocess
 import sys
 import tarfile
 import tempfile
 import time
-from contextlib import closing
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -54,6 +51,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _benchmarks import markdown_table, write_section  # noqa: E402
+from _mapper_runs import code_version, one_line, run_mapper_on_copy  # noqa: E402
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 DATASETS = REPO_ROOT.parent / "shared" / "datasets"
@@ -169,86 +167,6 @@ def load_ground_truth(spec: SetSpec):
     return CameraPoses.from_poses(poses)
 
 
-def one_line(exc: BaseException) -> str:
-    """``Type: first line of the message``, at most 160 characters, for a table cell."""
-    return f"{type(exc).__name__}: {(str(exc).strip().splitlines() or [''])[0]}"[:160]
-
-
-def snapshot(database: Path, copy: Path) -> None:
-    """A consistent copy of a SQLite database (the backup API), even while another reads it."""
-    with closing(sqlite3.connect(f"file:{database}?mode=ro", uri=True)) as source, \
-            closing(sqlite3.connect(copy)) as target:
-        source.backup(target)
-
-
-def run_one(mapper: str, database: str, images: str, output: str, threads: int, queue) -> None:
-    """Child process: run one mapper, write its models to ``output/<k>``, report the seconds.
-
-    Puts ``("ok", seconds)`` or ``("failed", one line)`` on ``queue``.
-    """
-    try:
-        import pycolmap
-        pycolmap.logging.minloglevel = 1  # warnings and errors only
-        if mapper == "ours":
-            from colmap_sdr.colmap.output import write_models
-            from colmap_sdr.pipeline.mapper import run_mapper
-            from colmap_sdr.pipeline.options import MapperOptions
-            options = MapperOptions(num_threads=threads, random_seed=0)
-            start = time.perf_counter()
-            write_models(run_mapper(database, images, options).reconstructions, output)
-        else:
-            options = (pycolmap.GlobalPipelineOptions() if mapper == "glomap"
-                       else pycolmap.IncrementalPipelineOptions())
-            options.random_seed = 0
-            options.num_threads = threads
-            call = pycolmap.global_mapping if mapper == "glomap" else pycolmap.incremental_mapping
-            start = time.perf_counter()
-            call(database, images, output, options)
-        queue.put(("ok", time.perf_counter() - start))
-    except BaseException as exc:  # noqa: BLE001 - every failure becomes a row
-        queue.put(("failed", one_line(exc)))
-
-
-def run_mapper_on_copy(mapper: str, database: Path, images: Path, work: Path,
-                       threads: int) -> tuple[list, float | None, str]:
-    """Run ``mapper`` in a child process on a private copy of ``database``.
-
-    Returns
-    -------
-    models : list of pycolmap.Reconstruction
-        Largest first.
-    seconds : float or None
-        Wall time of the mapper call; None when it failed.
-    failure : str
-        Empty, or one line saying why it failed.
-    """
-    import pycolmap
-
-    folder = work / mapper
-    output = folder / "sparse"
-    output.mkdir(parents=True)
-    snapshot(database, folder / "database.db")
-    context = multiprocessing.get_context("spawn")
-    queue = context.Queue()
-    child = context.Process(target=run_one, args=(mapper, str(folder / "database.db"),
-                                                  str(images), str(output), threads, queue))
-    child.start()
-    status = None
-    while status is None:
-        try:
-            status = queue.get(timeout=5)
-        except Exception:  # queue.Empty: still running, unless the child died
-            if not child.is_alive():
-                status = ("failed", f"child process exited with code {child.exitcode}")
-    child.join()
-    if status[0] == "failed":
-        return [], None, status[1]
-    folders = [p for p in output.iterdir() if p.is_dir() and p.name.isdigit()]
-    models = [pycolmap.Reconstruction(p) for p in folders]
-    models.sort(key=lambda r: r.num_reg_images(), reverse=True)
-    return models, status[1], ""
-
-
 @dataclass
 class Run:
     """One mapper on one set: the numbers of the table."""
@@ -284,8 +202,8 @@ def bench_set(spec: SetSpec, mappers: list[str], threads: int, rebuild: bool) ->
             run = Run(spec.name, mapper, len(reference))
             print(f"{spec.name}: {mapper} ...", flush=True)
             try:
-                models, run.seconds, run.failure = run_mapper_on_copy(
-                    mapper, database, spec.images, Path(work), threads)
+                result = run_mapper_on_copy(mapper, database, spec.images, Path(work), threads)
+                models, run.seconds, run.failure = result.models, result.seconds, result.failure
                 run.models = len(models)
                 if models:
                     run.largest = models[0].num_reg_images()
@@ -359,19 +277,6 @@ def use_commit(revision: str, folder: Path) -> str:
         tar.extractall(folder)
     sys.path.insert(0, str(folder))
     return sha
-
-
-def code_version(commit: str | None) -> str:
-    """Which ``colmap_sdr`` ran: an exported commit, or the working tree (HEAD, dirty or not)."""
-    if commit:
-        return f"colmap_sdr of commit {commit} (exported with git archive)"
-    git = ["git", "-C", str(REPO_ROOT)]
-    head = subprocess.run([*git, "rev-parse", "--short", "HEAD"], capture_output=True,
-                          text=True).stdout.strip()
-    dirty = subprocess.run([*git, "status", "--porcelain", "--", "colmap_sdr"],
-                           capture_output=True, text=True).stdout.strip()
-    return (f"colmap_sdr of the working tree at HEAD {head}"
-            + (", with uncommitted changes" if dirty else ""))
 
 
 def report(all_runs: list[Run], skipped: list[str], pending: list[str], threads: int,
