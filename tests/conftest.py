@@ -37,3 +37,66 @@ def mapper_project(tmp_path) -> Path:
     synthesize_database(path, relative_pose=True, num_frames=8, point2d_stddev_px=0.3)
     (tmp_path / "images").mkdir()
     return path
+
+
+# --- rendered images and runs on them, shared by the modules that need the same setup ----------
+
+SCENE_NUM_IMAGES = 6
+
+
+@pytest.fixture(scope="session")
+def scene_images(tmp_path_factory) -> Path:
+    """Six rendered synthetic images (seed 5), never modified: tests that change the folder
+    copy it first."""
+    from colmap_sdr.colmap.scene import synthesize_scene
+
+    folder = tmp_path_factory.mktemp("scene6") / "images"
+    synthesize_scene(folder, num_images=SCENE_NUM_IMAGES, random_seed=5)
+    return folder
+
+
+@pytest.fixture(scope="session")
+def api_run(scene_images, tmp_path_factory):
+    """One ``reconstruct()`` run with the default options on ``scene_images``: its output folder
+    and returned models. Read only; tests that change it work on a copy."""
+    from colmap_sdr.pipeline.reconstruct import reconstruct
+
+    output = tmp_path_factory.mktemp("api_run") / "out"
+    return output, reconstruct(scene_images, output)
+
+
+@pytest.fixture(scope="session")
+def cli_run(scene_images, tmp_path_factory) -> Path:
+    """One ``colmap-sdr reconstruct`` (a subprocess, default options) on ``scene_images``: the
+    output folder an earlier run wrote. Read only; tests that change it copy it first."""
+    import subprocess
+    import sys
+
+    output = tmp_path_factory.mktemp("cli_run") / "out"
+    run = subprocess.run([sys.executable, "-m", "colmap_sdr.cli", "--log_level", "WARNING",
+                          "reconstruct", str(scene_images), "--output_path", str(output)],
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    return output
+
+
+@pytest.fixture(scope="session")
+def mapper_run(tmp_path_factory):
+    """One ``colmap-sdr mapper`` (a subprocess, default options) on a synthetic 8-image database
+    as ``mapper_project`` makes it: the database, the output folder and the finished process.
+    Read only; tests that change the folder copy it first."""
+    import subprocess
+    import sys
+
+    root = tmp_path_factory.mktemp("mapper_run")
+    database = root / "project" / "database.db"
+    database.parent.mkdir()
+    synthesize_database(database, relative_pose=True, num_frames=8, point2d_stddev_px=0.3)
+    (root / "images").mkdir()
+    output = root / "out"
+    result = subprocess.run(
+        [sys.executable, "-m", "colmap_sdr.cli", "--log_level", "WARNING", "mapper",
+         "--database_path", str(database), "--image_path", str(root / "images"),
+         "--output_path", str(output)], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    return database, output, result
