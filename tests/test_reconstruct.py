@@ -27,12 +27,12 @@ from colmap_sdr.pipeline.reconstruct import reconstruct
 from helpers import STRECHA, digest
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
-NUM_IMAGES = 8
+NUM_IMAGES = 6
 
 
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory) -> tuple[Path, pycolmap.Reconstruction]:
-    """Eight rendered synthetic images and their true reconstruction."""
+    """Six rendered synthetic images and their true reconstruction."""
     folder = tmp_path_factory.mktemp("scene") / "images"
     return folder, synthesize_scene(folder, num_images=NUM_IMAGES, random_seed=3)
 
@@ -116,7 +116,9 @@ def test_overwrite_keeps_the_users_files(first_run, scene):
     images, _ = scene
     keep = output / "notes.md"
     keep.write_text("mine")
-    reconstruct(images, output, overwrite=True)
+    # The first run's settings: its features are reused, the models and report written anew.
+    options = ReconstructOptions(extraction=ExtractionOptions(single_camera=True))
+    reconstruct(images, output, options, overwrite=True)
     assert keep.read_text() == "mine"
     assert (output / "sparse" / "0" / "images.bin").is_file()
 
