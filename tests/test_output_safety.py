@@ -15,7 +15,6 @@ import pytest
 from helpers import digest, synthesize_database
 
 from colmap_sdr.colmap.output import MANIFEST_NAME
-from colmap_sdr.colmap.scene import synthesize_scene
 
 
 def colmap_sdr(*args: str | Path) -> subprocess.CompletedProcess:
@@ -44,11 +43,19 @@ def mapper(database: Path, output: Path, *extra: str, images: Path | None = None
                       "--output_path", output, *extra)
 
 
-@pytest.fixture(scope="module")
-def images(tmp_path_factory) -> Path:
-    folder = tmp_path_factory.mktemp("safety_scene") / "images"
-    synthesize_scene(folder, num_images=6, random_seed=11)
-    return folder
+@pytest.fixture
+def images(scene_images) -> Path:
+    """The shared six rendered images (read only)."""
+    return scene_images
+
+
+@pytest.fixture
+def earlier_run(cli_run, tmp_path) -> Path:
+    """``tmp_path/out``: a copy of the folder a first ``colmap-sdr reconstruct`` of ``images``
+    wrote (the shared ``cli_run``), for a test to run into again."""
+    output = tmp_path / "out"
+    shutil.copytree(cli_run, output, symlinks=True)
+    return output
 
 
 # --- mapper ------------------------------------------------------------------------------------
@@ -84,10 +91,11 @@ def test_mapper_refuses_a_database_inside_a_model_folder(mapper_project, tmp_pat
     assert state(output) == before
 
 
-def test_mapper_removes_the_stale_models_of_its_earlier_run(mapper_project, tmp_path):
-    database = mapper_project
+def test_mapper_removes_the_stale_models_of_its_earlier_run(mapper_run, tmp_path):
+    # A copy of the folder a first mapper run on the database wrote (the shared run).
+    database, earlier, _ = mapper_run
     output = tmp_path / "out"
-    assert mapper(database, output).returncode == 0
+    shutil.copytree(earlier, output)
     # As if the earlier run had written two models: its manifest lists model 1 too.
     shutil.copytree(output / "0", output / "1")
     manifest = json.loads((output / MANIFEST_NAME).read_text())
@@ -102,9 +110,8 @@ def test_mapper_removes_the_stale_models_of_its_earlier_run(mapper_project, tmp_
 # --- reconstruct -------------------------------------------------------------------------------
 
 
-def test_reconstruct_overwrite_keeps_the_users_files_in_sparse(images, tmp_path):
-    output = tmp_path / "out"
-    assert colmap_sdr("reconstruct", images, "--output_path", output).returncode == 0
+def test_reconstruct_overwrite_keeps_the_users_files_in_sparse(images, earlier_run):
+    output = earlier_run
     backup = output / "sparse" / "my_backup"
     backup.mkdir()
     (backup / "important.txt").write_text("do not lose")
@@ -122,11 +129,11 @@ def test_reconstruct_refuses_images_inside_the_models_folder(images, tmp_path):
     assert state(output) == before
 
 
-def test_a_refused_overwrite_keeps_the_old_results(images, tmp_path):
+def test_a_refused_overwrite_keeps_the_old_results(images, earlier_run, tmp_path):
+    # The folder of the earlier run's images, as the user keeps it (a copy, changed below).
     folder = tmp_path / "images"
     shutil.copytree(images, folder)
-    output = tmp_path / "out"
-    assert colmap_sdr("reconstruct", folder, "--output_path", output).returncode == 0
+    output = earlier_run
     results = {k: v for k, v in state(output).items() if k.startswith("sparse") or k.startswith("report")}
     # The database now holds an image the folder lacks: the rerun is refused ...
     sorted(folder.iterdir())[0].unlink()
