@@ -79,10 +79,8 @@ def test_an_output_folder_under_a_file_is_one_sentence(mapper_project, tmp_path)
     one_sentence(result.stderr, "a_file")
 
 
-def test_an_unwritable_json_path_is_one_sentence(mapper_project, tmp_path):
-    database = mapper_project
-    output = tmp_path / "out"
-    assert run(*mapper_args(database, output)).returncode == 0
+def test_an_unwritable_json_path_is_one_sentence(mapper_run, tmp_path):
+    _, output, _ = mapper_run
     # A folder where the JSON file should go: an OSError that is not a missing file.
     (tmp_path / "errors.json").mkdir()
     result = run("evaluate", "--reconstruction", output / "0", "--reference", output / "0",
@@ -107,8 +105,8 @@ def test_an_unexpected_error_is_one_sentence_and_a_log(monkeypatch, capsys, tmp_
     log.unlink()
 
 
-def test_a_suspect_model_is_not_reported_like_a_good_one(mapper_project, tmp_path):
-    database = mapper_project
+def test_a_suspect_model_is_not_reported_like_a_good_one(mapper_run, tmp_path):
+    database, good_output, good = mapper_run
     # One ADM iteration cannot converge: the location solve ends at its iteration limit, and
     # with the fallback off (it would solve the centres again from the points) the doubt stays.
     config = tmp_path / "one_iteration.toml"
@@ -122,9 +120,9 @@ def test_a_suspect_model_is_not_reported_like_a_good_one(mapper_project, tmp_pat
     model = json.loads((output / "report.json").read_text())["mapper"]["models"][0]
     assert model["verdict"] == "suspect"
     assert "SUSPECT" in (output / "report.txt").read_text()
-    good = run(*mapper_args(database, tmp_path / "good"))
+    # The same database with the default options (the shared run): a good model, said so.
     assert "SUSPECT" not in good.stdout
-    assert json.loads((tmp_path / "good" / "report.json").read_text())["mapper"]["models"][0]["verdict"] == "good"
+    assert json.loads((good_output / "report.json").read_text())["mapper"]["models"][0]["verdict"] == "good"
 
 
 def test_model_problems():
@@ -155,26 +153,27 @@ def test_known_intrinsics_that_fit_no_model_are_refused_before_any_work(tmp_path
     assert not (tmp_path / "out").exists()
 
 
-def test_two_reconstruct_runs_give_the_same_cameras(tmp_path):
+def test_two_reconstruct_runs_give_the_same_cameras(scene_images, cli_run, tmp_path):
     # Same input, same output: the default random_seed seeds every RANSAC of the verification
-    # and of the mapper, so two runs on the same images agree to the last bit.
-    from colmap_sdr.colmap.scene import synthesize_scene
+    # and of the mapper, so two runs on the same images agree to the last bit. The first run is
+    # the shared ``cli_run`` (the same command on the same images), the second runs here.
     import numpy as np
     import pycolmap
 
-    images = tmp_path / "images"
-    synthesize_scene(images, num_images=6, random_seed=21)
+    assert run("reconstruct", scene_images, "--output_path", tmp_path / "b").returncode == 0
     poses = []
-    for name in ("a", "b"):
-        assert run("reconstruct", images, "--output_path", tmp_path / name).returncode == 0
-        model = pycolmap.Reconstruction(tmp_path / name / "sparse" / "0")
+    for folder in (cli_run, tmp_path / "b"):
+        model = pycolmap.Reconstruction(folder / "sparse" / "0")
         poses.append({im.name: im.cam_from_world().matrix() for im in model.images.values()})
     assert poses[0].keys() == poses[1].keys() and len(poses[0]) == 6
     for image, pose in poses[0].items():
         np.testing.assert_array_equal(pose, poses[1][image])
-    seeded = run("reconstruct", images, "--output_path", tmp_path / "c", "--random_seed", "7")
+    # A given seed is recorded: a rerun into the second folder (its features are reused, only
+    # the verification and the mapper run again with the new seed).
+    seeded = run("reconstruct", scene_images, "--output_path", tmp_path / "b", "--random_seed", "7",
+                 "--overwrite")
     assert seeded.returncode == 0
-    report = json.loads((tmp_path / "c" / "report.json").read_text())
+    report = json.loads((tmp_path / "b" / "report.json").read_text())
     assert report["inputs"]["options"]["mapper"]["random_seed"] == 7
 
 
