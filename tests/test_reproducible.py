@@ -13,7 +13,6 @@ import pytest
 
 from colmap_sdr.colmap.provenance import record_path
 from colmap_sdr.colmap.features import build_database, number_in_name_order
-from colmap_sdr.colmap.scene import synthesize_scene
 from colmap_sdr.pipeline.mapper import run_mapper
 from colmap_sdr.pipeline.options import MapperOptions
 from colmap_sdr.pipeline.reconstruct import reconstruct
@@ -25,19 +24,20 @@ EXTRACTION_TABLES = ("cameras", "rigs", "rig_sensors", "frames", "frame_data", "
                      "keypoints", "descriptors", "pose_priors")
 
 
-@pytest.fixture(scope="module")
-def images(tmp_path_factory) -> Path:
-    folder = tmp_path_factory.mktemp("scene") / "images"
-    synthesize_scene(folder, num_images=NUM_IMAGES, random_seed=5)
-    return folder
+@pytest.fixture
+def images(scene_images) -> Path:
+    """The shared six rendered images (read only)."""
+    assert len(list(scene_images.iterdir())) == NUM_IMAGES
+    return scene_images
 
 
 @pytest.fixture(scope="module")
-def two_runs(images, tmp_path_factory) -> tuple[Path, Path, dict, dict]:
-    """Two reconstruct runs with the default options into two output folders."""
-    root = tmp_path_factory.mktemp("runs")
-    models = [reconstruct(images, root / name) for name in ("a", "b")]
-    return root / "a", root / "b", models[0], models[1]
+def two_runs(api_run, scene_images, tmp_path_factory) -> tuple[Path, Path, dict, dict]:
+    """Two reconstruct runs with the default options into two output folders: the shared
+    ``api_run`` and one more here."""
+    first, first_models = api_run
+    second = tmp_path_factory.mktemp("runs") / "b"
+    return first, second, first_models, reconstruct(scene_images, second)
 
 
 def two_view_geometries(database_path: Path) -> dict[tuple[str, str], pycolmap.TwoViewGeometry]:
