@@ -17,7 +17,6 @@ import pytest
 from colmap_sdr.colmap.features import ExtractionOptions, MatchingOptions, build_database
 from colmap_sdr.colmap.output import UNFINISHED_NAME
 from colmap_sdr.colmap.provenance import record_path
-from colmap_sdr.colmap.scene import synthesize_scene
 from colmap_sdr.errors import ReconstructionError
 
 from helpers import write_noise_images
@@ -26,19 +25,18 @@ NUM_IMAGES = 6
 COMMAND = [sys.executable, "-m", "colmap_sdr.cli", "--log_level", "WARNING"]
 
 
-@pytest.fixture(scope="module")
-def images(tmp_path_factory) -> Path:
-    folder = tmp_path_factory.mktemp("scene") / "images"
-    synthesize_scene(folder, num_images=NUM_IMAGES, random_seed=5)
-    return folder
+@pytest.fixture
+def images(scene_images) -> Path:
+    """The shared six rendered images (read only)."""
+    assert len(list(scene_images.iterdir())) == NUM_IMAGES
+    return scene_images
 
 
-@pytest.fixture(scope="module")
-def built(images, tmp_path_factory) -> Path:
-    """A database built once with the default settings; tests work on copies of it."""
-    database = tmp_path_factory.mktemp("db") / "database.db"
-    build_database(images, database)
-    return database
+@pytest.fixture
+def built(api_run) -> Path:
+    """A database built once with the default settings (the shared ``api_run``'s, read only);
+    tests work on copies of it."""
+    return api_run[0] / "database.db"
 
 
 def copy_of(database: Path, target_folder: Path) -> Path:
@@ -134,8 +132,11 @@ def test_a_database_without_its_record_is_refused_and_kept(built, images, tmp_pa
 
 
 def test_single_camera_with_mixed_image_sizes_is_one_sentence(images, tmp_path):
+    # Three of the images (the check follows the extraction of every image) and a cropped one.
     folder = tmp_path / "images"
-    shutil.copytree(images, folder)
+    folder.mkdir()
+    for path in sorted(images.iterdir())[:3]:
+        shutil.copy2(path, folder)
     first = sorted(folder.iterdir())[0]
     pixels = np.asarray(pycolmap.Bitmap.read(first, False).to_array())
     pycolmap.Bitmap.from_array(pixels[:500, :700].copy()).write(folder / "zz_cropped.png")
@@ -144,7 +145,7 @@ def test_single_camera_with_mixed_image_sizes_is_one_sentence(images, tmp_path):
         build_database(folder, tmp_path / "database.db", ExtractionOptions(single_camera=True))
 
 
-def test_a_symlinked_models_folder_is_followed_and_kept(images, tmp_path):
+def test_a_symlinked_models_folder_is_followed_and_kept(built, images, tmp_path):
     """OUT/sparse a symbolic link (models on another disk): the models are written there, a
     rerun with --overwrite replaces them, the link and the user's other files stay."""
     target = tmp_path / "elsewhere"
@@ -153,6 +154,9 @@ def test_a_symlinked_models_folder_is_followed_and_kept(images, tmp_path):
     output = tmp_path / "out"
     output.mkdir()
     (output / "sparse").symlink_to(target)
+    # The features and matches of these images are there already (a copy of the shared
+    # database): the runs below map and write models, which is what the link is about.
+    copy_of(built, output)
     # The folder holds the link, so even the first run needs --overwrite.
     for _ in range(2):
         run = subprocess.run([*COMMAND, "reconstruct", images, "--output_path", output, "--overwrite"],
