@@ -18,7 +18,7 @@ from colmap_sdr.cli import main
 from colmap_sdr.colmap.scene import synthesize_scene
 from helpers import digest, errors, synthesize_database
 
-NUM_IMAGES = 7
+NUM_IMAGES = 6
 
 
 def folder_state(folder: Path) -> dict[str, str]:
