@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import datetime
 import json
 import multiprocessing
 import os
@@ -33,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _benchmarks import command_line, machine_description, markdown_table, write_section  # noqa: E402
+from _benchmarks import markdown_table, write_section  # noqa: E402
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 DATASETS = REPO_ROOT.parent / "shared" / "datasets"
@@ -151,9 +150,8 @@ def main() -> None:
         return
     load = os.getloadavg()[0]
     body = (
-        f"Command: `{command_line()}`  \nMachine: {machine_description()}  \n"
-        f"Date: {datetime.date.today().isoformat()}, code at {commit}; load average "
-        f"{load:.1f} at the end (other jobs on the machine: seconds are noisy)\n\n"
+        f"Code at {commit}; load average {load:.1f} at the end (above 2 on these 2 cores, "
+        "other jobs shared the machine and the seconds are noisy).\n\n"
         f"The numerical stages ran once on `data/{args.set}/database.db`; each variant refined "
         "the same located models in a fresh process (`refine_models`: triangulation, "
         "repositioning where the location problem asked for it, bundle-adjustment rounds with "
