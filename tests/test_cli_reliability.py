@@ -155,8 +155,11 @@ def test_known_intrinsics_that_fit_no_model_are_refused_before_any_work(tmp_path
 
 def test_two_reconstruct_runs_give_the_same_cameras(scene_images, cli_run, tmp_path):
     # Same input, same output: the default random_seed seeds every RANSAC of the verification
-    # and of the mapper, so two runs on the same images agree to the last bit. The first run is
-    # the shared ``cli_run`` (the same command on the same images), the second runs here.
+    # and of the mapper, so two runs on the same images agree up to the order in which Ceres'
+    # threads add up the bundle adjustment's costs (README, "Same input, same output"; measured
+    # up to 1.5e-10 under load, where an unseeded verification moved the poses by a quarter of
+    # their error against the truth). The first run is the shared ``cli_run`` (the same command
+    # on the same images), the second runs here.
     import numpy as np
     import pycolmap
 
@@ -167,7 +170,7 @@ def test_two_reconstruct_runs_give_the_same_cameras(scene_images, cli_run, tmp_p
         poses.append({im.name: im.cam_from_world().matrix() for im in model.images.values()})
     assert poses[0].keys() == poses[1].keys() and len(poses[0]) == 6
     for image, pose in poses[0].items():
-        np.testing.assert_array_equal(pose, poses[1][image])
+        np.testing.assert_allclose(pose, poses[1][image], rtol=0, atol=1e-8)
     # A given seed is recorded: a rerun into the second folder (its features are reused, only
     # the verification and the mapper run again with the new seed).
     seeded = run("reconstruct", scene_images, "--output_path", tmp_path / "b", "--random_seed", "7",

@@ -108,7 +108,10 @@ def test_reconstruct_twice_gives_the_same_cameras(two_runs):
 
 def test_run_mapper_twice_on_one_database_gives_the_same_cameras(two_runs):
     first, _, _, _ = two_runs
-    results = [run_mapper(first / "database.db", first, MapperOptions(extract_colors=False))
+    # One thread: Ceres then adds up the costs in one order, and the models agree bit for bit
+    # (with more, to round-off: the CLI test).
+    results = [run_mapper(first / "database.db", first,
+                          MapperOptions(extract_colors=False, num_threads=1))
                for _ in range(2)]
     a, b = (poses(result.reconstructions[0]) for result in results)
     assert len(a) == NUM_IMAGES and a.keys() == b.keys()
@@ -120,15 +123,17 @@ def test_verification_is_seeded_and_unseeded_verification_differs(two_runs, imag
     """The comparison above can fail: re-verifying the same features unseeded (-1) changes
     pairs (each RANSAC draws a fresh seed), seeded (0) changes none."""
     first, _, _, _ = two_runs
+    # Three unseeded runs: measured, 9 to 14 of the 15 pairs differ between two of them, but on
+    # these clean images two runs now and then agree on every pair.
     copies = {
         (seed, k): matching_only_copy(first / "database.db", tmp_path / f"{seed}_{k}.db")
-        for seed in (0, -1) for k in range(2)
+        for seed, runs in ((0, 2), (-1, 3)) for k in range(runs)
     }
     for (seed, _), path in copies.items():
         build_database(images, path, random_seed=seed)
     assert differing_pairs(copies[0, 0], copies[0, 1]) == []
     assert differing_pairs(copies[0, 0], first / "database.db") == []
-    assert differing_pairs(copies[-1, 0], copies[-1, 1]) != []
+    assert any(differing_pairs(copies[-1, 0], copies[-1, k]) for k in (1, 2))
 
 
 def test_images_are_numbered_in_name_order(two_runs, tmp_path):
