@@ -37,7 +37,10 @@ This generator makes collections shaped like real street-level ones instead:
   Measured on 200 frames: median rotation error of the pairs 0.09 deg, translation direction
   0.14 deg (90th percentiles 0.67 and 0.89 deg).
 
-Everything is drawn from one ``numpy.random.Generator`` seeded by ``random_seed``. The true
+Everything is drawn from one ``numpy.random.Generator`` seeded by ``random_seed``. BLAS runs one
+thread meanwhile: the generator makes millions of tiny matrix products, and OpenBLAS's threads
+made a 120-frame collection 7 times slower on a busy 2-core machine (288 s against 42 s, the
+same database). The true
 cameras come back as a ``pycolmap.Reconstruction`` (cameras, rig, frames and posed images; no
 3D points) for :func:`colmap_sdr.evaluation.evaluate.evaluate_reconstruction`.
 """
@@ -53,6 +56,7 @@ import numpy as np
 import pycolmap
 import scipy.sparse
 import scipy.spatial
+from threadpoolctl import threadpool_limits
 
 from ..core.options import Options, check_choice, check_number, coerce_options
 from .synthetic_city import CityOptions, PointIndex, build_city, camera_path, grid_blocks, \
@@ -199,6 +203,11 @@ def write_synthetic_collection(database_path: str | Path,
     path = Path(database_path)
     if path.exists():
         raise FileExistsError(f"{path} exists; a synthetic collection is written to a new database")
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _write(path, options)
+
+
+def _write(path: Path, options: SyntheticCollectionOptions) -> SyntheticCollection:
     start = time.perf_counter()
     rng = np.random.default_rng(options.random_seed)
     camera = _camera(options)
