@@ -5,7 +5,8 @@ options, random_seed 0: one SIMPLE_RADIAL camera with a focal prior walked throu
 blocks, a few thousand keypoints per image, about 40 retrieval partners per image, 0.7 px
 keypoint noise, 25 % outlier matches, verified two-view geometries with relative poses) and
 cached in ``data/scale-<N>/`` (``database.db``, the true cameras in ``truth/``, an empty
-``images/``, ``collection.json``; ``data/`` is git-ignored). A cache written by other generator
+``images/``, ``collection.json``; each mapper's log and largest model are kept there too as
+``<mapper>.log`` and ``<mapper>-model/``; ``data/`` is git-ignored). A cache written by other generator
 code or options is rebuilt; ``--rebuild`` rebuilds it anyway.
 
 Each mapper -- ``colmap_sdr.pipeline.mapper.run_mapper`` + ``write_models`` (=
@@ -129,9 +130,15 @@ def bench_size(size: int, folder: Path, stamp: str, mapper: str, threads: int, t
                                      blas_threads=blas_threads)
         except Exception as exc:  # noqa: BLE001 - one failed run is a row, not a crash
             return {**row, "failure": one_line(exc)}
+        # The log and the largest model are kept beside the collection for a look afterwards.
+        name = mapper + (f"-blas{blas_threads}" if blas_threads else "")
         log = next(Path(work).glob("*/mapper.log"), None)
-        if log is not None:  # kept beside the collection for a look after the run
-            shutil.copyfile(log, folder / f"{mapper}{'-blas' + str(blas_threads) if blas_threads else ''}.log")
+        if log is not None:
+            shutil.copyfile(log, folder / f"{name}.log")
+        if run.models:
+            shutil.rmtree(folder / f"{name}-model", ignore_errors=True)
+            (folder / f"{name}-model").mkdir()
+            run.models[0].write(folder / f"{name}-model")
         row.update(seconds=run.seconds, failure=run.failure, timed_out=run.timed_out,
                    timings_s=run.timings_s, peak_tree_rss_mib=run.peak_tree_rss_mib,
                    max_process_rss_mib=run.max_process_rss_mib, models=len(run.models))
@@ -231,8 +238,9 @@ def report(rows: list[dict], collections: dict[int, dict], pending: list[str]) -
         "(models written included); memory is the peak RSS of the child and its children summed "
         "(sampled every 0.2 s; shared pages count once per process) and of the largest single "
         "process (getrusage). Errors of the largest model after the least-squares similarity of "
-        "its centres to the truth, in metres (the city spans 100-350 m). One run each, on a "
-        "machine shared with other jobs, so the seconds are noisy.\n\n"
+        "its centres to the truth, in metres (the walked grid spans 100 m at 500 frames, 300 m "
+        "at 5000). One run each, under `flock /tmp/colmap_sdr_bench.lock` but on a machine "
+        "shared with other jobs, so the seconds are noisy.\n\n"
         + markdown_table(header, [table_row(r) for r in rows])
         + "\n\nThe collections:\n\n" + markdown_table(stats_header, stats)
         + ("\n\nOur mapper's seconds per stage (its report's `timings_s`; a stopped run lists "
