@@ -41,6 +41,7 @@ import datetime
 import hashlib
 import json
 import os
+import re
 import shutil
 import sys
 import tempfile
@@ -192,6 +193,55 @@ def table_row(row: dict) -> list[object]:
             f"{row.get('rotation_deg', float('nan')):.3g}", f"{row['seconds']:.0f}", memory, stage]
 
 
+def log_findings(size: int, row: dict) -> str:
+    """What our mapper's kept log says about the cameras it lost: dropped patches of the
+    distributed SDR, cameras outside every usable patch, and the left-out reasons."""
+    name = row["mapper"] + (f"-blas{row['blas_threads']}" if row.get("blas_threads") else "")
+    log = DATA / f"scale-{size}" / f"{name}.log"
+    if row["mapper"] != "ours" or not log.is_file():
+        return ""
+    text = log.read_text(errors="replace")
+    found = []
+    patches = re.findall(r"rigid patches \.\.\. done in [0-9.]+ s: (\d+) patches", text)
+    dropped = re.findall(r"patch \d+: SDR ended (\w+); patch dropped", text)
+    if patches:
+        found.append(f"distributed SDR: {len(dropped)} of {patches[-1]} patches dropped"
+                     + (f" ({', '.join(sorted(set(dropped)))})" if dropped else ""))
+    outside = re.findall(r"distributed SDR: (\d+) of (\d+) nodes outside every usable patch", text)
+    if outside:
+        found.append(f"{outside[-1][0]} of {outside[-1][1]} cameras outside every usable patch")
+    unfinished = len(re.findall(r"SDR solver stopped with status (?!SOLVED)", text))
+    if unfinished:
+        found.append(f"{unfinished} SDR solve(s) stopped short")
+    reasons: dict[str, int] = {}
+    for reason in re.findall(r"left out \S+: ([^;(\n]+)", text):
+        reasons[reason.strip()] = reasons.get(reason.strip(), 0) + 1
+    found += [f"left out {count}: {reason}" for reason, count in
+              sorted(reasons.items(), key=lambda item: -item[1])[:3]]
+    return "; ".join(found)
+
+
+def comparisons(rows: list[dict]) -> list[str]:
+    """Ours against GLOMAP per size, with the numbers."""
+    lines = []
+    for size in sorted({r["size"] for r in rows}):
+        by = {r["mapper"]: r for r in rows if r["size"] == size and not r.get("blas_threads")}
+        ours, glomap = by.get("ours"), by.get("glomap")
+        if not ours or not glomap:
+            continue
+        if ours.get("timed_out") or glomap.get("timed_out") or not ours.get("largest") \
+                or not glomap.get("largest"):
+            lines.append(f"{size} frames: ours {table_row(ours)[2]}, GLOMAP {table_row(glomap)[2]}")
+            continue
+        lines.append(
+            f"{size} frames: registered in the largest model ours {ours['largest']} / GLOMAP "
+            f"{glomap['largest']}; median centre error {ours['median_m']:.3g} / "
+            f"{glomap['median_m']:.3g} m (max {ours['max_m']:.3g} / {glomap['max_m']:.3g}); "
+            f"{ours['seconds']:.0f} / {glomap['seconds']:.0f} s; peak RSS (tree) "
+            f"{gib(ours.get('peak_tree_rss_mib'))} / {gib(glomap.get('peak_tree_rss_mib'))} GiB")
+    return lines
+
+
 def report(rows: list[dict], collections: dict[int, dict], pending: list[str]) -> str:
     """The BENCHMARKS.md section body."""
     rows = sorted(rows, key=lambda r: (r["size"], r["mapper"] != "ours", r.get("blas_threads") or 0))
@@ -219,6 +269,8 @@ def report(rows: list[dict], collections: dict[int, dict], pending: list[str]) -
             stage_rows.append([row["size"], label(row)] + [
                 f"{t[name]:.1f}" if name in t else "" for name in STAGES]
                 + [f"{t['total']:.0f}" if "total" in t else "(stopped)"])
+    findings = [f"- {r['size']} frames, {label(r)}: {log_findings(r['size'], r)}"
+                for r in rows if log_findings(r["size"], r)]
     runs = sorted({(r["date"], r["version"], r["command"], r["threads"]) for r in rows})
     notes = [f"- {date}: `{command}` ({threads} threads; {version})"
              for date, version, command, threads in runs]
@@ -247,6 +299,10 @@ def report(rows: list[dict], collections: dict[int, dict], pending: list[str]) -
            "the stages its log says finished):\n\n"
            + markdown_table(["frames", "mapper", *STAGES, "total"], stage_rows)
            if stage_rows else "")
+        + ("\n\nOurs against GLOMAP:\n\n" + "\n".join(f"- {line}" for line in comparisons(rows))
+           if comparisons(rows) else "")
+        + ("\n\nWhat our mapper's log says about the cameras it did not register:\n\n"
+           + "\n".join(findings) if findings else "")
         + "\n\nRuns:\n\n" + "\n".join(notes)
     )
 
