@@ -120,8 +120,9 @@ def test_our_mapper_registers_the_collection_with_small_errors(collection):
 
     result, options = collection
     images = result.database_path.parent / "images"
-    # One BLAS thread: the SDR's L-BFGS makes tiny BLAS calls, and OpenBLAS's threads made it
-    # ten times slower on a busy 2-core machine (67 s against 7 s on a 40-frame collection).
+    # One BLAS thread: the SDR's L-BFGS makes tiny BLAS calls, and OpenBLAS's threads made that
+    # stage ten times slower on a busy 2-core machine (68 s against 7 s on a 40-frame
+    # collection, the same result).
     with threadpool_limits(1, user_api="blas"):
         mapped = run_mapper(result.database_path, images, MapperOptions(random_seed=0))
     largest = mapped.reconstructions[0]
