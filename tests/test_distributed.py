@@ -404,11 +404,27 @@ def _patch_directions(edges: np.ndarray, directions: np.ndarray, patch: np.ndarr
     return inside / np.linalg.norm(inside, axis=1, keepdims=True)
 
 
-@pytest.mark.parametrize("bad_status", [Status.MAX_ITERATIONS, Status.NUMERICAL_ERROR])
-def test_a_patch_that_did_not_solve_is_dropped_not_stitched(noisy_instance, serial_run, bad_status):
+def test_a_patch_stopped_at_its_work_limit_is_stitched_as_the_full_sdr_would_return_it(
+    noisy_instance, serial_run
+):
     truth, edges, directions = noisy_instance
     patch = serial_run.patches[-1]
-    solver = StatusOnPatch(_patch_directions(edges, directions, patch), bad_status)
+    solver = StatusOnPatch(_patch_directions(edges, directions, patch), Status.MAX_ITERATIONS)
+    result = estimate_locations_distributed(edges, directions, truth.shape[0], _serial(max_patch_size=30),
+                                            patch_solver=solver)
+    assert result.num_failed_patches == 0
+    assert any(np.array_equal(p, patch) for p in result.patches)
+    assert [r.status for r in result.patch_results].count(Status.MAX_ITERATIONS) == 1
+    # Every node located, but the result says a patch did not meet its tolerances.
+    assert result.dropped.size == 0
+    assert result.status is Status.MAX_ITERATIONS
+    np.testing.assert_allclose(result.locations, serial_run.locations, atol=1e-9)
+
+
+def test_a_patch_that_broke_down_is_dropped_not_stitched(noisy_instance, serial_run):
+    truth, edges, directions = noisy_instance
+    patch = serial_run.patches[-1]
+    solver = StatusOnPatch(_patch_directions(edges, directions, patch), Status.NUMERICAL_ERROR)
     result = estimate_locations_distributed(edges, directions, truth.shape[0], _serial(max_patch_size=30),
                                             patch_solver=solver)
     assert result.num_failed_patches == 1

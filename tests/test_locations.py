@@ -264,6 +264,40 @@ def test_lowrank_default_options_from_a_collapsed_ls_start():
     assert abs(solution.objective - oracle.objective) <= 1e-4 * oracle.objective
 
 
+def street_instance(n: int = 100, neighbours: int = 8, sigma: float = 0.001):
+    """Cameras along a gently curving street, each seeing its next ``neighbours``: the lines
+    are nearly parallel, so L is near-singular off the translations, as on the patches of a
+    driving collection (the 500-frame synthetic street of bench_mapper_scale)."""
+    rng = np.random.default_rng(0)
+    s = np.arange(n, dtype=float)
+    truth = np.stack([s, 3.0 * np.sin(s / n * np.pi), 0.3 * rng.standard_normal(n)], axis=1)
+    edges = np.array([(i, j) for i in range(n) for j in range(i + 1, min(i + neighbours + 1, n))])
+    directions = noisy_directions(truth, edges, sigma, 0.0, rng)
+    return LocationProblem(edges=edges, directions=directions, num_nodes=n)
+
+
+def test_the_preconditioner_certifies_a_barely_rigid_street_the_plain_solver_stalls_on():
+    problem = street_instance()
+    preconditioned = solve_sdr_lowrank(problem)
+    plain = solve_sdr_lowrank(problem, LowRankOptions(precondition=False))
+    assert preconditioned.status is Status.SOLVED and preconditioned.certified is True
+    # Without it L-BFGS creeps (measured: 32 updates, uncertified); the stall rule stops it
+    # well before the 100-update cap, and its gap bound is honest: it covers the distance to
+    # the certified optimum.
+    assert plain.status is Status.MAX_ITERATIONS and plain.certified is False
+    assert plain.iterations < LowRankOptions().max_outer_iterations
+    assert plain.optimality_gap_bound >= plain.objective - preconditioned.objective - 1e-5 * preconditioned.objective
+    assert plain.objective >= preconditioned.objective - 1e-5 * preconditioned.objective
+
+
+@pytest.mark.parametrize("precondition", [True, False])
+def test_preconditioned_and_plain_solves_reach_the_clarabel_optimum(noisy_problem, precondition):
+    problem, oracle = noisy_problem
+    solution = solve_sdr_lowrank(problem, LowRankOptions(precondition=precondition))
+    assert solution.status is Status.SOLVED and solution.certified is True
+    assert abs(solution.objective - oracle.objective) <= 1e-4 * oracle.objective
+
+
 # --------------------------------------------------------------------------------------------
 # Invariances: edge orientation, direction signs, node labels
 

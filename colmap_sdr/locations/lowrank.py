@@ -35,16 +35,20 @@ import warnings
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from ..core.graph import signed_incidence
+from ..core.graph import signed_incidence, weighted_laplacian
 from ..core.status import Status
 from .certificate import dual_slack, gap_bound, laplacian_scale, slack_is_psd
 from .ls import DENSE_MAX_DIM, centroid_basis, lift_translations, solve_ls
 from .problem import LocationProblem, LowRankOptions, SdrSolution
 
 logger = logging.getLogger(__name__)
+
+# Largest dn preconditioned (see _Preconditioner).
+PRECONDITION_MAX_DIM = 3000
 
 
 @dataclass(frozen=True)
@@ -111,6 +115,141 @@ class _Objective:
         ] * diff
         grad = self.incidence_t @ grad_d.reshape(grad_d.shape[0], -1)
         return value, grad.ravel()
+
+
+class _StallWatch:
+    """Progress of the merit max(violation, relative gap) over the multiplier updates.
+
+    ``stalled``: it has not fallen tenfold in ``window // 2`` updates (time to look at the dual
+    slack for an escape); ``halted``: it has not even halved in ``window`` updates (the iterate
+    is as good as it will get). Healthy runs fall tenfold every one to three updates (measured
+    on random graphs, n = 100 .. 1000).
+    """
+
+    def __init__(self, window: int) -> None:
+        self.window = window
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the history (after an escape or a change of method)."""
+        self.tenfold = self.halved = np.inf
+        self.since_tenfold = self.since_halved = 0
+
+    def update(self, merit: float) -> None:
+        """Record one update's merit."""
+        self.since_tenfold += 1
+        self.since_halved += 1
+        if merit < 0.1 * self.tenfold:
+            self.tenfold, self.since_tenfold = merit, 0
+        if merit < 0.5 * self.halved:
+            self.halved, self.since_halved = merit, 0
+
+    @property
+    def stalled(self) -> bool:
+        return self.since_tenfold >= max(self.window // 2, 1)
+
+    @property
+    def halted(self) -> bool:
+        return self.since_halved >= self.window
+
+
+class _Preconditioner:
+    """The change of variables Y = R^-1 X that conditions the inner L-BFGS solves.
+
+    The augmented Lagrangian's Hessian in the block D_l = Y_i - Y_j of edge l is
+    2 Q_l + 4 rho vec(D_l) vec(D_l)^T - 2 a_l I with a_l = max(z_l - rho (||D_l||^2 - 1), 0):
+    L-like off the constraints, plus a stiff rank-one term on every active edge (a_l > 0).
+    Near a solution Y is close to rank one, so in the basis of its right singular vectors
+    (the cost is invariant under Y -> Y V, V orthogonal) that term sits in the leading column
+    alone, along gamma_l. The leading column is therefore preconditioned by
+    M_1 = L + 4 rho sum_{a_l > 0} (gamma_l^T D_l v_1)^2 (e_i - e_j)(e_i - e_j)^T (x) gamma_l
+    gamma_l^T and the other columns by M_0 = L; both get a small multiple of the graph
+    Laplacian (definite off the translations for any connected graph) and of the identity (for
+    the translations, which the cost never sees). X = R Y column by column, M = R^T R.
+
+    Why: L alone is 0 on the along-line directions and near-singular wherever a patch is barely
+    rigid. Measured on a 110-camera patch of a synthetic street collection (cond(L) ~ 8e7 off
+    the translations), every unpreconditioned inner solve hit its 500-iteration cap and 100
+    multiplier updates missed the feasibility tolerance (66 s); preconditioned, it certified in
+    15 updates (4.6 s). Weighting every column by rho instead (M ⊗ I_r) over-stiffens the
+    directions the rank-one term does not touch and stalls L-BFGS once rho grows.
+
+    Dense Cholesky (LAPACK) up to ``PRECONDITION_MAX_DIM`` rows; larger problems run
+    unpreconditioned.
+    """
+
+    def __init__(self, problem: LocationProblem, lap: sp.csr_matrix) -> None:
+        n, d = problem.num_nodes, problem.dim
+        self.problem = problem
+        graph = weighted_laplacian(n, problem.edges, np.ones(problem.num_edges)).toarray()
+        shift = 1e-2 * float(np.mean(np.diag(graph))) / n
+        self.base = lap.toarray() + 1e-3 * np.kron(graph, np.eye(d))
+        self.base[np.diag_indices_from(self.base)] += shift
+        self.rest = sla.cholesky(self.base, lower=False, check_finite=False)  # R_0
+        self.lead = self.rest  # R_1, refactorised by update()
+
+    def update(self, objective: _Objective, y: np.ndarray, z: np.ndarray, rho: float) -> np.ndarray:
+        """Refactorise M_1 at ``y``; returns y in the basis of its right singular vectors."""
+        _, _, vt = np.linalg.svd(y, full_matrices=False)
+        y = y @ vt.T
+        diff = objective.differences(y)
+        norms = np.einsum("mdr,mdr->m", diff, diff)
+        active = np.maximum(z - rho * (norms - 1.0), 0.0) > 0
+        along = np.einsum("md,md->m", self.problem.directions, diff[:, :, 0])[active]
+        gamma = self.problem.directions[active]
+        weights = 4.0 * rho * along**2
+        stiff = self.problem.edge_block_laplacian(
+            weights[:, None, None] * gamma[:, :, None] * gamma[:, None, :], active
+        )
+        self.lead = sla.cholesky(self.base + stiff.toarray(), lower=False, check_finite=False)
+        return y
+
+    def to_y(self, x: np.ndarray) -> np.ndarray:
+        """Y = R^-1 X (X of shape (dn, r))."""
+        return self._columns(x, lambda f, c: sla.solve_triangular(f, c, check_finite=False))
+
+    def to_x(self, y: np.ndarray) -> np.ndarray:
+        """X = R Y."""
+        return self._columns(y, lambda f, c: f @ c)
+
+    def gradient_to_x(self, grad_y: np.ndarray) -> np.ndarray:
+        """dF/dX = R^-T dF/dY."""
+        return self._columns(
+            grad_y, lambda f, c: sla.solve_triangular(f, c, trans="T", check_finite=False)
+        )
+
+    def _columns(self, a: np.ndarray, apply) -> np.ndarray:
+        out = np.empty_like(a)
+        out[:, :1] = apply(self.lead, a[:, :1])
+        if a.shape[1] > 1:
+            out[:, 1:] = apply(self.rest, a[:, 1:])
+        return out
+
+
+def _inner_solve(
+    objective: _Objective, preconditioner: _Preconditioner | None, y: np.ndarray, z: np.ndarray,
+    rho: float, max_iterations: int,
+) -> np.ndarray:
+    """One L-BFGS solve of the augmented Lagrangian at fixed (z, rho), in X = R Y when
+    preconditioned."""
+    # Imported here: half a second, which the refinement's child process would pay for nothing.
+    import scipy.optimize as so
+
+    size, r = y.shape
+    settings = {"maxiter": max_iterations, "gtol": 1e-12, "ftol": 1e-15}
+    if preconditioner is None:
+        res = so.minimize(objective, y.ravel(), args=(z, rho, r), jac=True, method="L-BFGS-B",
+                          options=settings)
+        return res.x.reshape(size, r)
+    y = preconditioner.update(objective, y, z, rho)
+
+    def in_x(xflat: np.ndarray) -> tuple[float, np.ndarray]:
+        value, grad = objective(preconditioner.to_y(xflat.reshape(size, r)).ravel(), z, rho, r)
+        return value, preconditioner.gradient_to_x(grad.reshape(size, r)).ravel()
+
+    res = so.minimize(in_x, preconditioner.to_x(y).ravel(), jac=True, method="L-BFGS-B",
+                      options=settings)
+    return preconditioner.to_y(res.x.reshape(size, r))
 
 
 def _check_dual_slack(
@@ -216,7 +355,7 @@ def _polish_multipliers(
     vals = np.concatenate([flat, -flat], axis=1).ravel()
     system = sp.csr_matrix((vals, (rows, cols)), shape=(n * d * r, count))
     target = (lap @ y).ravel()
-    import scipy.optimize as so  # see solve_sdr_lowrank
+    import scipy.optimize as so  # see _inner_solve
 
     fit = so.lsq_linear(system, target, bounds=(0.0, np.inf), method="trf", tol=1e-12,
                         lsmr_tol="auto", max_iter=200)
@@ -239,9 +378,6 @@ def solve_sdr_lowrank(problem: LocationProblem, options: LowRankOptions | None =
     LowRankSolution
         ``factor`` Y with T* = Y Y^T; ``certified`` tells whether the dual certificate held.
     """
-    # Imported here: half a second, which the refinement's child process would pay for nothing.
-    import scipy.optimize as so
-
     options = options or LowRankOptions()
     rng = np.random.default_rng(options.random_seed)
     n, d, m = problem.num_nodes, problem.dim, problem.num_edges
@@ -271,6 +407,9 @@ def solve_sdr_lowrank(problem: LocationProblem, options: LowRankOptions | None =
     rho = options.initial_penalty_scale * max(start_cost, 1e-3) / m
     rho_start = rho
     z = np.zeros(m)
+    precondition = options.precondition and n * d <= PRECONDITION_MAX_DIM
+    preconditioner = _Preconditioner(problem, lap) if precondition else None
+    watch = _StallWatch(options.stall_iterations)
 
     status = Status.MAX_ITERATIONS
     certified = False
@@ -280,15 +419,7 @@ def solve_sdr_lowrank(problem: LocationProblem, options: LowRankOptions | None =
     cost = np.nan
     for iteration in range(1, options.max_outer_iterations + 1):
         r = y.shape[1]
-        res = so.minimize(
-            objective,
-            y.ravel(),
-            args=(z, rho, r),
-            jac=True,
-            method="L-BFGS-B",
-            options={"maxiter": options.max_inner_iterations, "gtol": 1e-12, "ftol": 1e-15},
-        )
-        y = res.x.reshape(n * d, r)
+        y = _inner_solve(objective, preconditioner, y, z, rho, options.max_inner_iterations)
         costs, norms, _ = objective.parts(objective.differences(y))
         cost = float(np.sum(costs))
         z = np.maximum(z - rho * (norms - 1.0), 0.0)
@@ -306,9 +437,11 @@ def solve_sdr_lowrank(problem: LocationProblem, options: LowRankOptions | None =
             if polished_gap < gap:
                 z, gap = polished, polished_gap
         converged = feasible and gap < options.gap_tolerance
+        watch.update(max(violation, gap))
         # Near a saddle of the factorised problem L-BFGS creeps and the gap stalls; looking at
-        # the dual slack now and then finds the negative curvature to escape along early.
-        probe = feasible and iteration % options.curvature_check_every == 0
+        # the dual slack now and then (and whenever progress stalls) finds the negative
+        # curvature to escape along early.
+        probe = feasible and (iteration % options.curvature_check_every == 0 or watch.stalled)
         if converged or probe:
             check = _check_dual_slack(problem, z, y, rng, options.escape_directions, tau)
             min_eig, lower_bound = check.min_eig, check.lower_bound
@@ -318,26 +451,30 @@ def solve_sdr_lowrank(problem: LocationProblem, options: LowRankOptions | None =
                     status = Status.SOLVED
                     break
                 # No negative curvature: keep refining the multipliers.
-                violation_before = violation
-                continue
-            if check.escapes.shape[1] == 0:
+            elif check.escapes.shape[1] == 0:
                 # Not proven PSD, yet no direction to escape along: the factorisation was
                 # inconclusive and LOBPCG found no negative curvature.
                 if converged:
                     logger.warning("low-rank SDR: the certificate test was inconclusive")
                     status = Status.NUMERICAL_ERROR
                     break
-                violation_before = violation
-                continue
-            if r >= options.max_rank:
+            elif r >= options.max_rank:
                 logger.warning("low-rank SDR: rank limit %d reached without a certificate", r)
                 break
-            # Escape the spurious stationary point along the negative curvature directions.
-            escape = check.escapes[:, : options.max_rank - r]
-            y = np.concatenate([y, 1e-2 * np.sqrt(cost / max(m, 1)) * escape], axis=1)
-            # The multipliers are already good: restart the penalty low, where L-BFGS is fast.
-            rho, violation_before = rho_start, np.inf
-            continue
+            else:
+                # Escape the spurious stationary point along the negative curvature directions.
+                escape = check.escapes[:, : options.max_rank - r]
+                y = np.concatenate([y, 1e-2 * np.sqrt(cost / max(m, 1)) * escape], axis=1)
+                # The multipliers are already good: restart the penalty low, where L-BFGS is
+                # fast.
+                rho, violation_before = rho_start, np.inf
+                watch.reset()
+                continue
+        if watch.halted:
+            # No escape found and no progress: further updates would only repeat this one.
+            logger.info("low-rank SDR: progress stalled at update %d (gap %.1e, violation %.1e); "
+                        "stopping with the proven gap bound", iteration, gap, violation)
+            break
         # Raise the penalty only while feasibility is what lags (the standard ALM rule).
         if not feasible and violation > 0.25 * violation_before:
             rho = min(4.0 * rho, options.max_penalty_growth * rho_start)

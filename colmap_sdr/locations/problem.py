@@ -66,9 +66,16 @@ class LocationProblem:
 
     def laplacian(self) -> sp.csr_matrix:
         """The (dn x dn) sparse matrix L of (2.4); node i owns rows i*d .. i*d + d - 1."""
+        return self.edge_block_laplacian(self.projections())
+
+    def edge_block_laplacian(self, blocks: np.ndarray, mask: np.ndarray | None = None) -> sp.csr_matrix:
+        """sum_l (e_i - e_j)(e_i - e_j)^T (x) B_l over the edges l = (i, j) of ``mask``.
+
+        ``blocks`` holds one d x d block B_l per selected edge (L of (2.4) has B_l = Q_ij).
+        """
         d, n = self.dim, self.num_nodes
-        q = self.projections()
-        m = self.num_edges
+        edges = self.edges if mask is None else self.edges[mask]
+        m = edges.shape[0]
         offsets = np.arange(d)
 
         def block(nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -78,12 +85,12 @@ class LocationProblem:
                 np.broadcast_to(base[:, None, :], (m, d, d)),
             )
 
-        ri, ci = block(self.edges[:, 0])
-        rj, cj = block(self.edges[:, 1])
-        # (2.4): +Q_ij on both diagonal blocks, -Q_ij on both off-diagonal blocks.
+        ri, ci = block(edges[:, 0])
+        rj, cj = block(edges[:, 1])
+        # +B_l on both diagonal blocks, -B_l on both off-diagonal blocks.
         rows = np.concatenate([ri, rj, ri, rj]).ravel()
         cols = np.concatenate([ci, cj, cj, ci]).ravel()
-        vals = np.concatenate([q, q, -q, -q]).ravel()
+        vals = np.concatenate([blocks, blocks, -blocks, -blocks]).ravel()
         return sp.csr_matrix((vals, (rows, cols)), shape=(d * n, d * n))
 
     def cost(self, locations: np.ndarray) -> float:
@@ -137,13 +144,20 @@ class LowRankOptions(Options):
     initial_penalty_scale: float = 10.0  # rho_0 = scale * (cost of the start) / m
     max_penalty_growth: float = 1e4  # rho never exceeds this multiple of rho_0 (conditioning)
     random_seed: int = 0  # for the random start columns and eigensolver starts
+    # Condition the inner L-BFGS solves by a Cholesky factor of the penalised Laplacian (see
+    # lowrank._Preconditioner); only up to dn = lowrank.PRECONDITION_MAX_DIM.
+    precondition: bool = True
+    # The solver stops (status MAX_ITERATIONS, with its proven optimality_gap_bound) when
+    # max(violation, gap) has not halved in this many multiplier updates and no escape was found.
+    stall_iterations: int = 20
 
     def __post_init__(self) -> None:
         check_positive(self, "initial_rank", "max_rank", "max_outer_iterations",
                        "max_inner_iterations", "feasibility_tolerance", "gap_tolerance",
                        "certificate_tolerance", "initial_penalty_scale", "max_penalty_growth",
-                       "escape_directions", "curvature_check_every")
+                       "escape_directions", "curvature_check_every", "stall_iterations")
         check_number(self, "random_seed", low=0, integer=True)
+        check_bool(self, "precondition")
         if self.max_rank < self.initial_rank:
             raise ValueError(f"max_rank={self.max_rank} but expected >= initial_rank={self.initial_rank}")
 

@@ -85,14 +85,16 @@ class DistributedResult:
     patches: list[np.ndarray]  # node ids of every patch that entered the stitching
     patch_signs: np.ndarray  # (P,) z^i from the EVM
     patch_scales: np.ndarray  # (P,) c^i of (3.3), signed: z^i c^i; NaN when (3.3) failed
-    patch_results: list[LocationResult]  # the local SDR of every stitched patch, all SOLVED
-    # SOLVED: every patch and the stitching solved, every node located; PARTIAL: some patches
-    # failed or some nodes are NaN (listed in ``dropped``); NUMERICAL_ERROR: the stitching
-    # program (3.3) did not solve, and every location is NaN.
+    patch_results: list[LocationResult]  # the local SDR of every stitched patch
+    # SOLVED: every patch and the stitching solved, every node located; MAX_ITERATIONS: every
+    # node located, but some patch SDR stopped at its work limit; PARTIAL: some patches failed
+    # or some nodes are NaN (listed in ``dropped``); NUMERICAL_ERROR: the stitching program
+    # (3.3) did not solve, and every location is NaN.
     status: Status
     stitch_status: Status
     timings: dict[str, float]  # seconds per stage: partition, rigid_patches, patch_sdrs, signs, stitching
-    # Patches left out: their SDR raised on every try, or ended in another status than SOLVED.
+    # Patches left out: their SDR raised on every try, ended NUMERICAL_ERROR or gave non-finite
+    # locations.
     num_failed_patches: int = 0
 
     @property
@@ -106,12 +108,22 @@ class DistributedResult:
 
 
 def _usable_patch(index: int, result: LocationResult | None) -> bool:
-    """Whether a patch SDR can be stitched: it returned, SOLVED, with finite locations."""
+    """Whether a patch SDR can be stitched: it returned finite locations, SOLVED or stopped by
+    its work limit (MAX_ITERATIONS: the iterate, as the undistributed SDR returns it too)."""
     if result is None:
         return False  # raised on every try; executors.run_with_retries logged it
-    if result.status is not Status.SOLVED or not np.all(np.isfinite(result.locations)):
+    usable = result.status in (Status.SOLVED, Status.MAX_ITERATIONS)
+    if not usable or not np.all(np.isfinite(result.locations)):
         logger.warning("patch %d: SDR ended %s; patch dropped", index, result.status.name)
         return False
+    if result.status is Status.MAX_ITERATIONS:
+        # Dropping it would lose every camera no other patch covers (measured: a 500-frame
+        # synthetic street, 477 of 500 cameras, when five patches stopped at the cap).
+        logger.warning(
+            "patch %d (%d nodes): SDR stopped at its work limit, relative optimality gap at most "
+            "%.1e; stitched as it is", index, result.locations.shape[0],
+            result.optimality_gap_bound / max(abs(result.objective), 1e-300),
+        )
     return True
 
 
@@ -153,7 +165,7 @@ def estimate_locations_distributed(
     -------
     DistributedResult
         ``locations`` up to a global translation, scale and sign; rows of nodes outside every
-        usable patch (one whose SDR returned SOLVED) are NaN and listed in ``dropped``, and
+        usable patch (one whose SDR returned finite locations, SOLVED or MAX_ITERATIONS) are NaN and listed in ``dropped``, and
         every row is NaN when the stitching (3.3) did not solve.
 
     Examples
@@ -239,6 +251,8 @@ def estimate_locations_distributed(
     elif dropped.size or failed:
         status = Status.PARTIAL
         logger.warning("distributed SDR: %d of %d nodes outside every usable patch", dropped.size, n)
+    elif any(r.status is not Status.SOLVED for r in results):
+        status = Status.MAX_ITERATIONS
     else:
         status = Status.SOLVED
     return DistributedResult(
