@@ -109,6 +109,34 @@ def test_collinear_centres_are_detected():
                          result=Solved())
     assert not assess_location(model, collinear_ratio_max=0.05).ill_posed
 
+    class Unfinished:
+        status, certified = Status.MAX_ITERATIONS, False
+
+    # An unfinished solve on centres in general position: solved again, from those centres.
+    model = LocatedModel(nodes=np.arange(20), centres=cloud, unlocated=np.zeros(0, int),
+                         result=Unfinished())
+    conditioning = assess_location(model, collinear_ratio_max=0.05)
+    assert conditioning.ill_posed and conditioning.general_position
+    model = LocatedModel(nodes=np.arange(20), centres=road, unlocated=np.zeros(0, int),
+                         result=Unfinished())
+    conditioning = assess_location(model, collinear_ratio_max=0.05)
+    assert conditioning.ill_posed and not conditioning.general_position
+
+
+def test_an_unfinished_location_solve_is_repositioned_from_its_centres(weakly_attached):
+    """One multiplier update leaves the SDR at its iteration cap: the centres are solved again
+    from the tracks, starting from the SDR's, and the model is as accurate."""
+    from colmap_sdr import LocationOptions, LowRankOptions
+
+    database, images, truth, _ = weakly_attached
+    capped = LocationOptions(lowrank=LowRankOptions(max_outer_iterations=1))
+    result = run_mapper(database, images, MapperOptions(extract_colors=False, locations=capped))
+    report = result.report.models[0]
+    assert report.repositioned and report.verdict == "good"
+    assert any(p.startswith("the location solve ended MAX_ITERATIONS") for p in report.location_problems)
+    rotation, centre = errors(result.reconstructions[0], truth)
+    assert np.max(rotation) < 0.5 and np.max(centre) < 0.05
+
 
 def test_the_fallback_positions_cameras_from_the_points(weakly_attached):
     """Every model counted as ill-posed (collinear_ratio_max = 1): the centres are solved again

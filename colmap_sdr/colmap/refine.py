@@ -194,16 +194,22 @@ def pose_graph(image_pairs: np.ndarray, rotations: np.ndarray, translations: np.
 
 
 def position_with_points(
-    reconstruction: pycolmap.Reconstruction, graph: pycolmap.PoseGraph, options: RefineSettings
+    reconstruction: pycolmap.Reconstruction, graph: pycolmap.PoseGraph, options: RefineSettings,
+    *, from_model: bool = False,
 ) -> bool:
     """Camera centres and points again from the model's tracks, the rotations held: GLOMAP's
     global positioning (``pycolmap.run_global_positioning``, point-to-camera directions with a
-    robust loss, from random positions).
+    robust loss), from random positions and points or, ``from_model``, from the model's.
 
     Directions between cameras alone leave the spacing along a line of nearly collinear
-    centres (forward motion) unobserved; the points' directions from each camera fix it.
+    centres (forward motion) unobserved; the points' directions from each camera fix it. There
+    the SDR centres are no start (random ones, as GLOMAP does). Centres in general position
+    from an unfinished solve are close: from them the solve needs far fewer iterations (Ceres
+    iterations cost seconds each at hundreds of thousands of observations).
     """
     positioner = pycolmap.GlobalPositionerOptions()
+    positioner.generate_random_positions = not from_model
+    positioner.generate_random_points = not from_model
     positioner.use_gpu = False
     positioner.random_seed = options.random_seed
     positioner.refine_sensor_from_rig = False
@@ -221,6 +227,7 @@ def triangulate_and_refine(
     *,
     candidates: Iterable[int] = (),
     reposition: pycolmap.PoseGraph | None = None,
+    reposition_from_model: bool = False,
     timer: Timer = untimed,
 ) -> set[int]:
     """Tracks, triangulation and rounds of robust bundle adjustment, in place, with the images
@@ -237,8 +244,9 @@ def triangulate_and_refine(
     more rounds.
 
     With ``reposition`` (the model's pose graph), the centres are solved again from the tracks
-    after triangulation (:func:`position_with_points`), for location problems the SDR leaves
-    ill-posed or unfinished.
+    after triangulation (:func:`position_with_points`, from the model's centres and points
+    with ``reposition_from_model``), for location problems the SDR leaves ill-posed or
+    unfinished.
 
     ``timer(name)`` wraps the "triangulation", "positioning", "bundle_adjustment" and
     "resection" steps. With
@@ -270,7 +278,8 @@ def triangulate_and_refine(
                     reconstruction.compute_num_observations())
     if reposition is not None:
         with timer("positioning"):
-            if position_with_points(reconstruction, reposition, options):
+            if position_with_points(reconstruction, reposition, options,
+                                    from_model=reposition_from_model):
                 # The points moved with the cameras: tracks are completed and checked again.
                 mapper.complete_and_merge_tracks(first)
                 mapper.retriangulate(first)

@@ -45,6 +45,10 @@ class ModelToRefine:
     # Solve the centres again from the tracks first (location_fallback "points" on an
     # ill-posed or unfinished location problem).
     reposition: bool = False
+    # Start that solve from ``centres`` and their triangulated points (centres in general
+    # position, the solve only unfinished or uncertified) rather than from random ones (nearly
+    # collinear centres, whose spacing along the line the SDR could not fix).
+    reposition_from_centres: bool = False
 
 
 @dataclass(frozen=True)
@@ -136,7 +140,7 @@ def refine_models(job: RefinementJob, timer: Timer = untimed) -> RefinementOutco
         reposition = _reposition_graph(job, nodes) if model.reposition else None
         resected = triangulate_and_refine(
             cache, reconstruction, settings, candidates=candidates, reposition=reposition,
-            timer=timer)
+            reposition_from_model=model.reposition_from_centres, timer=timer)
         if reconstruction.num_reg_images() < settings.min_num_images:
             logger.warning(
                 "a %d-camera model kept only %d images after bundle adjustment; dropped",

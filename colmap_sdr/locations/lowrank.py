@@ -30,8 +30,10 @@ proven bound on its optimality gap, from a dual feasible shrinkage of z
 
 from __future__ import annotations
 
+import functools
 import logging
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -254,10 +256,10 @@ def _inner_solve(
 
 def _check_dual_slack(
     problem: LocationProblem, z: np.ndarray, y: np.ndarray, rng: np.random.Generator, count: int,
-    tau: float,
+    tau: float, precond: Callable[[], spla.LinearOperator],
 ) -> _SlackCheck:
     """Whether lambda_min(S) >= -tau for S = L - B*(z) off the translations, and if not, up to
-    ``count`` escape directions."""
+    ``count`` escape directions; ``precond()`` gives LOBPCG's preconditioner."""
     n, d = problem.num_nodes, problem.dim
     slack = dual_slack(problem, z)
     u = centroid_basis(n, d)
@@ -273,13 +275,13 @@ def _check_dual_slack(
     psd, direction = slack_is_psd(problem, z, tau)
     if psd:
         return _SlackCheck(psd=True, min_eig=float("nan"), lower_bound=-tau, escapes=np.empty((size, 0)))
-    vals, vecs = _lobpcg_min_eigen(problem, slack, x0, u, count)
+    vals, vecs = _lobpcg_min_eigen(problem, slack, x0, u, count, precond())
     if direction is not None and not np.any(vals < -tau):
         # The factorisation found negative curvature that LOBPCG missed (stalled or stopped
         # early): restart it from that direction, whose Rayleigh quotient is below -tau.
         logger.debug("low-rank: LOBPCG missed the negative curvature the factorisation found")
         start = np.linalg.qr(np.concatenate([direction[:, None], vecs], axis=1))[0]
-        vals, vecs = _lobpcg_min_eigen(problem, slack, start, u, count)
+        vals, vecs = _lobpcg_min_eigen(problem, slack, start, u, count, precond())
         if not np.any(vals < -tau):
             unit = direction / np.linalg.norm(direction)
             vals, vecs = np.array([float(unit @ (slack @ unit))]), unit[:, None]
@@ -299,22 +301,29 @@ def _lobpcg_start(y: np.ndarray, u: np.ndarray, rng: np.random.Generator, count:
     return np.linalg.qr(x0)[0]
 
 
+def laplacian_inverse(problem: LocationProblem, lap: sp.csr_matrix | None = None) -> spla.LinearOperator:
+    """(L + eps I)^-1 as an operator: LOBPCG's preconditioner for S, which differs from L only on
+    the edges whose multipliers are nonzero. Factorised once per solve: rebuilt at every
+    certificate check it took 42 % of a 1000-camera solve."""
+    lap = problem.laplacian() if lap is None else lap
+    size = lap.shape[0]
+    eps = 1e-6 * float(lap.diagonal().mean())
+    factor = spla.splu((lap + eps * sp.identity(size)).tocsc())
+    return spla.LinearOperator((size, size), matvec=factor.solve, matmat=factor.solve)
+
+
 def _lobpcg_min_eigen(
-    problem: LocationProblem, slack: sp.csr_matrix, x0: np.ndarray, u: np.ndarray, count: int
+    problem: LocationProblem, slack: sp.csr_matrix, x0: np.ndarray, u: np.ndarray, count: int,
+    precond: spla.LinearOperator | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The ``count`` smallest Ritz pairs of S off the translations, ascending.
 
     The values returned are the Rayleigh quotients of the vectors returned, so each bounds
     lambda_min from above whether LOBPCG converged or not: a negative one proves negative
     curvature, a positive one proves nothing (hence the factorisation test before).
+    ``precond`` is :func:`laplacian_inverse` of the problem (built here when not given).
     """
-    size = slack.shape[0]
-    # Precondition with (L + eps I)^-1, which S differs from only on the few edges whose
-    # multipliers are nonzero.
-    lap = problem.laplacian()
-    eps = 1e-6 * float(lap.diagonal().mean())
-    factor = spla.splu((lap + eps * sp.identity(size)).tocsc())
-    precond = spla.LinearOperator((size, size), matvec=factor.solve, matmat=factor.solve)
+    precond = laplacian_inverse(problem) if precond is None else precond
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         vals, vecs = spla.lobpcg(slack, x0, M=precond, Y=u, largest=False, tol=1e-9, maxiter=300)
@@ -410,6 +419,7 @@ def solve_sdr_lowrank(problem: LocationProblem, options: LowRankOptions | None =
     precondition = options.precondition and n * d <= PRECONDITION_MAX_DIM
     preconditioner = _Preconditioner(problem, lap) if precondition else None
     watch = _StallWatch(options.stall_iterations)
+    lobpcg_precond = functools.cache(lambda: laplacian_inverse(problem, lap))
 
     status = Status.MAX_ITERATIONS
     certified = False
@@ -443,7 +453,8 @@ def solve_sdr_lowrank(problem: LocationProblem, options: LowRankOptions | None =
         # curvature to escape along early.
         probe = feasible and (iteration % options.curvature_check_every == 0 or watch.stalled)
         if converged or probe:
-            check = _check_dual_slack(problem, z, y, rng, options.escape_directions, tau)
+            check = _check_dual_slack(problem, z, y, rng, options.escape_directions, tau,
+                                      lobpcg_precond)
             min_eig, lower_bound = check.min_eig, check.lower_bound
             if check.psd:
                 if converged:

@@ -28,6 +28,10 @@ class Conditioning:
     # cloud (NaN with fewer than three cameras).
     collinearity: float
     problems: tuple[str, ...]  # empty when the centres are in general position and certified
+    # The centres are in general position (not collinear, the lines not all parallel): a
+    # problem, if any, is only that the solve did not finish or certify, so the centres are a
+    # good start for solving them again.
+    general_position: bool = True
 
     @property
     def ill_posed(self) -> bool:
@@ -62,6 +66,7 @@ def assess_location(model: LocatedModel, collinear_ratio_max: float,
                         "one axis): the SDR was skipped for an LS start")
     if np.isfinite(ratio) and ratio < collinear_ratio_max:
         problems.append(f"nearly collinear centres (singular value ratio {ratio:.3g})")
+    general_position = not problems
     result = model.result
     if result.status is not Status.SOLVED:
         problems.append(f"the location solve ended {result.status.name}")
@@ -70,4 +75,5 @@ def assess_location(model: LocatedModel, collinear_ratio_max: float,
         certified = None if None in certified else all(certified)
     if certified is False:
         problems.append("the SDR optimum is not certified")
-    return Conditioning(collinearity=ratio, problems=tuple(problems))
+    return Conditioning(collinearity=ratio, problems=tuple(problems),
+                        general_position=general_position)

@@ -83,7 +83,8 @@ def refinement_job(
                            model.nodes.size, "; ".join(conditioning.problems))
         conditionings.append(conditioning)
         models.append(ModelToRefine(nodes=model.nodes, centres=model.centres,
-                                    reposition=reposition))
+                                    reposition=reposition,
+                                    reposition_from_centres=conditioning.general_position))
     inlier = rotations.inlier_edges
     job = RefinementJob(
         database_path=Path(database_path), image_path=Path(image_path),
