@@ -86,6 +86,7 @@ class RefineSettings:
     register_left_out: bool
     max_resection_rounds: int
     initial_max_angle_error_deg: float
+    positioning_tracks_per_image: int
     triangulation: Mapping[str, Any]
     num_threads: int
     extract_colors: bool
@@ -207,6 +208,7 @@ def position_with_points(
     from an unfinished solve are close: from them the solve needs far fewer iterations (Ceres
     iterations cost seconds each at hundreds of thousands of observations).
     """
+    subset = positioning_subset(reconstruction, options.positioning_tracks_per_image)
     positioner = pycolmap.GlobalPositionerOptions()
     positioner.generate_random_positions = not from_model
     positioner.generate_random_points = not from_model
@@ -214,10 +216,50 @@ def position_with_points(
     positioner.random_seed = options.random_seed
     positioner.refine_sensor_from_rig = False
     with signals_kept():
-        solved = pycolmap.run_global_positioning(positioner, graph, reconstruction)
+        solved = pycolmap.run_global_positioning(positioner, graph, subset)
     if not solved:
         logger.warning("global positioning from the points failed; the SDR centres are kept")
-    return bool(solved)
+        return False
+    for frame_id in reconstruction.reg_frame_ids():
+        reconstruction.frame(frame_id).rig_from_world = subset.frame(frame_id).rig_from_world
+    return True
+
+
+def positioning_subset(reconstruction: pycolmap.Reconstruction, per_image: int) -> pycolmap.Reconstruction:
+    """A copy of ``reconstruction`` with, of every registered image, only its ``per_image``
+    longest tracks (the union over the images; 0 keeps every track).
+
+    Global positioning costs a Ceres iteration per pass over all observations, seconds each at
+    hundreds of thousands of them (measured: a 500-frame street collection, 135,685 points and
+    745,000 observations, 101 iterations in 502 s). The camera centres are fixed by far fewer
+    points per image; the long tracks tie the most cameras together.
+    """
+    subset = pycolmap.Reconstruction(reconstruction)
+    if per_image <= 0:
+        return subset
+    keep: set[int] = set()
+    for image_id in reconstruction.reg_image_ids():
+        seen = [point.point3D_id for point in reconstruction.image(image_id).points2D
+                if point.has_point3D()]
+        seen.sort(key=lambda point_id: -reconstruction.point3D(point_id).track.length())
+        keep.update(seen[:per_image])
+    for point_id in list(subset.point3D_ids()):
+        if point_id not in keep:
+            subset.delete_point3D(point_id)
+    logger.info("positioning on %d of %d points (%d observations of %d)", subset.num_points3D(),
+                reconstruction.num_points3D(), subset.compute_num_observations(),
+                reconstruction.compute_num_observations())
+    return subset
+
+
+def _triangulate_all(mapper: pycolmap.IncrementalMapper, reconstruction: pycolmap.Reconstruction,
+                     triangulator: pycolmap.IncrementalTriangulatorOptions) -> None:
+    """Tracks of every registered image, completed and merged."""
+    for image_id in _progress(sorted(reconstruction.reg_image_ids()), desc="triangulate"):
+        mapper.triangulate_image(triangulator, image_id)
+    mapper.complete_and_merge_tracks(triangulator)
+    logger.info("triangulation: %d points, %d observations", reconstruction.num_points3D(),
+                reconstruction.compute_num_observations())
 
 
 def triangulate_and_refine(
@@ -271,18 +313,21 @@ def triangulate_and_refine(
         create_max_angle_error=loose, continue_max_angle_error=loose
     )
     with timer("triangulation"):
-        for image_id in _progress(sorted(reconstruction.reg_image_ids()), desc="triangulate"):
-            mapper.triangulate_image(first, image_id)
-        mapper.complete_and_merge_tracks(first)
-        logger.info("triangulation: %d points, %d observations", reconstruction.num_points3D(),
-                    reconstruction.compute_num_observations())
+        _triangulate_all(mapper, reconstruction, first)
     if reposition is not None:
         with timer("positioning"):
-            if position_with_points(reconstruction, reposition, options,
-                                    from_model=reposition_from_model):
-                # The points moved with the cameras: tracks are completed and checked again.
-                mapper.complete_and_merge_tracks(first)
-                mapper.retriangulate(first)
+            repositioned = position_with_points(reconstruction, reposition, options,
+                                                from_model=reposition_from_model)
+        if repositioned:
+            # The cameras moved (the points solved with them were a subset): the tracks are
+            # triangulated again from the new poses, by a fresh mapper on the cleared model.
+            mapper.end_reconstruction(False)
+            for point_id in list(reconstruction.point3D_ids()):
+                reconstruction.delete_point3D(point_id)
+            mapper = pycolmap.IncrementalMapper(cache)
+            mapper.begin_reconstruction(reconstruction)
+            with timer("triangulation"):
+                _triangulate_all(mapper, reconstruction, first)
     candidates = set(map(int, candidates))
     # Rounds that register images but would exceed ba_refinements: at most this many.
     extra_rounds = options.max_resection_rounds if candidates else 0

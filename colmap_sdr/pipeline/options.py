@@ -100,6 +100,9 @@ class MapperOptions(Options):
     # made from the SDR poses, before any bundle adjustment; later rounds use the
     # triangulation table's (tighter) values.
     initial_max_angle_error_deg: float = 4.0
+    # Global positioning (location_fallback "points") solves on each image's longest tracks,
+    # this many of them (the union over the images), not on every point; 0: every point.
+    positioning_tracks_per_image: int = 100
     # Overrides of pycolmap.IncrementalTriangulatorOptions (its own names; it rejects unknown
     # keys and wrong types).
     triangulation: dict[str, Any] = field(default_factory=dict)
@@ -123,7 +126,7 @@ class MapperOptions(Options):
         check_number(self, "collinear_ratio_max", "parallel_lines_min", low=0, high=1)
         check_choice(self, "location_fallback", ("points", "none"))
         check_number(self, "max_num_models", "ba_max_num_iterations", low=1, integer=True)
-        check_number(self, "ba_refinements", low=0, integer=True)
+        check_number(self, "ba_refinements", "positioning_tracks_per_image", low=0, integer=True)
         loss = self.ba_loss_function
         if not (isinstance(loss, str) and loss.lower() in LOSS_FUNCTIONS):
             check_choice(self, "ba_loss_function", LOSS_FUNCTIONS)
