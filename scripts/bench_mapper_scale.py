@@ -17,7 +17,10 @@ mapper call's wall time, peak resident memory (the child and every process it st
 sampled every 0.2 s; and the largest single process by ``getrusage``), registered images
 (largest model / all models / frames), models, median and max camera-centre error and median
 rotation error of the largest model after the least-squares similarity to the truth
-(``colmap_sdr.evaluation.evaluate.evaluate_reconstruction``; metres of the synthetic city), and
+(``colmap_sdr.evaluation.evaluate.evaluate_reconstruction``; metres of the synthetic city);
+the cameras within 0.1 m and 1 m of the truth after a RANSAC similarity with 1 m inliers
+(``ransac_centre_errors``: a few far-off cameras can pull the least-squares alignment, and
+with it every error, away from a model that is right almost everywhere), and
 our mapper's seconds per stage (its report's ``timings_s``; for a run stopped by ``--timeout_s``
 the stages its log says finished). A run past ``--timeout_s`` is killed with its children and
 recorded as a timeout.
@@ -27,6 +30,7 @@ Usage, from the repository root (under the shared benchmark lock)::
     flock /tmp/colmap_sdr_bench.lock python scripts/bench_mapper_scale.py --sizes 500 1000 2000
     python scripts/bench_mapper_scale.py --sizes 60 --no_write           # a quick check
     python scripts/bench_mapper_scale.py --sizes 500 --mappers ours --blas_threads 1
+    python scripts/bench_mapper_scale.py --sizes 500 --reevaluate     # errors from the kept models
 
 Results are kept per (size, mapper) in ``data/scale-results.json``; a run replaces the rows it
 measured, and the BENCHMARKS.md section "Mapper at scale (issue 13)" is rewritten after every
@@ -48,6 +52,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _benchmarks import command_line, markdown_table, write_section  # noqa: E402
 from _mapper_runs import code_version, one_line, run_mapper_on_copy  # noqa: E402
@@ -57,6 +63,11 @@ DATA = REPO_ROOT / "data"
 RESULTS = DATA / "scale-results.json"
 MAPPERS = ("ours", "glomap")
 MAPPER_LABELS = {"ours": "colmap-sdr", "glomap": "GLOMAP"}
+RANSAC_MAX_ERROR_M = 1.0  # inlier threshold of the RANSAC similarity (metres of the city)
+TABLE_HEADER = ["frames", "mapper", "registered (largest / all / frames)", "models",
+                "centre err median m", "centre err max m", "rot err median deg",
+                "cameras within 0.1 / 1 m (RANSAC)", "mapper s",
+                "peak RSS GiB (tree / largest process)", "dominant stage (ours)"]
 GENERATOR_SOURCES = ("synthetic_collection.py", "synthetic_city.py", "synthetic_two_view.py")
 # Stage order of our mapper's report, for the per-stage table.
 STAGES = ("view_graph", "rotations", "lines", "rigidity", "locations", "database_cache",
@@ -118,8 +129,6 @@ def bench_size(size: int, folder: Path, stamp: str, mapper: str, threads: int, t
     """Run and evaluate one mapper on one cached collection; the result row."""
     import pycolmap
 
-    from colmap_sdr.evaluation.evaluate import evaluate_reconstruction
-
     truth = pycolmap.Reconstruction(folder / "truth")
     row = {"size": size, "mapper": mapper, "blas_threads": blas_threads, "fingerprint": stamp,
            "num_images": truth.num_images(), "date": datetime.date.today().isoformat(),
@@ -146,15 +155,44 @@ def bench_size(size: int, folder: Path, stamp: str, mapper: str, threads: int, t
         if run.models:
             row["largest"] = run.models[0].num_reg_images()
             row["all_models"] = sum(m.num_reg_images() for m in run.models)
-            try:
-                e = evaluate_reconstruction(run.models[0], truth)
-                row.update(median_m=e.median_centre_error_m, max_m=e.max_centre_error_m,
-                           rotation_deg=e.median_rotation_error_deg)
-            except ValueError as exc:  # fewer than 3 images, or collinear centres
-                row["failure"] = one_line(exc)
+            row.update(evaluate_model(run.models[0], truth))
         elif not run.failure:
             row["failure"] = "no model"
     return row
+
+
+def evaluate_model(model, truth) -> dict:
+    """The error fields of a row: least-squares similarity errors, and the cameras within
+    0.1 m and 1 m after a RANSAC similarity (inliers within 1 m)."""
+    from colmap_sdr.evaluation.evaluate import evaluate_reconstruction, ransac_centre_errors
+
+    fields = {}
+    try:
+        e = evaluate_reconstruction(model, truth)
+        fields.update(median_m=e.median_centre_error_m, max_m=e.max_centre_error_m,
+                      rotation_deg=e.median_rotation_error_deg)
+    except ValueError as exc:  # fewer than 3 images, or collinear centres
+        fields["failure"] = one_line(exc)
+    robust = ransac_centre_errors(model, truth, RANSAC_MAX_ERROR_M)
+    fields.update(within_01=int(np.sum(robust < 0.1)), within_1=int(np.sum(robust < 1.0)))
+    return fields
+
+
+def reevaluate(sizes: list[int], mappers: list[str]) -> None:
+    """Recompute the error fields of the stored rows from the kept ``<mapper>-model/`` folders."""
+    import pycolmap
+
+    rows = load_rows()
+    for row in rows:
+        folder = DATA / f"scale-{row['size']}"
+        name = row["mapper"] + (f"-blas{row['blas_threads']}" if row.get("blas_threads") else "")
+        if (row["size"] not in sizes or row["mapper"] not in mappers
+                or not (folder / f"{name}-model").is_dir()):
+            continue
+        truth = pycolmap.Reconstruction(folder / "truth")
+        row.update(evaluate_model(pycolmap.Reconstruction(folder / f"{name}-model"), truth))
+        print(f"{row['size']}: {row['mapper']}: {table_row(row)}", flush=True)
+    save_rows(rows)
 
 
 def dominant_stage(timings: dict[str, float]) -> str:
@@ -181,16 +219,18 @@ def table_row(row: dict) -> list[object]:
     memory = f"{gib(row.get('peak_tree_rss_mib'))} / {gib(row.get('max_process_rss_mib'))}"
     stage = dominant_stage(row.get("timings_s", {})) if row["mapper"] == "ours" else ""
     if row.get("timed_out"):
-        return [row["size"], label(row), f"timeout ({row['failure']})", "", "", "", "", "",
+        return [row["size"], label(row), f"timeout ({row['failure']})", "", "", "", "", "", "",
                 memory, stage + (" (finished stages)" if stage else "")]
     if row.get("failure") and not row.get("largest"):
         seconds = "" if row.get("seconds") is None else f"{row['seconds']:.0f}"
-        return [row["size"], label(row), f"failed: {row['failure']}", "", "", "", "", seconds,
-                memory, stage]
+        return [row["size"], label(row), f"failed: {row['failure']}", "", "", "", "", "",
+                seconds, memory, stage]
+    within = (f"{row['within_01']} / {row['within_1']}" if "within_01" in row else "")
     return [row["size"], label(row),
             f"{row['largest']} / {row['all_models']} / {row['num_images']}", row["models"],
             f"{row.get('median_m', float('nan')):.3g}", f"{row.get('max_m', float('nan')):.3g}",
-            f"{row.get('rotation_deg', float('nan')):.3g}", f"{row['seconds']:.0f}", memory, stage]
+            f"{row.get('rotation_deg', float('nan')):.3g}", within, f"{row['seconds']:.0f}",
+            memory, stage]
 
 
 def log_findings(size: int, row: dict) -> str:
@@ -245,9 +285,7 @@ def comparisons(rows: list[dict]) -> list[str]:
 def report(rows: list[dict], collections: dict[int, dict], pending: list[str]) -> str:
     """The BENCHMARKS.md section body."""
     rows = sorted(rows, key=lambda r: (r["size"], r["mapper"] != "ours", r.get("blas_threads") or 0))
-    header = ["frames", "mapper", "registered (largest / all / frames)", "models",
-              "centre err median m", "centre err max m", "rot err median deg", "mapper s",
-              "peak RSS GiB (tree / largest process)", "dominant stage (ours)"]
+    header = TABLE_HEADER
     stats_header = ["frames", "blocks", "pairs", "verified pairs", "keypoints / image",
                     "partners / image", "verified partners / image", "inliers / pair",
                     "tracks", "track length median / p90 / max", "database MiB", "written in s"]
@@ -345,7 +383,15 @@ def main() -> None:
                         help="BLAS threads in our mapper's process (default: the library's)")
     parser.add_argument("--random_seed", type=int, default=0, help="of the collections")
     parser.add_argument("--no_write", action="store_true", help="print only, leave BENCHMARKS.md")
+    parser.add_argument("--reevaluate", action="store_true",
+                        help="only recompute the errors of the stored rows from the kept models")
     args = parser.parse_args()
+    if args.reevaluate:
+        reevaluate(args.sizes, args.mappers)
+        kept, collections = current_rows(load_rows())
+        if not args.no_write:
+            write_section("mapper-scale", "Mapper at scale (issue 13)", report(kept, collections, []))
+        return
     import pycolmap
     pycolmap.logging.minloglevel = 1
     version = code_version(None)
@@ -373,10 +419,7 @@ def main() -> None:
             pending = [f"{s} {m}" for s, m in todo[k + 1:]]
             write_section("mapper-scale", "Mapper at scale (issue 13)",
                           report(kept, collections, pending))
-    print(markdown_table(["frames", "mapper", "registered (largest / all / frames)", "models",
-                          "centre err median m", "centre err max m", "rot err median deg",
-                          "mapper s", "peak RSS GiB (tree / largest process)",
-                          "dominant stage (ours)"], [table_row(r) for r in measured]))
+    print(markdown_table(TABLE_HEADER, [table_row(r) for r in measured]))
 
 
 if __name__ == "__main__":

@@ -262,3 +262,25 @@ def evaluate_reconstruction(reconstruction: PosesLike, reference: PosesLike) -> 
         aligned_centres=aligned,
         reference_centres=reference_centres,
     )
+
+
+def ransac_centre_errors(
+    reconstruction: pycolmap.Reconstruction, reference: pycolmap.Reconstruction, max_error: float
+) -> np.ndarray:
+    """Centre errors after a RANSAC similarity (pycolmap's ``align_reconstructions_via_proj_centers``,
+    inliers within ``max_error`` of the reference centres), of the images both hold by name.
+
+    The least-squares alignment of :func:`evaluate_reconstruction` lets a few far-off cameras
+    pull the whole model away from the truth (on a 500-frame street collection one camera 69 m
+    off made the median error 1.8 m of a model whose cameras are 95 % within 0.5 m); this one
+    says how much of the model is right. Empty when no alignment was found.
+    """
+    alignment = pycolmap.align_reconstructions_via_proj_centers(reconstruction, reference, max_error)
+    if alignment is None:
+        return np.zeros(0)
+    truth = {image.name: image.projection_center() for image in reference.images.values()
+             if image.has_pose}
+    errors = [np.linalg.norm(alignment * image.projection_center() - truth[image.name])
+              for image in reconstruction.images.values()
+              if image.has_pose and image.name in truth]
+    return np.asarray(errors, dtype=float)
