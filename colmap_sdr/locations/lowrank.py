@@ -37,20 +37,18 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from ..core.graph import signed_incidence, weighted_laplacian
+from ..core.graph import signed_incidence
 from ..core.status import Status
 from .certificate import dual_slack, gap_bound, laplacian_scale, slack_is_psd
 from .ls import DENSE_MAX_DIM, centroid_basis, lift_translations, solve_ls
+from .preconditioning import PRECONDITION_MAX_DIM, Preconditioner, inner_solve
 from .problem import LocationProblem, LowRankOptions, SdrSolution
 
 logger = logging.getLogger(__name__)
 
-# Largest dn preconditioned (see _Preconditioner).
-PRECONDITION_MAX_DIM = 3000
 
 
 @dataclass(frozen=True)
@@ -153,105 +151,6 @@ class _StallWatch:
     @property
     def halted(self) -> bool:
         return self.since_halved >= self.window
-
-
-class _Preconditioner:
-    """The change of variables Y = R^-1 X that conditions the inner L-BFGS solves.
-
-    The augmented Lagrangian's Hessian in the block D_l = Y_i - Y_j of edge l is
-    2 Q_l + 4 rho vec(D_l) vec(D_l)^T - 2 a_l I with a_l = max(z_l - rho (||D_l||^2 - 1), 0):
-    L-like off the constraints, plus a stiff rank-one term on every active edge (a_l > 0).
-    Near a solution Y is close to rank one, so in the basis of its right singular vectors
-    (the cost is invariant under Y -> Y V, V orthogonal) that term sits in the leading column
-    alone, along gamma_l. The leading column is therefore preconditioned by
-    M_1 = L + 4 rho sum_{a_l > 0} (gamma_l^T D_l v_1)^2 (e_i - e_j)(e_i - e_j)^T (x) gamma_l
-    gamma_l^T and the other columns by M_0 = L; both get a small multiple of the graph
-    Laplacian (definite off the translations for any connected graph) and of the identity (for
-    the translations, which the cost never sees). X = R Y column by column, M = R^T R.
-
-    Why: L alone is 0 on the along-line directions and near-singular wherever a patch is barely
-    rigid. Measured on a 110-camera patch of a synthetic street collection (cond(L) ~ 8e7 off
-    the translations), every unpreconditioned inner solve hit its 500-iteration cap and 100
-    multiplier updates missed the feasibility tolerance (66 s); preconditioned, it certified in
-    15 updates (4.6 s). Weighting every column by rho instead (M ⊗ I_r) over-stiffens the
-    directions the rank-one term does not touch and stalls L-BFGS once rho grows.
-
-    Dense Cholesky (LAPACK) up to ``PRECONDITION_MAX_DIM`` rows; larger problems run
-    unpreconditioned.
-    """
-
-    def __init__(self, problem: LocationProblem, lap: sp.csr_matrix) -> None:
-        n, d = problem.num_nodes, problem.dim
-        self.problem = problem
-        graph = weighted_laplacian(n, problem.edges, np.ones(problem.num_edges)).toarray()
-        shift = 1e-2 * float(np.mean(np.diag(graph))) / n
-        self.base = lap.toarray() + 1e-3 * np.kron(graph, np.eye(d))
-        self.base[np.diag_indices_from(self.base)] += shift
-        self.rest = sla.cholesky(self.base, lower=False, check_finite=False)  # R_0
-        self.lead = self.rest  # R_1, refactorised by update()
-
-    def update(self, objective: _Objective, y: np.ndarray, z: np.ndarray, rho: float) -> np.ndarray:
-        """Refactorise M_1 at ``y``; returns y in the basis of its right singular vectors."""
-        _, _, vt = np.linalg.svd(y, full_matrices=False)
-        y = y @ vt.T
-        diff = objective.differences(y)
-        norms = np.einsum("mdr,mdr->m", diff, diff)
-        active = np.maximum(z - rho * (norms - 1.0), 0.0) > 0
-        along = np.einsum("md,md->m", self.problem.directions, diff[:, :, 0])[active]
-        gamma = self.problem.directions[active]
-        weights = 4.0 * rho * along**2
-        stiff = self.problem.edge_block_laplacian(
-            weights[:, None, None] * gamma[:, :, None] * gamma[:, None, :], active
-        )
-        self.lead = sla.cholesky(self.base + stiff.toarray(), lower=False, check_finite=False)
-        return y
-
-    def to_y(self, x: np.ndarray) -> np.ndarray:
-        """Y = R^-1 X (X of shape (dn, r))."""
-        return self._columns(x, lambda f, c: sla.solve_triangular(f, c, check_finite=False))
-
-    def to_x(self, y: np.ndarray) -> np.ndarray:
-        """X = R Y."""
-        return self._columns(y, lambda f, c: f @ c)
-
-    def gradient_to_x(self, grad_y: np.ndarray) -> np.ndarray:
-        """dF/dX = R^-T dF/dY."""
-        return self._columns(
-            grad_y, lambda f, c: sla.solve_triangular(f, c, trans="T", check_finite=False)
-        )
-
-    def _columns(self, a: np.ndarray, apply) -> np.ndarray:
-        out = np.empty_like(a)
-        out[:, :1] = apply(self.lead, a[:, :1])
-        if a.shape[1] > 1:
-            out[:, 1:] = apply(self.rest, a[:, 1:])
-        return out
-
-
-def _inner_solve(
-    objective: _Objective, preconditioner: _Preconditioner | None, y: np.ndarray, z: np.ndarray,
-    rho: float, max_iterations: int,
-) -> np.ndarray:
-    """One L-BFGS solve of the augmented Lagrangian at fixed (z, rho), in X = R Y when
-    preconditioned."""
-    # Imported here: half a second, which the refinement's child process would pay for nothing.
-    import scipy.optimize as so
-
-    size, r = y.shape
-    settings = {"maxiter": max_iterations, "gtol": 1e-12, "ftol": 1e-15}
-    if preconditioner is None:
-        res = so.minimize(objective, y.ravel(), args=(z, rho, r), jac=True, method="L-BFGS-B",
-                          options=settings)
-        return res.x.reshape(size, r)
-    y = preconditioner.update(objective, y, z, rho)
-
-    def in_x(xflat: np.ndarray) -> tuple[float, np.ndarray]:
-        value, grad = objective(preconditioner.to_y(xflat.reshape(size, r)).ravel(), z, rho, r)
-        return value, preconditioner.gradient_to_x(grad.reshape(size, r)).ravel()
-
-    res = so.minimize(in_x, preconditioner.to_x(y).ravel(), jac=True, method="L-BFGS-B",
-                      options=settings)
-    return preconditioner.to_y(res.x.reshape(size, r))
 
 
 def _check_dual_slack(
@@ -364,7 +263,7 @@ def _polish_multipliers(
     vals = np.concatenate([flat, -flat], axis=1).ravel()
     system = sp.csr_matrix((vals, (rows, cols)), shape=(n * d * r, count))
     target = (lap @ y).ravel()
-    import scipy.optimize as so  # see _inner_solve
+    import scipy.optimize as so  # see preconditioning.inner_solve
 
     fit = so.lsq_linear(system, target, bounds=(0.0, np.inf), method="trf", tol=1e-12,
                         lsmr_tol="auto", max_iter=200)
@@ -417,7 +316,7 @@ def solve_sdr_lowrank(problem: LocationProblem, options: LowRankOptions | None =
     rho_start = rho
     z = np.zeros(m)
     precondition = options.precondition and n * d <= PRECONDITION_MAX_DIM
-    preconditioner = _Preconditioner(problem, lap) if precondition else None
+    preconditioner = Preconditioner(problem, lap) if precondition else None
     watch = _StallWatch(options.stall_iterations)
     lobpcg_precond = functools.cache(lambda: laplacian_inverse(problem, lap))
 
@@ -429,7 +328,7 @@ def solve_sdr_lowrank(problem: LocationProblem, options: LowRankOptions | None =
     cost = np.nan
     for iteration in range(1, options.max_outer_iterations + 1):
         r = y.shape[1]
-        y = _inner_solve(objective, preconditioner, y, z, rho, options.max_inner_iterations)
+        y = inner_solve(objective, preconditioner, y, z, rho, options.max_inner_iterations)
         costs, norms, _ = objective.parts(objective.differences(y))
         cost = float(np.sum(costs))
         z = np.maximum(z - rho * (norms - 1.0), 0.0)

@@ -145,7 +145,7 @@ class LowRankOptions(Options):
     max_penalty_growth: float = 1e4  # rho never exceeds this multiple of rho_0 (conditioning)
     random_seed: int = 0  # for the random start columns and eigensolver starts
     # Condition the inner L-BFGS solves by a Cholesky factor of the penalised Laplacian (see
-    # lowrank._Preconditioner); only up to dn = lowrank.PRECONDITION_MAX_DIM.
+    # preconditioning.Preconditioner); only up to dn = preconditioning.PRECONDITION_MAX_DIM.
     precondition: bool = True
     # The solver stops (status MAX_ITERATIONS, with its proven optimality_gap_bound) when
     # max(violation, gap) has not halved in this many multiplier updates and no escape was found.
