@@ -13,8 +13,11 @@ import scipy.sparse as sp
 from ..core.graph import weighted_laplacian
 from .problem import LocationProblem
 
-# Largest dn preconditioned (see Preconditioner).
-PRECONDITION_MAX_DIM = 3000
+# Largest dn preconditioned (see Preconditioner): 200 cameras, above the distributed SDR's
+# patches (max_patch_size 150). On well-mixed random graphs the preconditioner does not pay,
+# and its dense triangular solves grow as dn^2 per evaluation: measured at n = 200 / 500
+# (average degree 40, sigma 0.01), 14.1 / 34.4 s against 7.8 / 15.8 s without it.
+PRECONDITION_MAX_DIM = 600
 
 
 class Objective(Protocol):
