@@ -50,7 +50,6 @@ from .problem import LocationProblem, LowRankOptions, SdrSolution
 logger = logging.getLogger(__name__)
 
 
-
 @dataclass(frozen=True)
 class LowRankSolution(SdrSolution):
     """An SDR solution with its optimality certificate."""
@@ -123,7 +122,7 @@ class _StallWatch:
     ``stalled``: it has not fallen tenfold in ``window // 2`` updates (time to look at the dual
     slack for an escape); ``halted``: it has not even halved in ``window`` updates (the iterate
     is as good as it will get). Healthy runs fall tenfold every one to three updates (measured
-    on random graphs, n = 100 .. 1000).
+    on random graphs, n = 200).
     """
 
     def __init__(self, window: int) -> None:
@@ -131,7 +130,7 @@ class _StallWatch:
         self.reset()
 
     def reset(self) -> None:
-        """Forget the history (after an escape or a change of method)."""
+        """Forget the history (after an escape, which restarts the penalty)."""
         self.tenfold = self.halved = np.inf
         self.since_tenfold = self.since_halved = 0
 

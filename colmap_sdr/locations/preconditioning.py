@@ -46,7 +46,7 @@ class Preconditioner:
     rigid. Measured on a 110-camera patch of a synthetic street collection (cond(L) ~ 8e7 off
     the translations), every unpreconditioned inner solve hit its 500-iteration cap and 100
     multiplier updates missed the feasibility tolerance (66 s); preconditioned, it certified in
-    15 updates (4.6 s). Weighting every column by rho instead (M ⊗ I_r) over-stiffens the
+    33 updates (7.5 s). Weighting every column by rho instead (M ⊗ I_r) over-stiffens the
     directions the rank-one term does not touch and stalls L-BFGS once rho grows.
 
     Dense Cholesky (LAPACK) up to ``PRECONDITION_MAX_DIM`` rows; larger problems run
