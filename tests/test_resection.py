@@ -166,3 +166,49 @@ def test_parallel_lines_skip_the_sdr():
     ring /= np.linalg.norm(ring, axis=1, keepdims=True)
     assert line_alignment(road) > 0.999 and line_alignment(ring) < 0.6
     assert np.isnan(line_alignment(np.zeros((0, 3))))
+
+
+def _refined_with_one_camera_misplaced(tmp_path, min_image_observations: int):
+    """The true poses of a synthetic scene, but one camera moved across the scene and turned by
+    40 deg, triangulated and bundle-adjusted; returns the model, the truth and that camera."""
+    from colmap_sdr.colmap.refine import load_database_cache, posed_reconstruction, \
+        triangulate_and_refine
+
+    path = tmp_path / "database.db"
+    truth = synthesize_database(path, relative_pose=True, num_frames=NUM_FRAMES,
+                                point2d_stddev_px=0.5)
+    ids = np.array(sorted(truth.reg_image_ids()))
+    rotations = np.stack([truth.image(int(i)).cam_from_world().rotation.matrix() for i in ids])
+    centres = np.stack([truth.image(int(i)).projection_center() for i in ids])
+    victim = int(ids[3])
+    turn = pycolmap.Rotation3d(np.deg2rad(40.0) * np.array([0.0, 1.0, 0.0])).matrix()
+    rotations[3] = turn @ rotations[3]
+    centres[3] = -2.0 * centres[3]
+    pairs = np.array([(a, b) for k, a in enumerate(ids) for b in ids[k + 1:]])
+    cache = load_database_cache(path, pairs, {truth.image(int(i)).name for i in ids})
+    model = posed_reconstruction(cache, ids, rotations, centres)
+    settings = MapperOptions(extract_colors=False,
+                             min_image_observations=min_image_observations).refine_settings()
+    resected = triangulate_and_refine(cache, model, settings)
+    return model, truth, victim, resected
+
+
+def test_a_misplaced_camera_is_taken_out_and_registered_again_by_resection(tmp_path):
+    """A camera whose pose disagrees with its tracks keeps almost none of its observations
+    after bundle adjustment; it leaves the model and resection places it from the points."""
+    model, truth, victim, resected = _refined_with_one_camera_misplaced(tmp_path, 30)
+    assert resected == {victim}
+    assert model.num_reg_images() == NUM_FRAMES
+    assert model.image(victim).num_points3D >= 30
+    rotation, centre = errors(model, truth)
+    assert np.max(rotation) < 0.5
+    assert np.max(centre) < 0.05
+
+
+def test_without_the_rule_the_misplaced_camera_stays_wrong(tmp_path):
+    model, truth, victim, resected = _refined_with_one_camera_misplaced(tmp_path, 0)
+    assert resected == set()
+    assert model.exists_image(victim) and model.image(victim).has_pose
+    assert model.image(victim).num_points3D < 30
+    rotation, centre = errors(model, truth)
+    assert np.max(rotation) > 5.0

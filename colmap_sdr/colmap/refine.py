@@ -33,6 +33,10 @@ logger = logging.getLogger(__name__)
 
 # Names of pycolmap's robust losses for MapperOptions.ba_loss_function (any case).
 LOSS_FUNCTIONS = tuple(name.lower() for name in pycolmap.LossFunctionType.__members__)
+# Local bundle adjustment after each resection: COLMAP's ba_local_max_refinements and
+# ba_local_max_refinement_change.
+LOCAL_REFINEMENTS = 2
+LOCAL_MAX_REFINEMENT_CHANGE = 0.001
 
 Timer = Callable[[str], contextlib.AbstractContextManager]
 
@@ -85,6 +89,7 @@ class RefineSettings:
     filter_min_tri_angle_deg: float
     register_left_out: bool
     max_resection_rounds: int
+    min_image_observations: int
     initial_max_angle_error_deg: float
     positioning_tracks_per_image: int
     triangulation: Mapping[str, Any]
@@ -278,9 +283,10 @@ def triangulate_and_refine(
     and unused cameras, are dropped.
 
     Each round is one global bundle adjustment, then track completion and merging,
-    retriangulation, filtering, and one pass of resection: an image registered there is
-    adjusted with the whole model by the next round, so resection costs no bundle adjustment
-    of its own. The rounds stop early once a round changed fewer than
+    retriangulation, filtering, the frames left with fewer than ``min_image_observations``
+    observations taken out of the model (:func:`deregister_weak_frames`; they join the
+    candidates), and resection: an image registered there is adjusted with its neighbours,
+    then with the whole model by the next round. The rounds stop early once a round changed fewer than
     ``ba_max_refinement_change`` of the observations and registered no image. Images still
     being added when the ``ba_refinements`` rounds are spent get up to ``max_resection_rounds``
     more rounds.
@@ -330,7 +336,7 @@ def triangulate_and_refine(
                 _triangulate_all(mapper, reconstruction, first)
     candidates = set(map(int, candidates))
     # Rounds that register images but would exceed ba_refinements: at most this many.
-    extra_rounds = options.max_resection_rounds if candidates else 0
+    extra_rounds = options.max_resection_rounds
     adjusted = False  # the model as it stands has been bundle-adjusted
     round_index = 0
     bar = _progress(total=options.ba_refinements, desc="bundle adjustment")
@@ -347,10 +353,15 @@ def triangulate_and_refine(
             changed = mapper.complete_and_merge_tracks(triangulator)
             changed += mapper.retriangulate(triangulator)
             changed += mapper.filter_points(mapper_options)
+        if options.min_image_observations:
+            weak = deregister_weak_frames(mapper, options.min_image_observations)
+            candidates.update(weak)
+            changed += len(weak)
         added = 0
         if candidates - set(reconstruction.reg_image_ids()):
             with timer("resection"):
-                added = register_by_resection(mapper, candidates, mapper_options, triangulator)
+                added = register_by_resection(mapper, candidates, mapper_options, ba_options,
+                                              triangulator)
         logger.info(
             "bundle adjustment round %d: %d points, %d observations (%d changed), "
             "mean error %.3f px%s", round_index, reconstruction.num_points3D(),
@@ -377,17 +388,43 @@ def triangulate_and_refine(
             and reconstruction.image(i).has_pose}
 
 
+def deregister_weak_frames(mapper: pycolmap.IncrementalMapper, min_observations: int) -> list[int]:
+    """Take out of the model every registered frame whose images hold fewer than
+    ``min_observations`` observations together; returns the ids of their images.
+
+    Such a frame's pose disagrees with its tracks: bundle adjustment and filtering removed
+    what it saw (measured on a 500-frame synthetic street: 14 cameras the distributed SDR
+    misplaced kept 2 to 15 of their 700 observations, and held their neighbours out of
+    resection). Out of the model, resection can register it again from its neighbours' points.
+    """
+    reconstruction = mapper.reconstruction
+    weak = []
+    for frame_id in list(reconstruction.reg_frame_ids()):
+        image_ids = [data.id for data in reconstruction.frame(frame_id).image_ids]
+        if sum(reconstruction.image(i).num_points3D for i in image_ids) < min_observations:
+            mapper.observation_manager.deregister_frame(frame_id)
+            weak += image_ids
+    if weak:
+        logger.info("%d image(s) with fewer than %d observations taken out of the model, offered "
+                    "to resection", len(weak), min_observations)
+    return weak
+
+
 def register_by_resection(
     mapper: pycolmap.IncrementalMapper,
     candidates: set[int],
     mapper_options: pycolmap.IncrementalMapperOptions,
+    ba_options: pycolmap.BundleAdjustmentOptions,
     triangulator: pycolmap.IncrementalTriangulatorOptions,
 ) -> int:
     """Register the unregistered images of ``candidates`` that see the model's points, as COLMAP's
     incremental mapper registers its next images: absolute pose by RANSAC on the 2D-3D matches
     of their tracks, refined (``abs_pose_*`` of ``mapper_options``: 30 inliers, 25 %); their
-    tracks are then triangulated. One pass over the candidates, best first; the caller
-    bundle-adjusts.
+    tracks are then triangulated and the image adjusted with its neighbours (local bundle
+    adjustment, COLMAP's two refinements). The best-ranked image goes first and the rest are
+    ranked again after each registration: an image's new tracks make its neighbours visible,
+    so a chain of images off the model's edge is registered in one call. The caller
+    bundle-adjusts the whole model.
 
     Returns
     -------
@@ -396,14 +433,23 @@ def register_by_resection(
     """
     reconstruction = mapper.reconstruction
     added = 0
-    # Best first: pycolmap ranks unregistered images by how many of the model's points they
-    # see, and how spread in the image.
-    for image_id in mapper.find_next_images(mapper_options, False):
-        if image_id not in candidates or reconstruction.image(image_id).has_pose:
-            continue
-        if mapper.register_next_image(mapper_options, image_id):
-            mapper.triangulate_image(triangulator, image_id)
-            added += 1
+    registered = True
+    while registered:
+        registered = False
+        # Best first: pycolmap ranks unregistered images by how many of the model's points
+        # they see, and how spread in the image; an image is tried at most max_reg_trials
+        # times (3), so the loop ends.
+        for image_id in mapper.find_next_images(mapper_options, False):
+            if image_id not in candidates or reconstruction.image(image_id).has_pose:
+                continue
+            if mapper.register_next_image(mapper_options, image_id):
+                mapper.triangulate_image(triangulator, image_id)
+                mapper.iterative_local_refinement(
+                    LOCAL_REFINEMENTS, LOCAL_MAX_REFINEMENT_CHANGE, mapper_options, ba_options,
+                    triangulator, image_id)
+                added += 1
+                registered = True
+                break
     if added:
         logger.info("resection: %d images registered, %d in the model", added,
                     reconstruction.num_reg_images())

@@ -51,7 +51,7 @@ class MapperOptions(Options):
     # At most this many models (disjoint rigid components), largest first.
     max_num_models: int = 50
     # Rounds of global bundle adjustment, each followed by track completion and merging,
-    # filtering, retriangulation and (register_left_out) one pass of resection.
+    # filtering, retriangulation and resection (min_image_observations, register_left_out).
     ba_refinements: int = 5
     # Stop the rounds early once fewer than this fraction of observations changed in a round
     # (COLMAP's ba_global_max_refinement_change).
@@ -83,6 +83,10 @@ class MapperOptions(Options):
     register_left_out: bool = True
     # Rounds beyond ba_refinements while resection still registers images, at most.
     max_resection_rounds: int = 10
+    # A registered image left with fewer observations than this after a round (bundle
+    # adjustment and filtering removed what its pose disagrees with) is taken out of the model
+    # and offered to resection again; COLMAP's resection needs 30 inliers. 0: kept as it is.
+    min_image_observations: int = 30
     # A model's centres count as nearly collinear (forward motion, a corridor, a drone strip:
     # the spacing along the line is not observable from directions alone) when the second
     # singular value of the centred SDR centres is below this fraction of the first.
@@ -126,7 +130,8 @@ class MapperOptions(Options):
         check_number(self, "collinear_ratio_max", "parallel_lines_min", low=0, high=1)
         check_choice(self, "location_fallback", ("points", "none"))
         check_number(self, "max_num_models", "ba_max_num_iterations", low=1, integer=True)
-        check_number(self, "ba_refinements", "positioning_tracks_per_image", low=0, integer=True)
+        check_number(self, "ba_refinements", "positioning_tracks_per_image", "min_image_observations",
+                     low=0, integer=True)
         loss = self.ba_loss_function
         if not (isinstance(loss, str) and loss.lower() in LOSS_FUNCTIONS):
             check_choice(self, "ba_loss_function", LOSS_FUNCTIONS)
