@@ -168,7 +168,8 @@ def test_parallel_lines_skip_the_sdr():
     assert np.isnan(line_alignment(np.zeros((0, 3))))
 
 
-def _refined_with_one_camera_misplaced(tmp_path, min_image_observations: int):
+def _refined_with_one_camera_misplaced(tmp_path, min_image_observations: int,
+                                       min_image_observed_fraction: float):
     """The true poses of a synthetic scene, but one camera moved across the scene and turned by
     40 deg, triangulated and bundle-adjusted; returns the model, the truth and that camera."""
     from colmap_sdr.colmap.refine import load_database_cache, posed_reconstruction, \
@@ -187,16 +188,21 @@ def _refined_with_one_camera_misplaced(tmp_path, min_image_observations: int):
     pairs = np.array([(a, b) for k, a in enumerate(ids) for b in ids[k + 1:]])
     cache = load_database_cache(path, pairs, {truth.image(int(i)).name for i in ids})
     model = posed_reconstruction(cache, ids, rotations, centres)
-    settings = MapperOptions(extract_colors=False,
-                             min_image_observations=min_image_observations).refine_settings()
+    settings = MapperOptions(
+        extract_colors=False, min_image_observations=min_image_observations,
+        min_image_observed_fraction=min_image_observed_fraction).refine_settings()
     resected = triangulate_and_refine(cache, model, settings)
     return model, truth, victim, resected
 
 
-def test_a_misplaced_camera_is_taken_out_and_registered_again_by_resection(tmp_path):
+@pytest.mark.parametrize(("min_observations", "min_fraction"), [(30, 0.0), (0, 0.25)])
+def test_a_misplaced_camera_is_taken_out_and_registered_again_by_resection(
+        tmp_path, min_observations, min_fraction):
     """A camera whose pose disagrees with its tracks keeps almost none of its observations
-    after bundle adjustment; it leaves the model and resection places it from the points."""
-    model, truth, victim, resected = _refined_with_one_camera_misplaced(tmp_path, 30)
+    after bundle adjustment (either rule catches it); it leaves the model and resection places
+    it from the points."""
+    model, truth, victim, resected = _refined_with_one_camera_misplaced(
+        tmp_path, min_observations, min_fraction)
     assert resected == {victim}
     assert model.num_reg_images() == NUM_FRAMES
     assert model.image(victim).num_points3D >= 30
@@ -206,7 +212,7 @@ def test_a_misplaced_camera_is_taken_out_and_registered_again_by_resection(tmp_p
 
 
 def test_without_the_rule_the_misplaced_camera_stays_wrong(tmp_path):
-    model, truth, victim, resected = _refined_with_one_camera_misplaced(tmp_path, 0)
+    model, truth, victim, resected = _refined_with_one_camera_misplaced(tmp_path, 0, 0.0)
     assert resected == set()
     assert model.exists_image(victim) and model.image(victim).has_pose
     assert model.image(victim).num_points3D < 30

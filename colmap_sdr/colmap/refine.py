@@ -90,6 +90,7 @@ class RefineSettings:
     register_left_out: bool
     max_resection_rounds: int
     min_image_observations: int
+    min_image_observed_fraction: float
     initial_max_angle_error_deg: float
     positioning_tracks_per_image: int
     triangulation: Mapping[str, Any]
@@ -284,7 +285,7 @@ def triangulate_and_refine(
 
     Each round is one global bundle adjustment, then track completion and merging,
     retriangulation, filtering, the frames left with fewer than ``min_image_observations``
-    observations taken out of the model (:func:`deregister_weak_frames`; they join the
+    observations or ``min_image_observed_fraction`` of the points they see taken out of the model (:func:`deregister_weak_frames`; they join the
     candidates), and resection: an image registered there is adjusted with its neighbours,
     then with the whole model by the next round. The rounds stop early once a round changed fewer than
     ``ba_max_refinement_change`` of the observations and registered no image. Images still
@@ -353,8 +354,9 @@ def triangulate_and_refine(
             changed = mapper.complete_and_merge_tracks(triangulator)
             changed += mapper.retriangulate(triangulator)
             changed += mapper.filter_points(mapper_options)
-        if options.min_image_observations:
-            weak = deregister_weak_frames(mapper, options.min_image_observations)
+        if options.min_image_observations or options.min_image_observed_fraction:
+            weak = deregister_weak_frames(mapper, options.min_image_observations,
+                                          options.min_image_observed_fraction)
             candidates.update(weak)
             changed += len(weak)
         added = 0
@@ -388,25 +390,34 @@ def triangulate_and_refine(
             and reconstruction.image(i).has_pose}
 
 
-def deregister_weak_frames(mapper: pycolmap.IncrementalMapper, min_observations: int) -> list[int]:
+def deregister_weak_frames(
+    mapper: pycolmap.IncrementalMapper, min_observations: int, min_observed_fraction: float
+) -> list[int]:
     """Take out of the model every registered frame whose images hold fewer than
-    ``min_observations`` observations together; returns the ids of their images.
+    ``min_observations`` observations together, or observe less than ``min_observed_fraction``
+    of the model's points their matches see; returns the ids of their images.
 
     Such a frame's pose disagrees with its tracks: bundle adjustment and filtering removed
     what it saw (measured on a 500-frame synthetic street: 14 cameras the distributed SDR
-    misplaced kept 2 to 15 of their 700 observations, and held their neighbours out of
-    resection). Out of the model, resection can register it again from its neighbours' points.
+    misplaced kept 2 to 15 of their 700 observations and held their neighbours out of
+    resection; a misplaced camera at a corner kept 315 of the 520 points it sees, where every
+    well-placed one kept at least 97 %). Out of the model, resection can register it again
+    from its neighbours' points; both thresholds are those resection itself applies.
     """
     reconstruction = mapper.reconstruction
+    observations = mapper.observation_manager
     weak = []
     for frame_id in list(reconstruction.reg_frame_ids()):
         image_ids = [data.id for data in reconstruction.frame(frame_id).image_ids]
-        if sum(reconstruction.image(i).num_points3D for i in image_ids) < min_observations:
-            mapper.observation_manager.deregister_frame(frame_id)
+        observed = sum(reconstruction.image(i).num_points3D for i in image_ids)
+        visible = sum(observations.num_visible_points3D(i) for i in image_ids)
+        if observed < min_observations or observed < min_observed_fraction * visible:
+            observations.deregister_frame(frame_id)
             weak += image_ids
     if weak:
-        logger.info("%d image(s) with fewer than %d observations taken out of the model, offered "
-                    "to resection", len(weak), min_observations)
+        logger.info("%d image(s) with fewer than %d observations or %.0f %% of the points they "
+                    "see taken out of the model, offered to resection", len(weak),
+                    min_observations, 100 * min_observed_fraction)
     return weak
 
 

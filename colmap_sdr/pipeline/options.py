@@ -83,10 +83,14 @@ class MapperOptions(Options):
     register_left_out: bool = True
     # Rounds beyond ba_refinements while resection still registers images, at most.
     max_resection_rounds: int = 10
-    # A registered image left with fewer observations than this after a round (bundle
-    # adjustment and filtering removed what its pose disagrees with) is taken out of the model
-    # and offered to resection again; COLMAP's resection needs 30 inliers. 0: kept as it is.
+    # A registered image left with fewer observations than this after a round, or observing
+    # less than this fraction of the model's points its matches see (bundle adjustment and
+    # filtering removed what its pose disagrees with), is taken out of the model and offered
+    # to resection again. COLMAP's resection needs 30 inliers and 25 %. Measured on a
+    # 500-frame synthetic street: every well-placed camera keeps 97 % or more, misplaced ones
+    # 0.3 to 83 %. 0 and 0: images are kept as they are.
     min_image_observations: int = 30
+    min_image_observed_fraction: float = 0.25
     # A model's centres count as nearly collinear (forward motion, a corridor, a drone strip:
     # the spacing along the line is not observable from directions alone) when the second
     # singular value of the centred SDR centres is below this fraction of the first.
@@ -127,7 +131,8 @@ class MapperOptions(Options):
     def __post_init__(self) -> None:
         check_number(self, "min_num_images", low=3, integer=True)
         check_number(self, "max_resection_rounds", low=1, integer=True)
-        check_number(self, "collinear_ratio_max", "parallel_lines_min", low=0, high=1)
+        check_number(self, "collinear_ratio_max", "parallel_lines_min",
+                     "min_image_observed_fraction", low=0, high=1)
         check_choice(self, "location_fallback", ("points", "none"))
         check_number(self, "max_num_models", "ba_max_num_iterations", low=1, integer=True)
         check_number(self, "ba_refinements", "positioning_tracks_per_image", "min_image_observations",
