@@ -230,12 +230,33 @@ def test_disconnected_patch_graph_remedies_end_to_end(monkeypatch, remedy, locat
     # The partition is forced to the two bodies: spectral bisection would not cut this graph
     # into parts without a shared node, and the remedies are what is under test.
     monkeypatch.setattr(distributed, "partition_graph", lambda *args, **kwargs: [a, b])
-    options = _serial(max_patch_size=40, disconnected_patch_graph=remedy)
+    options = _serial(max_patch_size=40, disconnected_patch_graph=remedy,
+                      separate_components=False)
     result = estimate_locations_distributed(edges, truth[edges[:, 0]] - truth[edges[:, 1]], 60, options)
     assert np.sum(~np.isnan(result.locations[:, 0])) == located
     assert result.status is (Status.SOLVED if located == 60 else Status.PARTIAL)
     kept = ~np.isnan(result.locations[:, 0])
     assert _congruence_residual(result.locations[kept], truth[kept]) < 1e-5
+    assert len(result.components) == 1 and result.components[0].size == located
+
+
+def test_components_the_remedy_cannot_join_are_located_each_in_its_own_frame(monkeypatch):
+    rng = np.random.default_rng(4)
+    edges, a, b = _bridged_bodies(rng)
+    truth = rng.normal(size=(60, 3))
+    monkeypatch.setattr(distributed, "partition_graph", lambda *args, **kwargs: [a, b])
+    options = _serial(max_patch_size=40, disconnected_patch_graph="largest")
+    result = estimate_locations_distributed(edges, truth[edges[:, 0]] - truth[edges[:, 1]], 60, options)
+    # Every node located, in two frames: the main body A, then B without the nodes A holds.
+    assert result.status is Status.PARTIAL
+    assert len(result.components) == 2 and result.dropped.size == 0
+    np.testing.assert_array_equal(result.components[0], a)
+    np.testing.assert_array_equal(result.components[1], np.setdiff1d(b, a))
+    for nodes in result.components:
+        assert _congruence_residual(result.locations[nodes], truth[nodes]) < 1e-5
+    # One frame for both would not fit: the two are placed independently.
+    both = np.concatenate(result.components)
+    assert _congruence_residual(result.locations[both], truth[both]) > 1e-3
 
 
 def test_disconnected_patch_graph_end_to_end_reports_dropped_nodes():
@@ -246,7 +267,8 @@ def test_disconnected_patch_graph_end_to_end_reports_dropped_nodes():
     body_b = erdos_renyi_edges(26, 15, rng) + 44
     edges = np.unique(np.sort(np.concatenate([body_a, body_b]), axis=1), axis=0)
     directions = truth[edges[:, 0]] - truth[edges[:, 1]]
-    result = estimate_locations_distributed(edges, directions, 70, _serial(max_patch_size=30))
+    options = _serial(max_patch_size=30, separate_components=False)
+    result = estimate_locations_distributed(edges, directions, 70, options)
     assert result.status is Status.PARTIAL
     located = np.flatnonzero(~np.isnan(result.locations[:, 0]))
     np.testing.assert_array_equal(np.sort(np.concatenate([located, result.dropped])), np.arange(70))
@@ -254,6 +276,13 @@ def test_disconnected_patch_graph_end_to_end_reports_dropped_nodes():
     assert set(located.tolist()) <= set(range(45)) or set(located.tolist()) <= set(range(44, 70))
     assert located.size >= 26
     assert nrmse(result.locations[located], truth[located]) < 1e-5
+    # By default the other side is a component of its own, recovered exactly in its frame.
+    result = estimate_locations_distributed(edges, directions, 70, _serial(max_patch_size=30))
+    assert result.status is Status.PARTIAL and len(result.components) == 2
+    assert sorted(c.size for c in result.components) == [25, 45]
+    for nodes in result.components:
+        assert set(nodes.tolist()) <= set(range(45)) or set(nodes.tolist()) <= set(range(44, 70))
+        assert _congruence_residual(result.locations[nodes], truth[nodes]) < 1e-5
 
 
 # --- Remark 3: noiseless lines end to end ------------------------------------------------------

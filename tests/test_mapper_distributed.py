@@ -175,3 +175,28 @@ def test_cameras_outside_every_usable_patch_are_registered_by_resection(band_sce
     assert {how for name, how in by.items() if name not in resected} == {"sdr-distributed"}
     rotation, _ = errors(result.reconstructions[0], truth)
     assert rotation.max() < 0.2
+
+
+def test_patch_graph_components_become_models_and_merge_by_resection(band_scene, tmp_path,
+                                                                     monkeypatch):
+    # The partition forced to two halves sharing one camera, and no extension: the patch
+    # graph stays in two components, each located in its own frame. Without resection they are
+    # two models; with it (the default) the larger registers the other's cameras.
+    from colmap_sdr.locations.distributed import estimate as distributed_estimate
+
+    database, truth = band_scene
+    halves = [np.arange(0, 12), np.arange(11, NUM_IMAGES)]
+    monkeypatch.setattr(distributed_estimate, "partition_graph", lambda *args, **kwargs: halves)
+    split = dataclasses.replace(distributed(10), disconnected_patch_graph="largest")
+    apart = run_mapper(database, tmp_path, MapperOptions(distributed=split,
+                                                         register_left_out=False))
+    assert [m.num_reg_images() for m in apart.reconstructions.values()] == [12, 8]
+    assert apart.report.left_out_images == []
+    for model in apart.reconstructions.values():
+        rotation, centre = errors(model, truth)
+        assert rotation.max() < 0.2
+    merged = run_mapper(database, tmp_path, MapperOptions(distributed=split))
+    assert len(merged.reconstructions) == 1
+    assert merged.reconstructions[0].num_reg_images() == NUM_IMAGES
+    rotation, _ = errors(merged.reconstructions[0], truth)
+    assert rotation.max() < 0.2

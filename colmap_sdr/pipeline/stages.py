@@ -267,8 +267,10 @@ def orient_by_lines(locations: np.ndarray, edges: np.ndarray, directions: np.nda
 
 def locate_rigid_model(
     nodes: np.ndarray, lines: LineStage, options: MapperOptions, *, client: Any | None = None
-) -> LocatedModel:
-    """The centres of the rigid model ``nodes`` from its lines, the sign fixed by them."""
+) -> list[LocatedModel]:
+    """The centres of the rigid model ``nodes`` from its lines, the sign fixed by them: one
+    located model, or one per component of a distributed run's patch graph that stayed
+    disconnected (each in its own frame; the first lists the cameras left unlocated)."""
     inside = induced_edge_mask(lines.edges, nodes)
     local = np.searchsorted(nodes, lines.edges[inside])
     directions = lines.directions[inside]
@@ -287,12 +289,21 @@ def locate_rigid_model(
     # A distributed run leaves NaN rows for cameras outside every usable patch; the sign vote
     # and the model use the located cameras only.
     located = ~np.isnan(result.locations).any(axis=1)
-    voting = located[local].all(axis=1)
-    centres = orient_by_lines(result.locations, local[voting], directions[voting])
-    return LocatedModel(
-        nodes=nodes[located], centres=centres[located], unlocated=nodes[~located], result=result,
-        line_alignment=alignment,
-    )
+    components = (result.components if isinstance(result, DistributedResult) and result.components
+                  else (np.flatnonzero(located),))
+    models = []
+    for k, members in enumerate(components):
+        inside = np.zeros(nodes.size, dtype=bool)
+        inside[members] = True
+        voting = inside[local].all(axis=1)
+        # Each component has a sign of its own.
+        centres = orient_by_lines(result.locations, local[voting], directions[voting])
+        models.append(LocatedModel(
+            nodes=nodes[inside], centres=centres[inside],
+            unlocated=nodes[~located] if k == 0 else nodes[:0], result=result,
+            line_alignment=alignment,
+        ))
+    return models
 
 
 def line_alignment(directions: np.ndarray) -> float:
@@ -310,8 +321,12 @@ def location_stage(
     """Every rigid model located; a model the distributed SDR shrank below min_num_images is
     left out with its cameras."""
     located = [
-        locate_rigid_model(nodes, lines, options, client=client) for nodes in rigidity.models
+        model for nodes in rigidity.models
+        for model in locate_rigid_model(nodes, lines, options, client=client)
     ]
+    # Largest first, as the rigid models: a component a distributed run split off may be
+    # smaller than the next model, and refinement merges smaller models into larger ones.
+    located.sort(key=lambda model: -model.nodes.size)
     too_few = (
         f"its model kept fewer than {options.min_num_images} cameras in the distributed SDR's "
         "patches"

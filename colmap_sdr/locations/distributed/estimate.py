@@ -27,7 +27,7 @@ from ..problem import LocationOptions, LocationProblem, LocationResult
 from ._shared import MIN_OVERLAP
 from .executors import PatchSolver, check_executor, solve_patches
 from .partition import partition_graph
-from .patches import patch_graph, rigid_patches
+from .patches import patch_graph, rigid_patch_components, rigid_patches
 from .signs import pairwise_patch_signs, synchronize_signs
 from .stitching import stitch_patches
 
@@ -48,6 +48,11 @@ class DistributedOptions(Options):
     # when that stops helping); "largest" keeps the component covering most nodes at once.
     disconnected_patch_graph: Literal["extend", "largest"] = "extend"
     max_extension_rounds: int = 3  # 1-hop extensions tried before falling back to "largest"
+    # Components of G_P that stay apart after the remedy are stitched each on its own, in a
+    # frame of its own (``DistributedResult.components``; the mapper makes each a model), not
+    # dropped. Measured on a 500-frame synthetic street: an 85-camera street segment sharing
+    # one camera with the rest.
+    separate_components: bool = True
     local: LocationOptions = field(default_factory=LocationOptions)  # SDR (2.6) per patch
     # Where the patch SDRs run; "dask" needs scheduler_address or the client argument of
     # estimate_locations_distributed, and dask installed (pip install "colmap-sdr[dask]").
@@ -72,7 +77,7 @@ class DistributedOptions(Options):
         check_number(self, "max_extension_rounds", "max_retries", low=0, integer=True)
         check_choice(self, "executor", ("process", "dask", "serial"))
         check_number(self, "num_workers", "threads_per_patch", low=1, integer=True, optional=True)
-        check_bool(self, "show_progress")
+        check_bool(self, "show_progress", "separate_components")
         check_positive(self, "stitch_tolerance")
 
 
@@ -96,6 +101,9 @@ class DistributedResult:
     # Patches left out: their SDR raised on every try, ended NUMERICAL_ERROR or gave non-finite
     # locations.
     num_failed_patches: int = 0
+    # Node ids of every stitched component of the patch graph (disjoint, the main one first):
+    # each one's rows of ``locations`` are in a frame of its own (translation, scale and sign).
+    components: tuple[np.ndarray, ...] = ()
 
     @property
     def certified(self) -> list[bool | None]:
@@ -165,8 +173,11 @@ def estimate_locations_distributed(
     -------
     DistributedResult
         ``locations`` up to a global translation, scale and sign; rows of nodes outside every
-        usable patch (one whose SDR returned finite locations, SOLVED or MAX_ITERATIONS) are NaN and listed in ``dropped``, and
-        every row is NaN when the stitching (3.3) did not solve.
+        usable patch (one whose SDR returned finite locations, SOLVED or MAX_ITERATIONS) are
+        NaN and listed in ``dropped``, and every row is NaN when the stitching (3.3) of the
+        main component did not solve. With ``options.separate_components``, each component of
+        a patch graph that stays disconnected is stitched on its own: its nodes are one entry
+        of ``components``, their rows in a frame of their own (the status is then PARTIAL).
 
     Examples
     --------
@@ -196,74 +207,132 @@ def estimate_locations_distributed(
     logger.info("partition ... done in %.2f s: %d parts of %d nodes", timings["partition"], len(parts), n)
 
     start = time.perf_counter()
-    patches, patch_edges = rigid_patches(
+    chosen = rigid_patch_components if options.separate_components else _main_component
+    components = chosen(
         n, edges, parts, dim=dim, min_patch_size=options.min_patch_size,
         disconnected=options.disconnected_patch_graph, max_extension_rounds=options.max_extension_rounds,
     )
     timings["rigid_patches"] = time.perf_counter() - start
     logger.info(
-        "rigid patches ... done in %.2f s: %d patches, %d patch-graph edges",
-        timings["rigid_patches"], len(patches), len(patch_edges),
+        "rigid patches ... done in %.2f s: %d patches, %d patch-graph edges, %d component(s)",
+        timings["rigid_patches"], sum(len(c[0]) for c in components),
+        sum(len(c[1]) for c in components), len(components),
     )
 
     start = time.perf_counter()
+    every_patch = [p for patches, _ in components for p in patches]
     solved = (
-        solve_patches(edges, directions, patches, options, client=client, patch_solver=patch_solver)
-        if patches else []
+        solve_patches(edges, directions, every_patch, options, client=client, patch_solver=patch_solver)
+        if every_patch else []
     )
     timings["patch_sdrs"] = time.perf_counter() - start
     logger.info("patch SDRs ... done in %.2f s", timings["patch_sdrs"])
     usable = [_usable_patch(i, r) for i, r in enumerate(solved)]
     failed = usable.count(False)
-    results = [r for r, ok in zip(solved, usable) if ok]
-    if failed:
-        # A failed patch leaves the patch graph; recompute its connected part without it (the
-        # largest component: extending patches now would mean solving new SDRs).
-        good = [p for p, ok in zip(patches, usable) if ok]
-        index = {tuple(p.tolist()): r for p, r in zip(good, results)}
-        patches, patch_edges = patch_graph(good, n)
-        results = [index[tuple(p.tolist())] for p in patches]
 
-    start = time.perf_counter()
-    coords = [_unit_rms(r.locations) for r in results]
-    pairwise = pairwise_patch_signs(patches, coords, patch_edges)
-    signs = synchronize_signs(len(patches), patch_edges, pairwise)
-    timings["signs"] = time.perf_counter() - start
-
-    start = time.perf_counter()
+    timings["signs"] = timings["stitching"] = 0.0
     locations = np.full((n, dim), np.nan)
-    scales = np.full(len(patches), np.nan)
+    kept_patches, kept_signs, kept_scales, kept_results, located = [], [], [], [], []
     stitch_status = Status.NUMERICAL_ERROR
-    if patches:
-        stitched = stitch_patches(patches, coords, signs, tolerance=options.stitch_tolerance)
-        stitch_status = stitched.status
-        # An unsolved (3.3) is no estimate: its iterate is not written as the locations.
-        if stitch_status is Status.SOLVED:
-            locations[stitched.nodes] = stitched.locations - stitched.locations.mean(axis=0)
-            scales = stitched.scales * signs
-    timings["stitching"] = time.perf_counter() - start
+    offset = 0
+    for index, (patches, patch_edges) in enumerate(components):
+        results = solved[offset:offset + len(patches)]
+        ok = usable[offset:offset + len(patches)]
+        offset += len(patches)
+        if not all(ok):
+            # A failed patch leaves the patch graph; recompute its connected part without it
+            # (the largest component: extending patches now would mean solving new SDRs).
+            good = [p for p, keep in zip(patches, ok) if keep]
+            lookup = {tuple(p.tolist()): r for p, r, keep in zip(patches, results, ok) if keep}
+            patches, patch_edges = patch_graph(good, n)
+            results = [lookup[tuple(p.tolist())] for p in patches]
+        if not patches:
+            continue
+        stitched = _stitch_component(patches, patch_edges, results, options, timings)
+        if index == 0:
+            stitch_status = stitched.status
+        if stitched.status is not Status.SOLVED:
+            # An unsolved (3.3) is no estimate: its iterate is not written as the locations.
+            logger.warning("stitching program (3.3) of a %d-patch component ended with status %s",
+                           len(patches), stitched.status.name)
+            if index == 0:
+                break
+            continue
+        fresh = np.isnan(locations[stitched.nodes, 0])  # a node shared with an earlier component stays there
+        nodes = stitched.nodes[fresh]
+        if nodes.size:
+            locations[nodes] = stitched.locations[fresh] - stitched.locations[fresh].mean(axis=0)
+            located.append(np.sort(nodes))
+        kept_patches += patches
+        kept_signs.append(stitched.signs)
+        kept_scales.append(stitched.scales * stitched.signs)
+        kept_results += results
     logger.info("stitching ... done in %.2f s: %s", timings["stitching"], stitch_status.name)
+    if stitch_status is not Status.SOLVED:
+        locations[:] = np.nan
+        located = []
+    if len(located) > 1:
+        logger.warning("distributed SDR: the patch graph stays in %d components (%s nodes), each "
+                       "located in a frame of its own", len(located),
+                       ", ".join(str(c.size) for c in located))
 
     dropped = np.flatnonzero(np.isnan(locations[:, 0]))
     if stitch_status is not Status.SOLVED:
         status = Status.NUMERICAL_ERROR
         logger.warning("stitching program (3.3) ended with status %s", stitch_status.name)
-    elif dropped.size or failed:
+    elif dropped.size or failed or len(located) > 1:
         status = Status.PARTIAL
-        logger.warning("distributed SDR: %d of %d nodes outside every usable patch", dropped.size, n)
-    elif any(r.status is not Status.SOLVED for r in results):
+        if dropped.size:
+            logger.warning("distributed SDR: %d of %d nodes outside every usable patch", dropped.size, n)
+    elif any(r.status is not Status.SOLVED for r in kept_results):
         status = Status.MAX_ITERATIONS
     else:
         status = Status.SOLVED
+    signs = np.concatenate(kept_signs) if kept_signs else np.zeros(0)
+    scales = (np.concatenate(kept_scales) if kept_scales and stitch_status is Status.SOLVED
+              else np.full(len(kept_patches), np.nan))
     return DistributedResult(
         locations=locations,
         dropped=dropped,
-        patches=patches,
+        patches=kept_patches,
         patch_signs=signs,
         patch_scales=scales,
-        patch_results=results,
+        patch_results=kept_results,
         status=status,
         stitch_status=stitch_status,
         timings=timings,
         num_failed_patches=failed,
+        components=tuple(located),
     )
+
+
+@dataclass(frozen=True)
+class _StitchedComponent:
+    nodes: np.ndarray
+    locations: np.ndarray
+    signs: np.ndarray  # z^i per patch
+    scales: np.ndarray  # c^i per patch, unsigned
+    status: Status
+
+
+def _stitch_component(patches: list[np.ndarray], patch_edges: np.ndarray,
+                      results: list[LocationResult], options: DistributedOptions,
+                      timings: dict[str, float]) -> _StitchedComponent:
+    """Signs (3.2, EVM over Z2) and the stitching (3.3) of one connected patch graph."""
+    start = time.perf_counter()
+    coords = [_unit_rms(r.locations) for r in results]
+    pairwise = pairwise_patch_signs(patches, coords, patch_edges)
+    signs = synchronize_signs(len(patches), patch_edges, pairwise)
+    timings["signs"] += time.perf_counter() - start
+    start = time.perf_counter()
+    stitched = stitch_patches(patches, coords, signs, tolerance=options.stitch_tolerance)
+    timings["stitching"] += time.perf_counter() - start
+    return _StitchedComponent(nodes=stitched.nodes, locations=stitched.locations, signs=signs,
+                              scales=stitched.scales, status=stitched.status)
+
+
+def _main_component(num_nodes: int, edges: np.ndarray, parts: list[np.ndarray], **kwargs: Any
+                    ) -> list[tuple[list[np.ndarray], np.ndarray]]:
+    """:func:`rigid_patches` as a one-component list (``separate_components=False``)."""
+    patches, patch_edges = rigid_patches(num_nodes, edges, parts, **kwargs)
+    return [(patches, patch_edges)] if patches else []

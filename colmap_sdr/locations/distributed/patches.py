@@ -80,6 +80,38 @@ def rigid_patches(
     patch_edges : ndarray of int64, shape (q, 2)
         Edges (i, j), i < j, of the connected patch graph over ``patches``.
     """
+    patches = _candidate_patches(num_nodes, edges, parts, dim, min_patch_size, disconnected,
+                                 max_extension_rounds)
+    return patch_graph(patches, num_nodes)
+
+
+def rigid_patch_components(
+    num_nodes: int,
+    edges: np.ndarray,
+    parts: list[np.ndarray],
+    *,
+    dim: int = 3,
+    min_patch_size: int = 4,
+    disconnected: Literal["extend", "largest"] = "extend",
+    max_extension_rounds: int = 3,
+) -> list[tuple[list[np.ndarray], np.ndarray]]:
+    """The patches of :func:`rigid_patches` (same parameters), every connected component of
+    the patch graph kept: ``(patches, patch_edges)`` per component
+    (:func:`patch_graph_components`), the one :func:`rigid_patches` keeps first.
+
+    Components that no remedy joins can still be stitched each on its own, in a frame of its
+    own (seed section 3.1 drops them).
+    """
+    patches = _candidate_patches(num_nodes, edges, parts, dim, min_patch_size, disconnected,
+                                 max_extension_rounds)
+    return patch_graph_components(patches, num_nodes)
+
+
+def _candidate_patches(
+    num_nodes: int, edges: np.ndarray, parts: list[np.ndarray], dim: int, min_patch_size: int,
+    disconnected: str, max_extension_rounds: int,
+) -> list[np.ndarray]:
+    """The rigid components of the parts, contained ones dropped, extended by the remedy."""
     if disconnected not in ("extend", "largest"):
         raise ValueError(f"disconnected={disconnected!r} but expected 'extend' or 'largest'")
     edges, num_nodes = validate_edges(edges, num_nodes)
@@ -92,7 +124,7 @@ def rigid_patches(
     patches = _drop_contained(list(found.values()), num_nodes)
     if disconnected == "extend":
         patches = _extend_until_connected(num_nodes, edges, patches, dim, max_extension_rounds)
-    return patch_graph(patches, num_nodes)
+    return patches
 
 
 def _rigid_components_within(
@@ -214,3 +246,31 @@ def patch_graph(patches: list[np.ndarray], num_nodes: int) -> tuple[list[np.ndar
     pairs = remap[pairs]
     pairs = pairs[np.all(pairs >= 0, axis=1)]
     return [patches[i] for i in keep], pairs
+
+
+def patch_graph_components(
+    patches: list[np.ndarray], num_nodes: int
+) -> list[tuple[list[np.ndarray], np.ndarray]]:
+    """Every connected component of the patch graph G_P (overlaps of at least two nodes) as
+    ``(patches, patch_edges)``, edges over the component's own patch indices; an isolated
+    patch is a component of its own. First the component :func:`patch_graph` keeps, then the
+    others by the nodes they cover, most first.
+    """
+    if len(patches) <= 1:
+        return [(list(patches), np.empty((0, 2), dtype=np.int64))] if patches else []
+    pairs, labels, best = _patch_components(patches, num_nodes)
+    if pairs.size == 0:
+        best = 0  # no overlaps: patch_graph keeps the largest patch, the first
+    def covered(label: int) -> int:
+        members = np.flatnonzero(labels == label)
+        return np.unique(np.concatenate([patches[i] for i in members])).size
+    others = sorted((label for label in np.unique(labels) if label != best),
+                    key=lambda label: (-covered(label), int(label)))
+    components = []
+    for label in [best, *others]:
+        keep = np.flatnonzero(labels == label)
+        remap = -np.ones(len(patches), dtype=np.int64)
+        remap[keep] = np.arange(keep.size)
+        local = remap[pairs]
+        components.append(([patches[i] for i in keep], local[np.all(local >= 0, axis=1)]))
+    return components
