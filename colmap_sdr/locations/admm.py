@@ -3,22 +3,28 @@
 Algorithm 1 of the seed with the simplifications of Appendix C, organised so that no dense
 dn x dn or m x m matrix is needed on large problems:
 
-* T^k is kept as a factor W (dn x r), T^k = W W^T: the update (C.18d) T = -mu V_- D_- V_-^T
+* T^k is kept as a signed factor, T^k = W diag(s) W^T: the update (C.18d) T = -mu V_- D_- V_-^T
   only involves the negative eigenpairs of F, and T* is observed to be of low rank.
 * F = L - T/mu - B*(z) is sparse minus low rank, B*(z) being the z-weighted graph Laplacian
   Kronecker I_d, so its negative eigenpairs come from LOBPCG on that operator, warm-started from
   the previous iteration's eigenvectors (dense eigh on small problems).
-* R^k is never formed: the z-step needs only B(R^k), and R^k = F^k + T^k/mu gives it from B(T),
-  B(T_previous) and B B*(z) (C.18b).
+* R^k is never formed: the z-step needs only B(R^k), and R^k = F^k + T^k_hat/mu gives it from B(T),
+  B(T_hat) and B B*(z) (C.18b).
 * (B B* + I)^-1 is Lemma C.1: B B^T = d M^T M + 2d I with M the unsigned incidence matrix, whose
   nonzero spectrum is that of the n x n signless Laplacian M M^T; the inverse is applied through
   one sparse factorisation of (2d + 1)/d I_n + M M^T (the Woodbury form of (C.20b)).
 * Tr(HT) = 0 holds at every iterate by (C.19); the eigenvectors are also projected off the
   translations explicitly so that round-off cannot break it.
 
-Stopping and the penalty update follow Wen, Goldfarb & Yin (2010, the seed's [62]): relative
-primal infeasibility, dual infeasibility and duality gap below a tolerance; mu is rescaled when
-one infeasibility dominates the other for a while.
+Two of the practical details the seed leaves to Wen, Goldfarb & Yin (2010, the seed's [62]):
+
+* The step size rho of the primal update, X^{k+1} = X^k + rho mu (A*(y) + S - W), i.e.
+  T^{k+1} = (1 - rho) T^k + rho T_hat^{k+1} with T_hat^{k+1} = -mu V_- D_- V_-^T (and likewise
+  for nu); any rho in (0, (1 + sqrt 5) / 2) converges. For rho > 1 the relaxed T^k is not PSD,
+  hence the signed factor; the solution returned is T_hat, which is PSD by construction.
+* The penalty mu, rescaled from the ratio of the primal and dual infeasibilities.
+
+Stopping: relative primal infeasibility, dual infeasibility and duality gap below a tolerance.
 """
 
 from __future__ import annotations
@@ -32,28 +38,49 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from ..core.graph import degrees, weighted_laplacian
-from .ls import centroid_basis, solve_ls
+from ..core.graph import degrees
 from ..core.status import Status
+from .ls import centroid_basis, solve_ls
 from .problem import AdmmOptions, LocationProblem, SdrSolution
 
 logger = logging.getLogger(__name__)
 
 
 class _EdgeOperators:
-    """The operators B~, B~* and (B~ B~* + I)^-1 of Appendix C on one graph."""
+    """The operators B~, B~* and (B~ B~* + I)^-1 of Appendix C on one graph, and L - B~*(z)."""
 
     def __init__(self, problem: LocationProblem) -> None:
         self.n, self.d, self.m = problem.num_nodes, problem.dim, problem.num_edges
         self.edges = problem.edges
         self.i, self.j = problem.edges[:, 0], problem.edges[:, 1]
-        n, d = self.n, self.d
+        n, d, m = self.n, self.d, self.m
         # (2d + 1) I_m + d M^T M; Woodbury turns its inverse into one n x n solve (Lemma C.1).
         self.c = 2.0 * d + 1.0
-        adjacency = sp.coo_matrix((np.ones(self.m), (self.i, self.j)), shape=(n, n))
+        adjacency = sp.coo_matrix((np.ones(m), (self.i, self.j)), shape=(n, n))
         signless = sp.diags(degrees(n, problem.edges).astype(float)) + adjacency + adjacency.T
         kernel = (sp.identity(n) * (self.c / d) + signless).tocsc()
         self._solve_kernel = spla.factorized(kernel)
+        # L - B~*(z) keeps the sparsity of L (both are edge-block Laplacians), so it is formed as
+        # L.data - P z with a fixed (nnz, m) map P instead of a new sparse matrix per iteration.
+        lap = problem.laplacian()
+        pattern = (lap + sp.kron(_laplacian_pattern(n, problem.edges), sp.identity(d))).tocsr()
+        pattern.sum_duplicates()
+        pattern.sort_indices()
+        rows = np.repeat(np.arange(n * d), np.diff(pattern.indptr))
+        keys = rows * (n * d) + pattern.indices
+        a = np.arange(d)
+        ii, jj = (self.i[:, None] * d + a).ravel(), (self.j[:, None] * d + a).ravel()
+        edge = np.repeat(np.arange(m), d)
+        r = np.concatenate([ii, jj, ii, jj])
+        c = np.concatenate([ii, jj, jj, ii])
+        sign = np.concatenate([np.ones(2 * d * m), -np.ones(2 * d * m)])
+        position = np.searchsorted(keys, r * (n * d) + c)
+        self._bstar_map = sp.csr_matrix(
+            (sign, (position, np.tile(edge, 4))), shape=(keys.size, m)
+        )
+        self._lap_data = np.asarray(lap.tocsr()[rows, pattern.indices]).ravel()
+        self._indices, self._indptr = pattern.indices, pattern.indptr
+        self._rows = rows
 
     def node_sums(self, z: np.ndarray) -> np.ndarray:
         """M z: the sum of edge values at every node."""
@@ -69,26 +96,69 @@ class _EdgeOperators:
         y = self._solve_kernel(self.node_sums(v))
         return (v - (y[self.i] + y[self.j])) / self.c
 
-    def b_of_factor(self, w: np.ndarray) -> np.ndarray:
-        """B~(W W^T) = [Tr(C^l W W^T)]_l = ||W_i - W_j||_F^2 for every edge (2.5)."""
+    def b_of_factor(self, w: np.ndarray, signs: np.ndarray | None = None) -> np.ndarray:
+        """B~(W diag(s) W^T) = [sum_c s_c ||W_i^c - W_j^c||^2]_l for every edge (2.5)."""
         w3 = w.reshape(self.n, self.d, -1)
         diff = w3[self.i] - w3[self.j]
-        return np.einsum("mdr,mdr->m", diff, diff)
+        if signs is None:
+            return np.einsum("mdr,mdr->m", diff, diff)
+        return np.einsum("mdr,mdr,r->m", diff, diff, signs)
 
-    def bstar(self, z: np.ndarray) -> sp.csr_matrix:
-        """B~*(z) = sum_l z_l C^l = (z-weighted graph Laplacian) Kronecker I_d."""
-        lap = weighted_laplacian(self.n, self.edges, z)
-        return sp.kron(lap, sp.identity(self.d), format="csr")
+    def slack(self, z: np.ndarray) -> sp.csr_matrix:
+        """L - B~*(z), B~*(z) = sum_l z_l C^l = (z-weighted graph Laplacian) Kronecker I_d."""
+        data = self._lap_data - self._bstar_map @ z
+        dim = self.n * self.d
+        return sp.csr_matrix((data, self._indices, self._indptr), shape=(dim, dim))
+
+    def dense_slack(self, z: np.ndarray) -> np.ndarray:
+        """L - B~*(z) as a dense array."""
+        dim = self.n * self.d
+        out = np.zeros((dim, dim))
+        out[self._rows, self._indices] = self._lap_data - self._bstar_map @ z
+        return out
 
 
-def _gram_distance_sq(a: np.ndarray, b: np.ndarray) -> float:
-    """||A A^T - B B^T||_F^2 through r x r products only."""
+def _laplacian_pattern(n: int, edges: np.ndarray) -> sp.csr_matrix:
+    """The graph Laplacian with unit weights (its pattern is that of every B~*(z))."""
+    adjacency = sp.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
+    adjacency = adjacency + adjacency.T
+    return (sp.diags(np.asarray(adjacency.sum(axis=1)).ravel()) - adjacency).tocsr()
+
+
+def _signed_distance_sq(a: np.ndarray, sa: np.ndarray, b: np.ndarray, sb: np.ndarray) -> float:
+    """||A diag(sa) A^T - B diag(sb) B^T||_F^2 through r x r products only."""
     aa, bb, ab = a.T @ a, b.T @ b, a.T @ b
-    return float(max(np.sum(aa * aa) + np.sum(bb * bb) - 2.0 * np.sum(ab * ab), 0.0))
+    value = (
+        np.einsum("i,ij,j,ij->", sa, aa, sa, aa)
+        + np.einsum("i,ij,j,ij->", sb, bb, sb, bb)
+        - 2.0 * np.einsum("i,ij,j,ij->", sa, ab, sb, ab)
+    )
+    return float(max(value, 0.0))
+
+
+def _combine(
+    w_hat: np.ndarray, w: np.ndarray, signs: np.ndarray, rho: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """rho T_hat + (1 - rho) T as a compact signed factor (QR, then an r x r eigenproblem).
+
+    Eigenvalues below 1e-12 of the largest are dropped: they are round-off of the combination.
+    """
+    if rho == 1.0 or w.shape[1] == 0:
+        return w_hat, np.ones(w_hat.shape[1])
+    if w_hat.shape[1] == 0:
+        factor, weights = w, (1.0 - rho) * signs
+    else:
+        factor = np.concatenate([w_hat, w], axis=1)
+        weights = np.concatenate([np.full(w_hat.shape[1], rho), (1.0 - rho) * signs])
+    q, r = np.linalg.qr(factor)
+    vals, vecs = np.linalg.eigh((r * weights) @ r.T)
+    keep = np.abs(vals) > 1e-12 * max(float(np.abs(vals).max()), 1e-300)
+    vals, vecs = vals[keep], vecs[:, keep]
+    return (q @ vecs) * np.sqrt(np.abs(vals)), np.sign(vals)
 
 
 class _NegativeEigenpairs:
-    """Negative eigenpairs of F = S - W W^T / mu on the centred subspace (S sparse).
+    """Negative eigenpairs of F = S - W diag(s) W^T / mu on the centred subspace (S sparse).
 
     Dense eigh for small dn; LOBPCG warm-started from the last call's eigenvectors otherwise,
     growing the block until its largest Ritz value is nonnegative, so that every negative
@@ -102,28 +172,41 @@ class _NegativeEigenpairs:
         self.rng = np.random.default_rng(seed)
         self.previous: np.ndarray | None = None
 
-    def __call__(self, s: sp.csr_matrix, w: np.ndarray, mu: float) -> tuple[np.ndarray, np.ndarray]:
-        if self.dim <= self.options.dense_max_dim:
-            return self._dense(s, w, mu)
-        return self._lobpcg(s, w, mu)
+    @property
+    def dense(self) -> bool:
+        return self.dim <= self.options.dense_max_dim
 
-    def _dense(self, s: sp.csr_matrix, w: np.ndarray, mu: float) -> tuple[np.ndarray, np.ndarray]:
-        f = s.toarray() - (w @ w.T) / mu
+    def __call__(
+        self, s: sp.csr_matrix | np.ndarray, w: np.ndarray, signs: np.ndarray, mu: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        if isinstance(s, np.ndarray):
+            return self._dense(s, w, signs, mu)
+        return self._lobpcg(s, w, signs, mu)
+
+    def _dense(
+        self, s: sp.csr_matrix | np.ndarray, w: np.ndarray, signs: np.ndarray, mu: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        f = s if isinstance(s, np.ndarray) else s.toarray()
+        f = f - (w * signs) @ w.T / mu
         vals, vecs = sla.eigh(f, driver="evr", subset_by_value=(-np.inf, 0.0))
         return vals, vecs
 
-    def _lobpcg(self, s: sp.csr_matrix, w: np.ndarray, mu: float) -> tuple[np.ndarray, np.ndarray]:
+    def _lobpcg(
+        self, s: sp.csr_matrix, w: np.ndarray, signs: np.ndarray, mu: float
+    ) -> tuple[np.ndarray, np.ndarray]:
         u = self.u
+        ws = w * signs / mu
 
         def matvec(x: np.ndarray) -> np.ndarray:
-            return s @ x - w @ (w.T @ x) / mu
+            return s @ x - ws @ (w.T @ x)
 
         op = spla.LinearOperator((self.dim, self.dim), matvec=matvec, matmat=matvec, dtype=float)
         k = max(w.shape[1], 1) + self.options.eig_buffer
         while True:
-            if 5 * k > self.dim:
-                # LOBPCG itself falls back to a dense solver here, without constraint support.
-                return self._dense(s, w, mu)
+            if 5 * k > self.dim - u.shape[1]:
+                # LOBPCG itself falls back to a dense solver here (its test counts the
+                # constraints Y = u), without constraint support.
+                return self._dense(s, w, signs, mu)
             # Warm start: the last negative eigenvectors, then the range of the current T (where
             # F's negative part lives), then random directions; orthonormal and centred.
             seeds = [] if self.previous is None else [self.previous]
@@ -133,7 +216,10 @@ class _NegativeEigenpairs:
             x0 = np.linalg.qr(x0)[0][:, :k]
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                vals, vecs = spla.lobpcg(op, x0, Y=u, largest=False, tol=1e-9, maxiter=200)
+                vals, vecs = spla.lobpcg(
+                    op, x0, Y=u, largest=False, tol=self.options.eig_tolerance,
+                    maxiter=self.options.eig_max_iterations,
+                )
             order = np.argsort(vals)
             vals, vecs = vals[order], vecs[:, order]
             if vals[-1] >= 0:
@@ -168,26 +254,37 @@ def solve_sdr_admm(
     options : AdmmOptions, optional
     callback : callable, optional
         Called after every iteration with the iteration number and a dict of the relative
-        primal/dual infeasibilities, gap, objective and penalty.
+        primal/dual infeasibilities, gap, primal and dual objective, penalty and rank.
 
     Returns
     -------
     SdrSolution
         T* as a factor (T* = factor @ factor.T) with status and residuals.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from colmap_sdr.locations.synthetic import noisy_directions, random_rigid_graph
+    >>> rng = np.random.default_rng(0)
+    >>> edges = random_rigid_graph(12, 6, 3, rng)
+    >>> truth = rng.standard_normal((12, 3))
+    >>> problem = LocationProblem(edges=edges, num_nodes=12,
+    ...                           directions=noisy_directions(truth, edges, 0.05, 0.0, rng))
+    >>> solve_sdr_admm(problem).status.name
+    'SOLVED'
     """
     options = options or AdmmOptions()
     n, d, m = problem.num_nodes, problem.dim, problem.num_edges
     ops = _EdgeOperators(problem)
     lap = problem.laplacian()
     lap_norm = float(sp.linalg.norm(lap))
-    deg = degrees(n, problem.edges)
-    # B~(L)_l = Tr(L_ii) + Tr(L_jj) - 2 Tr(L_ij) = (d - 1)(deg_i + deg_j + 2): each Q has trace d-1.
-    b_lap = (d - 1.0) * (deg[ops.i] + deg[ops.j] + 2.0)
     translations = centroid_basis(n, d)
     eig = _NegativeEigenpairs(n * d, translations, options)
     projections = problem.projections()
+    rho = options.step_size
 
     w = _initial_factor(problem, ops, options.warm_start_ls)
+    signs = np.ones(w.shape[1])
     trace0 = float(np.sum(w * w)) if w.shape[1] else float(n)
     mu = options.initial_penalty_scale * trace0 / max(lap_norm, 1e-12)
     b_t = ops.b_of_factor(w) if w.shape[1] else np.zeros(m)
@@ -197,6 +294,7 @@ def solve_sdr_admm(
     b_r_minus_b_l = np.zeros(m)
     status = Status.MAX_ITERATIONS
     z = np.zeros(m)
+    w_hat = w
     pinf = dinf = gap = np.inf
     pobj = dobj = np.nan
     pinf_history: list[float] = []
@@ -205,54 +303,70 @@ def solve_sdr_admm(
     for iteration in range(1, options.max_iterations + 1):
         # (C.18a)
         z = -ops.solve_bbstar_plus_identity((b_t - nu - 1.0) / mu + b_r_minus_b_l - eta)
-        s = lap - ops.bstar(z)
+        s = ops.dense_slack(z) if eig.dense else ops.slack(z)
         try:
-            vals, vecs = eig(s, w, mu)
+            vals, vecs = eig(s, w, signs, mu)
         except (np.linalg.LinAlgError, ValueError) as exc:
             logger.warning("ADM eigendecomposition failed at iteration %d: %s", iteration, exc)
             status = Status.NUMERICAL_ERROR
             break
-        # (C.18d) T = -mu V_- D_- V_-^T, kept as its factor; project off translations (C.19).
+        # (C.18d) T_hat = -mu V_- D_- V_-^T, kept as its factor; project off translations (C.19).
         vecs = vecs - translations @ (translations.T @ vecs)
-        w_new = vecs * np.sqrt(-mu * vals)[None, :]
+        w_hat = vecs * np.sqrt(-mu * vals)[None, :]
         # (C.18c), (C.18e)
         shifted = z - nu / mu
         eta = np.maximum(shifted, 0.0)
-        nu_new = -mu * np.minimum(shifted, 0.0)
-        b_t_new = ops.b_of_factor(w_new) if w_new.shape[1] else np.zeros(m)
-        # B~(R^{k+1}) - B~(L) with R^{k+1} = F^{k+1} + T^{k+1}/mu (C.18b), without forming R.
-        b_r_minus_b_l = -ops.bbstar(z) + (b_t_new - b_t) / mu
+        nu_hat = -mu * np.minimum(shifted, 0.0)
+        b_t_hat = ops.b_of_factor(w_hat) if w_hat.shape[1] else np.zeros(m)
+        # B~(R^{k+1}) - B~(L) with R^{k+1} = F^{k+1} + T_hat^{k+1}/mu (C.18b), without forming R.
+        b_r_minus_b_l = -ops.bbstar(z) + (b_t_hat - b_t) / mu
 
-        # Residuals of the standard form (C.2)/(C.5): primal A(X) = b, dual A*(y) + S = W.
-        pinf = float(np.linalg.norm(b_t_new - nu_new - 1.0) / (1.0 + np.sqrt(m)))
-        change = _gram_distance_sq(w_new, w) + float(np.sum((nu_new - nu) ** 2))
+        # Residuals of the standard form (C.2)/(C.5) at the PSD iterate X_hat: primal
+        # A(X) = b; dual A*(y) + S - W = (X_hat - X^k) / mu.
+        pinf = float(np.linalg.norm(b_t_hat - nu_hat - 1.0) / (1.0 + np.sqrt(m)))
+        change = _signed_distance_sq(w_hat, np.ones(w_hat.shape[1]), w, signs)
+        change += float(np.sum((nu_hat - nu) ** 2))
         dinf = float(np.sqrt(change) / mu / (1.0 + lap_norm))
-        w3 = w_new.reshape(n, d, -1)
+        w3 = w_hat.reshape(n, d, -1)
         diff = w3[ops.i] - w3[ops.j]
         pobj = float(np.einsum("mar,mab,mbr->", diff, projections, diff))
         dobj = float(np.sum(z))
         gap = abs(pobj - dobj) / (1.0 + abs(pobj) + abs(dobj))
-        w, b_t, nu = w_new, b_t_new, nu_new
+        # The step of Wen et al.: X^{k+1} = (1 - rho) X^k + rho X_hat^{k+1}.
+        if rho == 1.0:
+            w, signs, b_t, nu = w_hat, np.ones(w_hat.shape[1]), b_t_hat, nu_hat
+        else:
+            w, signs = _combine(w_hat, w, signs, rho)
+            b_t = rho * b_t_hat + (1.0 - rho) * b_t
+            nu = rho * nu_hat + (1.0 - rho) * nu
         if callback is not None:
             callback(
                 iteration,
-                {"primal": pinf, "dual": dinf, "gap": gap, "objective": pobj, "mu": mu,
-                 "rank": float(w.shape[1])},
+                {"primal": pinf, "dual": dinf, "gap": gap, "objective": pobj,
+                 "dual_objective": dobj, "mu": mu, "rank": float(w_hat.shape[1])},
             )
         if logger.isEnabledFor(logging.DEBUG) and iteration % 50 == 0:
             logger.debug(
                 "ADM %5d: pinf %.2e dinf %.2e gap %.2e obj %.6e mu %.2e rank %d",
-                iteration, pinf, dinf, gap, pobj, mu, w.shape[1],
+                iteration, pinf, dinf, gap, pobj, mu, w_hat.shape[1],
             )
         if max(pinf, dinf, gap) < options.tolerance:
             status = Status.SOLVED
             break
         if options.adapt_penalty:
-            pinf_history.append(pinf)
-            dinf_history.append(dinf)
+            # The gap splits as Tr(L T) - sum(z) = -<X_hat, A*(y) + S - W> + z^T (A(X_hat) - b)
+            # (X_hat S = 0): primal infeasibility enters it weighted by ||z||, dual
+            # infeasibility by ||X_hat||. Balance the primal-side error max(pinf, its gap term)
+            # against the dual-side one; a ratio of pinf to dinf alone ignores these weights.
+            scale = 1.0 + abs(pobj) + abs(dobj)
+            x_norm = np.sqrt(float(np.sum((w_hat.T @ w_hat) ** 2)) + float(np.sum(nu_hat**2)))
+            primal_side = max(pinf, pinf * (1.0 + np.sqrt(m)) * float(np.linalg.norm(z)) / scale)
+            dual_side = max(dinf, dinf * (1.0 + lap_norm) * x_norm / scale)
+            pinf_history.append(primal_side)
+            dinf_history.append(dual_side)
             if iteration % options.penalty_update_every == 0:
                 ratio = np.median(pinf_history) / max(np.median(dinf_history), 1e-300)
-                # mu weighs dual feasibility in (C.6): raise it when dual infeasibility lags.
+                # mu weighs dual feasibility in (C.6): raise it when the dual side lags.
                 if ratio > options.penalty_balance_ratio:
                     mu /= options.penalty_factor
                 elif ratio < 1.0 / options.penalty_balance_ratio:
@@ -260,7 +374,7 @@ def solve_sdr_admm(
                 pinf_history.clear()
                 dinf_history.clear()
     return SdrSolution(
-        factor=w,
+        factor=w_hat,
         status=status,
         iterations=iteration,
         objective=pobj,
