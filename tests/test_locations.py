@@ -23,12 +23,13 @@ from colmap_sdr.locations.synthetic import erdos_renyi_edges, noisy_directions, 
 # ADM on noiseless lines: the default penalty scale (10) stalls, since every multiplier of
 # (2.6b) is zero at the optimum while the shortest edge's constraint is active (no strict
 # complementarity), and the iterates creep sublinearly (measured: objective 0.31 instead of 0 after
-# 50,000 iterations on K_8). A 100x larger penalty weighs dual feasibility enough to converge in
-# about 1,500 iterations on n <= 8 (measured 450-3,000), which is what this bound allows.
-NOISELESS_ADMM = AdmmOptions(max_iterations=4000, tolerance=1e-6, initial_penalty_scale=1000.0)
-# On noisy lines the default penalty converges in 500-1,200 iterations at n = 8 (measured),
-# reaching Clarabel's objective to about 2e-5 relative.
-NOISY_ADMM = AdmmOptions(max_iterations=4000, tolerance=1e-5)
+# 50,000 iterations on K_8). A 100x larger initial penalty weighs dual feasibility enough; with
+# the adaptive penalty and step 1.6 these instances take 1,523 (planar) and 2,116 (3D) iterations
+# (measured; the default initial penalty still hits 4,000 on the 3D one).
+NOISELESS_ADMM = AdmmOptions(max_iterations=3000, tolerance=1e-6, initial_penalty_scale=1000.0)
+# On the noisy instances below the defaults converge in 323-660 iterations (measured; 2,300-2,500
+# before the adaptive penalty and step 1.6).
+NOISY_ADMM = AdmmOptions(max_iterations=1500, tolerance=1e-5)
 
 
 def rigid_instance(

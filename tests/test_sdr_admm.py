@@ -1,8 +1,11 @@
 import numpy as np
 
-from colmap_sdr import AdmmOptions, LocationProblem
+import pytest
+
+from colmap_sdr import AdmmOptions, LocationProblem, LowRankOptions, Status
 from colmap_sdr.locations.admm import _EdgeOperators, solve_sdr_admm
-from colmap_sdr.locations.synthetic import erdos_renyi_edges, noisy_directions
+from colmap_sdr.locations.lowrank import solve_sdr_lowrank
+from colmap_sdr.locations.synthetic import erdos_renyi_edges, noisy_directions, random_rigid_graph
 
 
 def _problem(n: int = 12, seed: int = 1) -> LocationProblem:
@@ -40,3 +43,31 @@ def test_lemma_c1_inverse_matches_the_dense_operator():
     expected = np.linalg.solve(b @ b.T + np.eye(m), z)
     np.testing.assert_allclose(ops.solve_bbstar_plus_identity(z), expected, rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(ops.bbstar(z), b @ b.T @ z, rtol=1e-12)
+
+
+def test_adm_reaches_the_certified_optimum():
+    # Issue 13, item 4: at a moderate n the ADM's objective meets the certified low-rank optimum
+    # to 1e-4 relative. This instance takes 686 iterations with the defaults (measured); the
+    # defaults before the adaptive penalty and step 1.6 are not required to pass it.
+    rng = np.random.default_rng(7)
+    n = 30
+    edges = random_rigid_graph(n, n / 4, 3, rng)
+    truth = rng.standard_normal((n, 3))
+    problem = LocationProblem(
+        edges=edges, directions=noisy_directions(truth, edges, 0.05, 0.05, rng), num_nodes=n
+    )
+    reference = solve_sdr_lowrank(problem, LowRankOptions())
+    assert reference.certified is True
+    solution = solve_sdr_admm(problem, AdmmOptions(max_iterations=1500))
+    assert solution.status is Status.SOLVED
+    assert solution.objective == pytest.approx(reference.objective, rel=1e-4)
+    # The returned T is the PSD iterate T_hat, feasible to the tolerance.
+    w = solution.factor.reshape(n, 3, -1)
+    diff = w[edges[:, 0]] - w[edges[:, 1]]
+    # (pinf < 1e-5 bounds every violation by 1e-5 (1 + sqrt m) < 2e-4.)
+    assert np.einsum("mdr,mdr->m", diff, diff).min() >= 1.0 - 2e-4
+
+
+def test_step_size_outside_the_convergent_range_is_refused():
+    with pytest.raises(ValueError, match="step_size"):
+        AdmmOptions(step_size=1.7)
