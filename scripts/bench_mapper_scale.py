@@ -156,6 +156,9 @@ def bench_size(size: int, folder: Path, stamp: str, mapper: str, threads: int, t
             row["largest"] = run.models[0].num_reg_images()
             row["all_models"] = sum(m.num_reg_images() for m in run.models)
             row.update(evaluate_model(run.models[0], truth))
+            # Each smaller model against the truth on its own (its own similarity).
+            row["other_models"] = [{"images": m.num_reg_images(), **evaluate_model(m, truth)}
+                                   for m in run.models[1:]]
         elif not run.failure:
             row["failure"] = "no model"
     return row
@@ -242,6 +245,12 @@ def log_findings(size: int, row: dict) -> str:
         return ""
     text = log.read_text(errors="replace")
     found = []
+    for k, other in enumerate(row.get("other_models", []), start=1):
+        found.append(
+            f"model {k}: {other['images']} images, median centre error "
+            f"{other.get('median_m', float('nan')):.3g} m, rotation "
+            f"{other.get('rotation_deg', float('nan')):.3g} deg, "
+            f"{other.get('within_01', 0)} within 0.1 m")
     patches = re.findall(r"rigid patches \.\.\. done in [0-9.]+ s: (\d+) patches", text)
     dropped = re.findall(r"patch \d+: SDR ended (\w+); patch dropped", text)
     if patches:
