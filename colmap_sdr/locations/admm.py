@@ -22,9 +22,17 @@ Two of the practical details the seed leaves to Wen, Goldfarb & Yin (2010, the s
   T^{k+1} = (1 - rho) T^k + rho T_hat^{k+1} with T_hat^{k+1} = -mu V_- D_- V_-^T (and likewise
   for nu); any rho in (0, (1 + sqrt 5) / 2) converges. For rho > 1 the relaxed T^k is not PSD,
   hence the signed factor; the solution returned is T_hat, which is PSD by construction.
-* The penalty mu, rescaled from the ratio of the primal and dual infeasibilities.
+* The penalty mu, rescaled when the primal or the dual side of the duality gap dominates for a
+  window of iterations (see the loop: each infeasibility weighted as it enters the gap).
 
 Stopping: relative primal infeasibility, dual infeasibility and duality gap below a tolerance.
+
+What limits the ADM (measured, scripts/bench_admm.py): the gap is about
+||X*|| ||A*(y) + S - W|| with ||X*|| = ||(T*, nu*)|| of order 10^3 at n >= 50, so a relative
+objective error of 1e-4 needs the relative dual infeasibility below 1e-4 p* / (||X*|| ||L||):
+about 1e-9 at sigma = 0.01 without outliers (p* is tiny against ||X*|| ||L||), about 4e-7 with
+5 % outliers. A first-order method reaches the second in a thousand or two iterations and the
+first not in thousands.
 """
 
 from __future__ import annotations

@@ -111,9 +111,10 @@ class AdmmOptions(Options):
     # measured on small instances (1 and 100 converged far slower).
     initial_penalty_scale: float = 10.0
     # Rebalance mu every penalty_update_every iterations from the primal and dual sides of the
-    # duality gap (admm.py). Measured (scripts/bench_admm.py, sigma = 0.01, p = 0.05): n = 50
-    # solved in 1,400 iterations instead of none in 5,000 with a fixed mu; a window of 10
-    # oscillated (mu up and down 2x every few windows) and 100 reacted too late.
+    # duality gap (admm.py). Measured with step 1.6 (scripts/bench_admm.py, sigma = 0.01,
+    # p = 0.05): SOLVED in 627 / 1,372 / 2,105 iterations at n = 12 / 50 / 100 against
+    # > 2,500 / 1,534 / 2,250 with a fixed mu and step 1. A window of 10 oscillated (n = 12: mu
+    # between 3.6 and 1.5e4, no convergence in 3,000); 100 was no better than 50.
     adapt_penalty: bool = True
     penalty_update_every: int = 50  # iterations between penalty updates
     penalty_balance_ratio: float = 5.0  # rescale mu when one side exceeds the other by this
@@ -126,7 +127,7 @@ class AdmmOptions(Options):
     eig_max_iterations: int = 200  # LOBPCG iterations per partial decomposition
     # rho of the primal update X += rho mu (A*(y) + S - W); Wen et al. allow (0, (1 + sqrt 5)/2).
     # 1.6 measured 20-40 % fewer iterations than 1 with the adaptive penalty (n = 12 to 100, p =
-    # 0.05: 627 / 1372 / 2105 against 985 / 1519 / > 3000).
+    # 0.05: 627 / 1372 / 2105 against 1110 / 1519 / > 3000).
     step_size: float = 1.6
     warm_start_ls: bool = True  # start from the LS solution (rank 1, feasible) instead of T = 0
 
