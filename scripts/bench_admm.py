@@ -1,6 +1,6 @@
 """ADM convergence (issue 13, item 4): old against new AdmmOptions defaults.
 
-    python scripts/bench_admm.py                        # n = 12, 50, 100, 200; 2500 iterations
+    python scripts/bench_admm.py        # n = 12, 50, 100, 200; 2500 iterations or 150 s per run
     python scripts/bench_admm.py --sizes 12 50 --max-iterations 5000
 
 Per n and noise setting, one instance: ``random_rigid_graph(n, min(n/4, 40), 3)`` (the graph of
@@ -53,23 +53,37 @@ def instance(n: int, p: float, seed: int) -> LocationProblem:
     return LocationProblem(edges=edges, directions=directions, num_nodes=n)
 
 
-def run(problem: LocationProblem, pstar: float, options: AdmmOptions) -> dict:
+class _OutOfTime(Exception):
+    """Raised from the callback when a run has used its time budget."""
+
+
+def run(problem: LocationProblem, pstar: float, options: AdmmOptions, max_seconds: float) -> dict:
     errors: list[float] = []
+    last: dict[str, float] = {}
     start = time.perf_counter()
-    solution = solve_sdr_admm(
-        problem, options, callback=lambda it, info: errors.append(abs(info["objective"] - pstar) / pstar)
-    )
+
+    def callback(iteration: int, info: dict[str, float]) -> None:
+        errors.append(abs(info["objective"] - pstar) / pstar)
+        last.update(info)
+        if time.perf_counter() - start > max_seconds:
+            raise _OutOfTime
+
+    try:
+        solution = solve_sdr_admm(problem, options, callback=callback)
+        status, iterations = solution.status.name, solution.iterations
+    except _OutOfTime:
+        status, iterations = f"TIME ({max_seconds:.0f} s)", len(errors)
     seconds = time.perf_counter() - start
     above = np.flatnonzero(np.asarray(errors) >= TARGET)
     settled = None if above.size and above[-1] == len(errors) - 1 else int(above[-1] + 2 if above.size else 1)
     return {
-        "status": solution.status.name,
-        "iterations": solution.iterations,
+        "status": status,
+        "iterations": iterations,
         "seconds": seconds,
-        "error": abs(solution.objective - pstar) / pstar,
+        "error": errors[-1],
         "settled": settled,
-        "pinf": solution.primal_infeasibility,
-        "dinf": solution.dual_infeasibility,
+        "pinf": last["primal"],
+        "dinf": last["dual"],
     }
 
 
@@ -78,6 +92,7 @@ def main() -> None:
     parser.add_argument("--sizes", type=int, nargs="+", default=[12, 50, 100, 200])
     parser.add_argument("--outliers", type=float, nargs="+", default=[0.0, 0.05])
     parser.add_argument("--max-iterations", type=int, default=2500)
+    parser.add_argument("--max-seconds", type=float, default=150.0, help="time budget per run")
     parser.add_argument("--seed", type=int, default=2015)
     args = parser.parse_args()
     rows = []
@@ -89,7 +104,8 @@ def main() -> None:
                 raise RuntimeError(f"n={n}, p={p}: the low-rank reference was not certified")
             pstar = reference.objective
             for name, overrides in SETTINGS.items():
-                out = run(problem, pstar, AdmmOptions(max_iterations=args.max_iterations, **overrides))
+                out = run(problem, pstar, AdmmOptions(max_iterations=args.max_iterations, **overrides),
+                          args.max_seconds)
                 rows.append([
                     n, problem.num_edges, p, f"{pstar:.6g}",
                     f"{reference.optimality_gap_bound / pstar:.0e}", name, out["status"],
@@ -108,7 +124,7 @@ def main() -> None:
         "'rel. error' = |Tr(L T) - p*| / p* of the returned T; 'settled' = first iteration from "
         "which that error stays below 1e-4 ('-': not within the cap); pinf / dinf = the final "
         f"relative infeasibilities. Tolerance {new.tolerance:g}, cap {args.max_iterations} "
-        "iterations, one core, one BLAS thread. 'old' = the defaults before issue 13 item 4 "
+        f"iterations or {args.max_seconds:.0f} s per run ('TIME'), one core, one BLAS thread. 'old' = the defaults before issue 13 item 4 "
         "(fixed penalty, step 1, dense F up to dn = 450) on the current code; 'new' = the "
         f"current defaults (adaptive penalty every {new.penalty_update_every} iterations, step "
         f"{new.step_size}, dense F up to dn = {new.dense_max_dim}). The seed reports no iteration "
