@@ -29,7 +29,7 @@ from .executors import PatchSolver, check_executor, solve_patches
 from .partition import partition_graph
 from .patches import patch_graph, rigid_patch_components, rigid_patches
 from .signs import pairwise_patch_signs, synchronize_signs
-from .stitching import stitch_patches
+from .stitching import StitchResult, stitch_patches
 
 logger = logging.getLogger(__name__)
 
@@ -248,15 +248,17 @@ def estimate_locations_distributed(
             results = [lookup[tuple(p.tolist())] for p in patches]
         if not patches:
             continue
-        stitched = _stitch_component(patches, patch_edges, results, options, timings)
+        stitched, component_signs = _stitch_component(patches, patch_edges, results, options,
+                                                      timings)
         if index == 0:
             stitch_status = stitched.status
         if stitched.status is not Status.SOLVED:
             # An unsolved (3.3) is no estimate: its iterate is not written as the locations.
-            logger.warning("stitching program (3.3) of a %d-patch component ended with status %s",
-                           len(patches), stitched.status.name)
+            # The main component's failure is reported with the status below.
             if index == 0:
                 break
+            logger.warning("stitching program (3.3) of a %d-patch component ended with status %s",
+                           len(patches), stitched.status.name)
             continue
         fresh = np.isnan(locations[stitched.nodes, 0])  # a node shared with an earlier component stays there
         nodes = stitched.nodes[fresh]
@@ -264,8 +266,8 @@ def estimate_locations_distributed(
             locations[nodes] = stitched.locations[fresh] - stitched.locations[fresh].mean(axis=0)
             located.append(np.sort(nodes))
         kept_patches += patches
-        kept_signs.append(stitched.signs)
-        kept_scales.append(stitched.scales * stitched.signs)
+        kept_signs.append(component_signs)
+        kept_scales.append(stitched.scales * component_signs)
         kept_results += results
     logger.info("stitching ... done in %.2f s: %s", timings["stitching"], stitch_status.name)
     if stitch_status is not Status.SOLVED:
@@ -306,19 +308,11 @@ def estimate_locations_distributed(
     )
 
 
-@dataclass(frozen=True)
-class _StitchedComponent:
-    nodes: np.ndarray
-    locations: np.ndarray
-    signs: np.ndarray  # z^i per patch
-    scales: np.ndarray  # c^i per patch, unsigned
-    status: Status
-
-
 def _stitch_component(patches: list[np.ndarray], patch_edges: np.ndarray,
                       results: list[LocationResult], options: DistributedOptions,
-                      timings: dict[str, float]) -> _StitchedComponent:
-    """Signs (3.2, EVM over Z2) and the stitching (3.3) of one connected patch graph."""
+                      timings: dict[str, float]) -> tuple[StitchResult, np.ndarray]:
+    """Signs (3.2, EVM over Z2) and the stitching (3.3) of one connected patch graph: the
+    stitching's result and the signs z^i of the patches."""
     start = time.perf_counter()
     coords = [_unit_rms(r.locations) for r in results]
     pairwise = pairwise_patch_signs(patches, coords, patch_edges)
@@ -327,8 +321,7 @@ def _stitch_component(patches: list[np.ndarray], patch_edges: np.ndarray,
     start = time.perf_counter()
     stitched = stitch_patches(patches, coords, signs, tolerance=options.stitch_tolerance)
     timings["stitching"] += time.perf_counter() - start
-    return _StitchedComponent(nodes=stitched.nodes, locations=stitched.locations, signs=signs,
-                              scales=stitched.scales, status=stitched.status)
+    return stitched, signs
 
 
 def _main_component(num_nodes: int, edges: np.ndarray, parts: list[np.ndarray], **kwargs: Any
