@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.linalg as sla
+import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from .problem import LocationProblem
@@ -32,6 +33,31 @@ def lift_translations(matrix: np.ndarray, basis: np.ndarray) -> np.ndarray:
     return matrix + shift * (basis @ basis.T)
 
 
+def centred_eigenpairs(lap: sp.spmatrix, num_nodes: int, dim: int,
+                       count: int) -> tuple[np.ndarray, np.ndarray]:
+    """About ``count`` lowest eigenpairs of the location Laplacian ``lap`` on the centred
+    subspace (the ``dim`` translations excluded), ascending: values (k,) and vectors (dn, k).
+
+    Eigenvalues nearest a slightly negative shift by shift-invert Lanczos: the translations
+    (exact zeros) and the bottom of the rest; Rayleigh-Ritz on their centred part then drops
+    the translations exactly, even beside eigenvalues as small as round-off.
+    """
+    u = centroid_basis(num_nodes, dim)
+    k = min(dim + count, num_nodes * dim - 1)
+    sigma = -1e-6 * lap.diagonal().mean()
+    # ARPACK's own start vector is random (a new one per call): a fixed start keeps the
+    # result the same to the last bit from run to run.
+    start = np.cos(np.arange(num_nodes * dim) * 0.7 + 0.3)
+    _, vecs = spla.eigsh(lap.tocsc(), k=k, sigma=sigma, which="LM", v0=start)
+    vecs = vecs - u @ (u.T @ vecs)
+    # The translation eigenvectors vanish under the projection: keep the surviving span.
+    q, sv, _ = np.linalg.svd(vecs, full_matrices=False)
+    q = q[:, sv > 1e-8 * sv.max()]
+    small = q.T @ (lap @ q)
+    values, w = np.linalg.eigh((small + small.T) / 2)
+    return values, q @ w
+
+
 def solve_ls(problem: LocationProblem) -> tuple[np.ndarray, float]:
     """Solve (2.2): return the (n, d) centred unit-norm minimiser and its cost."""
     n, d = problem.num_nodes, problem.dim
@@ -41,21 +67,7 @@ def solve_ls(problem: LocationProblem) -> tuple[np.ndarray, float]:
         _, vec = sla.eigh(lift_translations(lap.toarray(), u), subset_by_index=[0, 0])
         t = vec[:, 0]
     else:
-        # Eigenvalues nearest a slightly negative shift: the translations (exact zeros) and the
-        # bottom of the rest. Rayleigh-Ritz on their centred part picks the minimiser.
-        k = d + 4
-        sigma = -1e-6 * lap.diagonal().mean()
-        # ARPACK's own start vector is random (a new one per call): a fixed start keeps the
-        # solution the same to the last bit from run to run.
-        start = np.cos(np.arange(n * d) * 0.7 + 0.3)
-        _, vecs = spla.eigsh(lap.tocsc(), k=k, sigma=sigma, which="LM", v0=start)
-        vecs = vecs - u @ (u.T @ vecs)
-        # The translation eigenvectors vanish under the projection: keep the surviving span.
-        q, sv, _ = np.linalg.svd(vecs, full_matrices=False)
-        q = q[:, sv > 1e-8 * sv.max()]
-        small = q.T @ (lap @ q)
-        _, w = np.linalg.eigh((small + small.T) / 2)
-        t = q @ w[:, 0]
+        t = centred_eigenpairs(lap, n, d, 4)[1][:, 0]
     t = t - u @ (u.T @ t)
     t /= np.linalg.norm(t)
     t = t * np.sign(t[np.argmax(np.abs(t))])

@@ -100,6 +100,18 @@ class MapperOptions(Options):
     # skipped for an LS start. Measured: kitti/clip_1 0.99995, the Strecha and Middlebury
     # scenes 0.57 to 0.87.
     parallel_lines_min: float = 0.99
+    # Cameras of a rigid model whose centre the lines fix only loosely (the location
+    # Laplacian's soft modes, locations/softness.py: this many times the median softness; a
+    # nearly collinear chain, a dead end, a branch attached through one) are left out of the
+    # location solve and registered by resection from the points. Nothing is left out when
+    # more than loose_cameras_max_fraction of the cameras are loose (the whole model is soft,
+    # e.g. a straight road). 0: off, the default. Measured at 10 (issue 13): on a 1000-frame
+    # synthetic street it took out 154 cameras, among them all 65 SDR centres more than 20 m
+    # off, and the model's median error went from 9.41 to 7.26 m (max 375 to 55 m), still
+    # bent; on dino it took out 12 of 350 cameras and the model came out wrong (7.76 deg
+    # median rotation error against 0.165 without it); Herz-Jesus-P25 was unchanged.
+    loose_camera_ratio_max: float = 0.0
+    loose_cameras_max_fraction: float = 0.25
     # For a model with nearly collinear centres, or whose location solve did not end SOLVED
     # and certified: "points" solves its centres again from the tracks before bundle
     # adjustment (GLOMAP's global positioning, our rotations held); "none" keeps the SDR's.
@@ -132,7 +144,8 @@ class MapperOptions(Options):
         check_number(self, "min_num_images", low=3, integer=True)
         check_number(self, "max_resection_rounds", low=1, integer=True)
         check_number(self, "collinear_ratio_max", "parallel_lines_min",
-                     "min_image_observed_fraction", low=0, high=1)
+                     "min_image_observed_fraction", "loose_cameras_max_fraction", low=0, high=1)
+        check_number(self, "loose_camera_ratio_max", low=0)
         check_choice(self, "location_fallback", ("points", "none"))
         check_number(self, "max_num_models", "ba_max_num_iterations", low=1, integer=True)
         check_number(self, "ba_refinements", "positioning_tracks_per_image", "min_image_observations",

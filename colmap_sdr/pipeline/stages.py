@@ -20,6 +20,7 @@ from ..core.view_graph import ViewGraph
 from ..errors import ReconstructionError
 from ..locations import LocationResult, estimate_locations
 from ..locations.distributed import DistributedResult, estimate_locations_distributed
+from ..locations.softness import line_softness
 from ..motion.lines import estimate_lines
 from ..motion.rigidity import maximal_rigid_components
 from ..motion.rotations import RotationStop, estimate_rotations
@@ -28,6 +29,8 @@ from .options import MapperOptions
 logger = logging.getLogger(__name__)
 
 OUTSIDE_PATCHES = "outside every usable patch of the distributed SDR (seed section 3)"
+LOOSE = ("its centre is only loosely fixed by the lines (a nearly collinear chain or a branch "
+         "attached through one): left to resection")
 
 
 # ------------------------------------------------------------------------------------------
@@ -206,6 +209,9 @@ class LocatedModel:
     # Share of the lines' scatter sum d d^T along its main axis: 1 when every line is parallel
     # (forward motion), about 1/2 or less for cameras around an object.
     line_alignment: float = float("nan")
+    # Node ids of the rigid model left out before the solve as loosely fixed by the lines
+    # (:func:`firm_cameras`), for resection.
+    loose: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, dtype=np.int64))
 
 
 @dataclass(frozen=True)
@@ -270,12 +276,22 @@ def locate_rigid_model(
 ) -> list[LocatedModel]:
     """The centres of the rigid model ``nodes`` from its lines, the sign fixed by them: one
     located model, or one per component of a distributed run's patch graph that stayed
-    disconnected (each in its own frame; the first lists the cameras left unlocated)."""
+    disconnected (each in its own frame; the first lists the cameras left unlocated, and the
+    ``loose`` ones :func:`firm_cameras` took out before the solve)."""
     inside = induced_edge_mask(lines.edges, nodes)
     local = np.searchsorted(nodes, lines.edges[inside])
     directions = lines.directions[inside]
     alignment = line_alignment(directions)
-    if alignment >= options.parallel_lines_min and options.location_fallback == "points":
+    forward = alignment >= options.parallel_lines_min and options.location_fallback == "points"
+    loose = nodes[:0]
+    if not forward and options.locations.method == "sdr":
+        firm = firm_cameras(local, directions, nodes.size, options)
+        if not firm.all():
+            loose, nodes = nodes[~firm], nodes[firm]
+            inside = induced_edge_mask(lines.edges, nodes)
+            local = np.searchsorted(nodes, lines.edges[inside])
+            directions = lines.directions[inside]
+    if forward:
         # Directions along one axis leave the spacing along it free: the SDR cannot recover
         # it (measured on kitti/clip_1: minutes to its iteration limit, uncertified) and the
         # centres are solved again from the points anyway; LS gives the start in milliseconds.
@@ -301,9 +317,44 @@ def locate_rigid_model(
         models.append(LocatedModel(
             nodes=nodes[inside], centres=centres[inside],
             unlocated=nodes[~located] if k == 0 else nodes[:0], result=result,
-            line_alignment=alignment,
+            line_alignment=alignment, loose=loose if k == 0 else nodes[:0],
         ))
     return models
+
+
+def firm_cameras(edges: np.ndarray, directions: np.ndarray, num_nodes: int,
+                 options: MapperOptions) -> np.ndarray:
+    """The cameras of a rigid model that its lines fix firmly, as a mask: all of them, or the
+    largest parallel rigid component left after removing those whose
+    :func:`~colmap_sdr.locations.softness.line_softness` exceeds ``loose_camera_ratio_max``
+    times the median (resection registers them from the points after bundle adjustment).
+
+    Nothing is removed when the rule is off (0), when more than ``loose_cameras_max_fraction``
+    of the cameras are loose (the whole model is soft, as on a straight road: the centres are
+    solved again from the points instead), or when the rigid rest has fewer than
+    ``min_num_images`` cameras.
+    """
+    firm = np.ones(num_nodes, dtype=bool)
+    if options.loose_camera_ratio_max <= 0 or num_nodes < 2 * options.min_num_images:
+        return firm
+    softness = line_softness(edges, directions, num_nodes)
+    loose = softness > options.loose_camera_ratio_max * np.median(softness)
+    if not loose.any():
+        return firm
+    if loose.mean() > options.loose_cameras_max_fraction:
+        logger.info("a %d-camera model: %d cameras loosely fixed by the lines, more than %.0f %%; "
+                    "all kept", num_nodes, loose.sum(), 100 * options.loose_cameras_max_fraction)
+        return firm
+    rest = edges[~loose[edges].any(axis=1)]
+    components = maximal_rigid_components(num_nodes, rest)
+    if not components or components[0].size < options.min_num_images:
+        return firm
+    firm[:] = False
+    firm[components[0]] = True
+    logger.info("a %d-camera model: %d cameras loosely fixed by the lines (above %gx the median "
+                "softness), %d more outside the rigid rest; left to resection", num_nodes,
+                loose.sum(), options.loose_camera_ratio_max, num_nodes - firm.sum() - loose.sum())
+    return firm
 
 
 def line_alignment(directions: np.ndarray) -> float:
@@ -334,6 +385,7 @@ def location_stage(
     left_out: dict[int, str] = {}
     for model in located:
         left_out.update(dict.fromkeys(model.unlocated.tolist(), OUTSIDE_PATCHES))
+        left_out.update(dict.fromkeys(model.loose.tolist(), LOOSE))
         if model.nodes.size < options.min_num_images:
             left_out.update(dict.fromkeys(model.nodes.tolist(), too_few))
     return LocationStage(
