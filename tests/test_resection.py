@@ -109,16 +109,8 @@ def test_collinear_centres_are_detected():
                          result=Solved())
     assert not assess_location(model, collinear_ratio_max=0.05).ill_posed
 
-    class Unfinished:  # its proven gap bound is its whole objective: no bound at all
+    class Unfinished:
         status, certified = Status.MAX_ITERATIONS, False
-        objective, optimality_gap_bound = 2.0, 2.0
-
-    class Stalled(Unfinished):  # stopped short, proven within 1e-5 of the optimum
-        optimality_gap_bound = 2e-5
-
-    model = LocatedModel(nodes=np.arange(20), centres=cloud, unlocated=np.zeros(0, int),
-                         result=Stalled())
-    assert not assess_location(model, collinear_ratio_max=0.05).ill_posed
 
     # An unfinished solve on centres in general position: solved again, from those centres.
     model = LocatedModel(nodes=np.arange(20), centres=cloud, unlocated=np.zeros(0, int),
@@ -132,38 +124,18 @@ def test_collinear_centres_are_detected():
 
 
 def test_an_unfinished_location_solve_is_repositioned_from_its_centres(weakly_attached):
-    """One multiplier update of two L-BFGS steps leaves the SDR at its iteration cap, far from
-    its optimum by its own gap bound: the centres are solved again from the tracks, starting
-    from the SDR's, and the model is as accurate. (One update of full inner solves already
-    comes within the 0.1 % that counts as solved on this scene.)"""
+    """One multiplier update leaves the SDR at its iteration cap: the centres are solved again
+    from the tracks, starting from the SDR's, and the model is as accurate."""
     from colmap_sdr import LocationOptions, LowRankOptions
 
     database, images, truth, _ = weakly_attached
-    capped = LocationOptions(lowrank=LowRankOptions(max_outer_iterations=1, max_inner_iterations=2))
+    capped = LocationOptions(lowrank=LowRankOptions(max_outer_iterations=1))
     result = run_mapper(database, images, MapperOptions(extract_colors=False, locations=capped))
     report = result.report.models[0]
     assert report.repositioned and report.verdict == "good"
     assert any(p.startswith("the location solve ended MAX_ITERATIONS") for p in report.location_problems)
     rotation, centre = errors(result.reconstructions[0], truth)
     assert np.max(rotation) < 0.5 and np.max(centre) < 0.05
-
-
-def test_a_solve_stopped_within_its_gap_bound_is_not_repositioned(weakly_attached):
-    """One multiplier update of full inner solves: the SDR stops at its cap, but its proven
-    gap bound is within NEAR_OPTIMAL_GAP of its objective, so its centres are kept (no global
-    positioning) and the model is as accurate."""
-    from colmap_sdr import LocationOptions, LowRankOptions
-    from colmap_sdr.pipeline.conditioning import NEAR_OPTIMAL_GAP
-
-    database, images, truth, _ = weakly_attached
-    capped = LocationOptions(lowrank=LowRankOptions(max_outer_iterations=1))
-    result = run_mapper(database, images, MapperOptions(extract_colors=False, locations=capped))
-    located = result.report.models[0]
-    assert located.location_status == "MAX_ITERATIONS"
-    assert not located.repositioned and not located.location_problems
-    rotation, centre = errors(result.reconstructions[0], truth)
-    assert np.max(rotation) < 0.5 and np.max(centre) < 0.05
-    assert NEAR_OPTIMAL_GAP <= 1e-3
 
 
 def test_the_fallback_positions_cameras_from_the_points(weakly_attached):

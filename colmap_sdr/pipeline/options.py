@@ -109,7 +109,9 @@ class MapperOptions(Options):
     # synthetic street it took out 154 cameras, among them all 65 SDR centres more than 20 m
     # off, and the model's median error went from 9.41 to 7.26 m (max 375 to 55 m), still
     # bent; on dino it took out 12 of 350 cameras and the model came out wrong (7.76 deg
-    # median rotation error against 0.165 without it); Herz-Jesus-P25 was unchanged.
+    # median rotation error against 0.165 without it: with all its patches solved, the
+    # model was not repositioned from the points, which dino needs); Herz-Jesus-P25 was
+    # unchanged.
     loose_camera_ratio_max: float = 0.0
     loose_cameras_max_fraction: float = 0.25
     # For a model with nearly collinear centres, or whose location solve did not end SOLVED
