@@ -23,16 +23,12 @@ median held every one of the 65 SDR centres more than 20 m off (the median error
 
 from __future__ import annotations
 
-import logging
-
 import numpy as np
 
 from .ls import DENSE_MAX_DIM, centred_eigenpairs, centroid_basis, lift_translations
 from .problem import LocationProblem
 
 __all__ = ["line_softness"]
-
-logger = logging.getLogger(__name__)
 
 # Soft modes of L used for the measure (after the scale direction).
 NUM_SOFT_MODES = 40
@@ -75,8 +71,9 @@ def line_softness(
     values, modes = values[1:], modes[:, 1:]  # the first is the LS solution: scale
     weights = (modes.reshape(n, d, -1) ** 2).sum(axis=1)  # (n, modes)
     scale = max(float(np.abs(values).max()), 1e-300)
-    with np.errstate(divide="ignore"):
-        inverse = np.where(values > 1e-12 * scale, 1.0 / np.maximum(values, 1e-300), np.inf)
-    # 0 * inf is a node the free mode does not move.
-    contributions = np.where(weights > 1e-12, weights * inverse[None, :], 0.0)
+    inverse = np.where(values > 1e-12 * scale, 1.0 / np.maximum(values, 1e-300), np.inf)
+    # A weight of 0 under a free mode (inverse inf) is a node that mode does not move: it
+    # contributes 0, not the nan of 0 * inf.
+    with np.errstate(invalid="ignore"):
+        contributions = np.where(weights > 1e-12, weights * inverse[None, :], 0.0)
     return contributions.sum(axis=1)

@@ -271,6 +271,13 @@ def orient_by_lines(locations: np.ndarray, edges: np.ndarray, directions: np.nda
     return locations if votes.sum() >= 0 else -locations
 
 
+def _induced_lines(lines: LineStage, nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The lines between the sorted ``nodes``: edges renumbered 0 .. len(nodes) - 1, and their
+    directions."""
+    inside = induced_edge_mask(lines.edges, nodes)
+    return np.searchsorted(nodes, lines.edges[inside]), lines.directions[inside]
+
+
 def locate_rigid_model(
     nodes: np.ndarray, lines: LineStage, options: MapperOptions, *, client: Any | None = None
 ) -> list[LocatedModel]:
@@ -278,9 +285,7 @@ def locate_rigid_model(
     located model, or one per component of a distributed run's patch graph that stayed
     disconnected (each in its own frame; the first lists the cameras left unlocated, and the
     ``loose`` ones :func:`firm_cameras` took out before the solve)."""
-    inside = induced_edge_mask(lines.edges, nodes)
-    local = np.searchsorted(nodes, lines.edges[inside])
-    directions = lines.directions[inside]
+    local, directions = _induced_lines(lines, nodes)
     alignment = line_alignment(directions)
     forward = alignment >= options.parallel_lines_min and options.location_fallback == "points"
     loose = nodes[:0]
@@ -288,9 +293,7 @@ def locate_rigid_model(
         firm = firm_cameras(local, directions, nodes.size, options)
         if not firm.all():
             loose, nodes = nodes[~firm], nodes[firm]
-            inside = induced_edge_mask(lines.edges, nodes)
-            local = np.searchsorted(nodes, lines.edges[inside])
-            directions = lines.directions[inside]
+            local, directions = _induced_lines(lines, nodes)
     if forward:
         # Directions along one axis leave the spacing along it free: the SDR cannot recover
         # it (measured on kitti/clip_1: minutes to its iteration limit, uncertified) and the
