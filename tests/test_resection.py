@@ -123,6 +123,47 @@ def test_collinear_centres_are_detected():
     assert conditioning.ill_posed and not conditioning.general_position
 
 
+def test_centres_that_fit_their_lines_poorly_are_repositioned():
+    """A certified optimum whose centres leave a tenth of the lines several degrees off (noisy
+    lines) counts as roughly located; exact lines do not; the residuals are the true angles."""
+    from colmap_sdr.core.status import Status
+    from colmap_sdr.pipeline.conditioning import assess_location
+    from colmap_sdr.pipeline.stages import LocatedModel, line_residuals_deg
+
+    rng = np.random.default_rng(1)
+    centres = rng.standard_normal((30, 3))
+    edges = np.array([(i, j) for i in range(30) for j in range(i + 1, 30)])
+    exact = centres[edges[:, 0]] - centres[edges[:, 1]]
+    exact /= np.linalg.norm(exact, axis=1, keepdims=True)
+    assert np.max(line_residuals_deg(centres, edges, exact)) < 1e-6
+    # Each line turned by a known angle about an axis perpendicular to it.
+    turn_deg = rng.uniform(0, 8, len(edges))
+    axis = np.cross(exact, rng.standard_normal(exact.shape))
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    turn = np.radians(turn_deg)[:, None]
+    noisy = np.cos(turn) * exact + np.sin(turn) * np.cross(axis, exact)
+    residuals = line_residuals_deg(centres, edges, noisy)
+    np.testing.assert_allclose(residuals, turn_deg, atol=1e-9)
+    flipped = line_residuals_deg(centres, edges, -exact)
+    np.testing.assert_allclose(flipped, 180.0, atol=1e-6)
+
+    class Solved:  # a certified optimum
+        status, certified = Status.SOLVED, True
+
+    def model(directions):
+        return LocatedModel(nodes=np.arange(30), centres=centres, unlocated=np.zeros(0, int),
+                            result=Solved(), line_residual_p90_deg=float(
+                                np.percentile(line_residuals_deg(centres, edges, directions), 90)))
+
+    clean = assess_location(model(exact), 0.05, line_residual_p90_max_deg=1.0)
+    assert not clean.ill_posed
+    rough = assess_location(model(noisy), 0.05, line_residual_p90_max_deg=1.0)
+    assert rough.ill_posed and rough.general_position
+    assert rough.problems[0].startswith("the centres fit their lines poorly")
+    # Off by default: the threshold is infinite.
+    assert not assess_location(model(noisy), 0.05).ill_posed
+
+
 def test_an_unfinished_location_solve_is_repositioned_from_its_centres(weakly_attached):
     """One multiplier update leaves the SDR at its iteration cap: the centres are solved again
     from the tracks, starting from the SDR's, and the model is as accurate."""

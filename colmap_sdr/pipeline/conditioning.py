@@ -5,7 +5,9 @@ and the centres are in general position. Nearly collinear centres (forward motio
 drone strips) make the spacing along the line unobservable in practice: every line is nearly
 parallel to the path, and the SDR's T* gains a near-degenerate direction. The same caution holds
 for a solve that ended at its iteration limit, PARTIAL (distributed: patches lost) or with a
-failed certificate. Such a model's centres are solved again from the points before bundle
+failed certificate, and for centres that fit their lines poorly even at a certified optimum
+(noisy or outlier lines, as on untextured dino: the optimum of (2.6) is then too rough a start
+for bundle adjustment, which converged to a wrong model from it). Such a model's centres are solved again from the points before bundle
 adjustment (:func:`colmap_sdr.colmap.refine.position_with_points`).
 """
 
@@ -47,7 +49,8 @@ def collinearity(centres: np.ndarray) -> float:
 
 
 def assess_location(model: LocatedModel, collinear_ratio_max: float,
-                    parallel_lines_min: float = 1.0) -> Conditioning:
+                    parallel_lines_min: float = 1.0,
+                    line_residual_p90_max_deg: float = float("inf")) -> Conditioning:
     """The problems of ``model``'s location result, each as a short phrase.
 
     Parameters
@@ -58,6 +61,9 @@ def assess_location(model: LocatedModel, collinear_ratio_max: float,
     parallel_lines_min : float
         An LS result on lines at least this aligned (``LocatedModel.line_alignment``) was
         chosen for them instead of the SDR, and says so.
+    line_residual_p90_max_deg : float
+        Centres whose lines' 90th-percentile residual angle (``LocatedModel.line_residual_p90_deg``)
+        is above this fit them poorly.
     """
     ratio = collinearity(model.centres)
     problems = []
@@ -75,5 +81,8 @@ def assess_location(model: LocatedModel, collinear_ratio_max: float,
         certified = None if None in certified else all(certified)
     if certified is False:
         problems.append("the SDR optimum is not certified")
+    if model.line_residual_p90_deg > line_residual_p90_max_deg:
+        problems.append(f"the centres fit their lines poorly (a tenth of the lines more than "
+                        f"{model.line_residual_p90_deg:.2f} deg off)")
     return Conditioning(collinearity=ratio, problems=tuple(problems),
                         general_position=general_position)

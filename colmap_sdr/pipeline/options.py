@@ -100,6 +100,12 @@ class MapperOptions(Options):
     # skipped for an LS start. Measured: kitti/clip_1 0.99995, the Strecha and Middlebury
     # scenes 0.57 to 0.87.
     parallel_lines_min: float = 0.99
+    # A model whose located centres leave a tenth of its lines more than this many degrees
+    # off counts as roughly located (repositioned with location_fallback "points"), even at a
+    # certified optimum. Measured 90th percentiles: Strecha and templeSparseRing 0.00 to 0.03;
+    # dino 3.2, whose bundle adjustment from the SDR centres ends in a wrong model (7.9 deg
+    # median rotation error) and from the repositioned ones in the right one (0.17 deg).
+    line_residual_p90_max_deg: float = 1.0
     # Cameras of a rigid model whose centre the lines fix only loosely (the location
     # Laplacian's soft modes, locations/softness.py: this many times the median softness; a
     # nearly collinear chain, a dead end, a branch attached through one) are left out of the
@@ -114,8 +120,8 @@ class MapperOptions(Options):
     # unchanged.
     loose_camera_ratio_max: float = 0.0
     loose_cameras_max_fraction: float = 0.25
-    # For a model with nearly collinear centres, or whose location solve did not end SOLVED
-    # and certified: "points" solves its centres again from the tracks before bundle
+    # For a model with nearly collinear centres, centres that fit the lines poorly, or whose
+    # location solve did not end SOLVED and certified: "points" solves its centres again from the tracks before bundle
     # adjustment (GLOMAP's global positioning, our rotations held); "none" keeps the SDR's.
     location_fallback: str = "points"
     # Largest angle (degrees) between a ray and its triangulated point when tracks are first
@@ -147,7 +153,7 @@ class MapperOptions(Options):
         check_number(self, "max_resection_rounds", low=1, integer=True)
         check_number(self, "collinear_ratio_max", "parallel_lines_min",
                      "min_image_observed_fraction", "loose_cameras_max_fraction", low=0, high=1)
-        check_number(self, "loose_camera_ratio_max", low=0)
+        check_number(self, "loose_camera_ratio_max", "line_residual_p90_max_deg", low=0)
         check_choice(self, "location_fallback", ("points", "none"))
         check_number(self, "max_num_models", "ba_max_num_iterations", low=1, integer=True)
         check_number(self, "ba_refinements", "positioning_tracks_per_image", "min_image_observations",

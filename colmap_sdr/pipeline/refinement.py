@@ -76,7 +76,8 @@ def refinement_job(
     conditionings, models = [], []
     for model in locations.models:
         conditioning = assess_location(model, options.collinear_ratio_max,
-                                       options.parallel_lines_min)
+                                       options.parallel_lines_min,
+                                       options.line_residual_p90_max_deg)
         reposition = conditioning.ill_posed and options.location_fallback == "points"
         if reposition:
             logger.warning("a %d-camera model: %s; its centres are solved again from the points",

@@ -212,6 +212,9 @@ class LocatedModel:
     # Node ids of the rigid model left out before the solve as loosely fixed by the lines
     # (:func:`firm_cameras`), for resection.
     loose: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    # 90th percentile of the angles (degrees) between the model's lines and its centres'
+    # baselines (:func:`line_residuals_deg`): how well the located centres fit the lines.
+    line_residual_p90_deg: float = float("nan")
 
 
 @dataclass(frozen=True)
@@ -271,6 +274,18 @@ def orient_by_lines(locations: np.ndarray, edges: np.ndarray, directions: np.nda
     return locations if votes.sum() >= 0 else -locations
 
 
+def line_residuals_deg(centres: np.ndarray, edges: np.ndarray, directions: np.ndarray) -> np.ndarray:
+    """Angle (degrees, 0 to 180) between each line ``directions[k]`` and the baseline
+    ``centres[i] - centres[j]`` of its edge ``(i, j)``; NaN for coincident centres."""
+    baselines = centres[edges[:, 0]] - centres[edges[:, 1]]
+    # atan2 of the cross and dot products: accurate near 0, unlike the arccos of the cosine.
+    sine = np.linalg.norm(np.cross(baselines, directions), axis=1)
+    cosine = np.einsum("ij,ij->i", baselines, directions)
+    angles = np.degrees(np.arctan2(sine, cosine))
+    angles[np.linalg.norm(baselines, axis=1) == 0] = np.nan
+    return angles
+
+
 def _induced_lines(lines: LineStage, nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The lines between the sorted ``nodes``: edges renumbered 0 .. len(nodes) - 1, and their
     directions."""
@@ -317,10 +332,14 @@ def locate_rigid_model(
         voting = inside[local].all(axis=1)
         # Each component has a sign of its own.
         centres = orient_by_lines(result.locations, local[voting], directions[voting])
+        residuals = line_residuals_deg(centres, local[voting], directions[voting])
+        residuals = residuals[np.isfinite(residuals)]
         models.append(LocatedModel(
             nodes=nodes[inside], centres=centres[inside],
             unlocated=nodes[~located] if k == 0 else nodes[:0], result=result,
             line_alignment=alignment, loose=loose if k == 0 else nodes[:0],
+            line_residual_p90_deg=float(np.percentile(residuals, 90)) if residuals.size
+            else float("nan"),
         ))
     return models
 
