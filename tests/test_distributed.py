@@ -96,6 +96,42 @@ def test_noiseless_local_coordinates_stitch_exactly(rng, overlap):
     assert result.objective == pytest.approx(0.0, abs=1e-5)
 
 
+def test_signed_lines_fix_each_patch_where_one_bad_registration_flips_the_evm(rng):
+    """A chain of patches whose second patch has the two nodes it shares with the third swapped
+    (a patch solve wrong where it overlaps): the registration (3.2) of that bridge comes out
+    negated, so the EVM flips every patch beyond it; each patch's own signed lines still give
+    its true sign, and unsigned lines fall back to the EVM."""
+    from colmap_sdr.locations.distributed import line_patch_signs
+    from colmap_sdr.locations.distributed.estimate import _patch_signs
+
+    n, dim = 60, 3
+    truth = rng.normal(size=(n, dim))
+    patches = _chain_of_patches(n, 4, 2, rng)
+    scales = rng.uniform(0.5, 2.0, len(patches)) * rng.choice([-1.0, 1.0], len(patches))
+    local = [truth[p] / scales[i] for i, p in enumerate(patches)]
+    shared = np.intersect1d(patches[1], patches[2])
+    rows = np.searchsorted(patches[1], shared)
+    local[1][rows] = local[1][rows[::-1]]
+    patch_edges = np.array([(i, i + 1) for i in range(len(patches) - 1)])
+    edges = np.array([(i, j) for i in range(n) for j in range(i + 1, n)])
+    directions = truth[edges[:, 0]] - truth[edges[:, 1]]
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+
+    evm = _patch_signs(patches, patch_edges, local, edges, directions, "evm")
+    relative = evm * np.sign(scales)
+    assert relative[0] == relative[1] and np.all(relative[2:] == -relative[0])  # flipped beyond
+    signs, agreement = line_patch_signs(patches, local, edges, directions)
+    np.testing.assert_array_equal(signs, np.sign(scales))
+    assert np.all(agreement > 0.9)
+    np.testing.assert_array_equal(
+        _patch_signs(patches, patch_edges, local, edges, directions, "lines"), np.sign(scales))
+    # Lines of random signs carry no sign: about half agree, and the EVM's signs are used.
+    unsigned = directions * rng.choice([-1.0, 1.0], (len(edges), 1))
+    assert np.all(line_patch_signs(patches, local, edges, unsigned)[1] < 0.75)
+    np.testing.assert_array_equal(
+        _patch_signs(patches, patch_edges, local, edges, unsigned, "lines"), evm)
+
+
 def test_pairwise_sign_is_the_least_squares_solution_of_32(rng):
     patches = [np.arange(0, 12), np.arange(6, 18)]
     for _ in range(20):

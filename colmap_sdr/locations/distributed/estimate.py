@@ -3,8 +3,8 @@
 The parallel rigid graph is cut into overlapping rigid patches (section 3.1,
 :mod:`.partition` and :mod:`.patches`), the SDR (2.6) is solved on every patch independently
 (in a process pool or on a Dask cluster, :mod:`.executors`), the patches' unknown negations
-are fixed by the pairwise registrations (3.2) and the eigenvector method over Z2
-(:mod:`.signs`), and the sign-corrected patches are stitched by the second-order cone program
+are fixed by each patch's own cheirality-signed lines, or by the seed's pairwise registrations
+(3.2) and the eigenvector method over Z2 when the lines are not signed (:mod:`.signs`), and the sign-corrected patches are stitched by the second-order cone program
 (3.3) (:mod:`.stitching`). Proposition 3.1: on noiseless local coordinates and a connected
 patch graph whose edges are the overlaps of at least two nodes, the stitched locations are
 congruent to the truth.
@@ -28,7 +28,8 @@ from ._shared import MIN_OVERLAP
 from .executors import PatchSolver, check_executor, solve_patches
 from .partition import partition_graph
 from .patches import patch_graph, rigid_patch_components, rigid_patches
-from .signs import pairwise_patch_signs, synchronize_signs
+from .signs import (SIGNED_LINES_MIN_AGREEMENT, line_patch_signs, pairwise_patch_signs,
+                    synchronize_signs)
 from .stitching import StitchResult, stitch_patches
 
 logger = logging.getLogger(__name__)
@@ -68,6 +69,10 @@ class DistributedOptions(Options):
     show_progress: bool = True  # tqdm bar over the patch SDRs
     random_seed: int = 0  # seeds the k-means of the spectral bisection
     stitch_tolerance: float = 1e-8  # Clarabel's gap and feasibility tolerances for (3.3)
+    # The patches' signs: "lines", each patch's by its own lines' majority when the lines are
+    # signed (the mapper's are, by cheirality; otherwise "evm" is used); "evm", section 3.2's
+    # pairwise registrations synchronised over the patch graph (signs.py says why not default).
+    patch_signs: Literal["lines", "evm"] = "lines"
 
     def __post_init__(self) -> None:
         check_number(self, "max_patch_size", low=2 * MIN_OVERLAP, integer=True)
@@ -76,6 +81,7 @@ class DistributedOptions(Options):
         check_choice(self, "disconnected_patch_graph", ("extend", "largest"))
         check_number(self, "max_extension_rounds", "max_retries", low=0, integer=True)
         check_choice(self, "executor", ("process", "dask", "serial"))
+        check_choice(self, "patch_signs", ("lines", "evm"))
         check_number(self, "num_workers", "threads_per_patch", low=1, integer=True, optional=True)
         check_bool(self, "show_progress", "separate_components")
         check_positive(self, "stitch_tolerance")
@@ -88,7 +94,7 @@ class DistributedResult:
     locations: np.ndarray  # (n, d), centred over the located nodes; NaN rows for ``dropped``
     dropped: np.ndarray  # node ids outside every usable patch (all of them when (3.3) failed)
     patches: list[np.ndarray]  # node ids of every patch that entered the stitching
-    patch_signs: np.ndarray  # (P,) z^i from the EVM
+    patch_signs: np.ndarray  # (P,) z^i, from the lines or the EVM (DistributedOptions.patch_signs)
     patch_scales: np.ndarray  # (P,) c^i of (3.3), signed: z^i c^i; NaN when (3.3) failed
     patch_results: list[LocationResult]  # the local SDR of every stitched patch
     # SOLVED: every patch and the stitching solved, every node located; MAX_ITERATIONS: every
@@ -158,7 +164,8 @@ def estimate_locations_distributed(
     edges : array_like, shape (m, 2)
         Node pairs of a connected (ideally parallel rigid) graph.
     directions : array_like, shape (m, d)
-        Vectors along ``t_i - t_j`` per edge; normalised here, sign ignored.
+        Vectors along ``t_i - t_j`` per edge; normalised here. The patch SDRs ignore their
+        sign; the patches' signs use it when the lines are signed (``options.patch_signs``).
     num_nodes : int, optional
         Defaults to ``edges.max() + 1``.
     options : DistributedOptions, optional
@@ -248,8 +255,8 @@ def estimate_locations_distributed(
             results = [lookup[tuple(p.tolist())] for p in patches]
         if not patches:
             continue
-        stitched, component_signs = _stitch_component(patches, patch_edges, results, options,
-                                                      timings)
+        stitched, component_signs = _stitch_component(patches, patch_edges, results, edges,
+                                                      directions, options, timings)
         if index == 0:
             stitch_status = stitched.status
         if stitched.status is not Status.SOLVED:
@@ -309,19 +316,40 @@ def estimate_locations_distributed(
 
 
 def _stitch_component(patches: list[np.ndarray], patch_edges: np.ndarray,
-                      results: list[LocationResult], options: DistributedOptions,
+                      results: list[LocationResult], edges: np.ndarray, directions: np.ndarray,
+                      options: DistributedOptions,
                       timings: dict[str, float]) -> tuple[StitchResult, np.ndarray]:
-    """Signs (3.2, EVM over Z2) and the stitching (3.3) of one connected patch graph: the
-    stitching's result and the signs z^i of the patches."""
+    """Signs (``options.patch_signs``) and the stitching (3.3) of one connected patch graph:
+    the stitching's result and the signs z^i of the patches."""
     start = time.perf_counter()
     coords = [_unit_rms(r.locations) for r in results]
-    pairwise = pairwise_patch_signs(patches, coords, patch_edges)
-    signs = synchronize_signs(len(patches), patch_edges, pairwise)
+    signs = _patch_signs(patches, patch_edges, coords, edges, directions, options.patch_signs)
     timings["signs"] += time.perf_counter() - start
     start = time.perf_counter()
     stitched = stitch_patches(patches, coords, signs, tolerance=options.stitch_tolerance)
     timings["stitching"] += time.perf_counter() - start
     return stitched, signs
+
+
+def _patch_signs(patches: list[np.ndarray], patch_edges: np.ndarray, coords: list[np.ndarray],
+                 edges: np.ndarray, directions: np.ndarray, method: str) -> np.ndarray:
+    """The patches' signs z^i by ``method``; "lines" falls back to the EVM for unsigned lines."""
+    evm = synchronize_signs(len(patches), patch_edges,
+                            pairwise_patch_signs(patches, coords, patch_edges))
+    if method == "evm":
+        return evm
+    signs, agreement = line_patch_signs(patches, coords, edges, directions)
+    if not np.all(agreement >= SIGNED_LINES_MIN_AGREEMENT):
+        logger.info("patch signs: the lines are not signed (a patch agrees with %.2f of its "
+                    "lines); EVM signs of section 3.2", float(np.nanmin(agreement, initial=1.0)))
+        return evm
+    # Up to the one global sign the EVM leaves free.
+    flipped = int(min(np.sum(evm != signs), np.sum(evm == signs)))
+    if flipped:
+        logger.warning("patch signs: the EVM of the pairwise registrations (3.2) disagrees with "
+                       "the lines on %d of %d patches; the lines' signs are used", flipped,
+                       len(patches))
+    return signs
 
 
 def _main_component(num_nodes: int, edges: np.ndarray, parts: list[np.ndarray], **kwargs: Any
