@@ -82,3 +82,17 @@ def test_every_options_tree_is_plain_data():
     assert dataclasses.asdict(options)
     assert pickle.loads(pickle.dumps(options)) == options
     assert values["mapper"]["lines"]["solver"] == LineSolver.IRLS.value
+
+
+def test_bundle_adjustment_solver_switch_reaches_ceres():
+    """ba_max_direct_sparse_images is the image count up to which pycolmap's bundle adjuster
+    keeps the sparse direct Schur solver; it must be a positive integer."""
+    from colmap_sdr.colmap.refine import _bundle_adjustment_options
+    from colmap_sdr.pipeline.options import MapperOptions
+
+    settings = MapperOptions(ba_max_direct_sparse_images=2500).refine_settings()
+    ba = _bundle_adjustment_options(settings)
+    assert ba.ceres.max_num_images_direct_sparse_cpu_solver == 2500
+    assert ba.ceres.auto_select_solver_type
+    with pytest.raises(ValueError, match="ba_max_direct_sparse_images"):
+        MapperOptions(ba_max_direct_sparse_images=0)

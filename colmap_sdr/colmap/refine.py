@@ -77,6 +77,7 @@ class RefineSettings:
     ba_max_refinement_change: float
     ba_max_num_iterations: int
     ba_function_tolerance: float
+    ba_max_direct_sparse_images: int
     ba_loss_function: str
     ba_loss_scale_px: float
     ba_refine_focal_length: bool
@@ -113,6 +114,7 @@ def _bundle_adjustment_options(options: RefineSettings) -> pycolmap.BundleAdjust
     ba.ceres.loss_function_scale = options.ba_loss_scale_px
     ba.ceres.solver_options.max_num_iterations = options.ba_max_num_iterations
     ba.ceres.solver_options.function_tolerance = options.ba_function_tolerance
+    ba.ceres.max_num_images_direct_sparse_cpu_solver = options.ba_max_direct_sparse_images
     ba.ceres.solver_options.num_threads = options.num_threads
     return ba
 

@@ -62,6 +62,13 @@ class MapperOptions(Options):
     # COLMAP's global mapper uses 1e-5. Measured on dino: 1e-6 took 207 Ceres iterations over
     # the rounds, 1e-5 took 123, and both gave 1.5-1.6 mm and 0.16 deg.
     ba_function_tolerance: float = 1e-5
+    # Up to this many images bundle adjustment solves each step with a sparse direct Schur
+    # factorisation (Ceres SPARSE_SCHUR); past it pycolmap's choice, an iterative Schur with a
+    # Schur-Jacobi preconditioner. pycolmap switches at 1000. Measured on the 983-image
+    # synthetic street model (issue 13): 22.6 s per Ceres iteration iterative against 6.4 s
+    # direct, and less cost decrease per iteration; at 2000 frames the first round did not end
+    # in 50 minutes with the iterative solver.
+    ba_max_direct_sparse_images: int = 10000
     # Robust loss of the reprojection residuals: "cauchy", "soft_l1", "huber" or "trivial".
     ba_loss_function: str = "cauchy"
     # Scale of the robust loss in pixels: residuals beyond it are down-weighted.
@@ -155,7 +162,8 @@ class MapperOptions(Options):
                      "min_image_observed_fraction", "loose_cameras_max_fraction", low=0, high=1)
         check_number(self, "loose_camera_ratio_max", "line_residual_p90_max_deg", low=0)
         check_choice(self, "location_fallback", ("points", "none"))
-        check_number(self, "max_num_models", "ba_max_num_iterations", low=1, integer=True)
+        check_number(self, "max_num_models", "ba_max_num_iterations", "ba_max_direct_sparse_images",
+                     low=1, integer=True)
         check_number(self, "ba_refinements", "positioning_tracks_per_image", "min_image_observations",
                      low=0, integer=True)
         loss = self.ba_loss_function
