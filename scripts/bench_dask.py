@@ -11,7 +11,8 @@ cameras, the location result's status, patches, and the largest difference of th
 centre sets relative to their spread (the same frame: both come from the same stitching of
 the same patch results, so equal patch SDRs give equal centres). The refinement after this
 stage reads only these centres and the database, and is deterministic for equal input
-(``tests/test_reproducible.py``), so equal centres give the same model.
+(``tests/test_reproducible.py``; bit for bit with one thread, to round-off with more), so
+equal centres give the same model.
 
 Usage, from the repository root (under the shared benchmark lock)::
 
@@ -118,8 +119,8 @@ def main() -> None:
         "collection of the mapper-at-scale benchmark, run twice on the same lines: the local "
         "process pool and the Dask executor on a LocalCluster (what `--scheduler` uses). "
         "The difference is the largest centre coordinate difference over the centres' RMS "
-        "spread; the refinement after this stage is deterministic for equal centres, so 0 "
-        "means the same model.",
+        "spread; the refinement after this stage is deterministic for equal centres (bit "
+        "for bit with one thread, to round-off with more), so 0 means the same model.",
         "",
         table,
     ])
