@@ -4,8 +4,9 @@ The parallel rigid graph is cut into overlapping rigid patches (section 3.1,
 :mod:`.partition` and :mod:`.patches`), the SDR (2.6) is solved on every patch independently
 (in a process pool or on a Dask cluster, :mod:`.executors`), the patches' unknown negations
 are fixed by each patch's own cheirality-signed lines, or by the seed's pairwise registrations
-(3.2) and the eigenvector method over Z2 when the lines are not signed (:mod:`.signs`), and the sign-corrected patches are stitched by the second-order cone program
-(3.3) (:mod:`.stitching`). Proposition 3.1: on noiseless local coordinates and a connected
+(3.2) and the eigenvector method over Z2 when the lines are not signed (:mod:`.signs`), and
+the sign-corrected patches are stitched by the second-order cone program (3.3)
+(:mod:`.stitching`). Proposition 3.1: on noiseless local coordinates and a connected
 patch graph whose edges are the overlaps of at least two nodes, the stitched locations are
 congruent to the truth.
 
