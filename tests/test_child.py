@@ -64,6 +64,42 @@ def test_ctrl_c_stops_a_child_that_ignores_it(tmp_path):
     assert time.monotonic() - start < 5
 
 
+def _running(pid: int) -> bool:
+    """The process exists and is not a zombie (an orphan is reaped by init, later)."""
+    try:
+        return "zombie" not in Path(f"/proc/{pid}/status").read_text().lower()
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="Linux's parent-death signal")
+def test_a_child_ends_when_its_parent_is_killed(tmp_path):
+    # SIGKILL gives the parent no chance to stop its child, which ignores SIGINT and would
+    # sleep its 60 s through (an orphaned bundle adjustment ran on for 20 minutes).
+    script = tmp_path / "parent.py"
+    script.write_text(textwrap.dedent("""
+        import time
+        from colmap_sdr.colmap.child import run_in_child
+        run_in_child(time.sleep, 60, what="sleeping")
+    """))
+    process = subprocess.Popen([sys.executable, str(script)])
+    deadline = time.monotonic() + 60
+    child = ""
+    while time.monotonic() < deadline and not (child := subprocess.run(
+            ["pgrep", "-P", str(process.pid)], capture_output=True, text=True).stdout.strip()):
+        time.sleep(0.2)
+    assert child, "the child did not start"
+    process.kill()
+    process.wait()
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and _running(int(child)):
+        time.sleep(0.1)
+    alive = _running(int(child))
+    if alive:
+        os.kill(int(child), signal.SIGKILL)
+    assert not alive
+
+
 def write_vocab_tree(path: Path) -> Path:
     index = pycolmap.VisualIndex.create(128, 64)
     options = pycolmap.VisualIndex.BuildOptions()

@@ -122,12 +122,33 @@ def _handle(frame: dict) -> None:
 # the child's side
 
 
+def _die_with_parent(parent_pid: int) -> None:
+    """Have the kernel kill this process when its parent ends (Linux's parent-death signal).
+
+    The child ignores SIGINT and holds SIGTERM until its C++ call returns, and nothing else
+    stops it when its parent is killed (SIGKILL, a benchmark's timeout): measured, an orphaned
+    refinement went on with bundle adjustment at full CPU for 20 minutes. The signal follows
+    the parent's thread that started the child, which outlives it (:func:`started_child`
+    stops the child before its block ends). Elsewhere than on Linux nothing is done.
+    """
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    pr_set_pdeathsig = 1  # <linux/prctl.h>
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, int(signal.SIGKILL), 0, 0, 0)
+    if os.getppid() != parent_pid:
+        os._exit(1)  # the parent ended before the signal was set: nobody waits for us
+
+
 def child_main(folder: str, log_base: str, scratch: str, log_fd: str, log_level: str,
-               preload: str) -> None:
+               preload: str, parent_pid: str) -> None:
     """The child's side: for each request file name read from stdin (until its end), run the
     pickled call in it, pickle its outcome (``(True, result)`` or ``(False, exception)``) next
     to it and say so on the log socket; the modules ``preload`` (comma-separated) are imported
-    the first time no request waits."""
+    the first time no request waits. The child ends with its parent (``parent_pid``)."""
+    _die_with_parent(int(parent_pid))
     sender = _RecordSender(socket.socket(fileno=int(log_fd)))
     root = logging.getLogger()
     root.setLevel(int(log_level))
@@ -253,7 +274,7 @@ class Child:
                 [sys.executable, "-c", _BOOT, str(self._folder), self._log_base or "",
                  "" if scratch is None else str(scratch), str(sender.fileno()),
                  str(logging.getLogger("colmap_sdr").getEffectiveLevel()),
-                 ",".join(self._preload)],
+                 ",".join(self._preload), str(os.getpid())],
                 stdin=subprocess.PIPE, stderr=stderr, pass_fds=(sender.fileno(),),
             )
         self._receiver = receiver
