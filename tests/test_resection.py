@@ -259,3 +259,32 @@ def test_without_the_rule_the_misplaced_camera_stays_wrong(tmp_path):
     assert model.image(victim).num_points3D < 30
     rotation, centre = errors(model, truth)
     assert np.max(rotation) > 5.0
+
+
+def test_the_coarse_adjustment_moves_the_poses_on_the_subset_alone(tmp_path):
+    """Perturbed poses of a noisy synthetic scene go back near the truth on 20 of each image's
+    tracks; those points move with them, the other points stay where they were."""
+    from colmap_sdr.colmap.refine import _bundle_adjustment_options, coarse_adjustment, \
+        positioning_subset
+
+    truth = synthesize_database(tmp_path / "database.db", relative_pose=True,
+                                num_frames=NUM_FRAMES, point2d_stddev_px=0.5)
+    model = pycolmap.Reconstruction(truth)
+    rng = np.random.default_rng(3)
+    for frame_id in model.reg_frame_ids():
+        pose = model.frame(frame_id).rig_from_world
+        turn = pycolmap.Rotation3d(np.deg2rad(1.0) * rng.standard_normal(3))
+        model.frame(frame_id).rig_from_world = pycolmap.Rigid3d(
+            turn * pose.rotation, pose.translation + 0.05 * rng.standard_normal(3))
+    before_rotation, before_centre = errors(model, truth)
+    subset_ids = set(positioning_subset(model, 20).point3D_ids())
+    assert 0 < len(subset_ids) < model.num_points3D()
+    others = {i: model.point3D(i).xyz.copy() for i in model.point3D_ids() if i not in subset_ids}
+    settings = MapperOptions(extract_colors=False).refine_settings()
+    assert coarse_adjustment(model, 20, _bundle_adjustment_options(settings))
+    rotation, centre = errors(model, truth)
+    assert np.median(rotation) < 0.1 * np.median(before_rotation)
+    assert np.median(centre) < 0.1 * np.median(before_centre)
+    for point_id, xyz in others.items():
+        np.testing.assert_array_equal(model.point3D(point_id).xyz, xyz)
+    assert any(np.any(model.point3D(i).xyz != truth.point3D(i).xyz) for i in subset_ids)

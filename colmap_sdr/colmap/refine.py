@@ -91,6 +91,7 @@ class RefineSettings:
     min_image_observed_fraction: float
     initial_max_angle_error_deg: float
     positioning_tracks_per_image: int
+    ba_coarse_tracks_per_image: int
     triangulation: Mapping[str, Any]
     num_threads: int
     extract_colors: bool
@@ -257,6 +258,38 @@ def positioning_subset(reconstruction: pycolmap.Reconstruction, per_image: int) 
     return subset
 
 
+def coarse_adjustment(reconstruction: pycolmap.Reconstruction, per_image: int,
+                      ba_options: pycolmap.BundleAdjustmentOptions) -> bool:
+    """Bundle adjustment of the poses and intrinsics on each image's ``per_image`` longest
+    tracks (:func:`positioning_subset`), in place: the frames, cameras and those points of
+    ``reconstruction`` take the subset's solution; its other points stay where they were, for
+    the next full adjustment.
+
+    A full round costs a Ceres iteration per pass over every observation; far fewer points fix
+    the poses, so most of the way from the SDR poses to the optimum is made on the subset.
+    Returns whether the solution is usable (Ceres's word).
+    """
+    subset = positioning_subset(reconstruction, per_image)
+    config = pycolmap.BundleAdjustmentConfig()
+    for image_id in subset.reg_image_ids():
+        config.add_image(image_id)
+    # As COLMAP's global bundle adjustment: the similarity is fixed by two cameras.
+    config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    with signals_kept():
+        summary = pycolmap.create_default_bundle_adjuster(ba_options, config, subset).solve()
+    logger.info("coarse bundle adjustment: %s", summary.brief_report())
+    if not summary.is_solution_usable():
+        logger.warning("the coarse bundle adjustment failed; the full rounds start without it")
+        return False
+    for frame_id in reconstruction.reg_frame_ids():
+        reconstruction.frame(frame_id).rig_from_world = subset.frame(frame_id).rig_from_world
+    for camera_id in subset.cameras:
+        reconstruction.camera(camera_id).params = subset.camera(camera_id).params
+    for point_id in subset.point3D_ids():
+        reconstruction.point3D(point_id).xyz = subset.point3D(point_id).xyz
+    return True
+
+
 def _triangulate_all(mapper: pycolmap.IncrementalMapper, reconstruction: pycolmap.Reconstruction,
                      triangulator: pycolmap.IncrementalTriangulatorOptions) -> None:
     """Tracks of every registered image, completed and merged."""
@@ -336,6 +369,9 @@ def triangulate_and_refine(
             mapper.begin_reconstruction(reconstruction)
             with timer("triangulation"):
                 _triangulate_all(mapper, reconstruction, first)
+    if options.ba_coarse_tracks_per_image and options.ba_refinements:
+        with timer("bundle_adjustment"):
+            coarse_adjustment(reconstruction, options.ba_coarse_tracks_per_image, ba_options)
     candidates = set(map(int, candidates))
     # Rounds that register images but would exceed ba_refinements: at most this many.
     extra_rounds = options.max_resection_rounds

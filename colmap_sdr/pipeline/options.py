@@ -138,6 +138,9 @@ class MapperOptions(Options):
     # Global positioning (location_fallback "points") solves on each image's longest tracks,
     # this many of them (the union over the images), not on every point; 0: every point.
     positioning_tracks_per_image: int = 100
+    # Before the full rounds, one bundle adjustment of the poses and intrinsics on each
+    # image's longest tracks, this many of them (the union over the images); 0: none.
+    ba_coarse_tracks_per_image: int = 0
     # Overrides of pycolmap.IncrementalTriangulatorOptions (its own names; it rejects unknown
     # keys and wrong types).
     triangulation: dict[str, Any] = field(default_factory=dict)
@@ -165,6 +168,7 @@ class MapperOptions(Options):
         check_number(self, "max_num_models", "ba_max_num_iterations", "ba_max_direct_sparse_images",
                      low=1, integer=True)
         check_number(self, "ba_refinements", "positioning_tracks_per_image", "min_image_observations",
+                     "ba_coarse_tracks_per_image",
                      low=0, integer=True)
         loss = self.ba_loss_function
         if not (isinstance(loss, str) and loss.lower() in LOSS_FUNCTIONS):
