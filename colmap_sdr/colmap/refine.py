@@ -15,6 +15,7 @@ of the pipeline.
 from __future__ import annotations
 
 import contextlib
+import heapq
 import logging
 import sqlite3
 from collections.abc import Callable, Iterable, Mapping
@@ -243,12 +244,18 @@ def positioning_subset(reconstruction: pycolmap.Reconstruction, per_image: int) 
     subset = pycolmap.Reconstruction(reconstruction)
     if per_image <= 0:
         return subset
+    # One pass over the points for their track lengths, then each image's observed points
+    # only: looking every observation's point up and sorting all of an image's points took
+    # 74 s of a 5000-frame model's positioning (10.9 million observations); on a 983-image one
+    # 17.8 s against 7.3 s this way, the same points.
+    lengths = {point_id: point.track.length()
+               for point_id, point in reconstruction.points3D.items()}
     keep: set[int] = set()
     for image_id in reconstruction.reg_image_ids():
-        seen = [point.point3D_id for point in reconstruction.image(image_id).points2D
-                if point.has_point3D()]
-        seen.sort(key=lambda point_id: -reconstruction.point3D(point_id).track.length())
-        keep.update(seen[:per_image])
+        seen = [point.point3D_id
+                for point in reconstruction.image(image_id).get_observation_points2D()]
+        # nlargest is a stable sort's first per_image: ties keep the keypoint order.
+        keep.update(heapq.nlargest(per_image, seen, key=lengths.__getitem__))
     for point_id in list(subset.point3D_ids()):
         if point_id not in keep:
             subset.delete_point3D(point_id)
