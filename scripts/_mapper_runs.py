@@ -64,14 +64,16 @@ def _max_rss_mib() -> float:
 
 
 def run_one(mapper: str, database: str, images: str, output: str, threads: int, queue,
-            log_path: str | None = None, blas_threads: int | None = None) -> None:
+            log_path: str | None = None, blas_threads: int | None = None,
+            ours_options: dict | None = None) -> None:
     """Child process: run one mapper, write its models to ``output/<k>``, report the seconds.
 
     Puts ``("ok", seconds, timings_s, max_rss_mib)`` or ``("failed", one line)`` on ``queue``;
     ``timings_s`` is our mapper's report of seconds per stage (empty for pycolmap's mappers).
     With ``log_path``, the child's stdout and stderr (pycolmap's log included) and Python's
     logging at INFO go to that file. With ``blas_threads``, BLAS runs that many threads in
-    this process (threadpoolctl).
+    this process (threadpoolctl). ``ours_options`` are MapperOptions fields that replace our
+    mapper's defaults.
     """
     if log_path:
         log = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
@@ -91,7 +93,8 @@ def run_one(mapper: str, database: str, images: str, output: str, threads: int, 
             from colmap_sdr.colmap.output import write_models
             from colmap_sdr.pipeline.mapper import run_mapper
             from colmap_sdr.pipeline.options import MapperOptions
-            options = MapperOptions(num_threads=threads, random_seed=0)
+            options = MapperOptions(**{"num_threads": threads, "random_seed": 0,
+                                       **(ours_options or {})})
             start = time.perf_counter()
             result = run_mapper(database, images, options)
             write_models(result.reconstructions, output)
@@ -173,7 +176,8 @@ def stage_seconds_from_log(log_path: Path) -> dict[str, float]:
 
 def run_mapper_on_copy(mapper: str, database: Path, images: Path, work: Path, threads: int, *,
                        timeout_s: float | None = None, measure_memory: bool = False,
-                       log: bool = False, blas_threads: int | None = None) -> MapperRun:
+                       log: bool = False, blas_threads: int | None = None,
+                       ours_options: dict | None = None) -> MapperRun:
     """Run ``mapper`` in a child process on a private copy of ``database``.
 
     Parameters
@@ -193,6 +197,8 @@ def run_mapper_on_copy(mapper: str, database: Path, images: Path, work: Path, th
         Send the child's output and log to ``work/<mapper>/mapper.log``.
     blas_threads : int, optional
         BLAS threads in the child (threadpoolctl); None leaves the default.
+    ours_options : dict, optional
+        MapperOptions fields of our mapper that replace its defaults.
 
     Returns
     -------
@@ -209,7 +215,7 @@ def run_mapper_on_copy(mapper: str, database: Path, images: Path, work: Path, th
     queue = context.Queue()
     child = context.Process(target=run_one, args=(
         mapper, str(folder / "database.db"), str(images), str(output), threads, queue,
-        str(log_path) if log_path else None, blas_threads))
+        str(log_path) if log_path else None, blas_threads, ours_options))
     start = time.perf_counter()
     child.start()
     run = MapperRun()

@@ -30,9 +30,11 @@ Usage, from the repository root (under the shared benchmark lock)::
     flock /tmp/colmap_sdr_bench.lock python scripts/bench_mapper_scale.py --sizes 500 1000 2000
     python scripts/bench_mapper_scale.py --sizes 60 --no_write           # a quick check
     python scripts/bench_mapper_scale.py --sizes 500 --mappers ours --blas_threads 1
+    python scripts/bench_mapper_scale.py --sizes 1000 --mappers ours \
+        --ours_option ba_coarse_tracks_per_image=100      # a variant row beside the default
     python scripts/bench_mapper_scale.py --sizes 500 --reevaluate     # errors from the kept models
 
-Results are kept per (size, mapper) in ``data/scale-results.json``; a run replaces the rows it
+Results are kept per (size, mapper, variant) in ``data/scale-results.json``; a run replaces the rows it
 measured, and the BENCHMARKS.md section "Mapper at scale (issue 13)" is rewritten after every
 run from all rows whose collection is still the cached one (so sizes measured by separate
 invocations share one table, and an interrupted run keeps the rows it finished).
@@ -125,23 +127,24 @@ def cached_collection(size: int, random_seed: int, rebuild: bool) -> tuple[Path,
 
 
 def bench_size(size: int, folder: Path, stamp: str, mapper: str, threads: int, timeout_s: float,
-               blas_threads: int | None, version: str) -> dict:
+               blas_threads: int | None, version: str, ours_options: dict | None = None) -> dict:
     """Run and evaluate one mapper on one cached collection; the result row."""
     import pycolmap
 
     truth = pycolmap.Reconstruction(folder / "truth")
-    row = {"size": size, "mapper": mapper, "blas_threads": blas_threads, "fingerprint": stamp,
+    row = {"size": size, "mapper": mapper, "blas_threads": blas_threads,
+           "ours_options": ours_options or {}, "fingerprint": stamp,
            "num_images": truth.num_images(), "date": datetime.date.today().isoformat(),
            "version": version, "command": command_line(), "threads": threads}
     with tempfile.TemporaryDirectory(prefix=f"bench_scale_{size}_", dir=DATA) as work:
         try:
             run = run_mapper_on_copy(mapper, folder / "database.db", folder / "images", Path(work),
                                      threads, timeout_s=timeout_s, measure_memory=True, log=True,
-                                     blas_threads=blas_threads)
+                                     blas_threads=blas_threads, ours_options=ours_options)
         except Exception as exc:  # noqa: BLE001 - one failed run is a row, not a crash
             return {**row, "failure": one_line(exc)}
         # The log and the largest model are kept beside the collection for a look afterwards.
-        name = mapper + (f"-blas{blas_threads}" if blas_threads else "")
+        name = kept_name(row)
         log = next(Path(work).glob("*/mapper.log"), None)
         if log is not None:
             shutil.copyfile(log, folder / f"{name}.log")
@@ -188,7 +191,7 @@ def reevaluate(sizes: list[int], mappers: list[str]) -> None:
     rows = load_rows()
     for row in rows:
         folder = DATA / f"scale-{row['size']}"
-        name = row["mapper"] + (f"-blas{row['blas_threads']}" if row.get("blas_threads") else "")
+        name = kept_name(row)
         if (row["size"] not in sizes or row["mapper"] not in mappers
                 or not (folder / f"{name}-model").is_dir()):
             continue
@@ -208,9 +211,33 @@ def dominant_stage(timings: dict[str, float]) -> str:
     return f"{name} {stages[name]:.0f} s ({100 * stages[name] / max(total, 1e-9):.0f} %)"
 
 
+def variant(row: dict) -> str:
+    """What a row changed from the defaults: BLAS threads, our mapper's options."""
+    changes = [f"BLAS {row['blas_threads']} thread"] if row.get("blas_threads") else []
+    changes += [f"{key} = {value}" for key, value in sorted(row.get("ours_options", {}).items())]
+    return ", ".join(changes)
+
+
+def kept_name(row: dict) -> str:
+    """The name of a row's log and model kept beside its collection (``<name>.log``)."""
+    return row["mapper"] + (f"-blas{row['blas_threads']}" if row.get("blas_threads") else "") \
+        + "".join(f"-{key}={value}" for key, value in sorted(row.get("ours_options", {}).items()))
+
+
 def label(row: dict) -> str:
     text = MAPPER_LABELS[row["mapper"]]
-    return text + (f" (BLAS {row['blas_threads']} thread)" if row.get("blas_threads") else "")
+    return text + (f" ({variant(row)})" if variant(row) else "")
+
+
+def parse_option(text: str) -> tuple[str, object]:
+    """``KEY=VALUE`` of ``--ours_option``: the value as JSON (numbers, true / false), else text."""
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"{text!r} is not KEY=VALUE")
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        return key, value
 
 
 def gib(mib: float | None) -> str:
@@ -239,7 +266,7 @@ def table_row(row: dict) -> list[object]:
 def log_findings(size: int, row: dict) -> str:
     """What our mapper's kept log says about the cameras it lost: dropped patches of the
     distributed SDR, cameras outside every usable patch, and the left-out reasons."""
-    name = row["mapper"] + (f"-blas{row['blas_threads']}" if row.get("blas_threads") else "")
+    name = kept_name(row)
     log = DATA / f"scale-{size}" / f"{name}.log"
     if row["mapper"] != "ours" or not log.is_file():
         return ""
@@ -274,7 +301,7 @@ def comparisons(rows: list[dict]) -> list[str]:
     """Ours against GLOMAP per size, with the numbers."""
     lines = []
     for size in sorted({r["size"] for r in rows}):
-        by = {r["mapper"]: r for r in rows if r["size"] == size and not r.get("blas_threads")}
+        by = {r["mapper"]: r for r in rows if r["size"] == size and not variant(r)}
         ours, glomap = by.get("ours"), by.get("glomap")
         if not ours or not glomap:
             continue
@@ -293,7 +320,7 @@ def comparisons(rows: list[dict]) -> list[str]:
 
 def report(rows: list[dict], collections: dict[int, dict], pending: list[str]) -> str:
     """The BENCHMARKS.md section body."""
-    rows = sorted(rows, key=lambda r: (r["size"], r["mapper"] != "ours", r.get("blas_threads") or 0))
+    rows = sorted(rows, key=lambda r: (r["size"], r["mapper"] != "ours", variant(r)))
     header = TABLE_HEADER
     stats_header = ["frames", "blocks", "pairs", "verified pairs", "keypoints / image",
                     "partners / image", "verified partners / image", "inliers / pair",
@@ -390,6 +417,10 @@ def main() -> None:
                         help="a mapper run still going after this is stopped and recorded")
     parser.add_argument("--blas_threads", type=int, default=None,
                         help="BLAS threads in our mapper's process (default: the library's)")
+    parser.add_argument("--ours_option", type=parse_option, action="append", default=[],
+                        metavar="KEY=VALUE",
+                        help="a MapperOptions field of our mapper (repeatable); the row is a "
+                             "variant beside the default one")
     parser.add_argument("--random_seed", type=int, default=0, help="of the collections")
     parser.add_argument("--no_write", action="store_true", help="print only, leave BENCHMARKS.md")
     parser.add_argument("--reevaluate", action="store_true",
@@ -411,18 +442,19 @@ def main() -> None:
         folder, cached = cached_collection(size, args.random_seed, args.rebuild and
                                            mapper == args.mappers[0])
         blas = args.blas_threads if mapper == "ours" else None
+        ours_options = dict(args.ours_option) if mapper == "ours" else {}
         print(f"{size}: {mapper} ...", flush=True)
         start = time.perf_counter()
         row = bench_size(size, folder, cached["fingerprint"], mapper, args.num_threads,
-                         args.timeout_s, blas, version)
+                         args.timeout_s, blas, version, ours_options)
         print(f"{size}: {mapper}: {table_row(row)} ({time.perf_counter() - start:.0f} s in all)",
               flush=True)
         if row["mapper"] == "ours" and row.get("timings_s"):
             print(f"{size}: {mapper}: stages {row['timings_s']}", flush=True)
         measured.append(row)
         if not args.no_write:
-            rows = [r for r in load_rows() if (r["size"], r["mapper"], r.get("blas_threads"))
-                    != (size, mapper, blas)] + [row]
+            rows = [r for r in load_rows() if (r["size"], r["mapper"], variant(r))
+                    != (size, mapper, variant(row))] + [row]
             save_rows(rows)
             kept, collections = current_rows(rows)
             pending = [f"{s} {m}" for s, m in todo[k + 1:]]
