@@ -139,7 +139,12 @@ class MapperOptions(Options):
     # this many of them (the union over the images), not on every point; 0: every point.
     positioning_tracks_per_image: int = 100
     # Before the full rounds, one bundle adjustment of the poses and intrinsics on each
-    # image's longest tracks, this many of them (the union over the images); 0: none.
+    # image's longest tracks, this many of them (the union over the images); 0: none, the
+    # default. Measured at 100 (issue 13): dino 118 s against 126 s, the same accuracy; on the
+    # 1000-frame synthetic street the coarse solve took 30 s but the first full round after
+    # it 310 s against 166 s without it (the other points, left where the SDR poses put them,
+    # cost the full round more iterations): bundle adjustment 691 s against 617 s, and the
+    # model bent otherwise (30.5 against 9.41 m median, 87 against 60 cameras within 0.1 m).
     ba_coarse_tracks_per_image: int = 0
     # Overrides of pycolmap.IncrementalTriangulatorOptions (its own names; it rejects unknown
     # keys and wrong types).
