@@ -264,8 +264,8 @@ def test_without_the_rule_the_misplaced_camera_stays_wrong(tmp_path):
 def test_the_coarse_adjustment_moves_the_poses_on_the_subset_alone(tmp_path):
     """Perturbed poses of a noisy synthetic scene go back near the truth on 20 of each image's
     tracks; those points move with them, the other points stay where they were."""
-    from colmap_sdr.colmap.refine import _bundle_adjustment_options, coarse_adjustment, \
-        positioning_subset
+    from colmap_sdr.colmap.positioning import coarse_adjustment, positioning_subset
+    from colmap_sdr.colmap.refine import _bundle_adjustment_options
 
     truth = synthesize_database(tmp_path / "database.db", relative_pose=True,
                                 num_frames=NUM_FRAMES, point2d_stddev_px=0.5)

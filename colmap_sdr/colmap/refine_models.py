@@ -19,13 +19,13 @@ import numpy as np
 import pycolmap
 
 from ..core.timing import StageTimer
+from .positioning import pose_graph
 from .refine import (
     RefineSettings,
     Timer,
     untimed,
     extract_colors,
     load_database_cache,
-    pose_graph,
     posed_reconstruction,
     triangulate_and_refine,
 )

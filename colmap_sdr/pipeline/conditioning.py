@@ -8,7 +8,7 @@ for a solve that ended at its iteration limit, PARTIAL (distributed: patches los
 failed certificate, and for centres that fit their lines poorly even at a certified optimum
 (noisy or outlier lines, as on untextured dino: the optimum of (2.6) is then too rough a start
 for bundle adjustment, which converged to a wrong model from it). Such a model's centres are solved again from the points before bundle
-adjustment (:func:`colmap_sdr.colmap.refine.position_with_points`).
+adjustment (:func:`colmap_sdr.colmap.positioning.position_with_points`).
 """
 
 from __future__ import annotations
