@@ -426,6 +426,13 @@ def main() -> None:
     parser.add_argument("--reevaluate", action="store_true",
                         help="only recompute the errors of the stored rows from the kept models")
     args = parser.parse_args()
+    if args.ours_option:
+        # A misspelt option fails here, not in the mapper's child after the collection is built.
+        from colmap_sdr.pipeline.options import MapperOptions
+        try:
+            MapperOptions(**dict(args.ours_option))
+        except (TypeError, ValueError) as exc:
+            parser.error(f"--ours_option: {exc}")
     if args.reevaluate:
         reevaluate(args.sizes, args.mappers)
         kept, collections = current_rows(load_rows())

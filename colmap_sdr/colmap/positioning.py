@@ -95,7 +95,7 @@ def positioning_subset(reconstruction: pycolmap.Reconstruction, per_image: int) 
     for point_id in list(subset.point3D_ids()):
         if point_id not in keep:
             subset.delete_point3D(point_id)
-    logger.info("positioning on %d of %d points (%d observations of %d)", subset.num_points3D(),
+    logger.info("longest tracks: %d of %d points (%d observations of %d)", subset.num_points3D(),
                 reconstruction.num_points3D(), subset.compute_num_observations(),
                 reconstruction.compute_num_observations())
     return subset
