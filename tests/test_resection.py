@@ -261,30 +261,80 @@ def test_without_the_rule_the_misplaced_camera_stays_wrong(tmp_path):
     assert np.max(rotation) > 5.0
 
 
-def test_the_coarse_adjustment_moves_the_poses_on_the_subset_alone(tmp_path):
-    """Perturbed poses of a noisy synthetic scene go back near the truth on 20 of each image's
-    tracks; those points move with them, the other points stay where they were."""
-    from colmap_sdr.colmap.positioning import coarse_adjustment, positioning_subset
-    from colmap_sdr.colmap.refine import _bundle_adjustment_options
+def _perturbed_posed_model(tmp_path):
+    """A noisy synthetic scene's cache and its model with every pose turned by about 1 deg
+    and moved by 0.05 (the scene is a few units across), no points yet."""
+    from colmap_sdr.colmap.refine import load_database_cache, posed_reconstruction
 
-    truth = synthesize_database(tmp_path / "database.db", relative_pose=True,
-                                num_frames=NUM_FRAMES, point2d_stddev_px=0.5)
-    model = pycolmap.Reconstruction(truth)
+    path = tmp_path / "database.db"
+    truth = synthesize_database(path, relative_pose=True, num_frames=NUM_FRAMES,
+                                point2d_stddev_px=0.5)
+    ids = np.array(sorted(truth.reg_image_ids()))
     rng = np.random.default_rng(3)
-    for frame_id in model.reg_frame_ids():
-        pose = model.frame(frame_id).rig_from_world
+    rotations, centres = [], []
+    for i in ids:
+        pose = truth.image(int(i)).cam_from_world()
         turn = pycolmap.Rotation3d(np.deg2rad(1.0) * rng.standard_normal(3))
-        model.frame(frame_id).rig_from_world = pycolmap.Rigid3d(
-            turn * pose.rotation, pose.translation + 0.05 * rng.standard_normal(3))
-    before_rotation, before_centre = errors(model, truth)
-    subset_ids = set(positioning_subset(model, 20).point3D_ids())
-    assert 0 < len(subset_ids) < model.num_points3D()
-    others = {i: model.point3D(i).xyz.copy() for i in model.point3D_ids() if i not in subset_ids}
+        rotations.append((turn * pose.rotation).matrix())
+        centres.append(truth.image(int(i)).projection_center() + 0.05 * rng.standard_normal(3))
+    pairs = np.array([(a, b) for k, a in enumerate(ids) for b in ids[k + 1:]])
+    cache = load_database_cache(path, pairs, {truth.image(int(i)).name for i in ids})
+    return cache, posed_reconstruction(cache, ids, np.stack(rotations), np.stack(centres)), truth
+
+
+def test_the_capped_rounds_move_the_poses_on_the_subset_alone(tmp_path):
+    """Rounds on 20 of each image's tracks take perturbed poses back near the truth; the
+    model's own points are left where they were (the caller triangulates them again)."""
+    from colmap_sdr.colmap.positioning import capped_adjustment, positioning_subset
+    from colmap_sdr.colmap.refine import _bundle_adjustment_options, _mapper_options
+
+    cache, model, truth = _perturbed_posed_model(tmp_path)
     settings = MapperOptions(extract_colors=False).refine_settings()
-    assert coarse_adjustment(model, 20, _bundle_adjustment_options(settings))
+    mapper = pycolmap.IncrementalMapper(cache)
+    mapper.begin_reconstruction(model)
+    loose = settings.triangulator_options(create_max_angle_error=4.0,
+                                          continue_max_angle_error=4.0)
+    for image_id in model.reg_image_ids():
+        mapper.triangulate_image(loose, image_id)
+    before_rotation, before_centre = errors(model, truth)
+    subset = positioning_subset(model, 20)
+    assert 0 < subset.num_points3D() < model.num_points3D()
+    points = {i: model.point3D(i).xyz.copy() for i in model.point3D_ids()}
+    rounds = capped_adjustment(model, subset, cache, rounds=5, max_change=0.0005,
+                               mapper_options=_mapper_options(settings),
+                               ba_options=_bundle_adjustment_options(settings))
+    mapper.end_reconstruction(False)
+    assert 1 <= rounds <= 5
     rotation, centre = errors(model, truth)
     assert np.median(rotation) < 0.1 * np.median(before_rotation)
     assert np.median(centre) < 0.1 * np.median(before_centre)
-    for point_id, xyz in others.items():
+    assert set(model.point3D_ids()) == set(points)
+    for point_id, xyz in points.items():
         np.testing.assert_array_equal(model.point3D(point_id).xyz, xyz)
-    assert any(np.any(model.point3D(i).xyz != truth.point3D(i).xyz) for i in subset_ids)
+
+
+def test_the_capped_rounds_then_the_full_ones_refine_as_the_full_rounds_alone(tmp_path, caplog):
+    """triangulate_and_refine with ba_tracks_per_image: the capped rounds run, every track is
+    triangulated again, and the refined model is as close to the truth as without them."""
+    from colmap_sdr.colmap.refine import triangulate_and_refine
+
+    results = {}
+    for per_image in (0, 20):
+        folder = tmp_path / str(per_image)
+        folder.mkdir()
+        cache, model, truth = _perturbed_posed_model(folder)
+        settings = MapperOptions(extract_colors=False,
+                                 ba_tracks_per_image=per_image).refine_settings()
+        caplog.clear()
+        with caplog.at_level("INFO", logger="colmap_sdr"):
+            triangulate_and_refine(cache, model, settings)
+        capped = [r for r in caplog.records if "capped bundle adjustment round" in r.message]
+        assert bool(capped) == bool(per_image)
+        assert model.num_reg_images() == NUM_FRAMES
+        results[per_image] = (errors(model, truth), model.compute_num_observations())
+    (rotation, centre), observations = results[20]
+    (rotation_full, centre_full), observations_full = results[0]
+    assert np.max(rotation) < 0.05 and np.max(centre) < 0.01
+    assert np.median(centre) < 1.5 * np.median(centre_full) + 1e-4
+    # Every track, not the subset: about as many observations as the full rounds keep.
+    assert observations > 0.95 * observations_full

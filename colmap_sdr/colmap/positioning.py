@@ -1,7 +1,7 @@
 """Camera centres again from the tracks, and bundle adjustment on a subset of them: GLOMAP's
 global positioning for location problems the SDR leaves ill-posed or unfinished
 (:func:`position_with_points`), on each image's longest tracks (:func:`positioning_subset`),
-and a bundle adjustment of the poses on those tracks alone (:func:`coarse_adjustment`).
+and rounds of bundle adjustment of the poses on those tracks alone (:func:`capped_adjustment`).
 
 Used by :func:`colmap_sdr.colmap.refine.triangulate_and_refine`; the options are its
 :class:`~colmap_sdr.colmap.refine.RefineSettings`.
@@ -40,16 +40,23 @@ def pose_graph(image_pairs: np.ndarray, rotations: np.ndarray, translations: np.
 def position_with_points(
     reconstruction: pycolmap.Reconstruction, graph: pycolmap.PoseGraph, options: RefineSettings,
     *, from_model: bool = False,
-) -> bool:
+) -> pycolmap.Reconstruction | None:
     """Camera centres and points again from the model's tracks, the rotations held: GLOMAP's
     global positioning (``pycolmap.run_global_positioning``, point-to-camera directions with a
     robust loss), from random positions and points or, ``from_model``, from the model's.
+    The frames of ``reconstruction`` take the solved poses; its points are left as they were.
 
     Directions between cameras alone leave the spacing along a line of nearly collinear
     centres (forward motion) unobserved; the points' directions from each camera fix it. There
     the SDR centres are no start (random ones, as GLOMAP does). Centres in general position
     from an unfinished solve are close: from them the solve needs far fewer iterations (Ceres
     iterations cost seconds each at hundreds of thousands of observations).
+
+    Returns
+    -------
+    pycolmap.Reconstruction or None
+        The solved subset (:func:`positioning_subset`: its poses and points), or None when the
+        solve failed and ``reconstruction`` was left as it was.
     """
     subset = positioning_subset(reconstruction, options.positioning_tracks_per_image)
     positioner = pycolmap.GlobalPositionerOptions()
@@ -62,10 +69,10 @@ def position_with_points(
         solved = pycolmap.run_global_positioning(positioner, graph, subset)
     if not solved:
         logger.warning("global positioning from the points failed; the SDR centres are kept")
-        return False
+        return None
     for frame_id in reconstruction.reg_frame_ids():
         reconstruction.frame(frame_id).rig_from_world = subset.frame(frame_id).rig_from_world
-    return True
+    return subset
 
 
 def positioning_subset(reconstruction: pycolmap.Reconstruction, per_image: int) -> pycolmap.Reconstruction:
@@ -101,33 +108,52 @@ def positioning_subset(reconstruction: pycolmap.Reconstruction, per_image: int) 
     return subset
 
 
-def coarse_adjustment(reconstruction: pycolmap.Reconstruction, per_image: int,
-                      ba_options: pycolmap.BundleAdjustmentOptions) -> bool:
-    """Bundle adjustment of the poses and intrinsics on each image's ``per_image`` longest
-    tracks (:func:`positioning_subset`), in place: the frames, cameras and those points of
-    ``reconstruction`` take the subset's solution; its other points stay where they were, for
-    the next full adjustment.
+def capped_adjustment(
+    reconstruction: pycolmap.Reconstruction, subset: pycolmap.Reconstruction,
+    cache: pycolmap.DatabaseCache, *, rounds: int, max_change: float,
+    mapper_options: pycolmap.IncrementalMapperOptions,
+    ba_options: pycolmap.BundleAdjustmentOptions,
+) -> int:
+    """Rounds of bundle adjustment and filtering on ``subset`` (a copy of ``reconstruction``
+    with each image's longest tracks, :func:`positioning_subset`), then its poses and
+    intrinsics copied to ``reconstruction``, whose points are left as they were (stale: the
+    caller triangulates them again).
 
-    A full round costs a Ceres iteration per pass over every observation; far fewer points fix
-    the poses, so most of the way from the SDR poses to the optimum is made on the subset.
-    Returns whether the solution is usable (Ceres's word).
+    COLMAP's global mapper runs its bundle adjustment rounds on a capped set of tracks and
+    triangulates every track once, after them: a Ceres iteration costs a pass over every
+    observation, and far fewer points fix the poses. The rounds stop once one filtered fewer
+    than ``max_change`` of the subset's observations, after at most ``rounds``.
+
+    Returns
+    -------
+    int
+        The rounds run; 0 when the first did not give a usable solution (``reconstruction``
+        is then untouched).
     """
-    subset = positioning_subset(reconstruction, per_image)
-    config = pycolmap.BundleAdjustmentConfig()
-    for image_id in subset.reg_image_ids():
-        config.add_image(image_id)
-    # As COLMAP's global bundle adjustment: the similarity is fixed by two cameras.
-    config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
-    with signals_kept():
-        summary = pycolmap.create_default_bundle_adjuster(ba_options, config, subset).solve()
-    logger.info("coarse bundle adjustment: %s", summary.brief_report())
-    if not summary.is_solution_usable():
-        logger.warning("the coarse bundle adjustment failed; the full rounds start without it")
-        return False
+    mapper = pycolmap.IncrementalMapper(cache)
+    mapper.begin_reconstruction(subset)
+    done = 0
+    for index in range(rounds):
+        before = subset.compute_num_observations()
+        with signals_kept():
+            usable = mapper.adjust_global_bundle(mapper_options, ba_options)
+        if not usable and not index:
+            break
+        done += 1
+        subset.normalize()
+        filtered = mapper.filter_points(mapper_options)
+        logger.info("capped bundle adjustment round %d: %d points, %d observations (%d "
+                    "filtered), mean error %.3f px", done, subset.num_points3D(),
+                    subset.compute_num_observations(), filtered,
+                    subset.compute_mean_reprojection_error())
+        if not usable or filtered < max_change * before:
+            break
+    mapper.end_reconstruction(False)
+    if not done:
+        logger.warning("the capped bundle adjustment failed; the full rounds start without it")
+        return 0
     for frame_id in reconstruction.reg_frame_ids():
         reconstruction.frame(frame_id).rig_from_world = subset.frame(frame_id).rig_from_world
     for camera_id in subset.cameras:
         reconstruction.camera(camera_id).params = subset.camera(camera_id).params
-    for point_id in subset.point3D_ids():
-        reconstruction.point3D(point_id).xyz = subset.point3D(point_id).xyz
-    return True
+    return done

@@ -28,7 +28,7 @@ from tqdm import tqdm
 
 from .child import signals_kept
 from .database import copy_database, scratch_directory
-from .positioning import coarse_adjustment, position_with_points
+from .positioning import capped_adjustment, position_with_points, positioning_subset
 from .resection import deregister_weak_frames, register_by_resection
 
 logger = logging.getLogger(__name__)
@@ -92,7 +92,7 @@ class RefineSettings:
     min_image_observed_fraction: float
     initial_max_angle_error_deg: float
     positioning_tracks_per_image: int
-    ba_coarse_tracks_per_image: int
+    ba_tracks_per_image: int
     triangulation: Mapping[str, Any]
     num_threads: int
     extract_colors: bool
@@ -229,6 +229,11 @@ def triangulate_and_refine(
     with ``reposition_from_model``), for location problems the SDR leaves ill-posed or
     unfinished.
 
+    With ``ba_tracks_per_image``, rounds of bundle adjustment on each image's longest tracks
+    come first (:func:`~.positioning.capped_adjustment`, on the positioning's subset when
+    there was one of that size), then every track is triangulated again from their poses and
+    the full rounds follow.
+
     ``timer(name)`` wraps the "triangulation", "positioning", "bundle_adjustment" and
     "resection" steps. With
     ``options.random_seed`` (not -1) every RANSAC is seeded (the triangulator's and mapper's
@@ -253,23 +258,33 @@ def triangulate_and_refine(
     )
     with timer("triangulation"):
         _triangulate_all(mapper, reconstruction, first)
+    subset = None  # the points fixing the poses before the full rounds
     if reposition is not None:
         with timer("positioning"):
-            repositioned = position_with_points(reconstruction, reposition, options,
-                                                from_model=reposition_from_model)
-        if repositioned:
-            # The cameras moved (the points solved with them were a subset): the tracks are
-            # triangulated again from the new poses, by a fresh mapper on the cleared model.
-            mapper.end_reconstruction(False)
-            for point_id in list(reconstruction.point3D_ids()):
-                reconstruction.delete_point3D(point_id)
-            mapper = pycolmap.IncrementalMapper(cache)
-            mapper.begin_reconstruction(reconstruction)
-            with timer("triangulation"):
-                _triangulate_all(mapper, reconstruction, first)
-    if options.ba_coarse_tracks_per_image and options.ba_refinements:
+            subset = position_with_points(reconstruction, reposition, options,
+                                          from_model=reposition_from_model)
+    # The tracks to triangulate again, from the new poses, before the full rounds: the loose
+    # thresholds while the poses are not yet adjusted.
+    again = first if subset is not None else None
+    if options.ba_tracks_per_image and options.ba_refinements:
+        if subset is None or options.ba_tracks_per_image != options.positioning_tracks_per_image:
+            subset = positioning_subset(reconstruction, options.ba_tracks_per_image)
         with timer("bundle_adjustment"):
-            coarse_adjustment(reconstruction, options.ba_coarse_tracks_per_image, ba_options)
+            if capped_adjustment(reconstruction, subset, cache,
+                                 rounds=options.ba_refinements,
+                                 max_change=options.ba_max_refinement_change,
+                                 mapper_options=mapper_options, ba_options=ba_options):
+                again = triangulator
+    if again is not None:
+        # The cameras moved (the points solved with them were a subset): the tracks are
+        # triangulated again from the new poses, by a fresh mapper on the cleared model.
+        mapper.end_reconstruction(False)
+        for point_id in list(reconstruction.point3D_ids()):
+            reconstruction.delete_point3D(point_id)
+        mapper = pycolmap.IncrementalMapper(cache)
+        mapper.begin_reconstruction(reconstruction)
+        with timer("triangulation"):
+            _triangulate_all(mapper, reconstruction, again)
     candidates = set(map(int, candidates))
     # Rounds that register images but would exceed ba_refinements: at most this many.
     extra_rounds = options.max_resection_rounds

@@ -138,14 +138,11 @@ class MapperOptions(Options):
     # Global positioning (location_fallback "points") solves on each image's longest tracks,
     # this many of them (the union over the images), not on every point; 0: every point.
     positioning_tracks_per_image: int = 100
-    # Before the full rounds, one bundle adjustment of the poses and intrinsics on each
-    # image's longest tracks, this many of them (the union over the images); 0: none, the
-    # default. Measured at 100 (issue 13): dino 118 s against 126 s, the same accuracy; on the
-    # 1000-frame synthetic street the coarse solve took 30 s but the first full round after
-    # it 310 s against 166 s without it (the other points, left where the SDR poses put them,
-    # cost the full round more iterations): bundle adjustment 691 s against 617 s, and the
-    # model bent otherwise (30.5 against 9.41 m median, 87 against 60 cameras within 0.1 m).
-    ba_coarse_tracks_per_image: int = 0
+    # Before the full rounds, up to ba_refinements rounds of bundle adjustment and filtering
+    # on each image's longest tracks, this many of them (the union over the images), then
+    # every track triangulated again from those poses (as COLMAP's global mapper caps its
+    # tracks); 0: none.
+    ba_tracks_per_image: int = 0
     # Overrides of pycolmap.IncrementalTriangulatorOptions (its own names; it rejects unknown
     # keys and wrong types).
     triangulation: dict[str, Any] = field(default_factory=dict)
@@ -173,7 +170,7 @@ class MapperOptions(Options):
         check_number(self, "max_num_models", "ba_max_num_iterations", "ba_max_direct_sparse_images",
                      low=1, integer=True)
         check_number(self, "ba_refinements", "positioning_tracks_per_image", "min_image_observations",
-                     "ba_coarse_tracks_per_image",
+                     "ba_tracks_per_image",
                      low=0, integer=True)
         loss = self.ba_loss_function
         if not (isinstance(loss, str) and loss.lower() in LOSS_FUNCTIONS):

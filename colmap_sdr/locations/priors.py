@@ -1,0 +1,365 @@
+"""Camera locations from lines and absolute position priors (GPS): the SDR (2.6) with prior
+terms, in a metric frame.
+
+Problem. The lines give unit directions gamma_ij along t_i - t_j in the rotations' frame; the
+priors give positions p_k with covariances S_k, in a local metric frame (ENU for WGS84 priors,
+:mod:`colmap_sdr.colmap.priors`). The two frames differ by a rotation R (the rotation
+averaging fixes its frame only up to one), so the lines read R gamma_ij in the priors' frame.
+For a fixed R the estimate is
+
+    min_t  sum_ij w_ij |Q_ij (t_i - t_j)|^2 + sum_k (t_k - p_k)^T W_k (t_k - p_k),
+
+with Q_ij = I - (R gamma_ij)(R gamma_ij)^T as in (2.4), W_k = omega_k S_k^-1 (the prior
+covariance; an isotropic ``prior_stddev_m`` where a prior has none or the covariances are not
+trusted), and w_ij = omega_ij / (sigma^2 b_ij^2): |Q_ij (t_i - t_j)| is the distance of t_i from
+the line through t_j, about b_ij sigma for a line sigma off at baseline b_ij, so this weight
+makes the line term the squared angle in units of ``line_stddev_deg``. omega are robust
+(Cauchy) weights, b_ij the baselines of the current estimate.
+
+The relaxation. Lift t to X = [t; 1][t; 1]^T as (2.6) lifts t to G = t t^T: the cost is
+<C, X> with C = [[A, -b], [-b^T, c]], A = L_w + W (L_w the weighted L of (2.4), W the block
+diagonal of the W_k), b = (W_k p_k)_k, c = sum_k p_k^T W_k p_k, and the SDR is
+
+    min <C, X>  subject to  X >= 0 (PSD),  X_{dn+1, dn+1} = 1.
+
+The priors fix the translation and the scale that (2.6) fixes by Tr(L_ij G) >= 1, so those
+constraints go. C is PSD (a sum of squares), and for any feasible X with last column [x; 1],
+X - [x; 1][x; 1]^T is PSD (Schur complement) with its last row and column zero, so
+<C, X> >= [x; 1]^T C [x; 1]: the relaxation is tight, its minimiser has rank one, and it is the
+solution of the sparse linear system A t = b, which is solved instead of the SDP. A is
+positive definite once the priors fix every translation and scale the lines leave free (two
+distinct priors on a parallel rigid graph; on a collinear set of centres, as a straight road,
+one prior per camera pins the spacing the lines cannot).
+
+R is found first from the centres of the lines-only solve (the SDR), by a robust similarity
+to the priors (:func:`colmap_sdr.colmap.priors.align_to_priors`), then refined between solves by Procrustes on the signed
+lines (the sign each line has in the current estimate). Robustness: Cauchy weights omega on the
+priors' Mahalanobis residuals and on the lines' angles (IRLS); then the priors farther than the
+outlier test allows (chi-square on the covariance, or ``max_prior_error_m``) are rejected and
+the estimate is solved again without them.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from ..core.options import Options, check_bool, check_number, check_positive
+from ..core.status import Status
+
+logger = logging.getLogger(__name__)
+
+# A is taken as singular when a pivot of its LU factors is this small beside the largest.
+SINGULAR_PIVOT_RATIO = 1e-10
+# The IRLS stops when no centre moved by more than this fraction of the largest coordinate.
+STOP_CHANGE = 1e-5
+# R is refined after this many first solves only, then held: the alternation converges
+# linearly, slowly where R is weakly fixed (about the axis of a nearly straight path).
+ROTATION_REFINEMENTS = 10
+# The Cauchy scales of the IRLS: on a prior's squared Mahalanobis residual (the chi-square
+# 95 % quantile at 3 degrees of freedom, as COLMAP's prior position loss) and on a line's
+# squared angle in line_stddev_deg units (3 sigma).
+PRIOR_CAUCHY_SCALE = 7.815
+LINE_CAUCHY_SCALE = 9.0
+
+
+@dataclass(frozen=True)
+class PositionPriors:
+    """Absolute positions of some nodes: ``nodes`` (k,) distinct node indices, ``positions``
+    (k, 3) in a metric frame, ``covariances`` (k, 3, 3), NaN where a prior has none."""
+
+    nodes: np.ndarray
+    positions: np.ndarray
+    covariances: np.ndarray
+
+    def __post_init__(self) -> None:
+        nodes = np.asarray(self.nodes, dtype=np.int64).reshape(-1)
+        positions = np.asarray(self.positions, dtype=np.float64).reshape(-1, 3)
+        k = nodes.size
+        covariances = np.asarray(self.covariances, dtype=np.float64)
+        if covariances.size == 0 and k:
+            covariances = np.full((k, 3, 3), np.nan)
+        covariances = covariances.reshape(-1, 3, 3)
+        if positions.shape[0] != k or covariances.shape[0] != k:
+            raise ValueError(f"{k} prior node(s) but {positions.shape[0]} position(s) and "
+                             f"{covariances.shape[0]} covariance(s)")
+        if np.unique(nodes).size != k:
+            raise ValueError("a node has more than one position prior")
+        bad = np.flatnonzero(~np.all(np.isfinite(positions), axis=1))
+        if bad.size:
+            raise ValueError(f"the position prior of node {nodes[bad[0]]} is not finite "
+                             f"({bad.size} such prior(s))")
+        for index in np.flatnonzero(np.all(np.isfinite(covariances), axis=(1, 2))):
+            if not _is_positive_definite(covariances[index]):
+                raise ValueError(f"the position covariance of node {nodes[index]} is not "
+                                 "symmetric positive definite")
+        object.__setattr__(self, "nodes", nodes)
+        object.__setattr__(self, "positions", positions)
+        object.__setattr__(self, "covariances", covariances)
+
+    @property
+    def num_priors(self) -> int:
+        return int(self.nodes.size)
+
+
+def _is_positive_definite(matrix: np.ndarray) -> bool:
+    if not np.allclose(matrix, matrix.T, rtol=1e-9, atol=1e-12 * np.abs(matrix).max()):
+        return False
+    try:
+        np.linalg.cholesky(matrix)
+    except np.linalg.LinAlgError:
+        return False
+    return True
+
+
+@dataclass(frozen=True, kw_only=True)
+class PriorLocationOptions(Options):
+    """How the priors enter the location solve (``[mapper.priors]``)."""
+
+    # Weight each prior by the inverse of its covariance; False, or where a prior has none:
+    # an isotropic standard deviation of prior_stddev_m.
+    use_covariances: bool = True
+    prior_stddev_m: float = 3.0
+    # The lines' angular standard deviation: the weight of a line against the priors.
+    line_stddev_deg: float = 1.0
+    # A prior is rejected when its squared Mahalanobis residual exceeds max_prior_chi2
+    # (3 degrees of freedom; 16.27 is the 99.9 % quantile) or it is farther than
+    # max_prior_error_m from its solved centre (0: no test in metres).
+    max_prior_chi2: float = 16.27
+    max_prior_error_m: float = 0.0
+    # Robust IRLS iterations (the weights and the baselines), then the rotation refinements.
+    max_iterations: int = 50
+    robust: bool = True
+
+    def __post_init__(self) -> None:
+        check_bool(self, "use_covariances", "robust")
+        check_positive(self, "prior_stddev_m", "line_stddev_deg", "max_prior_chi2")
+        check_number(self, "max_prior_error_m", low=0)
+        check_number(self, "max_iterations", integer=True, low=1)
+
+
+@dataclass
+class PriorLocationResult:
+    """The metric centres (n, 3) in the priors' frame; ``rotation`` takes the lines' (the
+    rotations') frame to it; per prior its residual (metres) and whether it was rejected."""
+
+    locations: np.ndarray
+    rotation: np.ndarray
+    status: Status
+    residuals_m: np.ndarray
+    rejected: np.ndarray
+    iterations: int
+    message: str = ""
+    line_residuals_deg: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    @property
+    def num_rejected(self) -> int:
+        return int(np.count_nonzero(self.rejected))
+
+
+def prior_weights(priors: PositionPriors, options: PriorLocationOptions) -> np.ndarray:
+    """W_k (k, 3, 3): the inverse covariances, or the isotropic fallback."""
+    fallback = np.eye(3) / options.prior_stddev_m ** 2
+    weights = np.repeat(fallback[None], priors.num_priors, axis=0)
+    if options.use_covariances:
+        has = np.all(np.isfinite(priors.covariances), axis=(1, 2))
+        if np.any(has):
+            weights[has] = np.linalg.inv(priors.covariances[has])
+    return weights
+
+
+def _cauchy(squared: np.ndarray, scale: float) -> np.ndarray:
+    return 1.0 / (1.0 + squared / scale)
+
+
+def _system(num_nodes: int, edges: np.ndarray, directions: np.ndarray, line_weights: np.ndarray,
+            priors: PositionPriors, weights: np.ndarray) -> tuple[sp.csc_matrix, np.ndarray]:
+    """A and b of A t = b (module docstring), t flattened node-major (3n,)."""
+    q = np.eye(3)[None] - directions[:, :, None] * directions[:, None, :]
+    blocks = line_weights[:, None, None] * q
+    i, j = edges[:, 0], edges[:, 1]
+    rows, cols, vals = [], [], []
+    offsets = np.arange(3)
+    for a, b, sign in ((i, i, 1.0), (j, j, 1.0), (i, j, -1.0), (j, i, -1.0)):
+        r = (3 * a)[:, None, None] + offsets[None, :, None]
+        c = (3 * b)[:, None, None] + offsets[None, None, :]
+        rows.append(np.broadcast_to(r, blocks.shape).ravel())
+        cols.append(np.broadcast_to(c, blocks.shape).ravel())
+        vals.append((sign * blocks).ravel())
+    k = priors.nodes
+    r = (3 * k)[:, None, None] + offsets[None, :, None]
+    c = (3 * k)[:, None, None] + offsets[None, None, :]
+    rows.append(np.broadcast_to(r, weights.shape).ravel())
+    cols.append(np.broadcast_to(c, weights.shape).ravel())
+    vals.append(weights.ravel())
+    dim = 3 * num_nodes
+    matrix = sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                           shape=(dim, dim))
+    rhs = np.zeros(dim)
+    np.add.at(rhs.reshape(-1, 3), k, np.einsum("kab,kb->ka", weights, priors.positions))
+    return matrix, rhs
+
+
+def _solve(matrix: sp.csc_matrix, rhs: np.ndarray) -> np.ndarray | None:
+    """t of A t = b, or None where A is singular to round-off (a direction neither the lines
+    nor the priors fix: its pivot vanishes beside the others)."""
+    try:
+        factor = spla.splu(matrix)
+    except RuntimeError:  # exactly singular
+        return None
+    pivots = np.abs(factor.U.diagonal())
+    if pivots.min() <= SINGULAR_PIVOT_RATIO * pivots.max():
+        return None
+    t = factor.solve(rhs)
+    return t if np.all(np.isfinite(t)) else None
+
+
+def _line_angles(edges: np.ndarray, directions: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Angle (rad) between each line and its current centres, sign ignored."""
+    d = t[edges[:, 0]] - t[edges[:, 1]]
+    norms = np.maximum(np.linalg.norm(d, axis=1), 1e-300)
+    cos = np.abs(np.einsum("ma,ma->m", d, directions)) / norms
+    return np.arccos(np.clip(cos, 0.0, 1.0))
+
+
+def _procrustes(source: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """The rotation R minimising |target - source R^T| (rows are points)."""
+    u, _, vt = np.linalg.svd(target.T @ source)
+    return u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt
+
+
+def _refine_rotation(edges: np.ndarray, directions: np.ndarray, t: np.ndarray,
+                     weights: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+    """Procrustes of the lines (signed as in t) onto the centres' differences."""
+    d = t[edges[:, 0]] - t[edges[:, 1]]
+    rotated = directions @ rotation.T
+    signs = np.sign(np.einsum("ma,ma->m", d, rotated))
+    signs[signs == 0] = 1.0
+    norms = np.maximum(np.linalg.norm(d, axis=1), 1e-300)
+    return _procrustes(signs[:, None] * directions * np.sqrt(weights)[:, None],
+                       d / norms[:, None] * np.sqrt(weights)[:, None])
+
+
+def locate_with_priors(
+    num_nodes: int, edges: np.ndarray, directions: np.ndarray, priors: PositionPriors,
+    options: PriorLocationOptions, *, rotation: np.ndarray | None = None,
+    start: np.ndarray | None = None, start_inliers: np.ndarray | None = None,
+) -> PriorLocationResult:
+    """Metric centres from the lines (edges (m, 2) of nodes 0..n-1, unit directions (m, 3) in
+    the rotations' frame) and the priors (module docstring).
+
+    Parameters
+    ----------
+    rotation : ndarray
+        R (3, 3), lines' frame to priors' frame (refined here); needed unless there are no
+        lines. :func:`colmap_sdr.colmap.priors.align_to_priors` finds it from the lines-only
+        centres.
+    start : ndarray, optional
+        Centres (n, 3) in the priors' frame to take the first baselines from (the lines-only
+        centres moved there); without them the first solve weighs every line alike.
+    start_inliers : ndarray, optional
+        Per prior (k,), False for those the start found far off: they begin at weight 0
+        (unless most are, when the start is not to be trusted: a straight road's).
+
+    Returns
+    -------
+    PriorLocationResult
+        ``status`` SOLVED; MAX_ITERATIONS when the IRLS had not settled; NUMERICAL_ERROR when
+        the lines and the priors left the centres undetermined (too few or coincident priors)
+        or no frame rotation was found: ``locations`` is then NaN.
+    """
+    edges = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    directions = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
+    directions = directions / np.linalg.norm(directions, axis=1, keepdims=True)
+    k = priors.num_priors
+    nowhere = np.full((num_nodes, 3), np.nan)
+
+    def failed(message: str) -> PriorLocationResult:
+        logger.warning("locations with priors: %s", message)
+        return PriorLocationResult(nowhere, np.eye(3), Status.NUMERICAL_ERROR,
+                                   np.full(k, np.nan), np.zeros(k, dtype=bool), 0, message)
+
+    if k == 0:
+        return failed("no position prior")
+    if rotation is None and edges.size:
+        return failed("no rotation between the lines' frame and the priors' was given")
+    rotation = np.eye(3) if rotation is None else np.asarray(rotation, dtype=np.float64)
+    inliers = (np.ones(k, dtype=bool) if start_inliers is None
+               else np.asarray(start_inliers, dtype=bool))
+    base_weights = prior_weights(priors, options)
+    sigma = math.radians(options.line_stddev_deg)
+    omega_prior = inliers.astype(float) if inliers.mean() >= 0.5 else np.ones(k)
+    omega_line = np.ones(edges.shape[0])
+    active = np.ones(k, dtype=bool)
+    if start is not None:
+        start = np.asarray(start, dtype=np.float64)
+        baselines = np.linalg.norm(start[edges[:, 0]] - start[edges[:, 1]], axis=1)
+    else:
+        baselines = np.ones(edges.shape[0])
+    t = None
+    iterations = 0
+    settled = False
+    for iterations in range(1, options.max_iterations + 1):
+        rotated = directions @ rotation.T
+        floor = max(np.median(baselines) * 1e-2, 1e-9) if baselines.size else 1.0
+        line_weights = omega_line / (sigma ** 2 * np.maximum(baselines, floor) ** 2)
+        weights = (omega_prior * active)[:, None, None] * base_weights
+        matrix, rhs = _system(num_nodes, edges, rotated, line_weights, priors, weights)
+        solved = _solve(matrix, rhs)
+        if solved is None:
+            return failed("the lines and the priors leave the centres undetermined "
+                          f"({int(np.count_nonzero(active))} prior(s) in use)")
+        new_t = solved.reshape(num_nodes, 3)
+        change = (np.inf if t is None else np.abs(new_t - t).max()
+                  / max(np.abs(new_t).max(), 1e-300))
+        t = new_t
+        logger.debug('iteration %d change %.3g', iterations, change)
+        if edges.size:
+            baselines = np.linalg.norm(t[edges[:, 0]] - t[edges[:, 1]], axis=1)
+            if iterations <= ROTATION_REFINEMENTS:
+                rotation = _refine_rotation(edges, directions, t, omega_line, rotation)
+        residual = t[priors.nodes] - priors.positions
+        mahalanobis = np.einsum("ka,kab,kb->k", residual, base_weights, residual)
+        if options.robust:
+            omega_prior = _cauchy(mahalanobis, PRIOR_CAUCHY_SCALE)
+            if edges.size:
+                angles = _line_angles(edges, rotated, t) / sigma
+                omega_line = _cauchy(angles ** 2, LINE_CAUCHY_SCALE)
+        if change < STOP_CHANGE:
+            settled = True
+            break
+    # The outlier test, then the inliers' solve.
+    residual = t[priors.nodes] - priors.positions
+    distance = np.linalg.norm(residual, axis=1)
+    mahalanobis = np.einsum("ka,kab,kb->k", residual, base_weights, residual)
+    rejected = mahalanobis > options.max_prior_chi2
+    if options.max_prior_error_m:
+        rejected |= distance > options.max_prior_error_m
+    if np.any(rejected):
+        active = ~rejected
+        rotated = directions @ rotation.T
+        floor = max(np.median(baselines) * 1e-2, 1e-9) if edges.size else 1.0
+        line_weights = omega_line / (sigma ** 2 * np.maximum(baselines, floor) ** 2)
+        weights = active[:, None, None] * base_weights
+        matrix, rhs = _system(num_nodes, edges, rotated, line_weights, priors, weights)
+        solved = _solve(matrix, rhs)
+        if solved is None:
+            return failed(f"{int(np.count_nonzero(rejected))} of {k} priors rejected; the rest "
+                          "leave the centres undetermined")
+        t = solved.reshape(num_nodes, 3)
+        residual = t[priors.nodes] - priors.positions
+        distance = np.linalg.norm(residual, axis=1)
+    line_residuals = (np.degrees(_line_angles(edges, directions @ rotation.T, t))
+                      if edges.size else np.zeros(0))
+    status = Status.SOLVED if settled else Status.MAX_ITERATIONS
+    logger.info("locations with priors: %d of %d prior(s) rejected, median residual %.3g m, "
+                "after %d iteration(s): %s", int(np.count_nonzero(rejected)), k,
+                float(np.median(distance[~rejected])) if np.any(~rejected) else math.nan,
+                iterations, status.value)
+    return PriorLocationResult(t, rotation, status, distance, rejected, iterations,
+                               line_residuals_deg=line_residuals)
