@@ -95,13 +95,16 @@ def _reconstruct_overrides(args: argparse.Namespace) -> dict:
 
 
 def _mapper_flag_overrides(args: argparse.Namespace) -> dict:
-    """``--scheduler`` (the distributed SDR's patches go to that Dask scheduler) and
-    ``--random_seed``, as overrides of the mapper's options."""
+    """``--scheduler`` (the distributed SDR's patches go to that Dask scheduler),
+    ``--random_seed`` and ``--GlobalMapper.use_prior_position``, as overrides of the mapper's
+    options."""
     overrides: dict = {}
     if args.scheduler is not None:
         overrides["distributed"] = {"executor": "dask", "scheduler_address": args.scheduler}
     if args.random_seed is not None:
         overrides["random_seed"] = args.random_seed
+    if args.use_prior_position is not None:
+        overrides["priors"] = {"use_priors": bool(args.use_prior_position)}
     return overrides
 
 
@@ -188,6 +191,11 @@ def _add_options_flags(parser: argparse.ArgumentParser) -> None:
                         help="Dask scheduler (e.g. tcp://host:8786) that solves the patch SDRs "
                         "of rigid models larger than max_patch_size (default: a local process "
                         "pool)")
+    parser.add_argument("--GlobalMapper.use_prior_position", dest="use_prior_position",
+                        type=int, choices=(0, 1), default=None,
+                        help="1: use the database's position priors (GPS) in the location solve "
+                        "and bundle adjustment, for a metric, geo-registered model; 0: ignore "
+                        "them (default: the config's priors.use_priors, true)")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -3,8 +3,9 @@ mapper runs in a fresh process on its own copy of the database.
 
 :func:`run_mapper_on_copy` snapshots the database into a work folder, runs one mapper --
 ``"ours"`` (``colmap_sdr.pipeline.mapper.run_mapper`` + ``write_models``, i.e.
-``colmap_sdr.global_mapping``), ``"glomap"`` (``pycolmap.global_mapping``) or ``"incremental"``
-(``pycolmap.incremental_mapping``) -- in a spawned child process with random_seed 0, times only
+``colmap_sdr.global_mapping``), ``"glomap"`` (``pycolmap.global_mapping``), ``"incremental"``
+(``pycolmap.incremental_mapping``) or ``"incremental-priors"`` (the same with
+``use_prior_position``) -- in a spawned child process with random_seed 0, times only
 the mapper call (models written included), and reads the models back. Optionally it also
 measures memory (the child's process tree sampled with psutil, and the largest single process
 by ``getrusage``), stops a run that exceeds a time limit, and sends the child's output and log
@@ -72,8 +73,8 @@ def run_one(mapper: str, database: str, images: str, output: str, threads: int, 
     ``timings_s`` is our mapper's report of seconds per stage (empty for pycolmap's mappers).
     With ``log_path``, the child's stdout and stderr (pycolmap's log included) and Python's
     logging at INFO go to that file. With ``blas_threads``, BLAS runs that many threads in
-    this process (threadpoolctl). ``ours_options`` are MapperOptions fields that replace our
-    mapper's defaults.
+    this process (threadpoolctl). ``ours_options`` replace our mapper's defaults
+    (``MapperOptions.from_dict``: tables as nested dicts).
     """
     if log_path:
         log = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
@@ -93,17 +94,26 @@ def run_one(mapper: str, database: str, images: str, output: str, threads: int, 
             from colmap_sdr.colmap.output import write_models
             from colmap_sdr.pipeline.mapper import run_mapper
             from colmap_sdr.pipeline.options import MapperOptions
-            options = MapperOptions(**{"num_threads": threads, "random_seed": 0,
-                                       **(ours_options or {})})
+            options = MapperOptions.from_dict({"num_threads": threads, "random_seed": 0,
+                                               **(ours_options or {})})
             start = time.perf_counter()
             result = run_mapper(database, images, options)
             write_models(result.reconstructions, output)
             timings = dict(result.report.timings_s)
+            # The report beside the models (a benchmark reads the priors it rejected).
+            import json
+            Path(output, "report.json").write_text(json.dumps(result.report.to_dict(),
+                                                              default=str))
         else:
             options = (pycolmap.GlobalPipelineOptions() if mapper == "glomap"
                        else pycolmap.IncrementalPipelineOptions())
             options.random_seed = 0
             options.num_threads = threads
+            if mapper == "incremental-priors":
+                # COLMAP's prior-aware incremental mapper: position priors in every bundle
+                # adjustment, a robust loss on them, no normalisation.
+                options.use_prior_position = True
+                options.use_robust_loss_on_prior_position = True
             call = pycolmap.global_mapping if mapper == "glomap" else pycolmap.incremental_mapping
             start = time.perf_counter()
             call(database, images, output, options)
@@ -183,7 +193,7 @@ def run_mapper_on_copy(mapper: str, database: Path, images: Path, work: Path, th
     Parameters
     ----------
     mapper : str
-        ``"ours"``, ``"glomap"`` or ``"incremental"``.
+        ``"ours"``, ``"glomap"``, ``"incremental"`` or ``"incremental-priors"``.
     database, images : Path
     work : Path
         The copy, the models and the log go to ``work/<mapper>/``.

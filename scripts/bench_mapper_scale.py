@@ -31,7 +31,7 @@ Usage, from the repository root (under the shared benchmark lock)::
     python scripts/bench_mapper_scale.py --sizes 60 --no_write           # a quick check
     python scripts/bench_mapper_scale.py --sizes 500 --mappers ours --blas_threads 1
     python scripts/bench_mapper_scale.py --sizes 1000 --mappers ours \
-        --ours_option ba_coarse_tracks_per_image=100      # a variant row beside the default
+        --ours_option ba_tracks_per_image=100             # a variant row beside the default
     python scripts/bench_mapper_scale.py --sizes 500 --reevaluate     # errors from the kept models
 
 Results are kept per (size, mapper, variant) in ``data/scale-results.json``; a run replaces the rows it

@@ -229,3 +229,155 @@ def test_bad_database_priors_are_one_sentence(tmp_path, change, words):
     with pytest.raises(ReconstructionError, match=words) as caught:
         read_position_priors(path)
     assert str(caught.value).count(". ") == 0 and "\n" not in str(caught.value)
+
+
+def test_exif_gps_of_photos_becomes_enu_priors(tmp_path):
+    """Photos with GPS tags: extraction (colmap-sdr reconstruct's) writes WGS84 priors, read
+    as ENU metres about their centroid; a second of latitude is about 30.9 m north."""
+    from PIL import Image
+
+    from colmap_sdr.colmap.features import build_database
+    from colmap_sdr.colmap.priors import read_position_priors
+    from colmap_sdr.errors import ReconstructionError
+
+    folder = tmp_path / "images"
+    folder.mkdir()
+    rng = np.random.default_rng(0)
+    for k in range(3):
+        exif = Image.Exif()
+        exif[0x8825] = {1: "N", 2: (47.0, 22.0, 36.0 + k), 3: "E", 4: (8.0, 32.0, 30.0),
+                        5: 0, 6: 400.0 + 2 * k}
+        pixels = rng.integers(0, 256, (240, 320, 3), dtype=np.uint8)
+        Image.fromarray(pixels).save(folder / f"im{k}.jpg", exif=exif)
+    # Noise images verify no pair: refused, after the features (and priors) are written.
+    with pytest.raises(ReconstructionError):
+        build_database(folder, tmp_path / "database.db")
+    priors = read_position_priors(tmp_path / "database.db")
+    assert priors.frame == "ENU" and priors.num_priors == 3
+    order = np.argsort(priors.image_names)
+    enu = priors.positions_m[order]
+    np.testing.assert_allclose(np.diff(enu[:, 1]), 30.87, atol=0.05)  # north
+    np.testing.assert_allclose(np.diff(enu[:, 2]), 2.0, atol=1e-3)  # up
+    np.testing.assert_allclose(enu[:, 0], 0.0, atol=0.01)  # east
+    np.testing.assert_allclose(priors.origin_wgs84[0], 47 + 22 / 60 + 37 / 3600, atol=1e-9)
+
+
+# The mapper with priors (pipeline.priors, the pose-prior bundle adjustment).
+
+def _noisy_priors(path, truth, stddev, gross=()):
+    """Cartesian priors: the true centres plus noise, the images ``gross`` moved 5 units."""
+    rng = np.random.default_rng(7)
+    with pycolmap.Database.open(path) as database:
+        for image in database.read_all_images():
+            prior = pycolmap.PosePrior()
+            prior.corr_data_id = image.data_id
+            offset = stddev * rng.standard_normal(3)
+            if image.image_id in gross:
+                offset = 5.0 * np.array([1.0, -1.0, 1.0]) / np.sqrt(3)
+            prior.position = truth.image(image.image_id).projection_center() + offset
+            prior.position_covariance = stddev ** 2 * np.eye(3)
+            prior.coordinate_system = pycolmap.PosePriorCoordinateSystem.CARTESIAN
+            database.write_pose_prior(prior)
+
+
+def _metric_errors(model, truth):
+    return np.array([np.linalg.norm(model.image(i).projection_center()
+                                    - truth.image(i).projection_center())
+                     for i in model.reg_image_ids()])
+
+
+def test_the_mapper_with_priors_is_metric_and_flags_gross_priors(tmp_path):
+    """Noisy priors: the model comes out in their frame with centres closer to the truth than
+    the priors, without any alignment; a gross prior is rejected and named in the report."""
+    from helpers import synthesize_database
+
+    from colmap_sdr.pipeline.mapper import run_mapper
+    from colmap_sdr.pipeline.options import MapperOptions
+
+    path = tmp_path / "database.db"
+    truth = synthesize_database(path, relative_pose=True, num_frames=12, point2d_stddev_px=0.5)
+    victim = sorted(truth.reg_image_ids())[4]
+    stddev = 0.05  # the scene is a few units across
+    _noisy_priors(path, truth, stddev, gross=(victim,))
+    (tmp_path / "images").mkdir()
+    result = run_mapper(path, tmp_path / "images", MapperOptions(extract_colors=False))
+    model = result.reconstructions[0]
+    assert model.num_reg_images() == 12
+    error = _metric_errors(model, truth)
+    assert np.median(error) < stddev and np.max(error) < 3 * stddev
+    entry = result.report.models[0].priors
+    assert entry["used"] and entry["frame"] == "CARTESIAN"
+    assert entry["rejected_images"] == [truth.image(victim).name]
+    assert entry["residual_median_m"] < 3 * stddev
+    assert "priors: 12 in CARTESIAN; 1 rejected" in report_lines(result)
+
+    ignored = run_mapper(path, tmp_path / "images", MapperOptions.from_dict(
+        {"extract_colors": False, "priors": {"use_priors": False}}))
+    assert np.median(_metric_errors(ignored.reconstructions[0], truth)) > 10 * stddev
+    assert ignored.report.models[0].priors == {}
+
+
+def report_lines(result) -> str:
+    from colmap_sdr.pipeline.report import report_text
+
+    report = {"database": None, "mapper": result.report.to_dict(),
+              "timings_s": result.report.timings_s}
+    return report_text(report)
+
+
+def test_without_priors_nothing_changes(tmp_path):
+    """A database without priors maps to the same cameras whether priors are on or off."""
+    from helpers import synthesize_database
+
+    from colmap_sdr.pipeline.mapper import run_mapper
+    from colmap_sdr.pipeline.options import MapperOptions
+
+    path = tmp_path / "database.db"
+    synthesize_database(path, relative_pose=True, num_frames=8, point2d_stddev_px=0.5)
+    (tmp_path / "images").mkdir()
+    models = [run_mapper(path, tmp_path / "images", MapperOptions.from_dict(
+        {"extract_colors": False, "num_threads": 1, "priors": {"use_priors": use}}))
+        .reconstructions[0] for use in (True, False)]
+    for image_id in models[0].reg_image_ids():
+        np.testing.assert_array_equal(models[0].image(image_id).projection_center(),
+                                      models[1].image(image_id).projection_center())
+
+
+def test_a_bad_prior_stops_the_mapper_in_one_sentence(tmp_path):
+    from helpers import synthesize_database
+
+    from colmap_sdr.cli import main
+
+    path = tmp_path / "database.db"
+    truth = synthesize_database(path, relative_pose=True, num_frames=8)
+    _noisy_priors(path, truth, 0.05)
+    with pycolmap.Database.open(path) as database:
+        prior = database.read_all_pose_priors()[0]
+        prior.position = [0.0, np.inf, 1.0]
+        database.update_pose_prior(prior)
+    (tmp_path / "images").mkdir()
+    args = ["mapper", "--database_path", str(path), "--image_path", str(tmp_path / "images")]
+    assert main(args + ["--output_path", str(tmp_path / "out")]) == 2
+    # The flag COLMAP users know turns the priors off: the run goes through.
+    assert main(args + ["--output_path", str(tmp_path / "out2"),
+                        "--GlobalMapper.use_prior_position", "0"]) == 0
+
+
+def test_layout_collections_have_the_layouts_shape(tmp_path):
+    from colmap_sdr.evaluation.synthetic_layouts import (
+        write_layout_collection,
+        write_position_priors,
+    )
+
+    road = write_layout_collection(tmp_path / "road.db", {"layout": "road", "num_frames": 20,
+                                                          "num_points": 2000})
+    assert road.num_verified_pairs > 20
+    spread = np.linalg.svd(road.centres - road.centres.mean(0), compute_uv=False)
+    assert spread[1] < 0.01 * spread[0]  # a straight path
+    gross = write_position_priors(tmp_path / "road.db", road.centres, 1.0, 0.2,
+                                  np.random.default_rng(0))
+    assert gross.sum() == 4
+    with pycolmap.Database.open(tmp_path / "road.db") as database:
+        priors = sorted(database.read_all_pose_priors(), key=lambda p: p.corr_data_id.id)
+    offsets = np.linalg.norm(np.array([p.position for p in priors]) - road.centres, axis=1)
+    assert np.all(offsets[gross] >= 20.0) and np.all(offsets[~gross] < 6.0)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import heapq
 import logging
+from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -112,7 +113,7 @@ def capped_adjustment(
     reconstruction: pycolmap.Reconstruction, subset: pycolmap.Reconstruction,
     cache: pycolmap.DatabaseCache, *, rounds: int, max_change: float,
     mapper_options: pycolmap.IncrementalMapperOptions,
-    ba_options: pycolmap.BundleAdjustmentOptions,
+    adjust: Callable[[pycolmap.IncrementalMapper, pycolmap.Reconstruction], bool],
 ) -> int:
     """Rounds of bundle adjustment and filtering on ``subset`` (a copy of ``reconstruction``
     with each image's longest tracks, :func:`positioning_subset`), then its poses and
@@ -122,7 +123,8 @@ def capped_adjustment(
     COLMAP's global mapper runs its bundle adjustment rounds on a capped set of tracks and
     triangulates every track once, after them: a Ceres iteration costs a pass over every
     observation, and far fewer points fix the poses. The rounds stop once one filtered fewer
-    than ``max_change`` of the subset's observations, after at most ``rounds``.
+    than ``max_change`` of the subset's observations, after at most ``rounds``. ``adjust`` is
+    one global bundle adjustment (:class:`~.refine.GlobalAdjustment`).
 
     Returns
     -------
@@ -136,11 +138,10 @@ def capped_adjustment(
     for index in range(rounds):
         before = subset.compute_num_observations()
         with signals_kept():
-            usable = mapper.adjust_global_bundle(mapper_options, ba_options)
+            usable = adjust(mapper, subset)
         if not usable and not index:
             break
         done += 1
-        subset.normalize()
         filtered = mapper.filter_points(mapper_options)
         logger.info("capped bundle adjustment round %d: %d points, %d observations (%d "
                     "filtered), mean error %.3f px", done, subset.num_points3D(),

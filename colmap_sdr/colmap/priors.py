@@ -12,6 +12,8 @@ pose-prior bundle adjustment reads it; NaN where the prior has none.
 from __future__ import annotations
 
 import logging
+import sqlite3
+from contextlib import closing
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,6 +21,7 @@ import numpy as np
 import pycolmap
 
 from ..errors import ReconstructionError
+from .database import copy_database, scratch_directory
 
 logger = logging.getLogger(__name__)
 
@@ -75,6 +78,20 @@ def _check(prior: pycolmap.PosePrior, name: str) -> None:
                                       "without trusting the covariances")
 
 
+def _count_pose_priors(path: Path) -> int | None:
+    """Rows of the database's pose prior table (0 without one), None when a write-ahead log
+    may hold more. Read as immutable: a read-only connection would still create the
+    -wal and -shm files of a WAL database, and the input folder is never written."""
+    if path.with_name(path.name + "-wal").exists():
+        return None
+    try:
+        uri = f"{path.resolve().as_uri()}?mode=ro&immutable=1"  # as_uri escapes ? and #
+        with closing(sqlite3.connect(uri, uri=True)) as connection:
+            return int(connection.execute("SELECT COUNT(*) FROM pose_priors").fetchone()[0])
+    except sqlite3.Error:
+        return 0
+
+
 def read_position_priors(database_path: str | Path) -> ImagePriors:
     """The position priors of the database's images (module docstring).
 
@@ -85,9 +102,13 @@ def read_position_priors(database_path: str | Path) -> ImagePriors:
         covariance that is not symmetric positive definite, or priors in more than one
         coordinate system (one sentence each).
     """
-    with pycolmap.Database.open(str(database_path)) as database:
-        if not database.num_pose_priors():
-            return no_priors()
+    path = Path(database_path)
+    if _count_pose_priors(path) == 0:
+        return no_priors()
+    # pycolmap upgrades an older database's schema when it opens it: read a private copy,
+    # the input is never written.
+    with scratch_directory("colmap_sdr_priors_") as folder, \
+            pycolmap.Database.open(copy_database(path, Path(folder))) as database:
         images = {image.data_id: image for image in database.read_all_images()}
         # A prior whose position is all NaN has none (pycolmap's default: a gravity-only
         # prior, say); one partly NaN or infinite is refused by _check.

@@ -93,6 +93,7 @@ class RefineSettings:
     initial_max_angle_error_deg: float
     positioning_tracks_per_image: int
     ba_tracks_per_image: int
+    prior_stddev_m: float
     triangulation: Mapping[str, Any]
     num_threads: int
     extract_colors: bool
@@ -119,6 +120,37 @@ def _bundle_adjustment_options(options: RefineSettings) -> pycolmap.BundleAdjust
     ba.ceres.max_num_images_direct_sparse_cpu_solver = options.ba_max_direct_sparse_images
     ba.ceres.solver_options.num_threads = options.num_threads
     return ba
+
+
+@dataclass(frozen=True)
+class GlobalAdjustment:
+    """One global bundle adjustment of a model, then its gauge: COLMAP's (two cameras fixed,
+    then the model normalised) or, with ``pose_priors``, pycolmap's pose-prior bundle adjuster
+    (position priors in the model's metric frame fix the gauge; the model stays in it)."""
+
+    mapper_options: pycolmap.IncrementalMapperOptions
+    ba_options: pycolmap.BundleAdjustmentOptions
+    pose_priors: tuple[pycolmap.PosePrior, ...] = ()
+    # The standard deviation of a prior without a covariance (the location stage's).
+    prior_stddev_m: float = 1.0
+
+    def __call__(self, mapper: pycolmap.IncrementalMapper,
+                 reconstruction: pycolmap.Reconstruction) -> bool:
+        """Whether the solution is usable (Ceres's word)."""
+        if not self.pose_priors:
+            usable = mapper.adjust_global_bundle(self.mapper_options, self.ba_options)
+            reconstruction.normalize()
+            return usable
+        # As adjust_global_bundle does: a point behind a camera would pull it through.
+        mapper.observation_manager.filter_observations_with_negative_depth()
+        config = pycolmap.BundleAdjustmentConfig()
+        for image_id in reconstruction.reg_image_ids():
+            config.add_image(image_id)
+        prior_options = pycolmap.PosePriorBundleAdjustmentOptions()
+        prior_options.prior_position_fallback_stddev = self.prior_stddev_m
+        adjuster = pycolmap.create_pose_prior_bundle_adjuster(
+            self.ba_options, prior_options, config, list(self.pose_priors), reconstruction)
+        return adjuster.solve().is_solution_usable()
 
 
 def _mapper_options(options: RefineSettings) -> pycolmap.IncrementalMapperOptions:
@@ -206,6 +238,7 @@ def triangulate_and_refine(
     candidates: Iterable[int] = (),
     reposition: pycolmap.PoseGraph | None = None,
     reposition_from_model: bool = False,
+    pose_priors: Iterable[pycolmap.PosePrior] = (),
     timer: Timer = untimed,
 ) -> set[int]:
     """Tracks, triangulation and rounds of robust bundle adjustment, in place, with the images
@@ -234,6 +267,10 @@ def triangulate_and_refine(
     there was one of that size), then every track is triangulated again from their poses and
     the full rounds follow.
 
+    With ``pose_priors`` (position priors in the model's frame, which the location stage made
+    metric), every global bundle adjustment holds the centres to them and the model is not
+    normalised: it stays metric and in the priors' frame.
+
     ``timer(name)`` wraps the "triangulation", "positioning", "bundle_adjustment" and
     "resection" steps. With
     ``options.random_seed`` (not -1) every RANSAC is seeded (the triangulator's and mapper's
@@ -250,6 +287,8 @@ def triangulate_and_refine(
     mapper.begin_reconstruction(reconstruction)
     mapper_options = _mapper_options(options)
     ba_options = _bundle_adjustment_options(options)
+    adjust = GlobalAdjustment(mapper_options, ba_options, tuple(pose_priors),
+                              options.prior_stddev_m)
     triangulator = options.triangulator_options()
     # The SDR poses are not yet refined: accept rays a few degrees off for the first tracks.
     loose = max(options.initial_max_angle_error_deg, triangulator.create_max_angle_error)
@@ -273,7 +312,7 @@ def triangulate_and_refine(
             if capped_adjustment(reconstruction, subset, cache,
                                  rounds=options.ba_refinements,
                                  max_change=options.ba_max_refinement_change,
-                                 mapper_options=mapper_options, ba_options=ba_options):
+                                 mapper_options=mapper_options, adjust=adjust):
                 again = triangulator
     if again is not None:
         # The cameras moved (the points solved with them were a subset): the tracks are
@@ -295,12 +334,11 @@ def triangulate_and_refine(
         with timer("bundle_adjustment"):
             before = reconstruction.compute_num_observations()
             with signals_kept():
-                converged = mapper.adjust_global_bundle(mapper_options, ba_options)
+                converged = adjust(mapper, reconstruction)
             round_index += 1
             bar.update()
             if not converged:
                 logger.warning("bundle adjustment round %d did not converge", round_index)
-            reconstruction.normalize()
             changed = mapper.complete_and_merge_tracks(triangulator)
             changed += mapper.retriangulate(triangulator)
             changed += mapper.filter_points(mapper_options)
@@ -330,10 +368,11 @@ def triangulate_and_refine(
         # The last round's filtering, new tracks or images moved the minimum: polish, so that
         # the reported errors are of a bundle-adjusted model.
         with timer("bundle_adjustment"), signals_kept():
-            mapper.adjust_global_bundle(mapper_options, ba_options)
+            adjust(mapper, reconstruction)
             mapper.filter_points(mapper_options)
     mapper.filter_frames(mapper_options)
-    reconstruction.normalize()
+    if not adjust.pose_priors:
+        reconstruction.normalize()
     mapper.end_reconstruction(False)
     reconstruction.tear_down()
     return {i for i in candidates if reconstruction.exists_image(i)

@@ -12,7 +12,7 @@ its images no larger model registered, and is merged (dropped) when fewer than
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -49,6 +49,13 @@ class ModelToRefine:
     # position, the solve only unfinished or uncertified) rather than from random ones (nearly
     # collinear centres, whose spacing along the line the SDR could not fix).
     reposition_from_centres: bool = False
+    # The rotation from the rotations' frame to the centres' (the priors' frame when position
+    # priors made the centres metric), and those priors: every bundle adjustment holds the
+    # centres of prior_nodes to them, and the model is not normalised.
+    frame_rotation: np.ndarray = field(default_factory=lambda: np.eye(3))
+    prior_nodes: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    prior_positions_m: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    prior_covariances_m2: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3)))
 
 
 @dataclass(frozen=True)
@@ -99,6 +106,25 @@ def _reposition_graph(job: RefinementJob, nodes: np.ndarray) -> pycolmap.PoseGra
                       job.relative_translations[inside], job.num_inliers[inside])
 
 
+def _pose_priors(cache: pycolmap.DatabaseCache, image_ids: np.ndarray,
+                 model: ModelToRefine) -> list[pycolmap.PosePrior]:
+    """pycolmap's position priors of the model's prior nodes, Cartesian in its frame."""
+    priors = []
+    for node, position, covariance in zip(model.prior_nodes, model.prior_positions_m,
+                                          model.prior_covariances_m2):
+        image_id = int(image_ids[node])
+        if not cache.exists_image(image_id):
+            continue
+        prior = pycolmap.PosePrior()
+        prior.corr_data_id = cache.image(image_id).data_id
+        prior.position = position
+        if np.all(np.isfinite(covariance)):
+            prior.position_covariance = covariance
+        prior.coordinate_system = pycolmap.PosePriorCoordinateSystem.CARTESIAN
+        priors.append(prior)
+    return priors
+
+
 def refine_models(job: RefinementJob, timer: Timer = untimed) -> RefinementOutcome:
     """Posed, triangulated, bundle-adjusted and resection-extended reconstructions of the job's
     models, largest first; a model left with fewer than ``min_num_images`` registered images is
@@ -130,8 +156,10 @@ def refine_models(job: RefinementJob, timer: Timer = untimed) -> RefinementOutco
                         "cameras left); merged", model.nodes.size, nodes.size)
             merged += nodes.tolist()
             continue
-        reconstruction = posed_reconstruction(cache, ids[nodes], job.rotations[nodes],
-                                              model.centres[keep])
+        # cam_from_world R_i of the rotations' frame is R_i F^T in the centres' (F maps the
+        # first to the second).
+        rotations = job.rotations[nodes] @ model.frame_rotation.T
+        reconstruction = posed_reconstruction(cache, ids[nodes], rotations, model.centres[keep])
         candidates = ()
         if settings.register_left_out:
             free = has_pair & ~registered
@@ -140,7 +168,8 @@ def refine_models(job: RefinementJob, timer: Timer = untimed) -> RefinementOutco
         reposition = _reposition_graph(job, nodes) if model.reposition else None
         resected = triangulate_and_refine(
             cache, reconstruction, settings, candidates=candidates, reposition=reposition,
-            reposition_from_model=model.reposition_from_centres, timer=timer)
+            reposition_from_model=model.reposition_from_centres,
+            pose_priors=_pose_priors(cache, ids, model), timer=timer)
         if reconstruction.num_reg_images() < settings.min_num_images:
             logger.warning(
                 "a %d-camera model kept only %d images after bundle adjustment; dropped",

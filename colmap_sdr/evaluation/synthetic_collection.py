@@ -40,15 +40,15 @@ This generator makes collections shaped like real street-level ones instead:
 Everything is drawn from one ``numpy.random.Generator`` seeded by ``random_seed``. BLAS runs one
 thread meanwhile: the generator makes millions of tiny matrix products, and OpenBLAS's threads
 made a 120-frame collection 7 times slower on a busy 2-core machine (288 s against 42 s, the
-same database). The true
-cameras come back as a ``pycolmap.Reconstruction`` (cameras, rig, frames and posed images; no
-3D points) for :func:`colmap_sdr.evaluation.evaluate.evaluate_reconstruction`.
+same database). The true cameras come back as a ``pycolmap.Reconstruction`` (cameras, rig,
+frames and posed images; no 3D points) for :func:`.evaluate.evaluate_reconstruction`.
 """
 
 from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -194,9 +194,8 @@ def write_synthetic_collection(database_path: str | Path,
 
     Examples
     --------
-    >>> collection = write_synthetic_collection(
-    ...     "database.db", {"num_frames": 500, "random_seed": 0})  # doctest: +SKIP
-    >>> collection.summary()["median_partners_per_image"]  # doctest: +SKIP
+    >>> write_synthetic_collection("database.db", {"num_frames": 500}).summary()[
+    ...     "median_partners_per_image"]  # doctest: +SKIP
     44.0
     """
     options = coerce_options(options, SyntheticCollectionOptions)
@@ -263,18 +262,24 @@ Frame = tuple[np.ndarray, np.ndarray, np.ndarray]  # point ids (sorted), their k
 
 def _write_frames(database: pycolmap.Database, camera: pycolmap.Camera, city, centres: np.ndarray,
                   rotations: np.ndarray, names: list[str], options: SyntheticCollectionOptions,
-                  rng: np.random.Generator) -> list[Frame]:
+                  rng: np.random.Generator, visible: Callable | None = None) -> list[Frame]:
     """Write the camera, the rig, one frame and image per pose and its keypoints; returns per
-    frame the detected point ids, the index of each one's keypoint, and the keypoints."""
+    frame the detected point ids, the index of each one's keypoint, and the keypoints;
+    ``visible(centre, rotation)``: a frame's point ids and exact pixels (default: the city's)."""
     camera_id = database.write_camera(camera)
     rig = pycolmap.Rig()
     rig.add_ref_sensor(camera.sensor_id)
     rig_id = database.write_rig(rig)
-    index = PointIndex(city, cell_m=10.0)
     size = (options.image_width_px, options.image_height_px)
-    corners = np.array([[0.0, 0.0], [size[0], 0.0], [0.0, size[1]], [size[0], size[1]]])
-    half_fov = float(np.arctan(np.linalg.norm(camera.cam_from_img(corners), axis=1).max()))
-    max_points = options.max_keypoints_per_image - options.num_clutter_keypoints
+    if visible is None:
+        index = PointIndex(city, cell_m=10.0)
+        corners = np.array([[0.0, 0.0], [size[0], 0.0], [0.0, size[1]], [size[0], size[1]]])
+        half_fov = float(np.arctan(np.linalg.norm(camera.cam_from_img(corners), axis=1).max()))
+        max_points = options.max_keypoints_per_image - options.num_clutter_keypoints
+
+        def visible(centre, rotation):  # noqa: E306 - the city's rules, bound to its index
+            return visible_points(city, index, centre, rotation, camera.img_from_cam, size,
+                                  half_fov, max_points, options.city, rng)
     frames = []
     for name, centre, rotation in zip(names, centres, rotations):
         image = pycolmap.Image(name=name, camera_id=camera_id)
@@ -283,8 +288,7 @@ def _write_frames(database: pycolmap.Database, camera: pycolmap.Camera, city, ce
         frame.rig_id = rig_id
         frame.add_data_id(image.data_id)
         database.write_frame(frame)
-        ids, pixels = visible_points(city, index, centre, rotation, camera.img_from_cam, size,
-                                     half_fov, max_points, options.city, rng)
+        ids, pixels = visible(centre, rotation)
         pixels = pixels + rng.normal(0.0, options.keypoint_noise_px, pixels.shape)
         clutter = rng.uniform((0.0, 0.0), size, (options.num_clutter_keypoints, 2))
         keypoints = np.vstack([pixels, clutter])

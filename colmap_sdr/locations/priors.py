@@ -121,6 +121,8 @@ def _is_positive_definite(matrix: np.ndarray) -> bool:
 class PriorLocationOptions(Options):
     """How the priors enter the location solve (``[mapper.priors]``)."""
 
+    # Use the database's position priors (False: map as without them).
+    use_priors: bool = True
     # Weight each prior by the inverse of its covariance; False, or where a prior has none:
     # an isotropic standard deviation of prior_stddev_m.
     use_covariances: bool = True
@@ -137,7 +139,7 @@ class PriorLocationOptions(Options):
     robust: bool = True
 
     def __post_init__(self) -> None:
-        check_bool(self, "use_covariances", "robust")
+        check_bool(self, "use_priors", "use_covariances", "robust")
         check_positive(self, "prior_stddev_m", "line_stddev_deg", "max_prior_chi2")
         check_number(self, "max_prior_error_m", low=0)
         check_number(self, "max_iterations", integer=True, low=1)

@@ -41,11 +41,13 @@ from ..colmap.calibration import FocalCalibration, calibrated_database
 from ..colmap.child import Child, started_child
 from ..colmap.database import read_view_graph
 from ..colmap.output import active_log_base, write_models
+from ..colmap.priors import no_priors, read_position_priors
 from ..core.timing import StageTimer
 from ..core.view_graph import ViewGraph
 from ..errors import ReconstructionError
 from ..locations.distributed.executors import check_executor
 from .options import MapperOptions
+from .priors import prior_stage
 from .refinement import RefinedModel, RefinementStage, refinement_stage
 from .report import MapperReport, ModelReport, mapper_report
 from .stages import (
@@ -174,6 +176,9 @@ def _run_stages(calibration: FocalCalibration, image_path: Path, options: Mapper
         stage.seconds["focal_calibration"] = calibration.seconds
     with stage("view_graph"):
         view_graph = view_graph_stage(database_path, options)
+        # Read first: a bad prior is refused before the numerical stages run.
+        priors = (read_position_priors(database_path) if options.priors.use_priors
+                  else no_priors())
     with stage("rotations"):
         rotations = rotation_stage(view_graph, options)
     with stage("lines"):
@@ -182,12 +187,15 @@ def _run_stages(calibration: FocalCalibration, image_path: Path, options: Mapper
         rigidity = rigidity_stage(lines, view_graph.num_nodes, options)
     with stage("locations"):
         locations = location_stage(view_graph, lines, rigidity, options, client=client)
+    if priors.num_priors:
+        with stage("priors"):
+            locations = prior_stage(locations, lines, view_graph, priors, options.priors)
     refined = refinement_stage(database_path, image_path, view_graph, rotations, locations,
                                options, timer=stage, child=refiner)
     report = mapper_report(
         view_graph, rotations, lines, rigidity, locations, refined, options.min_num_images,
         timings_s={**stage.seconds, "total": time.perf_counter() - start},
-        focal_calibration=calibration.to_dict(),
+        focal_calibration=calibration.to_dict(), priors=priors,
     )
     logger.info(
         "mapper: %d model(s), %d of %d images registered ... done in %.2f s",

@@ -15,6 +15,7 @@ from ..colmap.refine import LOSS_FUNCTIONS, RefineSettings, triangulator_options
 from ..core.options import Options, check_bool, check_choice, check_number, check_positive
 from ..locations import LocationOptions
 from ..locations.distributed import DistributedOptions
+from ..locations.priors import PriorLocationOptions
 from ..motion.lines import LineOptions
 from ..motion.rotations import RotationOptions
 
@@ -40,6 +41,10 @@ class MapperOptions(Options):
     # (section 3) when locations.method is "sdr"; its patch SDRs take the [locations] settings,
     # which replace the table's own `local`.
     distributed: DistributedOptions = field(default_factory=DistributedOptions)
+    # The database's position priors (GPS): used by default wherever a model has three or more
+    # (its centres solved with them in their metric frame, then bundle adjustment held to
+    # them: a metric, geo-registered model); use_priors = false ignores them.
+    priors: PriorLocationOptions = field(default_factory=PriorLocationOptions)
     # Cameras without a focal-length prior (no EXIF: COLMAP guessed 1.2 * max(width, height))
     # get a focal length estimated from the pairs' fundamental matrices before the rays are
     # read (pycolmap.calibrate_view_graph, on a private copy of the database); the whole run
@@ -194,7 +199,9 @@ class MapperOptions(Options):
 
     def refine_settings(self) -> RefineSettings:
         """The refinement's fields alone (the refinement's child process reads no other)."""
-        return RefineSettings(**{f.name: getattr(self, f.name) for f in fields(RefineSettings)})
+        own = {f.name for f in fields(RefineSettings)} - {"prior_stddev_m"}
+        return RefineSettings(**{name: getattr(self, name) for name in own},
+                              prior_stddev_m=self.priors.prior_stddev_m)
 
 
 @dataclass(kw_only=True)

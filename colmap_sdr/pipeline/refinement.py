@@ -78,14 +78,26 @@ def refinement_job(
         conditioning = assess_location(model, options.collinear_ratio_max,
                                        options.parallel_lines_min,
                                        options.line_residual_p90_max_deg)
-        reposition = conditioning.ill_posed and options.location_fallback == "points"
+        metric = model.priors is not None and model.priors.used
+        # Priors fix what an ill-posed problem leaves free (the spacing along a road): the
+        # centres solved with them are kept.
+        reposition = (conditioning.ill_posed and options.location_fallback == "points"
+                      and not metric)
         if reposition:
             logger.warning("a %d-camera model: %s; its centres are solved again from the points",
                            model.nodes.size, "; ".join(conditioning.problems))
         conditionings.append(conditioning)
-        models.append(ModelToRefine(nodes=model.nodes, centres=model.centres,
-                                    reposition=reposition,
-                                    reposition_from_centres=conditioning.general_position))
+        kept = model.priors.kept if metric else np.zeros(0, dtype=bool)
+        models.append(ModelToRefine(
+            nodes=model.nodes, centres=model.centres, reposition=reposition,
+            reposition_from_centres=conditioning.general_position,
+            frame_rotation=model.frame_rotation,
+            prior_nodes=model.priors.nodes[kept] if metric else np.zeros(0, dtype=np.int64),
+            prior_positions_m=model.priors.positions_m[kept] if metric else np.zeros((0, 3)),
+            # Covariances not trusted: NaN, so that bundle adjustment takes prior_stddev_m.
+            prior_covariances_m2=(model.priors.covariances_m2[kept]
+                                  if metric and options.priors.use_covariances
+                                  else np.full((int(kept.sum()), 3, 3), np.nan))))
     inlier = rotations.inlier_edges
     job = RefinementJob(
         database_path=Path(database_path), image_path=Path(image_path),

@@ -28,10 +28,12 @@ from ..core.graph import induced_edge_mask
 from ..core.status import Status
 from ..evaluation.evaluate import CameraPoses, plot_top_view
 from ..locations.distributed import DistributedResult
+from .priors import prior_report, prior_text
 
 if TYPE_CHECKING:
     import pycolmap
 
+    from ..colmap.priors import ImagePriors
     from ..core.view_graph import ViewGraph
     from .mapper import MapperResult
     from .refinement import RefinedModel, RefinementStage
@@ -74,6 +76,8 @@ class ModelReport:
     # (location_fallback "points"), which takes those problems off the verdict.
     location_problems: list[str] = dataclasses.field(default_factory=list)
     repositioned: bool = False
+    # Its position priors (pipeline.priors.prior_report): frame, rejected, residuals.
+    priors: dict[str, Any] = dataclasses.field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -126,8 +130,9 @@ def _model_report(index: int, model: RefinedModel, lines: LineStage) -> ModelRep
         certified = result.certified
     counts = model_statistics(model.reconstruction)
     problems = model_problems(counts.num_points3D, result.status, certified)
-    if model.repositioned:
-        # The exported centres come from the points, not from the doubtful SDR solve.
+    if model.repositioned or (model.located.priors is not None and model.located.priors.used):
+        # The exported centres come from the points or the priors, not from the doubtful SDR
+        # solve.
         problems = [p for p in problems if p == "no 3D points"]
     else:
         problems += [p for p in model.conditioning.problems if p not in problems]
@@ -214,6 +219,7 @@ def mapper_report(
     *,
     timings_s: dict[str, float],
     focal_calibration: dict[str, Any] | None = None,
+    priors: ImagePriors | None = None,
 ) -> MapperReport:
     """The report of one mapper run from its stage results; logs every left-out image.
 
@@ -239,7 +245,9 @@ def mapper_report(
     ]
     for entry in left_out:
         logger.info("left out %s: %s", entry["image_name"], entry["reason"])
-    models = [_model_report(index, model, lines) for index, model in enumerate(refined.models)]
+    models = [dataclasses.replace(_model_report(index, model, lines),
+                                  priors=prior_report(model, view_graph, priors) if priors else {})
+              for index, model in enumerate(refined.models)]
     posed = sorted(
         (int(node), index, how)
         for index, (model, report) in enumerate(zip(refined.models, models))
@@ -383,6 +391,8 @@ def report_text(report: Mapping[str, Any]) -> str:
             f"{'; centres solved again from the points' if model.get('repositioned') else ''}; "
             f"{verdict_text(model)}"
         )
+        if prior_text(model):
+            lines.append(prior_text(model))
     if mapper["left_out_images"]:
         lines.append(f"left out {len(mapper['left_out_images'])} images:")
         lines += [f"  {e['image_name']}: {e['reason']}" for e in mapper["left_out_images"]]

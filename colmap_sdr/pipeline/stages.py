@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -25,6 +25,9 @@ from ..motion.lines import estimate_lines
 from ..motion.rigidity import maximal_rigid_components
 from ..motion.rotations import RotationStop, estimate_rotations
 from .options import MapperOptions
+
+if TYPE_CHECKING:
+    from .priors import ModelPriors
 
 logger = logging.getLogger(__name__)
 
@@ -215,6 +218,10 @@ class LocatedModel:
     # 90th percentile of the angles (degrees) between the model's lines and its centres'
     # baselines (:func:`line_residuals_deg`): how well the located centres fit the lines.
     line_residual_p90_deg: float = float("nan")
+    # The rotation from the rotations' frame to the centres' (identity, or the priors' frame
+    # when position priors made the centres metric: :mod:`.priors`), and those priors.
+    frame_rotation: np.ndarray = dataclasses.field(default_factory=lambda: np.eye(3))
+    priors: ModelPriors | None = None
 
 
 @dataclass(frozen=True)
@@ -286,7 +293,7 @@ def line_residuals_deg(centres: np.ndarray, edges: np.ndarray, directions: np.nd
     return angles
 
 
-def _induced_lines(lines: LineStage, nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def induced_lines(lines: LineStage, nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The lines between the sorted ``nodes``: edges renumbered 0 .. len(nodes) - 1, and their
     directions."""
     inside = induced_edge_mask(lines.edges, nodes)
@@ -300,7 +307,7 @@ def locate_rigid_model(
     located model, or one per component of a distributed run's patch graph that stayed
     disconnected (each in its own frame; the first lists the cameras left unlocated, and the
     ``loose`` ones :func:`firm_cameras` took out before the solve)."""
-    local, directions = _induced_lines(lines, nodes)
+    local, directions = induced_lines(lines, nodes)
     alignment = line_alignment(directions)
     forward = alignment >= options.parallel_lines_min and options.location_fallback == "points"
     loose = nodes[:0]
@@ -308,7 +315,7 @@ def locate_rigid_model(
         firm = firm_cameras(local, directions, nodes.size, options)
         if not firm.all():
             loose, nodes = nodes[~firm], nodes[firm]
-            local, directions = _induced_lines(lines, nodes)
+            local, directions = induced_lines(lines, nodes)
     if forward:
         # Directions along one axis leave the spacing along it free: the SDR cannot recover
         # it (measured on kitti/clip_1: minutes to its iteration limit, uncertified) and the
