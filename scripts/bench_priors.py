@@ -95,7 +95,7 @@ def rejected_text(work: Path, gross: np.ndarray) -> str:
     report = work / "sparse" / "report.json"
     if not report.is_file():
         return ""
-    models = json.loads(report.read_text())["mapper"]["models"]
+    models = json.loads(report.read_text())["models"]
     names = [name for m in models for name in (m.get("priors") or {}).get("rejected_images", [])]
     ids = np.array([int(name.removesuffix(".jpg")[-4:]) for name in names], dtype=np.int64)
     hit = int(gross[ids - 1].sum()) if ids.size else 0
@@ -167,22 +167,25 @@ def main() -> None:
             for noise, fraction in SETTINGS:
                 rows += bench(layout, noise, fraction, args.mappers, args.num_threads,
                               Path(scratch))
-    text = table(rows)
-    print(text)
-    if args.no_write:
-        return
-    body = (
+            # After each layout: a run stopped later keeps the rows it made.
+            print(table(rows), flush=True)
+            if not args.no_write:
+                write_section("position-priors", "Position priors", _body(rows, version,
+                                                                           args.num_threads))
+
+
+def _body(rows: list[Row], version: str, threads: int) -> str:
+    return (
         "Synthetic databases with Cartesian position priors "
         "(`colmap_sdr.evaluation.synthetic_layouts`: 80 frames, one PINHOLE camera with a "
         "focal prior, 0.7 px keypoint noise, 25 % outlier matches, 20 retrieval partners per "
         "image; priors are the true centres plus isotropic Gaussian noise, their covariance "
         "written, a fraction replaced by gross errors 20 to 50 m off). Each mapper ran in a "
-        f"child process on its own copy, random_seed 0, {args.num_threads} threads. Metric "
+        f"child process on its own copy, random_seed 0, {threads} threads. Metric "
         "error: the model's centres against the truth as they are (the priors' frame is the "
         "truth's); aligned: after the least-squares similarity of the registered centres. "
         "'rejected (gross) / gross': the priors our mapper rejected, how many of those were "
-        f"gross errors, and the gross ones there were. {version}.\n\n" + text)
-    write_section("position-priors", "Position priors", body)
+        f"gross errors, and the gross ones there were. {version}.\n\n" + table(rows))
 
 
 if __name__ == "__main__":
