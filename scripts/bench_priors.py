@@ -4,7 +4,7 @@ same synthetic databases with priors.
 
 Three camera layouts (:mod:`colmap_sdr.evaluation.synthetic_layouts`: a free-flying set, a
 lawnmower drone strip and a straight forward-driving path, scenes about 100 m across, 80
-frames each) and per layout four prior settings: noise of 0.5 and 5 m, and 2 m with 5 % and
+frames each) and per layout five prior settings: noise of 0.5, 2 and 5 m, and 2 m with 5 % and
 20 % of the priors replaced by gross errors (20 to 50 m off in a random direction). One
 collection per layout (cached under ``data/priors-<layout>/``), one copy of it per setting
 with its Cartesian priors (their covariance written), one copy per mapper run.
@@ -13,15 +13,16 @@ Figures per run: registered images and models; the metric centre error against t
 without any alignment (the priors' frame is the truth's) and after a least-squares
 similarity (the only one that means anything for a mapper that is not metric); the priors we
 rejected and how many of them were gross; the mapper's seconds. The section "Position priors"
-of BENCHMARKS.md is rewritten with every row run.
+of BENCHMARKS.md is rewritten with every row measured so far (``data/priors-results.json``).
 
     python scripts/bench_priors.py                        # everything (about 20 minutes)
-    python scripts/bench_priors.py --layouts road --mappers ours ours-nopriors
+    python scripts/bench_priors.py --layouts road --mappers ours ours-nopriors --settings 2:0.2
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import shutil
@@ -38,10 +39,22 @@ from _mapper_runs import REPO_ROOT, code_version, run_mapper_on_copy, snapshot  
 
 LAYOUTS = ("free", "strip", "road")
 # (prior noise in metres, fraction of gross prior errors)
-SETTINGS = ((0.5, 0.0), (5.0, 0.0), (2.0, 0.05), (2.0, 0.2))
+SETTINGS = ((0.5, 0.0), (5.0, 0.0), (2.0, 0.0), (2.0, 0.05), (2.0, 0.2))
+# Every row measured, by (layout, noise, fraction, mapper): a partial rerun replaces its own
+# rows and the section shows them all.
+RESULTS = REPO_ROOT / "data" / "priors-results.json"
 MAPPERS = ("ours", "ours-nopriors", "glomap", "incremental-priors")
 LABELS = {"ours": "colmap-sdr (priors)", "ours-nopriors": "colmap-sdr (priors ignored)",
           "glomap": "GLOMAP", "incremental-priors": "incremental (use_prior_position)"}
+
+
+def parse_setting(text: str) -> tuple[float, float]:
+    """``NOISE:FRACTION`` of ``--settings``, e.g. ``2:0.2``."""
+    noise, _, fraction = text.partition(":")
+    try:
+        return float(noise), float(fraction or 0.0)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} but expected NOISE_M:GROSS_FRACTION") from None
 
 
 @dataclass
@@ -155,23 +168,34 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--layouts", nargs="+", default=list(LAYOUTS), choices=LAYOUTS)
     parser.add_argument("--mappers", nargs="+", default=list(MAPPERS), choices=MAPPERS)
+    parser.add_argument("--settings", nargs="+", type=parse_setting, default=list(SETTINGS),
+                        metavar="NOISE_M:GROSS_FRACTION")
     parser.add_argument("--num_threads", type=int, default=os.cpu_count())
     parser.add_argument("--no_write", action="store_true", help="print only")
     args = parser.parse_args()
     import pycolmap
     pycolmap.logging.minloglevel = 1
     version = code_version(None)
-    rows: list[Row] = []
+    known = {} if args.no_write or not RESULTS.is_file() else {
+        (r["layout"], r["noise_m"], r["gross"], r["mapper"]): Row(**r)
+        for r in json.loads(RESULTS.read_text())}
     with tempfile.TemporaryDirectory(prefix="bench_priors_") as scratch:
         for layout in args.layouts:
-            for noise, fraction in SETTINGS:
-                rows += bench(layout, noise, fraction, args.mappers, args.num_threads,
-                              Path(scratch))
+            for noise, fraction in args.settings:
+                for row in bench(layout, noise, fraction, args.mappers, args.num_threads,
+                                 Path(scratch)):
+                    known[(row.layout, row.noise_m, row.gross, row.mapper)] = row
             # After each layout: a run stopped later keeps the rows it made.
+            rows = sorted(known.values(), key=_order)
             print(table(rows), flush=True)
             if not args.no_write:
+                RESULTS.write_text(json.dumps([dataclasses.asdict(r) for r in rows], indent=1))
                 write_section("position-priors", "Position priors", _body(rows, version,
                                                                            args.num_threads))
+
+
+def _order(row: Row) -> tuple:
+    return (LAYOUTS.index(row.layout), row.gross, row.noise_m, MAPPERS.index(row.mapper))
 
 
 def _body(rows: list[Row], version: str, threads: int) -> str:
