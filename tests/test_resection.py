@@ -286,7 +286,8 @@ def test_the_capped_rounds_move_the_poses_on_the_subset_alone(tmp_path):
     """Rounds on 20 of each image's tracks take perturbed poses back near the truth; the
     model's own points are left where they were (the caller triangulates them again)."""
     from colmap_sdr.colmap.positioning import capped_adjustment, positioning_subset
-    from colmap_sdr.colmap.refine import _bundle_adjustment_options, _mapper_options
+    from colmap_sdr.colmap.refine import GlobalAdjustment, _bundle_adjustment_options, \
+        _mapper_options
 
     cache, model, truth = _perturbed_posed_model(tmp_path)
     settings = MapperOptions(extract_colors=False).refine_settings()
@@ -300,9 +301,9 @@ def test_the_capped_rounds_move_the_poses_on_the_subset_alone(tmp_path):
     subset = positioning_subset(model, 20)
     assert 0 < subset.num_points3D() < model.num_points3D()
     points = {i: model.point3D(i).xyz.copy() for i in model.point3D_ids()}
+    adjust = GlobalAdjustment(_mapper_options(settings), _bundle_adjustment_options(settings))
     rounds = capped_adjustment(model, subset, cache, rounds=5, max_change=0.0005,
-                               mapper_options=_mapper_options(settings),
-                               ba_options=_bundle_adjustment_options(settings))
+                               mapper_options=_mapper_options(settings), adjust=adjust)
     mapper.end_reconstruction(False)
     assert 1 <= rounds <= 5
     rotation, centre = errors(model, truth)
@@ -319,17 +320,23 @@ def test_the_capped_rounds_then_the_full_ones_refine_as_the_full_rounds_alone(tm
     from colmap_sdr.colmap.refine import triangulate_and_refine
 
     results = {}
-    for per_image in (0, 20):
-        folder = tmp_path / str(per_image)
+    # Every point of this scene is seen by every frame: the rule that skips rounds on most of
+    # the observations is off (share 1), except in the last run, where it skips them.
+    for per_image, share in ((0, 1.0), (20, 1.0), (20, 0.0)):
+        folder = tmp_path / f"{per_image}-{share}"
         folder.mkdir()
         cache, model, truth = _perturbed_posed_model(folder)
-        settings = MapperOptions(extract_colors=False,
-                                 ba_tracks_per_image=per_image).refine_settings()
+        settings = MapperOptions(extract_colors=False, ba_tracks_per_image=per_image,
+                                 ba_tracks_max_share=share).refine_settings()
         caplog.clear()
         with caplog.at_level("INFO", logger="colmap_sdr"):
             triangulate_and_refine(cache, model, settings)
         capped = [r for r in caplog.records if "capped bundle adjustment round" in r.message]
-        assert bool(capped) == bool(per_image)
+        skipped = [r for r in caplog.records if "capped rounds skipped" in r.message]
+        assert bool(capped) == bool(per_image and share)
+        assert bool(skipped) == bool(per_image and not share)
+        if skipped:
+            continue
         assert model.num_reg_images() == NUM_FRAMES
         results[per_image] = (errors(model, truth), model.compute_num_observations())
     (rotation, centre), observations = results[20]

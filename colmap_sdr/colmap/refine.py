@@ -93,6 +93,7 @@ class RefineSettings:
     initial_max_angle_error_deg: float
     positioning_tracks_per_image: int
     ba_tracks_per_image: int
+    ba_tracks_max_share: float
     prior_stddev_m: float
     triangulation: Mapping[str, Any]
     num_threads: int
@@ -264,8 +265,9 @@ def triangulate_and_refine(
 
     With ``ba_tracks_per_image``, rounds of bundle adjustment on each image's longest tracks
     come first (:func:`~.positioning.capped_adjustment`, on the positioning's subset when
-    there was one of that size), then every track is triangulated again from their poses and
-    the full rounds follow.
+    there was one of that size; only when those tracks hold at most ``ba_tracks_max_share``
+    of the observations), then every track is triangulated again from their poses and the
+    full rounds follow.
 
     With ``pose_priors`` (position priors in the model's frame, which the location stage made
     metric), every global bundle adjustment holds the centres to them and the model is not
@@ -308,12 +310,20 @@ def triangulate_and_refine(
     if options.ba_tracks_per_image and options.ba_refinements:
         if subset is None or options.ba_tracks_per_image != options.positioning_tracks_per_image:
             subset = positioning_subset(reconstruction, options.ba_tracks_per_image)
-        with timer("bundle_adjustment"):
-            if capped_adjustment(reconstruction, subset, cache,
-                                 rounds=options.ba_refinements,
-                                 max_change=options.ba_max_refinement_change,
-                                 mapper_options=mapper_options, adjust=adjust):
-                again = triangulator
+        share = subset.compute_num_observations() / max(
+            reconstruction.compute_num_observations(), 1)
+        if share > options.ba_tracks_max_share:
+            # Rounds on most of the observations cost what full ones do (measured on dino:
+            # two thirds, 25 s more, the same model).
+            logger.info("capped rounds skipped: the longest tracks hold %.0f %% of the "
+                        "observations", 100 * share)
+        else:
+            with timer("bundle_adjustment"):
+                if capped_adjustment(reconstruction, subset, cache,
+                                     rounds=options.ba_refinements,
+                                     max_change=options.ba_max_refinement_change,
+                                     mapper_options=mapper_options, adjust=adjust):
+                    again = triangulator
     if again is not None:
         # The cameras moved (the points solved with them were a subset): the tracks are
         # triangulated again from the new poses, by a fresh mapper on the cleared model.

@@ -146,8 +146,13 @@ class MapperOptions(Options):
     # Before the full rounds, up to ba_refinements rounds of bundle adjustment and filtering
     # on each image's longest tracks, this many of them (the union over the images), then
     # every track triangulated again from those poses (as COLMAP's global mapper caps its
-    # tracks); 0: none.
-    ba_tracks_per_image: int = 0
+    # tracks); 0: none. Skipped when those tracks hold more than ba_tracks_max_share of the
+    # observations. Measured (issue 13): the 1000-frame synthetic street 2.51 m median
+    # centre error against 9.41 m without (the long tracks fix the model's large-scale
+    # shape; 1457 s against 1042 s), templeSparseRing 0.59 against 0.85 mm, kitti, fountain
+    # and Herz-Jesus unchanged; dino (two thirds of its observations) 25 s slower, unchanged.
+    ba_tracks_per_image: int = 100
+    ba_tracks_max_share: float = 0.5
     # Overrides of pycolmap.IncrementalTriangulatorOptions (its own names; it rejects unknown
     # keys and wrong types).
     triangulation: dict[str, Any] = field(default_factory=dict)
@@ -169,7 +174,8 @@ class MapperOptions(Options):
         check_number(self, "min_num_images", low=3, integer=True)
         check_number(self, "max_resection_rounds", low=1, integer=True)
         check_number(self, "collinear_ratio_max", "parallel_lines_min",
-                     "min_image_observed_fraction", "loose_cameras_max_fraction", low=0, high=1)
+                     "min_image_observed_fraction", "loose_cameras_max_fraction",
+                     "ba_tracks_max_share", low=0, high=1)
         check_number(self, "loose_camera_ratio_max", "line_residual_p90_max_deg", low=0)
         check_choice(self, "location_fallback", ("points", "none"))
         check_number(self, "max_num_models", "ba_max_num_iterations", "ba_max_direct_sparse_images",
