@@ -9,13 +9,16 @@ frames each) and per layout five prior settings: noise of 0.5, 2 and 5 m, and 2 
 collection per layout (cached under ``data/priors-<layout>/``), one copy of it per setting
 with its Cartesian priors (their covariance written), one copy per mapper run.
 
+GLOMAP and our mapper with the priors ignored do not read them, so their rows do not depend on
+the setting: running them at one setting per layout (``--settings 2:0``) is enough.
+
 Figures per run: registered images and models; the metric centre error against the truth
 without any alignment (the priors' frame is the truth's) and after a least-squares
 similarity (the only one that means anything for a mapper that is not metric); the priors we
 rejected and how many of them were gross; the mapper's seconds. The section "Position priors"
 of BENCHMARKS.md is rewritten with every row measured so far (``data/priors-results.json``).
 
-    python scripts/bench_priors.py                        # everything (about 20 minutes)
+    python scripts/bench_priors.py                        # everything (about 50 minutes)
     python scripts/bench_priors.py --layouts road --mappers ours ours-nopriors --settings 2:0.2
 """
 
@@ -124,8 +127,9 @@ def bench(layout: str, noise: float, fraction: float, mappers: list[str], thread
     setting.mkdir()
     database = setting / "database.db"
     snapshot(source, database)
+    # Seeded by the noise alone: the same noise at every gross fraction.
     gross = write_position_priors(database, centres, noise, fraction,
-                                  np.random.default_rng(int(1000 * noise + 100 * fraction)))
+                                  np.random.default_rng(int(1000 * noise)))
     images = setting / "images"
     images.mkdir()
     rows = []

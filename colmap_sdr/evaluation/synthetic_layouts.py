@@ -173,11 +173,15 @@ def write_position_priors(database_path: str | Path, centres: np.ndarray, stddev
                           gross_range_m: tuple[float, float] = (20.0, 50.0)) -> np.ndarray:
     """Cartesian position priors of images 1 .. n: the true ``centres`` with isotropic noise of
     ``stddev_m`` (and that covariance), ``gross_fraction`` of them moved by ``gross_range_m``
-    in a random direction instead. Returns the mask of the gross ones."""
+    in a random direction instead. Returns the mask of the gross ones.
+
+    The noise is drawn first: generators seeded alike give every fraction the same noise on
+    the priors that stay, so settings that differ in the fraction alone compare the gross
+    errors' effect and nothing else."""
     n = centres.shape[0]
+    positions = centres + rng.normal(0.0, stddev_m, centres.shape)
     gross = np.zeros(n, dtype=bool)
     gross[rng.choice(n, int(round(gross_fraction * n)), replace=False)] = True
-    positions = centres + rng.normal(0.0, stddev_m, centres.shape)
     directions = rng.normal(size=(int(gross.sum()), 3))
     directions /= np.linalg.norm(directions, axis=1, keepdims=True)
     positions[gross] = centres[gross] + directions * rng.uniform(*gross_range_m, (gross.sum(), 1))
