@@ -381,3 +381,29 @@ def test_layout_collections_have_the_layouts_shape(tmp_path):
         priors = sorted(database.read_all_pose_priors(), key=lambda p: p.corr_data_id.id)
     offsets = np.linalg.norm(np.array([p.position for p in priors]) - road.centres, axis=1)
     assert np.all(offsets[gross] >= 20.0) and np.all(offsets[~gross] < 6.0)
+
+
+def test_a_wgs84_mapped_model_goes_back_to_its_gps_positions(tmp_path):
+    """WGS84 priors: the model comes out in ENU metres about the priors' centroid (the report
+    names the origin), and its centres taken back to WGS84 land on the GPS positions."""
+    from colmap_sdr.colmap.priors import ImagePriors
+    from colmap_sdr.pipeline.mapper import run_mapper
+    from colmap_sdr.pipeline.options import MapperOptions
+
+    path = tmp_path / "database.db"
+    _database_with_priors(path, "WGS84")
+    (tmp_path / "images").mkdir()
+    result = run_mapper(path, tmp_path / "images", MapperOptions(extract_colors=False))
+    model = result.reconstructions[0]
+    entry = result.report.models[0].priors
+    assert entry["frame"] == "ENU" and entry["num_rejected"] == 0
+    frame = ImagePriors(np.zeros(0, dtype=np.int64), (), np.zeros((0, 3)), np.zeros((0, 3, 3)),
+                        "ENU", tuple(entry["origin_wgs84"]))
+    with pycolmap.Database.open(path) as database:
+        gps = {p.corr_data_id.id: np.asarray(p.position) for p in database.read_all_pose_priors()}
+    ids = sorted(model.reg_image_ids())
+    back = frame.to_wgs84(np.array([model.image(i).projection_center() for i in ids]))
+    for image_id, wgs84 in zip(ids, back):
+        # 1e-7 deg is about a centimetre.
+        np.testing.assert_allclose(wgs84[:2], gps[image_id][:2], atol=1e-7)
+        np.testing.assert_allclose(wgs84[2], gps[image_id][2], atol=0.02)

@@ -172,5 +172,9 @@ def prior_text(model: dict) -> str:
     rejected = entry["rejected_images"]
     return (f"  priors: {entry['num_priors']} in {frame}; {entry['num_rejected']} rejected"
             f"{' (' + ', '.join(rejected[:5]) + (', ...' if len(rejected) > 5 else '') + ')' if rejected else ''}"
-            f"; residual median {entry['residual_median_m']:.3g} m, max "
-            f"{entry['residual_max_m']:.3g} m")
+            f"; residual median {_metres(entry['residual_median_m'])}, max "
+            f"{_metres(entry['residual_max_m'])}")
+
+
+def _metres(value: float | None) -> str:
+    return "-" if value is None else f"{value:.3g} m"
