@@ -46,8 +46,10 @@ SETTINGS = ((0.5, 0.0), (5.0, 0.0), (2.0, 0.0), (2.0, 0.05), (2.0, 0.2))
 # Every row measured, by (layout, noise, fraction, mapper): a partial rerun replaces its own
 # rows and the section shows them all.
 RESULTS = REPO_ROOT / "data" / "priors-results.json"
-MAPPERS = ("ours", "ours-nopriors", "glomap", "incremental-priors")
-LABELS = {"ours": "colmap-sdr (priors)", "ours-nopriors": "colmap-sdr (priors ignored)",
+MAPPERS = ("ours", "ours-clean", "ours-nopriors", "glomap", "incremental-priors")
+LABELS = {"ours": "colmap-sdr (priors)",
+          "ours-clean": "colmap-sdr (priors, the gross ones deleted first)",
+          "ours-nopriors": "colmap-sdr (priors ignored)",
           "glomap": "GLOMAP", "incremental-priors": "incremental (use_prior_position)"}
 
 
@@ -139,7 +141,14 @@ def bench(layout: str, noise: float, fraction: float, mappers: list[str], thread
         if mapper == "ours-nopriors":
             options["priors"] = {"use_priors": False}
         work = setting / mapper
-        run = run_mapper_on_copy(kind, database, images, work, threads,
+        source = database
+        if mapper == "ours-clean":
+            # The reference of "rejected without hurting": the same priors, the gross ones
+            # gone (the best the kept priors allow).
+            source = setting / "clean.db"
+            snapshot(database, source)
+            _delete_priors(source, np.flatnonzero(gross) + 1)
+        run = run_mapper_on_copy(kind, source, images, work, threads,
                                  ours_options=options if kind == "ours" else None)
         registered, metric = "", (None, None, None)
         if run.models:
@@ -147,11 +156,23 @@ def bench(layout: str, noise: float, fraction: float, mappers: list[str], thread
             registered = (f"{run.models[0].num_reg_images()} / "
                           f"{sum(m.num_reg_images() for m in run.models)} / {len(centres)}")
         rows.append(Row(layout, noise, fraction, mapper, registered, len(run.models), *metric,
-                        rejected_text(work / kind, gross) if mapper == "ours" else "",
+                        rejected_text(work / kind, gross) if mapper.startswith("ours") else "",
                         run.seconds, run.failure))
         print(f"{layout} {noise} m {fraction:.0%} {mapper}: {registered} metric "
               f"{metric[0]} aligned {metric[2]} {run.seconds} s {run.failure}", flush=True)
     return rows
+
+
+def _delete_priors(database: Path, image_ids: np.ndarray) -> None:
+    """Delete the pose priors of ``image_ids`` (all of them written back but those)."""
+    import pycolmap
+
+    with pycolmap.Database.open(str(database)) as db:
+        priors = db.read_all_pose_priors()
+        db.clear_pose_priors()
+        for prior in priors:
+            if prior.corr_data_id.id not in set(image_ids.tolist()):
+                db.write_pose_prior(prior)
 
 
 def _cell(value: float | None, spec: str = ".3g") -> str:
@@ -213,7 +234,10 @@ def _body(rows: list[Row], version: str, threads: int) -> str:
         "error: the model's centres against the truth as they are (the priors' frame is the "
         "truth's); aligned: after the least-squares similarity of the registered centres. "
         "'rejected (gross) / gross': the priors our mapper rejected, how many of those were "
-        f"gross errors, and the gross ones there were. {version}.\n\n" + table(rows))
+        "gross errors, and the gross ones there were. 'gross ones deleted first': the same "
+        "database with the gross priors deleted, the reference for the error the kept priors "
+        "allow. GLOMAP and the priors-ignored rows do not depend on the priors and ran at "
+        f"2 m only. {version}.\n\n" + table(rows))
 
 
 if __name__ == "__main__":
