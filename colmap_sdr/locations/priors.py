@@ -306,56 +306,54 @@ def locate_with_priors(
     t = None
     iterations = 0
     settled = False
-    for iterations in range(1, options.max_iterations + 1):
-        rotated = directions @ rotation.T
-        floor = max(np.median(baselines) * 1e-2, 1e-9) if baselines.size else 1.0
-        line_weights = omega_line / (sigma ** 2 * np.maximum(baselines, floor) ** 2)
-        weights = (omega_prior * active)[:, None, None] * base_weights
-        matrix, rhs = _system(num_nodes, edges, rotated, line_weights, priors, weights)
-        solved = _solve(matrix, rhs)
-        if solved is None:
-            return failed("the lines and the priors leave the centres undetermined "
-                          f"({int(np.count_nonzero(active))} prior(s) in use)")
-        new_t = solved.reshape(num_nodes, 3)
-        change = (np.inf if t is None else np.abs(new_t - t).max()
-                  / max(np.abs(new_t).max(), 1e-300))
-        t = new_t
-        logger.debug('iteration %d change %.3g', iterations, change)
-        if edges.size:
-            baselines = np.linalg.norm(t[edges[:, 0]] - t[edges[:, 1]], axis=1)
-            if iterations <= ROTATION_REFINEMENTS:
-                rotation = _refine_rotation(edges, directions, t, omega_line, rotation)
-        residual = t[priors.nodes] - priors.positions
-        mahalanobis = np.einsum("ka,kab,kb->k", residual, base_weights, residual)
-        if options.robust:
-            omega_prior = _cauchy(mahalanobis, PRIOR_CAUCHY_SCALE)
+    rejected = np.zeros(k, dtype=bool)
+    total = 0
+    # Two passes: every prior (robust weights), then, once the outlier test has rejected
+    # some, the kept ones alone, with the frame rotation and the baselines solved again, so
+    # that nothing of the rejected priors is left in the estimate.
+    for rejecting in (True, False):
+        settled = False
+        for iterations in range(1, options.max_iterations + 1):
+            total += 1
+            rotated = directions @ rotation.T
+            floor = max(np.median(baselines) * 1e-2, 1e-9) if baselines.size else 1.0
+            line_weights = omega_line / (sigma ** 2 * np.maximum(baselines, floor) ** 2)
+            weights = (omega_prior * active)[:, None, None] * base_weights
+            matrix, rhs = _system(num_nodes, edges, rotated, line_weights, priors, weights)
+            solved = _solve(matrix, rhs)
+            if solved is None:
+                return failed("the lines and the priors leave the centres undetermined "
+                              f"({int(np.count_nonzero(active))} prior(s) in use)")
+            new_t = solved.reshape(num_nodes, 3)
+            change = (np.inf if t is None else np.abs(new_t - t).max()
+                      / max(np.abs(new_t).max(), 1e-300))
+            t = new_t
             if edges.size:
-                angles = _line_angles(edges, rotated, t) / sigma
-                omega_line = _cauchy(angles ** 2, LINE_CAUCHY_SCALE)
-        if change < STOP_CHANGE:
-            settled = True
-            break
-    # The outlier test, then the inliers' solve.
-    residual = t[priors.nodes] - priors.positions
-    distance = np.linalg.norm(residual, axis=1)
-    mahalanobis = np.einsum("ka,kab,kb->k", residual, base_weights, residual)
-    rejected = mahalanobis > options.max_prior_chi2
-    if options.max_prior_error_m:
-        rejected |= distance > options.max_prior_error_m
-    if np.any(rejected):
-        active = ~rejected
-        rotated = directions @ rotation.T
-        floor = max(np.median(baselines) * 1e-2, 1e-9) if edges.size else 1.0
-        line_weights = omega_line / (sigma ** 2 * np.maximum(baselines, floor) ** 2)
-        weights = active[:, None, None] * base_weights
-        matrix, rhs = _system(num_nodes, edges, rotated, line_weights, priors, weights)
-        solved = _solve(matrix, rhs)
-        if solved is None:
-            return failed(f"{int(np.count_nonzero(rejected))} of {k} priors rejected; the rest "
-                          "leave the centres undetermined")
-        t = solved.reshape(num_nodes, 3)
+                baselines = np.linalg.norm(t[edges[:, 0]] - t[edges[:, 1]], axis=1)
+                if iterations <= ROTATION_REFINEMENTS:
+                    rotation = _refine_rotation(edges, directions, t, omega_line, rotation)
+            residual = t[priors.nodes] - priors.positions
+            mahalanobis = np.einsum("ka,kab,kb->k", residual, base_weights, residual)
+            if options.robust:
+                omega_prior = _cauchy(mahalanobis, PRIOR_CAUCHY_SCALE)
+                if edges.size:
+                    angles = _line_angles(edges, rotated, t) / sigma
+                    omega_line = _cauchy(angles ** 2, LINE_CAUCHY_SCALE)
+            if change < STOP_CHANGE and iterations > 1:
+                settled = True
+                break
         residual = t[priors.nodes] - priors.positions
         distance = np.linalg.norm(residual, axis=1)
+        if not rejecting:
+            break
+        mahalanobis = np.einsum("ka,kab,kb->k", residual, base_weights, residual)
+        rejected = mahalanobis > options.max_prior_chi2
+        if options.max_prior_error_m:
+            rejected |= distance > options.max_prior_error_m
+        if not np.any(rejected):
+            break
+        active = ~rejected
+    iterations = total
     line_residuals = (np.degrees(_line_angles(edges, directions @ rotation.T, t))
                       if edges.size else np.zeros(0))
     status = Status.SOLVED if settled else Status.MAX_ITERATIONS
