@@ -43,7 +43,7 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
@@ -157,11 +157,6 @@ class PriorLocationResult:
     rejected: np.ndarray
     iterations: int
     message: str = ""
-    line_residuals_deg: np.ndarray = field(default_factory=lambda: np.zeros(0))
-
-    @property
-    def num_rejected(self) -> int:
-        return int(np.count_nonzero(self.rejected))
 
 
 def prior_weights(priors: PositionPriors, options: PriorLocationOptions) -> np.ndarray:
@@ -304,8 +299,6 @@ def locate_with_priors(
     else:
         baselines = np.ones(edges.shape[0])
     t = None
-    iterations = 0
-    settled = False
     rejected = np.zeros(k, dtype=bool)
     total = 0
     # Two passes: every prior (robust weights), then, once the outlier test has rejected
@@ -353,13 +346,9 @@ def locate_with_priors(
         if not np.any(rejected):
             break
         active = ~rejected
-    iterations = total
-    line_residuals = (np.degrees(_line_angles(edges, directions @ rotation.T, t))
-                      if edges.size else np.zeros(0))
     status = Status.SOLVED if settled else Status.MAX_ITERATIONS
     logger.info("locations with priors: %d of %d prior(s) rejected, median residual %.3g m, "
                 "after %d iteration(s): %s", int(np.count_nonzero(rejected)), k,
                 float(np.median(distance[~rejected])) if np.any(~rejected) else math.nan,
-                iterations, status.value)
-    return PriorLocationResult(t, rotation, status, distance, rejected, iterations,
-                               line_residuals_deg=line_residuals)
+                total, status.value)
+    return PriorLocationResult(t, rotation, status, distance, rejected, total)
