@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
+from ..core.linalg import is_symmetric_positive_definite
 from ..errors import ReconstructionError
 from .database import copy_database, scratch_directory
 
@@ -69,13 +70,10 @@ def _check(prior: pycolmap.PosePrior, name: str) -> None:
                                   f"({np.asarray(prior.position).tolist()}); fix or delete it, "
                                   "or map without priors")
     covariance = np.asarray(prior.position_covariance, dtype=np.float64)
-    if np.all(np.isfinite(covariance)):
-        symmetric = np.allclose(covariance, covariance.T, rtol=1e-9,
-                                atol=1e-12 * max(np.abs(covariance).max(), 1e-300))
-        if not symmetric or np.any(np.linalg.eigvalsh((covariance + covariance.T) / 2) <= 0):
-            raise ReconstructionError(f"the position covariance of image {name!r} is not "
-                                      "symmetric positive definite; fix or delete it, or map "
-                                      "without trusting the covariances")
+    if np.all(np.isfinite(covariance)) and not is_symmetric_positive_definite(covariance):
+        raise ReconstructionError(f"the position covariance of image {name!r} is not "
+                                  "symmetric positive definite; fix or delete it, or map "
+                                  "without trusting the covariances")
 
 
 def _count_pose_priors(path: Path) -> int | None:

@@ -49,6 +49,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from ..core.linalg import is_symmetric_positive_definite
 from ..core.options import Options, check_bool, check_number, check_positive
 from ..core.status import Status
 
@@ -95,7 +96,7 @@ class PositionPriors:
             raise ValueError(f"the position prior of node {nodes[bad[0]]} is not finite "
                              f"({bad.size} such prior(s))")
         for index in np.flatnonzero(np.all(np.isfinite(covariances), axis=(1, 2))):
-            if not _is_positive_definite(covariances[index]):
+            if not is_symmetric_positive_definite(covariances[index]):
                 raise ValueError(f"the position covariance of node {nodes[index]} is not "
                                  "symmetric positive definite")
         object.__setattr__(self, "nodes", nodes)
@@ -105,16 +106,6 @@ class PositionPriors:
     @property
     def num_priors(self) -> int:
         return int(self.nodes.size)
-
-
-def _is_positive_definite(matrix: np.ndarray) -> bool:
-    if not np.allclose(matrix, matrix.T, rtol=1e-9, atol=1e-12 * np.abs(matrix).max()):
-        return False
-    try:
-        np.linalg.cholesky(matrix)
-    except np.linalg.LinAlgError:
-        return False
-    return True
 
 
 @dataclass(frozen=True, kw_only=True)
