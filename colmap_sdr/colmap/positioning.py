@@ -12,15 +12,12 @@ from __future__ import annotations
 import heapq
 import logging
 from collections.abc import Callable
-from typing import TYPE_CHECKING
 
 import numpy as np
 import pycolmap
 
 from .child import signals_kept
-
-if TYPE_CHECKING:
-    from .refine import RefineSettings
+from .tracks import add_tracks, correspondence_tracks, longest_tracks
 
 logger = logging.getLogger(__name__)
 
@@ -39,41 +36,66 @@ def pose_graph(image_pairs: np.ndarray, rotations: np.ndarray, translations: np.
 
 
 def position_with_points(
-    reconstruction: pycolmap.Reconstruction, graph: pycolmap.PoseGraph, options: RefineSettings,
-    *, from_model: bool = False,
+    reconstruction: pycolmap.Reconstruction, subset: pycolmap.Reconstruction,
+    graph: pycolmap.PoseGraph, *, from_model: bool, random_seed: int,
 ) -> pycolmap.Reconstruction | None:
-    """Camera centres and points again from the model's tracks, the rotations held: GLOMAP's
-    global positioning (``pycolmap.run_global_positioning``, point-to-camera directions with a
-    robust loss), from random positions and points or, ``from_model``, from the model's.
-    The frames of ``reconstruction`` take the solved poses; its points are left as they were.
+    """Camera centres and points again from the tracks of ``subset`` (a copy of
+    ``reconstruction`` with some of its tracks: :func:`positioning_subset` of its triangulated
+    points, or :func:`~.tracks.add_tracks` of the correspondence graph's), the rotations held:
+    GLOMAP's global positioning (``pycolmap.run_global_positioning``, point-to-camera
+    directions with a robust loss), from random positions and points or, ``from_model``, from
+    the model's. The frames of ``reconstruction`` take the solved poses; its points are left as
+    they were.
 
     Directions between cameras alone leave the spacing along a line of nearly collinear
     centres (forward motion) unobserved; the points' directions from each camera fix it. There
-    the SDR centres are no start (random ones, as GLOMAP does). Centres in general position
-    from an unfinished solve are close: from them the solve needs far fewer iterations (Ceres
-    iterations cost seconds each at hundreds of thousands of observations).
+    the location stage's centres are no start (random ones, as GLOMAP does). Centres in general
+    position from an unfinished solve are close: from them the solve needs far fewer iterations
+    (Ceres iterations cost seconds each at hundreds of thousands of observations).
 
     Returns
     -------
     pycolmap.Reconstruction or None
-        The solved subset (:func:`positioning_subset`: its poses and points), or None when the
-        solve failed and ``reconstruction`` was left as it was.
+        ``subset`` with the solved poses and points, or None when the solve failed and
+        ``reconstruction`` was left as it was.
     """
-    subset = positioning_subset(reconstruction, options.positioning_tracks_per_image)
     positioner = pycolmap.GlobalPositionerOptions()
     positioner.generate_random_positions = not from_model
     positioner.generate_random_points = not from_model
     positioner.use_gpu = False
-    positioner.random_seed = options.random_seed
+    positioner.random_seed = random_seed
     positioner.refine_sensor_from_rig = False
     with signals_kept():
         solved = pycolmap.run_global_positioning(positioner, graph, subset)
     if not solved:
-        logger.warning("global positioning from the points failed; the SDR centres are kept")
+        logger.warning("global positioning from the points failed; the location stage's "
+                       "centres are kept")
         return None
     for frame_id in reconstruction.reg_frame_ids():
         reconstruction.frame(frame_id).rig_from_world = subset.frame(frame_id).rig_from_world
     return subset
+
+
+def tracks_subset(reconstruction: pycolmap.Reconstruction, cache: pycolmap.DatabaseCache,
+                  per_image: int) -> tuple[pycolmap.Reconstruction, float]:
+    """A copy of ``reconstruction`` (no points needed) with, of every registered image, its
+    ``per_image`` longest tracks of the correspondence graph (:mod:`.tracks`) as points at
+    the origin; and the share of all the tracks' observations in registered images that
+    those points hold."""
+    tracks = correspondence_tracks(cache)
+    registered = np.array(sorted(reconstruction.reg_image_ids()), dtype=np.int64)
+    inside = np.isin(tracks.image_ids, registered)
+    track_of = np.repeat(np.arange(tracks.num_tracks), tracks.lengths)
+    per_track = np.bincount(track_of[inside], minlength=tracks.num_tracks)
+    total = int(per_track[per_track >= 2].sum())
+    subset = pycolmap.Reconstruction(reconstruction)
+    for point_id in list(subset.point3D_ids()):
+        subset.delete_point3D(point_id)
+    add_tracks(subset, tracks, longest_tracks(tracks, registered, per_image))
+    held = subset.compute_num_observations()
+    logger.info("longest tracks of the correspondence graph: %d points (%d observations of %d)",
+                subset.num_points3D(), held, total)
+    return subset, held / max(total, 1)
 
 
 def positioning_subset(reconstruction: pycolmap.Reconstruction, per_image: int) -> pycolmap.Reconstruction:

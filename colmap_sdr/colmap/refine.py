@@ -28,7 +28,12 @@ from tqdm import tqdm
 
 from .child import signals_kept
 from .database import copy_database, scratch_directory
-from .positioning import capped_adjustment, position_with_points, positioning_subset
+from .positioning import (
+    capped_adjustment,
+    position_with_points,
+    positioning_subset,
+    tracks_subset,
+)
 from .resection import deregister_weak_frames, register_by_resection
 
 logger = logging.getLogger(__name__)
@@ -297,21 +302,38 @@ def triangulate_and_refine(
     first = options.triangulator_options(
         create_max_angle_error=loose, continue_max_angle_error=loose
     )
-    with timer("triangulation"):
-        _triangulate_all(mapper, reconstruction, first)
     subset = None  # the points fixing the poses before the full rounds
-    if reposition is not None:
+    share = 1.0  # of all the observations that subset holds
+    if reposition is not None and not reposition_from_model:
+        # A random start ignores the poses: the tracks come from the correspondence graph,
+        # and every track is triangulated once, from the solved poses.
         with timer("positioning"):
-            subset = position_with_points(reconstruction, reposition, options,
-                                          from_model=reposition_from_model)
-    # The tracks to triangulate again, from the new poses, before the full rounds: the loose
+            subset, share = tracks_subset(reconstruction, cache,
+                                          options.positioning_tracks_per_image)
+            subset = position_with_points(reconstruction, subset, reposition,
+                                          from_model=False, random_seed=options.random_seed)
+    if subset is None:
+        with timer("triangulation"):
+            _triangulate_all(mapper, reconstruction, first)
+        if reposition is not None and reposition_from_model:
+            with timer("positioning"):
+                subset = positioning_subset(reconstruction, options.positioning_tracks_per_image)
+                share = subset.compute_num_observations() / max(
+                    reconstruction.compute_num_observations(), 1)
+                subset = position_with_points(reconstruction, subset, reposition,
+                                              from_model=True, random_seed=options.random_seed)
+    # The tracks to triangulate (again), from the new poses, before the full rounds: the loose
     # thresholds while the poses are not yet adjusted.
     again = first if subset is not None else None
     if options.ba_tracks_per_image and options.ba_refinements:
         if subset is None or options.ba_tracks_per_image != options.positioning_tracks_per_image:
+            if subset is not None and not reconstruction.num_points3D():
+                # The points are the positioning's: triangulate them from its poses first.
+                with timer("triangulation"):
+                    _triangulate_all(mapper, reconstruction, first)
             subset = positioning_subset(reconstruction, options.ba_tracks_per_image)
-        share = subset.compute_num_observations() / max(
-            reconstruction.compute_num_observations(), 1)
+            share = subset.compute_num_observations() / max(
+                reconstruction.compute_num_observations(), 1)
         if share > options.ba_tracks_max_share:
             # Rounds on most of the observations cost what full ones do (measured on dino:
             # two thirds, 25 s more, the same model).

@@ -44,7 +44,12 @@ from ..core.graph import signed_incidence
 from ..core.status import Status
 from .certificate import dual_slack, gap_bound, laplacian_scale, slack_is_psd
 from .ls import DENSE_MAX_DIM, centroid_basis, lift_translations, solve_ls
-from .preconditioning import PRECONDITION_MAX_DIM, Preconditioner, inner_solve
+from .preconditioning import (
+    PRECONDITION_MAX_DIM,
+    Preconditioner,
+    inner_solve,
+    laplacian_condition,
+)
 from .problem import LocationProblem, LowRankOptions, SdrSolution
 
 logger = logging.getLogger(__name__)
@@ -314,7 +319,9 @@ def solve_sdr_lowrank(problem: LocationProblem, options: LowRankOptions | None =
     rho = options.initial_penalty_scale * max(start_cost, 1e-3) / m
     rho_start = rho
     z = np.zeros(m)
-    precondition = options.precondition and n * d <= PRECONDITION_MAX_DIM
+    precondition = (options.precondition and n * d <= PRECONDITION_MAX_DIM and (
+        options.precondition_min_condition <= 0
+        or laplacian_condition(problem, lap) >= options.precondition_min_condition))
     preconditioner = Preconditioner(problem, lap) if precondition else None
     watch = _StallWatch(options.stall_iterations)
     lobpcg_precond = functools.cache(lambda: laplacian_inverse(problem, lap))

@@ -11,6 +11,7 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 
 from ..core.graph import weighted_laplacian
+from .ls import centroid_basis, lift_translations
 from .problem import LocationProblem
 
 # Largest dn preconditioned (see Preconditioner): 200 cameras, above the distributed SDR's
@@ -18,6 +19,23 @@ from .problem import LocationProblem
 # and its dense triangular solves grow as dn^2 per evaluation: measured at n = 200 / 500
 # (average degree 40, sigma 0.01), 14.1 / 34.4 s against 7.8 / 15.8 s without it.
 PRECONDITION_MAX_DIM = 600
+
+
+def laplacian_condition(problem: LocationProblem, lap: sp.csr_matrix) -> float:
+    """lambda_max / lambda_2 of the location Laplacian L on the centred subspace (dense; for dn
+    up to ``PRECONDITION_MAX_DIM``): whether the inner solves need the preconditioner.
+
+    lambda_1 is the LS cost (near zero whatever the graph: the true centres nearly annihilate
+    L), so the shape beyond the scale is fixed as firmly as lambda_2 says; lambda_max is
+    bounded by Gershgorin (twice the largest absolute row sum of L is an upper bound, so the
+    ratio errs towards preconditioning). Barely rigid patches (streets, chains) reach 1e6 to
+    1e8, well-mixed random graphs stay below 1e2.
+    """
+    dense = lap.toarray()
+    lifted = lift_translations(dense, centroid_basis(problem.num_nodes, problem.dim))
+    values = sla.eigh(lifted, eigvals_only=True, subset_by_index=[0, 1], check_finite=False)
+    top = float(np.abs(dense).sum(axis=1).max())
+    return top / values[1] if values[1] > 0 else float("inf")
 
 
 class Objective(Protocol):

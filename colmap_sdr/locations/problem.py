@@ -161,8 +161,14 @@ class LowRankOptions(Options):
     max_penalty_growth: float = 1e4  # rho never exceeds this multiple of rho_0 (conditioning)
     random_seed: int = 0  # for the random start columns and eigensolver starts
     # Condition the inner L-BFGS solves by a Cholesky factor of the penalised Laplacian (see
-    # preconditioning.Preconditioner); only up to dn = preconditioning.PRECONDITION_MAX_DIM.
+    # preconditioning.Preconditioner); only up to dn = preconditioning.PRECONDITION_MAX_DIM,
+    # and only when L is ill-conditioned: preconditioning.laplacian_condition at least
+    # precondition_min_condition (0: always). On well-mixed graphs the preconditioner's dense
+    # triangular solves cost more than they save. Measured (issue 25): a random graph of n = 200
+    # (average degree 50) 52, solved in 2.8 s against 4.4 s preconditioned; the barely rigid
+    # street of tests/test_locations.py (n = 100) 1.5e6, which needs it.
     precondition: bool = True
+    precondition_min_condition: float = 1e4
     # The solver stops (status MAX_ITERATIONS, with its proven optimality_gap_bound) when
     # max(violation, gap) has not halved in this many multiplier updates and no escape was found.
     stall_iterations: int = 20
@@ -173,6 +179,7 @@ class LowRankOptions(Options):
                        "certificate_tolerance", "initial_penalty_scale", "max_penalty_growth",
                        "escape_directions", "curvature_check_every", "stall_iterations")
         check_number(self, "random_seed", low=0, integer=True)
+        check_number(self, "precondition_min_condition", low=0)
         check_bool(self, "precondition")
         if self.max_rank < self.initial_rank:
             raise ValueError(f"max_rank={self.max_rank} but expected >= initial_rank={self.initial_rank}")

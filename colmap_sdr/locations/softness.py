@@ -23,10 +23,15 @@ median held every one of the 65 SDR centres more than 20 m off (the median error
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 
 from .ls import DENSE_MAX_DIM, centred_eigenpairs, centroid_basis, lift_translations
+from ..motion.rigidity import maximal_rigid_components
 from .problem import LocationProblem
+
+logger = logging.getLogger(__name__)
 
 __all__ = ["line_softness"]
 
@@ -77,3 +82,38 @@ def line_softness(
     with np.errstate(invalid="ignore"):
         contributions = np.where(weights > 1e-12, weights * inverse[None, :], 0.0)
     return contributions.sum(axis=1)
+
+
+def firm_nodes(edges: np.ndarray, directions: np.ndarray, num_nodes: int, *, ratio_max: float,
+               max_fraction: float, min_size: int) -> np.ndarray:
+    """The cameras of a rigid model that its lines fix firmly, as a mask: all of them, or the
+    largest parallel rigid component left after removing those whose
+    :func:`~colmap_sdr.locations.softness.line_softness` exceeds ``ratio_max``
+    times the median (resection registers them from the points after bundle adjustment).
+
+    Nothing is removed when the rule is off (0), when more than ``max_fraction``
+    of the cameras are loose (the whole model is soft, as on a straight road: the centres are
+    solved again from the points instead), or when the rigid rest has fewer than
+    ``min_size`` cameras.
+    """
+    firm = np.ones(num_nodes, dtype=bool)
+    if ratio_max <= 0 or num_nodes < 2 * min_size:
+        return firm
+    softness = line_softness(edges, directions, num_nodes)
+    loose = softness > ratio_max * np.median(softness)
+    if not loose.any():
+        return firm
+    if loose.mean() > max_fraction:
+        logger.info("a %d-camera model: %d cameras loosely fixed by the lines, more than %.0f %%; "
+                    "all kept", num_nodes, loose.sum(), 100 * max_fraction)
+        return firm
+    rest = edges[~loose[edges].any(axis=1)]
+    components = maximal_rigid_components(num_nodes, rest)
+    if not components or components[0].size < min_size:
+        return firm
+    firm[:] = False
+    firm[components[0]] = True
+    logger.info("a %d-camera model: %d cameras loosely fixed by the lines (above %gx the median "
+                "softness), %d more outside the rigid rest; left to resection", num_nodes,
+                loose.sum(), ratio_max, num_nodes - firm.sum() - loose.sum())
+    return firm

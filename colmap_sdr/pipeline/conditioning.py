@@ -49,27 +49,27 @@ def collinearity(centres: np.ndarray) -> float:
 
 
 def assess_location(model: LocatedModel, collinear_ratio_max: float,
-                    parallel_lines_min: float = 1.0,
                     line_residual_p90_max_deg: float = float("inf")) -> Conditioning:
-    """The problems of ``model``'s location result, each as a short phrase.
+    """The problems of ``model``'s location result, each as a short phrase; a model whose SDR
+    was skipped (``LocatedModel.sdr_skipped``) has that one.
 
     Parameters
     ----------
     model : LocatedModel
     collinear_ratio_max : float
         Centres whose :func:`collinearity` is below this count as nearly collinear.
-    parallel_lines_min : float
-        An LS result on lines at least this aligned (``LocatedModel.line_alignment``) was
-        chosen for them instead of the SDR, and says so.
     line_residual_p90_max_deg : float
         Centres whose lines' 90th-percentile residual angle (``LocatedModel.line_residual_p90_deg``)
         is above this fit them poorly.
     """
     ratio = collinearity(model.centres)
+    if model.sdr_skipped:
+        # Decided before any solve (stages.sdr_skip_reason): the centres come from the points,
+        # from a random start; the LS start is no location result to judge.
+        return Conditioning(collinearity=ratio,
+                            problems=(f"{model.sdr_skipped}: the SDR was skipped",),
+                            general_position=False)
     problems = []
-    if getattr(model.result, "method", "") == "ls" and model.line_alignment >= parallel_lines_min:
-        problems.append(f"nearly parallel lines ({model.line_alignment:.4f} of their scatter on "
-                        "one axis): the SDR was skipped for an LS start")
     if np.isfinite(ratio) and ratio < collinear_ratio_max:
         problems.append(f"nearly collinear centres (singular value ratio {ratio:.3g})")
     general_position = not problems

@@ -184,7 +184,8 @@ def _run_stages(calibration: FocalCalibration, image_path: Path, options: Mapper
     with stage("lines"):
         lines = line_stage(view_graph, rotations, options)
     with stage("rigidity"):
-        rigidity = rigidity_stage(lines, view_graph.num_nodes, options)
+        rigidity = rigidity_stage(lines, view_graph.num_nodes, options,
+                                  pairs=view_graph.edges[rotations.inlier_edges])
     with stage("locations"):
         locations = location_stage(view_graph, lines, rigidity, options, client=client)
     if priors.num_priors:

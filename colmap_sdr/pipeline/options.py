@@ -112,6 +112,18 @@ class MapperOptions(Options):
     # skipped for an LS start. Measured: kitti/clip_1 0.99995, the Strecha and Middlebury
     # scenes 0.57 to 0.87.
     parallel_lines_min: float = 0.99
+    # Lines whose triangles leave their planes by more than this many degrees at the 90th
+    # percentile (motion.lines.triangles, read before any solve) are too noisy for their SDR
+    # centres to be kept: with location_fallback "points" the SDR is skipped and the centres
+    # are solved from the points. Measured before any solve: Strecha, templeSparseRing and
+    # kitti/clip_1 0.003 to 0.18; dino 2.08 (its SDR centres had left a tenth of the lines
+    # 3.2 deg off and were solved again from the points).
+    line_triangle_p90_max_deg: float = 1.0
+    # A connected part of the view graph whose largest parallel rigid component holds fewer
+    # than this share of its cameras is one model located from the points alone (with
+    # location_fallback "points"), not rigid pieces: templeSparseRing's 27 pairs give rigid
+    # components of at most 5 of 16 cameras, which separate models and resection joined to 13.
+    min_rigid_share: float = 0.5
     # A model whose located centres leave a tenth of its lines more than this many degrees
     # off counts as roughly located (repositioned with location_fallback "points"), even at a
     # certified optimum. Measured 90th percentiles: Strecha and templeSparseRing 0.00 to 0.03;
@@ -173,10 +185,11 @@ class MapperOptions(Options):
     def __post_init__(self) -> None:
         check_number(self, "min_num_images", low=3, integer=True)
         check_number(self, "max_resection_rounds", low=1, integer=True)
-        check_number(self, "collinear_ratio_max", "parallel_lines_min",
+        check_number(self, "collinear_ratio_max", "parallel_lines_min", "min_rigid_share",
                      "min_image_observed_fraction", "loose_cameras_max_fraction",
                      "ba_tracks_max_share", low=0, high=1)
-        check_number(self, "loose_camera_ratio_max", "line_residual_p90_max_deg", low=0)
+        check_number(self, "loose_camera_ratio_max", "line_residual_p90_max_deg",
+                     "line_triangle_p90_max_deg", low=0)
         check_choice(self, "location_fallback", ("points", "none"))
         check_number(self, "max_num_models", "ba_max_num_iterations", "ba_max_direct_sparse_images",
                      low=1, integer=True)

@@ -76,7 +76,6 @@ def refinement_job(
     conditionings, models = [], []
     for model in locations.models:
         conditioning = assess_location(model, options.collinear_ratio_max,
-                                       options.parallel_lines_min,
                                        options.line_residual_p90_max_deg)
         metric = model.priors is not None and model.priors.used
         # Priors fix what an ill-posed problem leaves free (the spacing along a road): the

@@ -20,8 +20,10 @@ from ..core.view_graph import ViewGraph
 from ..errors import ReconstructionError
 from ..locations import LocationResult, estimate_locations
 from ..locations.distributed import DistributedResult, estimate_locations_distributed
-from ..locations.softness import line_softness
+from ..locations.line_fit import line_alignment, line_residuals_deg, orient_by_lines
+from ..locations.softness import firm_nodes
 from ..motion.lines import estimate_lines
+from ..motion.lines.triangles import triangle_residuals_deg
 from ..motion.rigidity import maximal_rigid_components
 from ..motion.rotations import RotationStop, estimate_rotations
 from .options import MapperOptions
@@ -136,10 +138,17 @@ def line_stage(
 
 @dataclass(frozen=True)
 class RigidityStage:
-    """The disjoint parallel rigid node sets to reconstruct, largest first."""
+    """The disjoint node sets to reconstruct, largest first: parallel rigid components of the
+    line graph, or a whole connected part of the view graph that the lines split into small
+    rigid pieces (its centres then come from the points alone)."""
 
     models: tuple[np.ndarray, ...]  # sorted node ids of each model
     component_sizes: tuple[int, ...]  # all maximal rigid components of the line graph
+    # Per model, why the lines cannot locate it ("" for a rigid component; () for all "").
+    unlocated_by_lines: tuple[str, ...] = ()
+
+    def why_not_by_lines(self, index: int) -> str:
+        return self.unlocated_by_lines[index] if index < len(self.unlocated_by_lines) else ""
 
 
 def select_rigid_models(
@@ -182,8 +191,16 @@ def select_rigid_models(
     return models, component_sizes
 
 
-def rigidity_stage(lines: LineStage, num_nodes: int, options: MapperOptions) -> RigidityStage:
-    """The models of :func:`select_rigid_models`; raises when none has min_num_images cameras."""
+def rigidity_stage(lines: LineStage, num_nodes: int, options: MapperOptions, *,
+                   pairs: np.ndarray | None = None) -> RigidityStage:
+    """The models of :func:`select_rigid_models`; raises when none has min_num_images cameras.
+
+    With ``pairs`` (the rotation-inlier node pairs, which make the tracks), a connected part
+    of them whose largest rigid component holds fewer than ``options.min_rigid_share`` of its
+    cameras becomes one model instead, to be located from the points alone: the lines of a
+    sparse capture (templeSparseRing's 27 pairs) split it into rigid pieces of a few cameras,
+    which separate models and resection cannot join, where the tracks tie them all.
+    """
     models, sizes = select_rigid_models(
         num_nodes, lines.edges, min_size=options.min_num_images, max_models=options.max_num_models
     )
@@ -194,7 +211,24 @@ def rigidity_stage(lines: LineStage, num_nodes: int, options: MapperOptions) -> 
             f"{options.min_num_images} are needed; match more image pairs (e.g. exhaustive "
             "matching) or relax the line degeneracy thresholds"
         )
-    return RigidityStage(models=tuple(models), component_sizes=tuple(sizes))
+    reasons = [""] * len(models)
+    if pairs is not None and options.location_fallback == "points" and pairs.size:
+        nodes = np.unique(pairs)
+        _, labels = connected_components(num_nodes, pairs)
+        part_labels, part_sizes = np.unique(labels[nodes], return_counts=True)
+        part = np.flatnonzero(labels == part_labels[np.argmax(part_sizes)])
+        part = np.intersect1d(part, nodes)
+        if models[0].size < options.min_rigid_share * part.size:
+            logger.warning(
+                "the lines split a %d-camera part of the view graph into rigid components of "
+                "at most %d cameras; its centres are solved from the points alone",
+                part.size, models[0].size)
+            rest = [m for m in models if not np.isin(m, part).any()]
+            models = [part, *rest]
+            reasons = [f"the lines split its cameras into rigid components of at most "
+                       f"{sizes[0]}"] + [""] * len(rest)
+    return RigidityStage(models=tuple(models), component_sizes=tuple(sizes),
+                         unlocated_by_lines=tuple(reasons))
 
 
 # ------------------------------------------------------------------------------------------
@@ -222,6 +256,10 @@ class LocatedModel:
     # when position priors made the centres metric: :mod:`.priors`), and those priors.
     frame_rotation: np.ndarray = dataclasses.field(default_factory=lambda: np.eye(3))
     priors: ModelPriors | None = None
+    # Why the SDR was not solved for this model (its centres are then solved from the points,
+    # from a random start; ``result`` is a cheap LS start kept only for a failed positioning),
+    # "" when it was.
+    sdr_skipped: str = ""
 
 
 @dataclass(frozen=True)
@@ -269,30 +307,6 @@ def locate_model(
     return estimate_locations(edges, directions, num_nodes, options.locations)
 
 
-def orient_by_lines(locations: np.ndarray, edges: np.ndarray, directions: np.ndarray) -> np.ndarray:
-    """Fix the global sign the SDR leaves free: most lines should point along t_i - t_j.
-
-    The directions come from the lines stage, signed by cheirality along c_i - c_j; the
-    location solvers read only the projectors d d^T (2.6), so their solution's sign is
-    arbitrary. Returns ``locations`` or ``-locations``.
-    """
-    baselines = locations[edges[:, 0]] - locations[edges[:, 1]]
-    votes = np.sign(np.einsum("ij,ij->i", baselines, directions))
-    return locations if votes.sum() >= 0 else -locations
-
-
-def line_residuals_deg(centres: np.ndarray, edges: np.ndarray, directions: np.ndarray) -> np.ndarray:
-    """Angle (degrees, 0 to 180) between each line ``directions[k]`` and the baseline
-    ``centres[i] - centres[j]`` of its edge ``(i, j)``; NaN for coincident centres."""
-    baselines = centres[edges[:, 0]] - centres[edges[:, 1]]
-    # atan2 of the cross and dot products: accurate near 0, unlike the arccos of the cosine.
-    sine = np.linalg.norm(np.cross(baselines, directions), axis=1)
-    cosine = np.einsum("ij,ij->i", baselines, directions)
-    angles = np.degrees(np.arctan2(sine, cosine))
-    angles[np.linalg.norm(baselines, axis=1) == 0] = np.nan
-    return angles
-
-
 def induced_lines(lines: LineStage, nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The lines between the sorted ``nodes``: edges renumbered 0 .. len(nodes) - 1, and their
     directions."""
@@ -300,30 +314,72 @@ def induced_lines(lines: LineStage, nodes: np.ndarray) -> tuple[np.ndarray, np.n
     return np.searchsorted(nodes, lines.edges[inside]), lines.directions[inside]
 
 
+def sdr_skip_reason(local: np.ndarray, directions: np.ndarray, num_nodes: int,
+                    options: MapperOptions) -> str:
+    """Why a model's lines will not be its centres, read before any solve ("" if the SDR
+    should run; with ``location_fallback`` "points" the centres then come from the points):
+    nearly parallel lines (forward motion, the spacing along them free: on kitti/clip_1 the
+    SDR ran minutes to its iteration limit), or lines whose triangles leave their planes by
+    more than ``line_triangle_p90_max_deg`` at the 90th percentile (noisy lines:
+    :func:`~colmap_sdr.motion.lines.triangles.triangle_residuals_deg`)."""
+    if options.location_fallback != "points":
+        return ""
+    alignment = line_alignment(directions)
+    if alignment >= options.parallel_lines_min:
+        return (f"its lines are nearly parallel ({alignment:.4f} of their scatter on one "
+                "axis)")
+    if options.locations.method != "sdr":
+        return ""
+    residuals = triangle_residuals_deg(num_nodes, local, directions,
+                                       random_seed=max(options.random_seed, 0))
+    if residuals.size and np.percentile(residuals, 90) > options.line_triangle_p90_max_deg:
+        return (f"its lines are noisy (a tenth of their triangles more than "
+                f"{np.percentile(residuals, 90):.2f} deg off coplanar)")
+    return ""
+
+
+def _start_without_sdr(local: np.ndarray, directions: np.ndarray, num_nodes: int,
+                       options: MapperOptions) -> LocationResult:
+    """The LS centres (2.2), kept for a positioning that fails; zeros (method "none") when
+    the lines do not connect the model."""
+    try:
+        return estimate_locations(local, directions, num_nodes,
+                                  dataclasses.replace(options.locations, method="ls"))
+    except ValueError:
+        return LocationResult(
+            locations=np.zeros((num_nodes, 3)), status=Status.SOLVED, method="none",
+            solver="none", iterations=0, seconds=0.0, objective=float("nan"),
+            eigenvalues=np.zeros(0), spectral_gap=float("nan"))
+
+
 def locate_rigid_model(
-    nodes: np.ndarray, lines: LineStage, options: MapperOptions, *, client: Any | None = None
+    nodes: np.ndarray, lines: LineStage, options: MapperOptions, *, client: Any | None = None,
+    unlocated_by_lines: str = "",
 ) -> list[LocatedModel]:
     """The centres of the rigid model ``nodes`` from its lines, the sign fixed by them: one
     located model, or one per component of a distributed run's patch graph that stayed
     disconnected (each in its own frame; the first lists the cameras left unlocated, and the
-    ``loose`` ones :func:`firm_cameras` took out before the solve)."""
+    ``loose`` ones :func:`firm_cameras` took out before the solve).
+
+    When the lines will not be the centres (``unlocated_by_lines``, or
+    :func:`sdr_skip_reason`), no SDR is solved: one model with an LS start, ``sdr_skipped``
+    saying why, whose centres the refinement solves from the points."""
     local, directions = induced_lines(lines, nodes)
     alignment = line_alignment(directions)
-    forward = alignment >= options.parallel_lines_min and options.location_fallback == "points"
+    skipped = unlocated_by_lines or sdr_skip_reason(local, directions, nodes.size, options)
+    if skipped:
+        logger.warning("a %d-camera model: %s; no SDR, its centres are solved from the points",
+                       nodes.size, skipped)
+        result = _start_without_sdr(local, directions, nodes.size, options)
+        centres = orient_by_lines(result.locations, local, directions)
+        return [LocatedModel(nodes=nodes, centres=centres, unlocated=nodes[:0], result=result,
+                             line_alignment=alignment, sdr_skipped=skipped)]
     loose = nodes[:0]
-    if not forward and options.locations.method == "sdr":
+    if options.locations.method == "sdr":
         firm = firm_cameras(local, directions, nodes.size, options)
         if not firm.all():
             loose, nodes = nodes[~firm], nodes[firm]
             local, directions = induced_lines(lines, nodes)
-    if forward:
-        # Directions along one axis leave the spacing along it free: the SDR cannot recover
-        # it (measured on kitti/clip_1: minutes to its iteration limit, uncertified) and the
-        # centres are solved again from the points anyway; LS gives the start in milliseconds.
-        logger.warning("a %d-camera model: its lines are nearly parallel (%.4f of their scatter "
-                       "on one axis); LS start, centres from the points", nodes.size, alignment)
-        options = dataclasses.replace(
-            options, locations=dataclasses.replace(options.locations, method="ls"))
     result = locate_model(local, directions, nodes.size, options, client=client)
     if result.status is not Status.SOLVED:
         logger.warning("locations of a %d-camera model: %s", nodes.size, result.status.name)
@@ -353,45 +409,11 @@ def locate_rigid_model(
 
 def firm_cameras(edges: np.ndarray, directions: np.ndarray, num_nodes: int,
                  options: MapperOptions) -> np.ndarray:
-    """The cameras of a rigid model that its lines fix firmly, as a mask: all of them, or the
-    largest parallel rigid component left after removing those whose
-    :func:`~colmap_sdr.locations.softness.line_softness` exceeds ``loose_camera_ratio_max``
-    times the median (resection registers them from the points after bundle adjustment).
-
-    Nothing is removed when the rule is off (0), when more than ``loose_cameras_max_fraction``
-    of the cameras are loose (the whole model is soft, as on a straight road: the centres are
-    solved again from the points instead), or when the rigid rest has fewer than
-    ``min_num_images`` cameras.
-    """
-    firm = np.ones(num_nodes, dtype=bool)
-    if options.loose_camera_ratio_max <= 0 or num_nodes < 2 * options.min_num_images:
-        return firm
-    softness = line_softness(edges, directions, num_nodes)
-    loose = softness > options.loose_camera_ratio_max * np.median(softness)
-    if not loose.any():
-        return firm
-    if loose.mean() > options.loose_cameras_max_fraction:
-        logger.info("a %d-camera model: %d cameras loosely fixed by the lines, more than %.0f %%; "
-                    "all kept", num_nodes, loose.sum(), 100 * options.loose_cameras_max_fraction)
-        return firm
-    rest = edges[~loose[edges].any(axis=1)]
-    components = maximal_rigid_components(num_nodes, rest)
-    if not components or components[0].size < options.min_num_images:
-        return firm
-    firm[:] = False
-    firm[components[0]] = True
-    logger.info("a %d-camera model: %d cameras loosely fixed by the lines (above %gx the median "
-                "softness), %d more outside the rigid rest; left to resection", num_nodes,
-                loose.sum(), options.loose_camera_ratio_max, num_nodes - firm.sum() - loose.sum())
-    return firm
-
-
-def line_alignment(directions: np.ndarray) -> float:
-    """Largest eigenvalue of sum d d^T over its trace, for unit directions (m, 3); NaN for none."""
-    if directions.shape[0] == 0:
-        return float("nan")
-    scatter = np.linalg.eigvalsh(directions.T @ directions)
-    return float(scatter[-1] / scatter.sum())
+    """:func:`~colmap_sdr.locations.softness.firm_nodes` with the mapper's
+    ``loose_camera_ratio_max``, ``loose_cameras_max_fraction`` and ``min_num_images``."""
+    return firm_nodes(edges, directions, num_nodes, ratio_max=options.loose_camera_ratio_max,
+                      max_fraction=options.loose_cameras_max_fraction,
+                      min_size=options.min_num_images)
 
 
 def location_stage(
@@ -401,8 +423,9 @@ def location_stage(
     """Every rigid model located; a model the distributed SDR shrank below min_num_images is
     left out with its cameras."""
     located = [
-        model for nodes in rigidity.models
-        for model in locate_rigid_model(nodes, lines, options, client=client)
+        model for index, nodes in enumerate(rigidity.models)
+        for model in locate_rigid_model(nodes, lines, options, client=client,
+                                        unlocated_by_lines=rigidity.why_not_by_lines(index))
     ]
     # Largest first, as the rigid models: a component a distributed run split off may be
     # smaller than the next model, and refinement merges smaller models into larger ones.
