@@ -31,6 +31,8 @@ from pathlib import Path
 REPO_ROOT = Path(__file__).resolve().parent.parent
 # Our mapper's StageTimer logs "stage <name> ... done in <seconds> s" after each stage.
 _STAGE_LINE = re.compile(r"stage (\w+) \.\.\. done in ([0-9.]+) s")
+# COLMAP's global mapper logs "<Stage> done in <seconds> seconds" (global_mapper.cc, INFO).
+_GLOMAP_STAGE_LINE = re.compile(r"global_mapper\.cc:\d+\] ([A-Za-z ]+?) done in ([0-9.]+) seconds")
 
 
 def one_line(exc: BaseException) -> str:
@@ -84,7 +86,8 @@ def run_one(mapper: str, database: str, images: str, output: str, threads: int, 
                             format="%(asctime)s %(name)s %(message)s")
     try:
         import pycolmap
-        pycolmap.logging.minloglevel = 1  # warnings and errors only
+        # Warnings and errors only; GLOMAP's INFO lines too when logged (its stage times).
+        pycolmap.logging.minloglevel = 0 if log_path and mapper == "glomap" else 1
         limits = None
         if blas_threads:
             from threadpoolctl import threadpool_limits
@@ -184,6 +187,18 @@ def stage_seconds_from_log(log_path: Path) -> dict[str, float]:
     return seconds
 
 
+def glomap_stage_seconds(log_path: Path) -> dict[str, float]:
+    """COLMAP's global mapper's seconds per stage, as its log gives them (a stage name with
+    underscores, e.g. ``rotation_averaging``)."""
+    seconds: dict[str, float] = {}
+    for line in Path(log_path).read_text(errors="replace").splitlines():
+        match = _GLOMAP_STAGE_LINE.search(line)
+        if match:
+            name = match.group(1).strip().lower().replace(" ", "_")
+            seconds[name] = seconds.get(name, 0.0) + float(match.group(2))
+    return seconds
+
+
 def run_mapper_on_copy(mapper: str, database: Path, images: Path, work: Path, threads: int, *,
                        timeout_s: float | None = None, measure_memory: bool = False,
                        log: bool = False, blas_threads: int | None = None,
@@ -256,6 +271,8 @@ def run_mapper_on_copy(mapper: str, database: Path, images: Path, work: Path, th
             run.timings_s = stage_seconds_from_log(log_path)
         return run
     run.seconds, run.timings_s, run.max_process_rss_mib = status[1], status[2], status[3]
+    if log_path is not None and mapper == "glomap":
+        run.timings_s = glomap_stage_seconds(log_path)
     if run.peak_tree_rss_mib is not None:
         run.peak_tree_rss_mib = max(run.peak_tree_rss_mib, run.max_process_rss_mib)
     folders = [p for p in output.iterdir() if p.is_dir() and p.name.isdigit()]

@@ -1,4 +1,5 @@
-"""Our mapper, GLOMAP and COLMAP's incremental mapper on the real collections (issue 12).
+"""Our mapper, GLOMAP and COLMAP's incremental mapper on the real collections and a synthetic
+set (issues 12 and 25).
 
 One database per set is built once and cached in ``data/<set>/database.db`` (``data/`` is
 git-ignored): SIFT, two-view verification with relative poses, random_seed 0, exhaustive matching
@@ -6,13 +7,16 @@ except ``kitti-clip_1`` (sequential, overlap 10). Known intrinsics are one share
 (Strecha ``images/K.txt``, the Middlebury ``*_par.txt`` K checked equal for all images, KITTI's
 ``calib.txt`` P0); ``templeSparseRing-noK`` has COLMAP's default camera (SIMPLE_RADIAL, one per
 image, no parameters). The Strecha databases are ``scripts/build_strecha_database.py``'s.
+``synthetic-60`` is built here: ``pycolmap.synthesize_dataset`` (60 frames, 2500 points, 30 %
+outlier matches, relative poses), 0.7 px keypoint noise, its truth in ``data/synthetic-60/truth``.
 
 Each mapper -- ``colmap_sdr.pipeline.mapper.run_mapper`` + ``write_models`` (=
 ``colmap_sdr.global_mapping``), ``pycolmap.global_mapping`` (GLOMAP) and
 ``pycolmap.incremental_mapping`` -- runs in a child process on its own snapshot of the database in
 a temporary folder, with default options, random_seed 0 and the same number of threads; only the
-mapper call (models written included) is timed. A mapper that raises or crashes becomes a row
-"failed: ...".
+mapper call (models written included) is timed. Ours and GLOMAP run ``--repeats`` times each,
+alternated, and keep their best time; GLOMAP's seconds per stage are read from its own log. A
+mapper that raises or crashes becomes a row "failed: ...".
 
 Measured per run: registered images (largest model / all models / images of the set), number of
 models, median and max camera-centre error and median rotation error after the least-squares
@@ -44,7 +48,7 @@ import sys
 import tarfile
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -67,7 +71,7 @@ class SetSpec:
     name: str
     folder: Path  # dataset folder; the set is skipped when it is missing
     images: Path
-    kind: str  # "strecha", "middlebury", "middlebury-noK" or "kitti"
+    kind: str  # "strecha", "middlebury", "middlebury-noK", "kitti" or "synthetic"
 
 
 SETS = {s.name: s for s in (
@@ -81,6 +85,9 @@ SETS = {s.name: s for s in (
             DATASETS / "strecha/Herz-Jesus-P25/images", "strecha"),
     SetSpec("kitti-clip_1", DATASETS / "kitti/clip_1", DATASETS / "kitti/clip_1/image_l", "kitti"),
     SetSpec("dino", DATASETS / "middlebury/dino", DATASETS / "middlebury/dino", "middlebury"),
+    # Built here (no dataset folder): pycolmap.synthesize_dataset, no images.
+    SetSpec("synthetic-60", REPO_ROOT / "data", REPO_ROOT / "data/synthetic-60/images",
+            "synthetic"),
 )}
 
 
@@ -126,7 +133,9 @@ def build_database(spec: SetSpec, output: Path, threads: int) -> None:
     shutil.rmtree(building, ignore_errors=True)
     building.mkdir(parents=True)
     partial = building / "database.db"
-    if spec.kind == "strecha":
+    if spec.kind == "synthetic":
+        synthesize_set(partial, output.parent)
+    elif spec.kind == "strecha":
         from build_strecha_database import build_database as build_strecha
         build_strecha(spec.folder, partial)
     else:
@@ -145,6 +154,31 @@ def build_database(spec: SetSpec, output: Path, threads: int) -> None:
     shutil.rmtree(building, ignore_errors=True)
 
 
+def synthesize_set(database: Path, folder: Path) -> None:
+    """The synthetic set of issue 25: ``pycolmap.synthesize_dataset`` with 60 frames, 2500
+    points, 30 % outlier matches (inlier_match_ratio 0.7) and relative poses in the two-view
+    geometries, then 0.7 px keypoint noise; the truth goes to ``folder/truth`` and an empty
+    ``folder/images`` stands for the image folder (no colours)."""
+    import pycolmap
+
+    pycolmap.set_random_seed(0)
+    options = pycolmap.SyntheticDatasetOptions()
+    options.num_rigs = 1
+    options.num_cameras_per_rig = 1
+    options.num_frames_per_rig = 60
+    options.num_points3D = 2500
+    options.inlier_match_ratio = 0.7
+    options.two_view_geometry_has_relative_pose = True
+    with pycolmap.Database.open(database) as opened:
+        truth = pycolmap.synthesize_dataset(options, opened)
+        noise = pycolmap.SyntheticNoiseOptions()
+        noise.point2D_stddev = 0.7
+        pycolmap.synthesize_noise(noise, truth, opened)
+    (folder / "truth").mkdir(parents=True, exist_ok=True)
+    truth.write(folder / "truth")
+    (folder / "images").mkdir(exist_ok=True)
+
+
 def load_ground_truth(spec: SetSpec):
     """Reference cameras (``CameraPoses``) of a set.
 
@@ -154,6 +188,11 @@ def load_ground_truth(spec: SetSpec):
     from colmap_sdr.core.so3 import project_to_so3
     from colmap_sdr.evaluation.evaluate import CameraPoses, load_reference
 
+    if spec.kind == "synthetic":
+        import pycolmap
+
+        return CameraPoses.from_reconstruction(
+            pycolmap.Reconstruction(REPO_ROOT / "data" / spec.name / "truth"))
     if spec.kind != "kitti":
         return load_reference(spec.folder)
     names = sorted(p.name for p in spec.images.iterdir() if p.suffix.lower() == ".png")
@@ -180,12 +219,20 @@ class Run:
     median_m: float = float("nan")
     max_m: float = float("nan")
     rotation_deg: float = float("nan")
-    seconds: float | None = None
+    seconds: float | None = None  # the best of the alternated runs
     failure: str = ""
+    all_seconds: list[float] = field(default_factory=list)  # every run, in order
+    # Seconds per stage of the best run: ours from its report, GLOMAP's from its own log.
+    timings_s: dict[str, float] = field(default_factory=dict)
 
 
-def bench_set(spec: SetSpec, mappers: list[str], threads: int, rebuild: bool) -> list[Run]:
-    """Build (or reuse) the database of ``spec`` and run and evaluate every mapper on it."""
+def bench_set(spec: SetSpec, mappers: list[str], threads: int, rebuild: bool,
+              repeats: int) -> list[Run]:
+    """Build (or reuse) the database of ``spec``, run every mapper on it and evaluate them.
+
+    Our mapper and GLOMAP run ``repeats`` times each, alternated (ours, GLOMAP, ours, ...), so
+    both see the same load; each keeps its best time. COLMAP's incremental mapper runs once.
+    """
     from colmap_sdr.evaluation.evaluate import evaluate_reconstruction
 
     database = REPO_ROOT / "data" / spec.name / "database.db"
@@ -196,14 +243,23 @@ def bench_set(spec: SetSpec, mappers: list[str], threads: int, rebuild: bool) ->
         build_database(spec, database, threads)
         print(f"{spec.name}: database built in {time.perf_counter() - start:.0f} s", flush=True)
     reference = load_ground_truth(spec)
-    runs = []
+    runs = {mapper: Run(spec.name, mapper, len(reference)) for mapper in mappers}
+    order = [m for k in range(repeats) for m in mappers if m != "incremental" or k == 0]
     with tempfile.TemporaryDirectory(prefix=f"bench_real_{spec.name}_") as work:
-        for mapper in mappers:
-            run = Run(spec.name, mapper, len(reference))
+        for index, mapper in enumerate(order):
+            run = runs[mapper]
             print(f"{spec.name}: {mapper} ...", flush=True)
             try:
-                result = run_mapper_on_copy(mapper, database, spec.images, Path(work), threads)
-                models, run.seconds, run.failure = result.models, result.seconds, result.failure
+                result = run_mapper_on_copy(mapper, database, spec.images, Path(work) / str(index),
+                                            threads, log=mapper == "glomap")
+                if result.failure:
+                    run.failure = result.failure
+                    continue
+                run.all_seconds.append(result.seconds)
+                if run.seconds is not None and result.seconds >= run.seconds:
+                    continue
+                run.seconds, run.timings_s = result.seconds, result.timings_s
+                models = result.models
                 run.models = len(models)
                 if models:
                     run.largest = models[0].num_reg_images()
@@ -211,18 +267,19 @@ def bench_set(spec: SetSpec, mappers: list[str], threads: int, rebuild: bool) ->
                     e = evaluate_reconstruction(models[0], reference)
                     run.median_m, run.max_m = e.median_centre_error_m, e.max_centre_error_m
                     run.rotation_deg = e.median_rotation_error_deg
-                elif not run.failure:
+                else:
                     run.failure = "no model"
             except Exception as exc:  # noqa: BLE001 - one failed run is a row, not a crash
                 run.failure = one_line(exc)
             print(f"{spec.name}: {mapper}: {row(run)}", flush=True)
-            runs.append(run)
-    return runs
+    return list(runs.values())
 
 
 def row(run: Run) -> list[object]:
     """The table row of one run."""
     seconds = "" if run.seconds is None else f"{run.seconds:.1f}"
+    if len(run.all_seconds) > 1:
+        seconds += f" ({' / '.join(f'{t:.1f}' for t in run.all_seconds)})"
     if run.failure:
         return [run.set_name, MAPPER_LABELS[run.mapper], f"failed: {run.failure}",
                 run.models or "", "", "", "", seconds]
@@ -256,10 +313,22 @@ def verdicts(runs: list[Run]) -> list[str]:
     ok = ours.median_m <= glomap.median_m
     lines.append(f"{name}: median centre error no worse than GLOMAP's: {'met' if ok else 'NOT met'} "
                  f"({ours.median_m:.3g} vs {glomap.median_m:.3g})")
-    ok = ours.seconds <= glomap.seconds
-    lines.append(f"{name}: mapper time no more than GLOMAP's: {'met' if ok else 'NOT met'} "
-                 f"({ours.seconds:.1f} s vs {glomap.seconds:.1f} s)")
+    ratio = ours.seconds / glomap.seconds
+    lines.append(f"{name}: mapper time ours / GLOMAP <= 1.0 (goal 0.5): "
+                 f"{'met' if ratio <= 1.0 else 'NOT met'} ({ours.seconds:.1f} s / "
+                 f"{glomap.seconds:.1f} s = {ratio:.2f})")
     return lines
+
+
+def stage_rows(all_runs: list[Run]) -> list[list[object]]:
+    """Seconds per stage of each set's best runs: ours (its report) beside GLOMAP (its log)."""
+    rows = []
+    for run in all_runs:
+        if run.timings_s and not run.failure:
+            stages = ", ".join(f"{name} {seconds:.1f}" for name, seconds in run.timings_s.items()
+                               if name != "total")
+            rows.append([run.set_name, MAPPER_LABELS[run.mapper], stages])
+    return rows
 
 
 def use_commit(revision: str, folder: Path) -> str:
@@ -280,7 +349,7 @@ def use_commit(revision: str, folder: Path) -> str:
 
 
 def report(all_runs: list[Run], skipped: list[str], pending: list[str], threads: int,
-           version: str) -> str:
+           version: str, repeats: int) -> str:
     """The BENCHMARKS.md section body: what was run, the table and the targets."""
     header = ["set", "mapper", "registered (largest / all models / images)", "models",
               "centre err median", "centre err max", "rot err median deg", "mapper s"]
@@ -299,12 +368,18 @@ def report(all_runs: list[Run], skipped: list[str], pending: list[str], threads:
         "exclude the database build and include writing the models. Errors of the largest "
         "model after the least-squares similarity of its registered centres to the ground "
         "truth, in metres (Strecha, KITTI: scenes of tens of metres; Middlebury: an object of "
-        "about 10 cm); rotation errors in the aligned frame. One run each, on a machine shared "
-        "with other jobs, so the seconds are noisy. kitti-clip_1's centres are nearly collinear "
+        "about 10 cm; synthetic-60: pycolmap.synthesize_dataset, 60 frames, 2500 points, 30 % "
+        "outlier matches, 0.7 px noise, no images); rotation errors in the aligned frame. "
+        f"Our mapper and GLOMAP ran {repeats} times each, alternated on the same database "
+        "(ours, GLOMAP, ours, ...): 'mapper s' is the best, every run's in brackets, and the "
+        "errors are the best run's; COLMAP's incremental mapper ran once. kitti-clip_1's centres are nearly collinear "
         "(60 m ahead, about 1.5 m sideways), so the alignment's roll about the driving direction "
         f"is poorly determined and its rotation errors mostly measure the alignment. {version}.\n\n"
         + markdown_table(header, [row(r) for r in all_runs])
-        + "\n\nTargets of issue 12 (ours against GLOMAP):\n\n"
+        + "\n\nSeconds per stage of the best run (ours: its report's `timings_s`; GLOMAP: "
+        "the \"... done in N seconds\" lines of its own log):\n\n"
+        + markdown_table(["set", "mapper", "stages (s)"], stage_rows(all_runs))
+        + "\n\nTargets of issue 25 (ours against GLOMAP):\n\n"
         + "\n".join(f"- {line}" for line in checks)
         + ("\n\n" + "\n".join(notes) if notes else "")
     )
@@ -320,6 +395,8 @@ def main() -> None:
                         help="threads of every mapper and of the database builds")
     parser.add_argument("--commit", help="run colmap_sdr of this commit (default: the working tree)")
     parser.add_argument("--no_write", action="store_true", help="print only, leave BENCHMARKS.md")
+    parser.add_argument("--repeats", type=int, default=2,
+                        help="alternated runs of our mapper and GLOMAP per set (best kept)")
     args = parser.parse_args()
     source = tempfile.TemporaryDirectory(prefix="bench_real_source_")
     commit = use_commit(args.commit, Path(source.name)) if args.commit else None
@@ -330,19 +407,22 @@ def main() -> None:
     all_runs, skipped = [], []
     for k, name in enumerate(args.sets):
         spec = SETS[name]
-        if not spec.folder.is_dir():
+        if spec.kind != "synthetic" and not spec.folder.is_dir():
             print(f"{name}: skipped, no dataset folder at {spec.folder}", flush=True)
             skipped.append(f"{name} (no dataset folder at {spec.folder})")
             continue
         try:
-            all_runs += bench_set(spec, args.mappers, args.num_threads, args.rebuild)
+            all_runs += bench_set(spec, args.mappers, args.num_threads, args.rebuild,
+                                  args.repeats)
         except Exception as exc:  # noqa: BLE001 - a set whose database or truth fails is skipped
             line = one_line(exc)
             print(f"{name}: skipped, {line}", flush=True)
             skipped.append(f"{name} ({line})")
-        body = report(all_runs, skipped, args.sets[k + 1:], args.num_threads, version)
+        body = report(all_runs, skipped, args.sets[k + 1:], args.num_threads, version,
+                      args.repeats)
         if not args.no_write:
-            write_section("real-collections", "Real collections (issue 12)", body)
+            write_section("real-collections", "Real collections and a synthetic set (issue 25)",
+                          body)
     print(body)
     source.cleanup()
 

@@ -59,14 +59,17 @@ class MapperOptions(Options):
     # filtering, retriangulation and resection (min_image_observations, register_left_out).
     ba_refinements: int = 5
     # Stop the rounds early once fewer than this fraction of observations changed in a round
-    # (COLMAP's ba_global_max_refinement_change).
-    ba_max_refinement_change: float = 0.0005
+    # (COLMAP's incremental mapper stops at 0.0005; its rounds start from far worse poses).
+    ba_max_refinement_change: float = 0.01
     # Ceres iterations per bundle adjustment.
     ba_max_num_iterations: int = 100
     # Ceres stops when the cost decreases by less than this fraction in an iteration.
-    # COLMAP's global mapper uses 1e-5. Measured on dino: 1e-6 took 207 Ceres iterations over
-    # the rounds, 1e-5 took 123, and both gave 1.5-1.6 mm and 0.16 deg.
-    ba_function_tolerance: float = 1e-5
+    # Measured (issue 25, scripts/bench_refinement.py, the refinement alone on one located
+    # model): with 1e-4 and a refinement change of 0.01, dino's bundle adjustment took 12.5 s
+    # against 23.6 s with 1e-5 and 0.0005 (1.53 against 1.56 mm, 0.162 deg both),
+    # Herz-Jesus-P25's 4.8 s against 11.0 s (5.49 mm, 0.037 deg both); kitti, fountain and
+    # templeSparseRing kept their errors. 3e-4 lost accuracy on dino (1.66 mm, 0.167 deg).
+    ba_function_tolerance: float = 1e-4
     # Up to this many images bundle adjustment solves each step with a sparse direct Schur
     # factorisation (Ceres SPARSE_SCHUR); past it pycolmap's choice, an iterative Schur with a
     # Schur-Jacobi preconditioner. pycolmap switches at 1000. Measured on the 983-image

@@ -53,7 +53,7 @@ class ModelReport:
     num_points3D: int
     num_observations: int
     mean_reprojection_error_px: float
-    location_method: str  # "sdr", "ls" or "sdr-distributed"
+    location_method: str  # "sdr", "ls", "sdr-distributed" or "points" (no SDR solved)
     # Status name of the location solver (of the whole distributed SDR when distributed).
     location_status: str
     # (lambda_1 - lambda_2) / lambda_1 of T*: 1 means a tight relaxation (distributed: the
@@ -104,7 +104,7 @@ class MapperReport:
     timings_s: dict[str, float]  # seconds per stage, and "total"
     left_out_images: list[dict[str, str]]  # {"image_name", "reason"} of images in no model
     # {"image_name", "model", "posed_by"} of every registered image; posed_by is the model's
-    # location method ("sdr", "sdr-distributed", "ls") or "resection".
+    # location method ("sdr", "sdr-distributed", "ls", "points") or "resection".
     posed_images: list[dict[str, Any]] = dataclasses.field(default_factory=list)
     # The focal-length calibration of cameras without a prior before the view graph was read
     # (colmap.calibration.FocalCalibration.to_dict: status, per camera focal_before_px and
@@ -128,6 +128,9 @@ def _model_report(index: int, model: RefinedModel, lines: LineStage) -> ModelRep
     else:
         method, gap, num_patches = result.method, result.spectral_gap, 0
         certified = result.certified
+    if model.located.sdr_skipped:
+        # No SDR ran: the centres are the points' (the LS start only stood by).
+        method, gap, certified = "points", math.nan, None
     counts = model_statistics(model.reconstruction)
     problems = model_problems(counts.num_points3D, result.status, certified)
     if model.repositioned or (model.located.priors is not None and model.located.priors.used):
@@ -386,10 +389,12 @@ def report_text(report: Mapping[str, Any]) -> str:
             f"model {model['index']}: {model['num_reg_images']} images"
             f"{f' ({resected} by resection)' if resected else ''}, {model['num_points3D']} "
             f"points, reprojection error {_number(model['mean_reprojection_error_px'])} px, "
-            f"locations {model['location_method']} {model['location_status']}, spectral gap "
-            f"{_number(gap)} ({certified})"
-            f"{'; centres solved again from the points' if model.get('repositioned') else ''}; "
-            f"{verdict_text(model)}"
+            + (f"centres from the points ({'; '.join(model['location_problems'])})"
+               if model["location_method"] == "points" else
+               f"locations {model['location_method']} {model['location_status']}, spectral gap "
+               f"{_number(gap)} ({certified})"
+               f"{'; centres solved again from the points' if model.get('repositioned') else ''}")
+            + f"; {verdict_text(model)}"
         )
         if prior_text(model):
             lines.append(prior_text(model))
