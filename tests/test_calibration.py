@@ -27,9 +27,10 @@ NUM_FRAMES = 10
 
 
 def synthesize_unknown_focal(path: Path, *, prior: bool = False, tilt_deg: float = 8.0,
-                             noise_px: float = 0.5, seed: int = 0) -> pycolmap.Reconstruction:
+                             noise_px: float = 0.5, seed: int = 0,
+                             guess_px: float = GUESS_PX) -> pycolmap.Reconstruction:
     """A scene seen by one SIMPLE_RADIAL camera of focal TRUE_FOCAL_PX whose database holds
-    COLMAP's guess GUESS_PX instead (without a prior unless ``prior``), and two-view geometries
+    COLMAP's guess ``guess_px`` instead (without a prior unless ``prior``), and two-view geometries
     verified with that guess, as an extraction without EXIF leaves them.
 
     pycolmap's synthetic cameras all look at the scene's centre, where their optical axes
@@ -68,7 +69,7 @@ def synthesize_unknown_focal(path: Path, *, prior: bool = False, tilt_deg: float
                     keypoints[k, :2] = xy
             database.update_keypoints(image.image_id, keypoints.astype(np.float32))
         guess = database.read_camera(camera.camera_id)
-        guess.focal_length = GUESS_PX
+        guess.focal_length = guess_px
         database.update_camera(guess)
         verification = pycolmap.TwoViewGeometryOptions()
         verification.compute_relative_pose = True
@@ -178,6 +179,31 @@ def test_a_database_with_focal_priors_is_not_calibrated(tmp_path):
     assert "focal_calibration" not in result.report.timings_s
 
 
+def test_a_guess_the_pairs_confirm_is_mapped_without_reverifying(tmp_path, monkeypatch):
+    # The database's focal length (no prior) is the true one: the estimate agrees within 2 %,
+    # and the pairs are not verified again (pycolmap's re-verification is one RANSAC per pair).
+    path = tmp_path / "database.db"
+    synthesize_unknown_focal(path, guess_px=TRUE_FOCAL_PX)
+    before = digest(path)
+    passes = []
+    real = calibration_module._run_calibration
+    monkeypatch.setattr(calibration_module, "_run_calibration",
+                        lambda *a, **k: passes.append(k["reestimate"]) or real(*a, **k))
+    with calibrated_database(path) as calibration:
+        assert calibration.database_path == path
+    assert calibration.status == "confirmed" and passes == [False]
+    (entry,) = calibration.cameras
+    assert entry["focal_after_px"] == pytest.approx(TRUE_FOCAL_PX, rel=0.02)
+    assert digest(path) == before
+    # A guess 30 % off is re-verified: two passes.
+    passes.clear()
+    other = tmp_path / "guessed.db"
+    synthesize_unknown_focal(other)
+    with calibrated_database(other) as calibration:
+        pass
+    assert calibration.status == "calibrated" and passes == [False, True]
+
+
 def test_a_focal_length_the_pairs_do_not_see_is_not_used(tmp_path, caplog):
     # Untilted, every optical axis passes through the scene's centre: F is the same for any
     # focal length, and pycolmap's estimate is whatever its optimiser stopped at.
@@ -242,7 +268,7 @@ def test_a_signal_during_calibration_is_not_a_failure(unknown_focal, monkeypatch
             pass
 
 
-def _crash(database_path: str, random_seed: int) -> bool:
+def _crash(database_path: str, random_seed: int, reestimate: bool = True) -> bool:
     import signal
 
     os.kill(os.getpid(), signal.SIGSEGV)

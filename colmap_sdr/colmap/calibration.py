@@ -69,7 +69,8 @@ class FocalCalibration:
     database_path: Path  # the database to map from: the calibrated copy, or the input
     # "not needed" (every camera has a focal prior), "disabled", "calibrated", "failed"
     # (pycolmap's calibration raised or returned False), "unobservable" (the pairs do not
-    # see the focal length: the estimate is not used, the input is mapped) or "skipped"
+    # see the focal length: the estimate is not used, the input is mapped), "confirmed" (the
+    # estimate is within 2 % of the input's focal lengths: the input is mapped) or "skipped"
     # (matches that refer past an image's keypoints, which the view graph then refuses).
     status: str
     # {"camera_id", "focal_before_px", "focal_after_px"} per camera without a focal prior.
@@ -115,6 +116,11 @@ def cameras_without_focal_prior(database_path: str | Path) -> list[int]:
 # barely depends on the focal length and the estimate is noise.
 _OBSERVABILITY_STEP = 1.5
 _MIN_OBSERVABILITY = 2.0
+# An estimate this close to the database's focal lengths (relative) confirms them: the pairs,
+# verified with those, are not re-verified (measured on pycolmap's synthetic 60-frame
+# database, whose guess is the true focal length: 70 s of re-verification for an unchanged
+# estimate).
+_MAX_UNCHANGED_FOCAL_CHANGE = 0.02
 
 
 @dataclass(frozen=True)
@@ -188,11 +194,34 @@ def _match_past_keypoints(database: pycolmap.Database) -> str:
     return ""
 
 
-def _calibrate_view_graph(database_path: str, random_seed: int) -> bool:
-    """pycolmap's calibration of the database at ``database_path`` (in the child process)."""
+def _calibrate_view_graph(database_path: str, random_seed: int, reestimate: bool = True) -> bool:
+    """pycolmap's calibration of the database at ``database_path`` (in the child process);
+    ``reestimate`` re-verifies every epipolar pair with the new intrinsics (RANSAC per pair:
+    69 of the 70 s on a 60-image synthetic database), without it only the focal lengths are
+    estimated."""
     options = pycolmap.ViewGraphCalibrationOptions()
     options.random_seed = random_seed
+    options.reestimate_relative_pose = reestimate
     return bool(pycolmap.calibrate_view_graph(database_path, options))
+
+
+def _run_calibration(copy: Path, random_seed: int, child: Child | None,
+                     reestimate: bool) -> tuple[bool, str]:
+    """:func:`_calibrate_view_graph` of ``copy`` in a child process: (succeeded, why not)."""
+    # In a child process, as extraction and matching: Ctrl-C and SIGTERM stop it at once (the
+    # C++ call would run to its end), a crash in C++ is a failed calibration. A signal is
+    # delivered after the block, so that the handler's exception (the CLI's SIGTERM one) is not
+    # taken for a failed calibration.
+    with signals_kept():
+        try:
+            call = (_calibrate_view_graph, str(copy), random_seed, reestimate)
+            succeeded = bool(
+                child.run(*call, what="focal calibration") if child is not None
+                else run_in_child(*call, what="focal calibration", log_base=active_log_base())
+            )
+            return succeeded, "" if succeeded else "pycolmap.calibrate_view_graph returned False"
+        except Exception as exc:  # RuntimeError, ValueError from C++ checks; a crash
+            return False, f"{type(exc).__name__}: {exc}"
 
 
 def _focal_lengths(database: pycolmap.Database) -> dict[int, float]:
@@ -263,31 +292,19 @@ def _calibrate(path: Path, copy: Path, unknown: list[int], random_seed: int,
                                 seconds=time.perf_counter() - start)
     logger.info("focal calibration: %d camera(s) without a focal-length prior, calibrating a "
                 "copy of %s", len(unknown), path)
-    # In a child process, as extraction and matching: Ctrl-C and SIGTERM stop it at once (the
-    # C++ call would run to its end), a crash in C++ is a failed calibration. A signal is
-    # delivered after the block, so that the handler's exception (the CLI's SIGTERM one) is not
-    # taken for a failed calibration.
-    with signals_kept():
-        try:
-            call = (_calibrate_view_graph, str(copy), random_seed)
-            succeeded = bool(
-                child.run(*call, what="focal calibration") if child is not None
-                else run_in_child(*call, what="focal calibration", log_base=active_log_base())
-            )
-            message = "" if succeeded else "pycolmap.calibrate_view_graph returned False"
-        except Exception as exc:  # RuntimeError, ValueError from C++ checks; a crash
-            succeeded, message = False, f"{type(exc).__name__}: {exc}"
-    seconds = time.perf_counter() - start
+    # First the focal lengths alone (a fraction of a second); the pairs are re-verified with
+    # them only when they are seen and differ from the guess.
+    succeeded, message = _run_calibration(copy, random_seed, child, reestimate=False)
     epipolar = [p for p, c in configs_before.items() if c in (_UNCALIBRATED, _CALIBRATED)]
     if not succeeded:
         logger.warning("focal calibration failed (%s); mapping with the database's focal "
                        "lengths", message)
         return FocalCalibration(
             database_path=path, status="failed", num_pairs=len(epipolar), message=message,
-            seconds=seconds,
+            seconds=time.perf_counter() - start,
         )
     with pycolmap.Database.open(copy) as database:
-        after, configs_after = _focal_lengths(database), _configs(database)
+        after = _focal_lengths(database)
     cameras = [
         {"camera_id": camera_id, "focal_before_px": before[camera_id],
          "focal_after_px": after[camera_id]}
@@ -297,15 +314,9 @@ def _calibrate(path: Path, copy: Path, unknown: list[int], random_seed: int,
         logger.info("focal calibration: camera %d focal %.1f -> %.1f px (x%.3f)",
                     entry["camera_id"], entry["focal_before_px"], entry["focal_after_px"],
                     entry["focal_after_px"] / entry["focal_before_px"])
-    upgraded = sum(configs_before[p] == _UNCALIBRATED and configs_after.get(p) == _CALIBRATED
-                   for p in epipolar)
-    rejected = sum(configs_after.get(p) not in (_UNCALIBRATED, _CALIBRATED) for p in epipolar)
     observability = _observability(pairs, after, unknown)
-    seconds = time.perf_counter() - start
-    logger.info("focal calibration: %d of %d epipolar pairs upgraded to CALIBRATED, %d rejected; "
-                "observability %.2f ... done in %.2f s", upgraded, len(epipolar), rejected,
-                observability, seconds)
-    status = "calibrated"
+    change = max(abs(e["focal_after_px"] / e["focal_before_px"] - 1.0) for e in cameras)
+    upgraded = rejected = 0
     if not observability >= _MIN_OBSERVABILITY:
         logger.warning(
             "focal calibration: the pairs barely see the focal length (their residual rises "
@@ -313,6 +324,37 @@ def _calibrate(path: Path, copy: Path, unknown: list[int], random_seed: int,
             "around an object?); the estimate is not used, mapping with the database's focal "
             "lengths", observability, _OBSERVABILITY_STEP)
         status, copy = "unobservable", path
+    elif change < _MAX_UNCHANGED_FOCAL_CHANGE:
+        logger.info("focal calibration: the estimate is within %.1f %% of the database's focal "
+                    "lengths; mapping with those, the pairs as verified", 100 * change)
+        status, copy = "confirmed", path
+    else:
+        # A fresh copy (its old write-ahead log removed with it): the first pass already
+        # marked the pairs CALIBRATED.
+        for suffix in ("", "-wal", "-shm"):
+            copy.with_name(copy.name + suffix).unlink(missing_ok=True)
+        copy = copy_database(path, copy.parent)
+        succeeded, message = _run_calibration(copy, random_seed, child, reestimate=True)
+        if not succeeded:
+            logger.warning("focal calibration failed (%s); mapping with the database's focal "
+                           "lengths", message)
+            return FocalCalibration(
+                database_path=path, status="failed", cameras=cameras, num_pairs=len(epipolar),
+                message=message, seconds=time.perf_counter() - start,
+            )
+        with pycolmap.Database.open(copy) as database:
+            after, configs_after = _focal_lengths(database), _configs(database)
+        for entry in cameras:
+            entry["focal_after_px"] = after[entry["camera_id"]]
+        upgraded = sum(configs_before[p] == _UNCALIBRATED
+                       and configs_after.get(p) == _CALIBRATED for p in epipolar)
+        rejected = sum(configs_after.get(p) not in (_UNCALIBRATED, _CALIBRATED)
+                       for p in epipolar)
+        status = "calibrated"
+    seconds = time.perf_counter() - start
+    logger.info("focal calibration: %s; %d of %d epipolar pairs upgraded to CALIBRATED, %d "
+                "rejected; observability %.2f ... done in %.2f s", status, upgraded,
+                len(epipolar), rejected, observability, seconds)
     return FocalCalibration(
         database_path=copy, status=status, cameras=cameras, num_pairs=len(epipolar),
         num_pairs_upgraded=upgraded, num_pairs_rejected=rejected, observability=observability,
