@@ -226,6 +226,27 @@ def test_chunks_of_the_stage_do_not_change_the_result(rng):
         np.testing.assert_allclose(getattr(split, name), getattr(whole, name), atol=1e-12)
 
 
+def test_a_sample_cap_takes_evenly_spaced_correspondences(rng):
+    rotations, centres, points = _scene(rng, num_cameras=5, num_points=120)
+    graph = _view_graph(rotations, centres, points, rng, noise=1e-3)
+    whole = subspace_samples(graph, rotations)
+    capped = subspace_samples(graph, rotations, max_per_edge=30)
+    counts = np.diff(graph.points_offsets)
+    np.testing.assert_array_equal(np.diff(capped.offsets), np.minimum(counts, 30))
+    # Edge e's k-th kept sample is its correspondence floor(k n / 30).
+    for e in range(graph.num_edges):
+        kept = capped.samples[capped.offsets[e]:capped.offsets[e + 1]]
+        picks = np.arange(min(counts[e], 30)) * counts[e] // min(counts[e], 30)
+        np.testing.assert_array_equal(kept, whole.samples[whole.offsets[e] + picks])
+    # The capped lines stay within the noise of the full ones.
+    full = estimate_lines(graph, rotations, LineOptions(max_samples=0))
+    cut = estimate_lines(graph, rotations, LineOptions(max_samples=30))
+    assert _unsigned_angles_deg(full.directions, cut.directions).max() < 0.2
+    assert np.median(_signed_angle_errors_deg(cut, centres)) < 0.5
+    with pytest.raises(ValueError, match="max_samples"):
+        LineOptions(max_samples=3)
+
+
 def test_pca_is_the_least_squares_plane(rng):
     samples, offsets, _ = _plane_samples(rng, [40, 15], 0.3, noise=0.05)
     fit = pca_planes(samples, offsets)

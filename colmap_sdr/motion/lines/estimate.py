@@ -38,6 +38,12 @@ class LineOptions(Options):
     value string is accepted too."""
     min_samples: int = 8
     """Edges with fewer inlier correspondences are flagged degenerate."""
+    max_samples: int = 500
+    """At most this many correspondences per edge, evenly spaced through its inliers (0: all).
+    The fit's cost grows with the samples; hundreds fix a plane well. Measured (issue 25),
+    median line error against the truth with all / 500: Herz-Jesus-P25 0.0662 / 0.0665 deg,
+    fountain-P11 0.0452 / 0.0466, kitti/clip_1 0.283 / 0.284; pycolmap's synthetic 60-frame
+    set (2500 matches per pair) 0.0027 / 0.0066 deg, its stage 8.8 / 2.1 s."""
     min_parallax_deg: float = 1.0
     """Edges whose median angle between the two world rays of a correspondence is below this are
     flagged degenerate: nearly pure rotation, so the epipolar planes are noise."""
@@ -66,6 +72,10 @@ class LineOptions(Options):
     def __post_init__(self) -> None:
         self.solver = check_enum(self, "solver", LineSolver)  # a member or its value string
         check_number(self, "min_samples", low=2, integer=True)
+        check_number(self, "max_samples", low=0, integer=True)
+        if 0 < self.max_samples < self.min_samples:
+            raise ValueError(f"max_samples={self.max_samples} but expected 0 or at least "
+                             f"min_samples={self.min_samples}")
         check_number(self, "min_parallax_deg", "min_plane_spread_deg", low=0, high=90,
                      high_open=True)
         check_number(self, "inlier_angle_deg", low=0, high=90, low_open=True, high_open=True)
@@ -152,7 +162,7 @@ def _lines_of_edges(
     view_graph: ViewGraph, rotations: np.ndarray, selected: np.ndarray, options: LineOptions
 ) -> dict[str, np.ndarray]:
     """Fit, diagnose and orient the lines of some edges; the per-edge arrays of LineResult."""
-    subspace = subspace_samples(view_graph, rotations, selected)
+    subspace = subspace_samples(view_graph, rotations, selected, max_per_edge=options.max_samples)
     offsets = subspace.offsets
     counts = np.diff(offsets)
     m = counts.shape[0]
@@ -242,6 +252,8 @@ def estimate_lines(
         rotations, view_graph.num_nodes, np.unique(view_graph.edges[selected])
     )
     counts = np.diff(view_graph.points_offsets)[selected]
+    if options.max_samples:
+        counts = np.minimum(counts, options.max_samples)
     # The whole stage chunk by chunk, so that the per-sample temporaries stay bounded.
     chunks = _edge_chunks(counts, options.chunk_samples) or [np.arange(0)]
     parts = [_lines_of_edges(view_graph, rotations, selected[chunk], options) for chunk in chunks]

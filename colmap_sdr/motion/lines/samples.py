@@ -82,7 +82,8 @@ def _world_rays(points: np.ndarray, rotations: np.ndarray, nodes: np.ndarray) ->
 
 
 def subspace_samples(
-    view_graph: ViewGraph, rotations: np.ndarray, edge_indices: np.ndarray | None = None
+    view_graph: ViewGraph, rotations: np.ndarray, edge_indices: np.ndarray | None = None,
+    *, max_per_edge: int = 0,
 ) -> SubspaceSamples:
     """The subspace samples nu_ij^k of (4.3b) for every inlier correspondence of some edges.
 
@@ -95,6 +96,8 @@ def subspace_samples(
         nodes without a selected edge are not read and may be NaN.
     edge_indices : ndarray of int, optional
         Rows of ``view_graph.edges`` to compute, in this order (default: all).
+    max_per_edge : int
+        At most this many correspondences per edge, evenly spaced through its list (0: all).
 
     Returns
     -------
@@ -104,13 +107,15 @@ def subspace_samples(
     selected = check_edge_indices(edge_indices, view_graph.num_edges)
     edges = view_graph.edges[selected]
     rotations = check_rotations(rotations, view_graph.num_nodes, np.unique(edges))
-    counts = np.diff(view_graph.points_offsets)[selected]
+    available = np.diff(view_graph.points_offsets)[selected]
+    counts = np.minimum(available, max_per_edge) if max_per_edge > 0 else available
     offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-    # Rows of the view graph's flat point arrays, edge after edge in the selected order.
-    rows = np.repeat(view_graph.points_offsets[selected] - offsets[:-1], counts) + np.arange(
-        offsets[-1]
-    )
     seg = segment_ids(offsets)
+    # Rows of the view graph's flat point arrays, edge after edge in the selected order; k of
+    # an edge's c kept samples is its correspondence floor(k n / c) of n.
+    local = np.arange(offsets[-1]) - offsets[:-1][seg]
+    rows = view_graph.points_offsets[selected][seg] + local * available[seg] // np.maximum(
+        counts[seg], 1)
     rays1 = _world_rays(view_graph.points1[rows], rotations, edges[seg, 0])
     rays2 = _world_rays(view_graph.points2[rows], rotations, edges[seg, 1])
     # (4.3b): the normal of the epipolar plane through both rays, Theta[0] = 0.
