@@ -150,15 +150,16 @@ def main() -> None:
         return
     load = os.getloadavg()[0]
     body = (
-        f"Code at {commit}; load average {load:.1f} at the end (above 2 on these 2 cores, "
-        "other jobs shared the machine and the seconds are noisy).\n\n"
+        f"Code at {commit}; load average {load:.1f} at the end"
+        + (" (above 2 on these 2 cores: other jobs shared the machine and the seconds are "
+           "noisy)" if load > 2 else "") + ".\n\n"
         f"The numerical stages ran once on `data/{args.set}/database.db`; each variant refined "
         "the same located models in a fresh process (`refine_models`: triangulation, "
         "repositioning where the location problem asked for it, bundle-adjustment rounds with "
         "resection between them). Errors of the largest model against the ground truth after a "
         "similarity alignment.\n\n" + table + "\n"
     )
-    write_section(f"refinement-{args.set}", f"Refinement variants on {args.set} (issue 13)", body)
+    write_section(f"refinement-{args.set}", f"Refinement variants on {args.set} (issues 13 and 25)", body)
 
 
 if __name__ == "__main__":
