@@ -226,3 +226,20 @@ def test_reconstructions_travel_between_processes_exactly(tmp_path):
         assert np.array_equal(back.images[image_id].cam_from_world().matrix(),
                               image.cam_from_world().matrix())
     assert back.compute_mean_reprojection_error() == truth.compute_mean_reprojection_error()
+
+
+def test_the_child_imports_the_colmap_sdr_of_its_parent(tmp_path, monkeypatch):
+    # A benchmark that runs an exported commit puts it first on sys.path; the refinement's
+    # child must run that code too, not the installed package (it did not: the refinement of
+    # every "--commit" run was the working tree's).
+    import colmap_sdr
+    from colmap_sdr.colmap.child import started_child
+
+    # Another colmap_sdr first on the interpreter's own path: the child must not take it.
+    (tmp_path / "colmap_sdr").mkdir()
+    (tmp_path / "colmap_sdr" / "__init__.py").write_text("raise ImportError('the other one')\n")
+    monkeypatch.setenv("PYTHONPATH", str(tmp_path))
+    monkeypatch.chdir(tmp_path)  # and in the working directory, which "python -c" puts first
+    with started_child() as child:
+        found = child.run(eval, "__import__('colmap_sdr').__file__", what="a lookup")
+    assert Path(found).resolve() == Path(colmap_sdr.__file__).resolve()

@@ -50,9 +50,14 @@ logger = logging.getLogger(__name__)
 
 # Ctrl-C goes to the whole process group: the child ignores it from its first line on (the
 # parent decides and stops it), so it never prints a KeyboardInterrupt traceback of its own.
+# The child imports the colmap_sdr this process runs (an exported commit a benchmark put first
+# on sys.path, say), not the one its working directory or the interpreter's path would give:
+# its first argument is the folder holding this package, put first on its path.
+_PACKAGE_ROOT = str(Path(__file__).resolve().parent.parent.parent)
 _BOOT = (
     "import signal; signal.signal(signal.SIGINT, signal.SIG_IGN); "
-    "import sys; from colmap_sdr.colmap.child import child_main; child_main(*sys.argv[1:])"
+    "import sys; sys.path.insert(0, sys.argv.pop(1)); "
+    "from colmap_sdr.colmap.child import child_main; child_main(*sys.argv[1:])"
 )
 
 
@@ -271,7 +276,8 @@ class Child:
                 open(f"{self._log_base}~stderr", "ab"))
             scratch = current_scratch_folder()
             self._process = subprocess.Popen(
-                [sys.executable, "-c", _BOOT, str(self._folder), self._log_base or "",
+                [sys.executable, "-c", _BOOT, _PACKAGE_ROOT, str(self._folder),
+                 self._log_base or "",
                  "" if scratch is None else str(scratch), str(sender.fileno()),
                  str(logging.getLogger("colmap_sdr").getEffectiveLevel()),
                  ",".join(self._preload), str(os.getpid())],
