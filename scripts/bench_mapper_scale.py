@@ -437,7 +437,7 @@ def main() -> None:
         reevaluate(args.sizes, args.mappers)
         kept, collections = current_rows(load_rows())
         if not args.no_write:
-            write_section("mapper-scale", "Mapper at scale (issue 13)", report(kept, collections, []))
+            write_section("mapper-scale", "Mapper at scale (issues 13 and 25)", report(kept, collections, []))
         return
     import pycolmap
     pycolmap.logging.minloglevel = 1
@@ -465,7 +465,7 @@ def main() -> None:
             save_rows(rows)
             kept, collections = current_rows(rows)
             pending = [f"{s} {m}" for s, m in todo[k + 1:]]
-            write_section("mapper-scale", "Mapper at scale (issue 13)",
+            write_section("mapper-scale", "Mapper at scale (issues 13 and 25)",
                           report(kept, collections, pending))
     print(markdown_table(TABLE_HEADER, [table_row(r) for r in measured]))
 
