@@ -109,14 +109,19 @@ class _Objective:
     def __call__(
         self, yflat: np.ndarray, z: np.ndarray, rho: float, r: int
     ) -> tuple[float, np.ndarray]:
+        # The inner solves' hot loop (thousands of calls): the gradient blocks are built with
+        # two full-size temporaries, not five.
         diff = self.differences(yflat)
-        cost, norms, along = self.parts(diff)
+        along = np.einsum("md,mdr->mr", self.gamma, diff)
+        norms = np.einsum("mdr,mdr->m", diff, diff)
         # Rockafellar's augmented term for g_l = ||D_l||^2 - 1 >= 0.
         active = np.maximum(z - rho * (norms - 1.0), 0.0)
+        # Per edge first: ||D||^2 and (gamma^T D)^2 nearly cancel on well-fitted lines.
+        cost = norms - np.einsum("mr,mr->m", along, along)
         value = float(np.sum(cost) + np.sum(active**2 - z**2) / (2.0 * rho))
-        grad_d = 2.0 * (diff - self.gamma[:, :, None] * along[:, None, :]) - 2.0 * active[
-            :, None, None
-        ] * diff
+        # d/dD_l: 2 (D_l - gamma gamma^T D_l) - 2 a_l D_l.
+        grad_d = diff * (2.0 * (1.0 - active))[:, None, None]
+        grad_d -= np.einsum("md,mr->mdr", 2.0 * self.gamma, along)
         grad = self.incidence_t @ grad_d.reshape(grad_d.shape[0], -1)
         return value, grad.ravel()
 
