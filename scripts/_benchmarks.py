@@ -7,11 +7,14 @@ rewrites only that section, so benchmarks can be rerun in any order.
 from __future__ import annotations
 
 import datetime
+import io
 import os
 import platform
 import resource
 import shlex
+import subprocess
 import sys
+import tarfile
 from pathlib import Path
 
 BENCHMARKS_MD = Path(__file__).resolve().parent.parent / "BENCHMARKS.md"
@@ -74,3 +77,16 @@ def write_section(key: str, title: str, body: str) -> None:
     else:
         text = text.rstrip("\n") + "\n\n" + section + "\n"
     BENCHMARKS_MD.write_text(text)
+
+
+def export_commit(revision: str, folder: Path) -> str:
+    """``colmap_sdr/`` of ``revision`` (git archive) into ``folder``; returns the short commit
+    id. Import it by putting ``folder`` first on ``sys.path`` (or a child's)."""
+    git = ["git", "-C", str(BENCHMARKS_MD.parent)]
+    sha = subprocess.run([*git, "rev-parse", "--short", f"{revision}^{{commit}}"], check=True,
+                         capture_output=True, text=True).stdout.strip()
+    archive = subprocess.run([*git, "archive", sha, "colmap_sdr"], check=True,
+                             capture_output=True).stdout
+    with tarfile.open(fileobj=io.BytesIO(archive)) as tar:
+        tar.extractall(folder)
+    return sha

@@ -40,12 +40,9 @@ the whole table).
 from __future__ import annotations
 
 import argparse
-import io
 import os
 import shutil
-import subprocess
 import sys
-import tarfile
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -54,7 +51,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _benchmarks import markdown_table, write_section  # noqa: E402
+from _benchmarks import export_commit, markdown_table, write_section  # noqa: E402
 from _mapper_runs import code_version, one_line, run_mapper_on_copy  # noqa: E402
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -337,13 +334,7 @@ def use_commit(revision: str, folder: Path) -> str:
     The mapper children (spawned) inherit ``sys.path``, so they run that commit's code too,
     whatever others change in the working tree meanwhile. Returns the short commit id.
     """
-    git = ["git", "-C", str(REPO_ROOT)]
-    sha = subprocess.run([*git, "rev-parse", "--short", f"{revision}^{{commit}}"], check=True,
-                         capture_output=True, text=True).stdout.strip()
-    archive = subprocess.run([*git, "archive", sha, "colmap_sdr"], check=True,
-                             capture_output=True).stdout
-    with tarfile.open(fileobj=io.BytesIO(archive)) as tar:
-        tar.extractall(folder)
+    sha = export_commit(revision, folder)
     sys.path.insert(0, str(folder))
     return sha
 

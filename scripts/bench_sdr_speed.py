@@ -16,16 +16,14 @@ Usage, from the repository root (one timing benchmark at a time)::
 from __future__ import annotations
 
 import argparse
-import io
 import json
 import subprocess
 import sys
-import tarfile
 import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _benchmarks import markdown_table, write_section  # noqa: E402
+from _benchmarks import export_commit, markdown_table, write_section  # noqa: E402
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 
@@ -53,18 +51,6 @@ print(json.dumps({"m": int(len(edges)), "seconds": seconds, "status": result.sta
 """
 
 
-def export(revision: str, folder: Path) -> str:
-    """``colmap_sdr/`` of ``revision`` into ``folder``; returns the short commit id."""
-    git = ["git", "-C", str(REPO_ROOT)]
-    sha = subprocess.run([*git, "rev-parse", "--short", f"{revision}^{{commit}}"], check=True,
-                         capture_output=True, text=True).stdout.strip()
-    archive = subprocess.run([*git, "archive", sha, "colmap_sdr"], check=True,
-                             capture_output=True).stdout
-    with tarfile.open(fileobj=io.BytesIO(archive)) as tar:
-        tar.extractall(folder)
-    return sha
-
-
 def solve(code: Path, n: int, seed: int) -> dict:
     out = subprocess.run([sys.executable, "-c", SOLVE, str(code), str(n), str(seed)],
                          check=True, capture_output=True, text=True).stdout
@@ -83,7 +69,7 @@ def main() -> None:
                           capture_output=True, text=True).stdout.strip()
     rows = []
     with tempfile.TemporaryDirectory() as folder:
-        sha = export(args.against, Path(folder))
+        sha = export_commit(args.against, Path(folder))
         versions = {f"working tree (HEAD {head})": REPO_ROOT, f"commit {sha}": Path(folder)}
         for n in args.sizes:
             best: dict[str, dict] = {}

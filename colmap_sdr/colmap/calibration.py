@@ -224,6 +224,16 @@ def _run_calibration(copy: Path, random_seed: int, child: Child | None,
             return False, f"{type(exc).__name__}: {exc}"
 
 
+def _failed(path: Path, message: str, num_pairs: int, start: float,
+            cameras: list[dict[str, Any]] | None = None) -> FocalCalibration:
+    """A failed calibration (warned about): the input is mapped with its focal lengths."""
+    logger.warning("focal calibration failed (%s); mapping with the database's focal lengths",
+                   message)
+    return FocalCalibration(database_path=path, status="failed", cameras=list(cameras or []),
+                            num_pairs=num_pairs, message=message,
+                            seconds=time.perf_counter() - start)
+
+
 def _focal_lengths(database: pycolmap.Database) -> dict[int, float]:
     return {
         camera.camera_id: float(camera.mean_focal_length())
@@ -297,12 +307,7 @@ def _calibrate(path: Path, copy: Path, unknown: list[int], random_seed: int,
     succeeded, message = _run_calibration(copy, random_seed, child, reestimate=False)
     epipolar = [p for p, c in configs_before.items() if c in (_UNCALIBRATED, _CALIBRATED)]
     if not succeeded:
-        logger.warning("focal calibration failed (%s); mapping with the database's focal "
-                       "lengths", message)
-        return FocalCalibration(
-            database_path=path, status="failed", num_pairs=len(epipolar), message=message,
-            seconds=time.perf_counter() - start,
-        )
+        return _failed(path, message, len(epipolar), start)
     with pycolmap.Database.open(copy) as database:
         after = _focal_lengths(database)
     cameras = [
@@ -336,12 +341,7 @@ def _calibrate(path: Path, copy: Path, unknown: list[int], random_seed: int,
         copy = copy_database(path, copy.parent)
         succeeded, message = _run_calibration(copy, random_seed, child, reestimate=True)
         if not succeeded:
-            logger.warning("focal calibration failed (%s); mapping with the database's focal "
-                           "lengths", message)
-            return FocalCalibration(
-                database_path=path, status="failed", cameras=cameras, num_pairs=len(epipolar),
-                message=message, seconds=time.perf_counter() - start,
-            )
+            return _failed(path, message, len(epipolar), start, cameras)
         with pycolmap.Database.open(copy) as database:
             after, configs_after = _focal_lengths(database), _configs(database)
         for entry in cameras:

@@ -84,9 +84,7 @@ def tracks_subset(reconstruction: pycolmap.Reconstruction, cache: pycolmap.Datab
     those points hold."""
     tracks = correspondence_tracks(cache)
     registered = np.array(sorted(reconstruction.reg_image_ids()), dtype=np.int64)
-    inside = np.isin(tracks.image_ids, registered)
-    track_of = np.repeat(np.arange(tracks.num_tracks), tracks.lengths)
-    per_track = np.bincount(track_of[inside], minlength=tracks.num_tracks)
+    per_track = tracks.lengths_in(registered)
     total = int(per_track[per_track >= 2].sum())
     subset = pycolmap.Reconstruction(reconstruction)
     for point_id in list(subset.point3D_ids()):

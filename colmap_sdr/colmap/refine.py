@@ -236,6 +236,12 @@ def _triangulate_all(mapper: pycolmap.IncrementalMapper, reconstruction: pycolma
                 reconstruction.compute_num_observations())
 
 
+def _observation_share(subset: pycolmap.Reconstruction,
+                       reconstruction: pycolmap.Reconstruction) -> float:
+    """The share of ``reconstruction``'s observations that its track subset holds."""
+    return subset.compute_num_observations() / max(reconstruction.compute_num_observations(), 1)
+
+
 def triangulate_and_refine(
     cache: pycolmap.DatabaseCache,
     reconstruction: pycolmap.Reconstruction,
@@ -318,8 +324,7 @@ def triangulate_and_refine(
         if reposition is not None and reposition_from_model:
             with timer("positioning"):
                 subset = positioning_subset(reconstruction, options.positioning_tracks_per_image)
-                share = subset.compute_num_observations() / max(
-                    reconstruction.compute_num_observations(), 1)
+                share = _observation_share(subset, reconstruction)
                 subset = position_with_points(reconstruction, subset, reposition,
                                               from_model=True, random_seed=options.random_seed)
     # The tracks to triangulate (again), from the new poses, before the full rounds: the loose
@@ -332,8 +337,7 @@ def triangulate_and_refine(
                 with timer("triangulation"):
                     _triangulate_all(mapper, reconstruction, first)
             subset = positioning_subset(reconstruction, options.ba_tracks_per_image)
-            share = subset.compute_num_observations() / max(
-                reconstruction.compute_num_observations(), 1)
+            share = _observation_share(subset, reconstruction)
         if share > options.ba_tracks_max_share:
             # Rounds on most of the observations cost what full ones do (measured on dino:
             # two thirds, 25 s more, the same model).

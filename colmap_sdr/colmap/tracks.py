@@ -13,8 +13,9 @@ keypoint) are the nodes of a graph whose edges are the inlier matches, and a tra
 connected component (``scipy.sparse.csgraph``). A component that reaches two keypoints of
 one image is inconsistent (two scene points joined through a wrong match somewhere along it):
 its matches are joined again one at a time, strongest pairs first, skipping those that would
-put an image twice in a track (:func:`tracks_from_matches`). :func:`add_longest_tracks` puts each image's longest tracks into a
-reconstruction as points (at the origin: the positioning draws them at random).
+put an image twice in a track (:func:`tracks_from_matches`). :func:`longest_tracks` picks each
+image's longest tracks and :func:`add_tracks` puts them into a reconstruction as points (at the
+origin: the positioning draws them at random).
 """
 
 from __future__ import annotations
@@ -51,6 +52,12 @@ class Tracks:
     @property
     def num_observations(self) -> int:
         return int(self.offsets[-1])
+
+    def lengths_in(self, image_ids: np.ndarray) -> np.ndarray:
+        """(T,) each track's observations in the images ``image_ids``."""
+        inside = np.isin(self.image_ids, image_ids)
+        track_of = np.repeat(np.arange(self.num_tracks), self.lengths)
+        return np.bincount(track_of[inside], minlength=self.num_tracks)
 
 
 def _consistent_union(num: int, heads: np.ndarray, tails: np.ndarray, images: np.ndarray) -> np.ndarray:
@@ -174,7 +181,7 @@ def longest_tracks(tracks: Tracks, image_ids: np.ndarray, per_image: int) -> np.
     images; tracks left with fewer than two such observations are not taken."""
     inside = np.isin(tracks.image_ids, image_ids)
     track_of = np.repeat(np.arange(tracks.num_tracks), tracks.lengths)
-    lengths = np.bincount(track_of[inside], minlength=tracks.num_tracks)
+    lengths = tracks.lengths_in(image_ids)
     usable = lengths >= 2
     keep: set[int] = set()
     by_image: dict[int, list[int]] = {}

@@ -27,8 +27,8 @@ def laplacian_condition(problem: LocationProblem, lap: sp.csr_matrix) -> float:
 
     lambda_1 is the LS cost (near zero whatever the graph: the true centres nearly annihilate
     L), so the shape beyond the scale is fixed as firmly as lambda_2 says; lambda_max is
-    bounded by Gershgorin (twice the largest absolute row sum of L is an upper bound, so the
-    ratio errs towards preconditioning). Barely rigid patches (streets, chains) reach 1e6 to
+    bounded by Gershgorin (the largest absolute row sum of L is an upper bound, so the ratio
+    errs towards preconditioning). Barely rigid patches (streets, chains) reach 1e6 to
     1e8, well-mixed random graphs stay below 1e2.
     """
     dense = lap.toarray()
