@@ -72,17 +72,22 @@ class RotationRefineOptions(Options):
     min_residual_deg: float = 0.01
     max_iterations: int = 100
     # Converged when the root mean square of the cameras' update angles of one iteration is
-    # below this angle (Theia and GLOMAP test an average step of 1e-3 rad, 0.057 deg; a few
-    # cameras far off the others keep moving by tenths of a degree for dozens of iterations
-    # on a noisy graph, which a maximum would wait for).
-    step_tolerance_deg: float = 1e-3
+    # below this fraction of the loss scale s. The noise sets how finely the rotations are
+    # worth resolving: on dino (s = 6.5 deg, relative rotations a median 3.5 deg off the
+    # truth) the iterations after the step fell below 0.007 deg, half of the 100 run,
+    # moved no camera's error by more than a few hundredths of a degree; on a nearly exact
+    # graph (s at its 0.5-degree floor) the test is 5e-4 deg. Theia and GLOMAP test an
+    # average step of 1e-3 rad (0.057 deg) whatever the noise. The mean square, not the
+    # maximum: a few cameras far off the others keep moving by tenths of a degree for dozens
+    # of iterations on a noisy graph.
+    step_tolerance_of_loss_scale: float = 1e-3
 
     def __post_init__(self) -> None:
         check_bool(self, "enabled")
         check_enum(self, "loss", RobustLoss, values=False)
         check_number(self, "loss_scale_deg", low=0, low_open=True, optional=True)
         check_positive(self, "noise_scale_multiple", "min_loss_scale_deg", "min_residual_deg",
-                       "step_tolerance_deg")
+                       "step_tolerance_of_loss_scale")
         check_number(self, "max_iterations", low=1, integer=True)
 
 
@@ -94,7 +99,7 @@ class RefineResult:
     residuals_deg: np.ndarray  # (m,) residual angle of every edge at the end
     weights: np.ndarray  # (m,) IRLS weight of every edge at the last iteration
     iterations: int
-    status: Status  # SOLVED when the step fell below step_tolerance_deg
+    status: Status  # SOLVED when the step fell below step_tolerance_of_loss_scale * s
     last_step_deg: float  # root mean square of the cameras' update angles, last iteration
     loss_scale_deg: float  # the loss scale s used
 
@@ -179,54 +184,74 @@ def _weights(angles_deg: np.ndarray, options: RotationRefineOptions, scale: floa
     return np.ones_like(angles_deg)
 
 
-def _weighted_step(rotations: np.ndarray, edges: np.ndarray, weights: np.ndarray,
-                   residual: np.ndarray, anchor: int) -> np.ndarray:
-    """argmin_x sum_e w_e ||x_j - M_e x_i - r_e||^2 with ``x_anchor = 0``, ``M_e = R_j R_i^T``.
+class _NormalEquations:
+    """The normal equations of the weighted step, on the sparsity pattern of one graph.
 
-    The normal equations are assembled block by block: edge e = (i, j) adds ``w I`` to the
-    diagonal blocks of i and j (``M^T M = I``), ``-w M^T`` to block (i, j), ``-w M`` to block
-    (j, i), and ``-w M^T r`` and ``w r`` to the right-hand side. They are solved by conjugate
-    gradients: on a densely matched scene a sparse LU fills in (dino: 0.1 s a solve), while CG
-    with the diagonal preconditioner (the diagonal blocks are multiples of I: the weighted
-    degrees) needs a few dozen sparse products.
+    ``argmin_x sum_e w_e ||x_j - M_e x_i - r_e||^2`` with ``x_anchor = 0`` and ``M_e = R_j R_i^T``:
+    edge e = (i, j) adds ``w I`` to the diagonal blocks of i and j (``M^T M = I``), ``-w M^T``
+    to block (i, j), ``-w M`` to block (j, i), and ``-w M^T r`` and ``w r`` to the right-hand
+    side. The pattern depends on the edges only, so it is laid out once: each IRLS iteration
+    gathers its new values into the CSR arrays (sorting the triplets every iteration cost
+    as much as the solve on dino). The system is solved by conjugate gradients: on a densely
+    matched scene a sparse LU fills in (dino: 0.1 s a solve), while CG with the diagonal
+    preconditioner (the diagonal blocks are multiples of I: the weighted degrees) needs a few
+    dozen sparse products.
     """
-    n = rotations.shape[0]
-    i, j = edges[:, 0], edges[:, 1]
-    adjoint = rotations[j] @ np.swapaxes(rotations[i], 1, 2)
-    a, b = np.meshgrid(np.arange(3), np.arange(3), indexing="ij")
-    block_ij = -weights[:, None, None] * np.swapaxes(adjoint, 1, 2)
-    rows = np.concatenate([(3 * i[:, None, None] + a).ravel(), (3 * j[:, None, None] + a).ravel()])
-    cols = np.concatenate([(3 * j[:, None, None] + b).ravel(), (3 * i[:, None, None] + b).ravel()])
-    values = np.concatenate([block_ij.ravel(), np.swapaxes(block_ij, 1, 2).ravel()])
-    degree = np.bincount(edges.ravel(), weights=np.repeat(weights, 2), minlength=n)
-    rhs = np.zeros((n, 3))
-    weighted = weights[:, None] * residual
-    for axis in range(3):
-        rhs[:, axis] += np.bincount(j, weights=weighted[:, axis], minlength=n)
-        rhs[:, axis] -= np.bincount(
-            i, weights=np.einsum("ek,ek->e", adjoint[:, :, axis], weighted), minlength=n)
-    # The gauge: the anchor's rows and columns become those of the identity, its step 0.
-    off_anchor = (rows // 3 != anchor) & (cols // 3 != anchor)
-    degree[anchor] = 1.0
-    rhs[anchor] = 0.0
-    # A tiny ridge keeps the system positive definite when every edge into a node weighs
-    # numerically nothing (Geman-McClure far beyond its scale).
-    diagonal = np.repeat(degree + 1e-12 * degree.max(), 3)
-    size = 3 * n
-    normal = sp.csr_matrix(
-        (np.concatenate([values[off_anchor], diagonal]),
-         (np.concatenate([rows[off_anchor], np.arange(size)]),
-          np.concatenate([cols[off_anchor], np.arange(size)]))),
-        shape=(size, size),
-    )
-    preconditioner = sp.diags(1.0 / diagonal)
-    # The step needs no more digits than the IRLS weights it comes from.
-    solution, info = spla.cg(normal, rhs.ravel(), rtol=1e-8, atol=0.0, maxiter=10 * size,
-                             M=preconditioner)
-    if info != 0:
-        # CG did not reach the tolerance (a very ill-conditioned graph): solve it exactly.
-        solution = spla.spsolve(normal.tocsc(), rhs.ravel())
-    return solution.reshape(n, 3)
+
+    def __init__(self, num_nodes: int, edges: np.ndarray, anchor: int) -> None:
+        self.num_nodes, self.edges, self.anchor = num_nodes, edges, anchor
+        size = 3 * num_nodes
+        i, j = edges[:, 0], edges[:, 1]
+        a, b = np.meshgrid(np.arange(3), np.arange(3), indexing="ij")
+        rows = np.concatenate([(3 * i[:, None, None] + a).ravel(),
+                               (3 * j[:, None, None] + a).ravel(), np.arange(size)])
+        cols = np.concatenate([(3 * j[:, None, None] + b).ravel(),
+                               (3 * i[:, None, None] + b).ravel(), np.arange(size)])
+        # The gauge: the anchor's rows and columns become those of the identity, its step 0.
+        off_diagonal = rows.size - size
+        kept = np.flatnonzero(((rows // 3 != anchor) & (cols // 3 != anchor))
+                              | (np.arange(rows.size) >= off_diagonal))
+        order = kept[np.lexsort((cols[kept], rows[kept]))]
+        self._gather = order  # CSR position -> index into [block (i, j), block (j, i), diagonal]
+        self._indices = cols[order].astype(np.int32)
+        self._indptr = np.concatenate(
+            [[0], np.cumsum(np.bincount(rows[order], minlength=size))]).astype(np.int32)
+        self._previous = np.zeros(size)
+
+    def solve(self, rotations: np.ndarray, weights: np.ndarray,
+              residual: np.ndarray) -> np.ndarray:
+        """The step ``x`` (shape (n, 3)) for these rotations, weights and residuals."""
+        n, edges, anchor = self.num_nodes, self.edges, self.anchor
+        i, j = edges[:, 0], edges[:, 1]
+        adjoint = rotations[j] @ np.swapaxes(rotations[i], 1, 2)
+        block_ij = -weights[:, None, None] * np.swapaxes(adjoint, 1, 2)
+        degree = np.bincount(edges.ravel(), weights=np.repeat(weights, 2), minlength=n)
+        rhs = np.zeros((n, 3))
+        weighted = weights[:, None] * residual
+        for axis in range(3):
+            rhs[:, axis] += np.bincount(j, weights=weighted[:, axis], minlength=n)
+            rhs[:, axis] -= np.bincount(
+                i, weights=np.einsum("ek,ek->e", adjoint[:, :, axis], weighted), minlength=n)
+        degree[anchor] = 1.0
+        rhs[anchor] = 0.0
+        # A tiny ridge keeps the system positive definite when every edge into a node weighs
+        # numerically nothing (Geman-McClure far beyond its scale).
+        diagonal = np.repeat(degree + 1e-12 * degree.max(), 3)
+        values = np.concatenate([block_ij.ravel(), np.swapaxes(block_ij, 1, 2).ravel(),
+                                 diagonal])
+        size = 3 * n
+        normal = sp.csr_matrix((values[self._gather], self._indices, self._indptr),
+                               shape=(size, size))
+        preconditioner = sp.diags(1.0 / diagonal)
+        # The step needs no more digits than the IRLS weights it comes from; the last step is
+        # a good start (the steps of a slowly converging IRLS point the same way).
+        solution, info = spla.cg(normal, rhs.ravel(), x0=self._previous, rtol=1e-6,
+                                 atol=0.0, maxiter=10 * size, M=preconditioner)
+        if info != 0:
+            # CG did not reach the tolerance (a very ill-conditioned graph): solve it exactly.
+            solution = spla.spsolve(normal.tocsc(), rhs.ravel())
+        self._previous = solution
+        return solution.reshape(n, 3)
 
 
 def refine_rotations(
@@ -265,13 +290,14 @@ def refine_rotations(
     n = current.shape[0]
     edges = np.asarray(edges, dtype=np.int64)
     anchor = int(np.argmax(np.bincount(edges.ravel(), minlength=n)))
+    normal = _NormalEquations(n, edges, anchor)
     start = np.degrees(np.linalg.norm(residual_vectors(current, edges, relative_rotations), axis=1))
     scale = loss_scale_deg(start if reference is None else start[reference], options)
     status, step_deg, iteration = Status.MAX_ITERATIONS, np.inf, 0
     for iteration in range(1, options.max_iterations + 1):
         residual = residual_vectors(current, edges, relative_rotations)
         weights = _weights(np.degrees(np.linalg.norm(residual, axis=1)), options, scale)
-        step = _weighted_step(current, edges, weights, residual, anchor)
+        step = normal.solve(current, weights, residual)
         if not np.all(np.isfinite(step)):
             status = Status.NUMERICAL_ERROR
             break
@@ -280,7 +306,7 @@ def refine_rotations(
         step_deg = float(np.sqrt(np.mean(angles**2)))
         logger.debug("rotation IRLS: iteration %d, step rms %.2e deg, max %.2e deg", iteration,
                      step_deg, angles.max())
-        if step_deg < options.step_tolerance_deg:
+        if step_deg < options.step_tolerance_of_loss_scale * scale:
             status = Status.SOLVED
             break
     residual = residual_vectors(current, edges, relative_rotations)
