@@ -264,7 +264,7 @@ def test_spanning_tree_keeps_two_clusters_together():
         (RotationRefineOptions, {"loss_scale_deg": 0.0}),
         (RotationRefineOptions, {"noise_scale_multiple": float("nan")}),
         (RotationRefineOptions, {"max_iterations": 0}),
-        (RotationRefineOptions, {"step_tolerance_of_loss_scale": -1e-3}),
+        (RotationRefineOptions, {"step_tolerance_deg": -1e-3}),
     ],
 )
 def test_bad_options_refused(cls, kwargs):

@@ -72,22 +72,20 @@ class RotationRefineOptions(Options):
     min_residual_deg: float = 0.01
     max_iterations: int = 100
     # Converged when the root mean square of the cameras' update angles of one iteration is
-    # below this fraction of the loss scale s. The noise sets how finely the rotations are
-    # worth resolving: on dino (s = 6.5 deg, relative rotations a median 3.5 deg off the
-    # truth) the iterations after the step fell below 0.007 deg, half of the 100 run,
-    # moved no camera's error by more than a few hundredths of a degree; on a nearly exact
-    # graph (s at its 0.5-degree floor) the test is 5e-4 deg. Theia and GLOMAP test an
-    # average step of 1e-3 rad (0.057 deg) whatever the noise. The mean square, not the
-    # maximum: a few cameras far off the others keep moving by tenths of a degree for dozens
-    # of iterations on a noisy graph.
-    step_tolerance_of_loss_scale: float = 1e-3
+    # below this angle (Theia and GLOMAP test an average step of 1e-3 rad, 0.057 deg; a few
+    # cameras far off the others keep moving by tenths of a degree for dozens of iterations
+    # on a noisy graph, which a maximum would wait for). A test relative to the noise (1e-3
+    # of the loss scale, 0.0065 deg on dino, reached after 45 iterations) left dino's median
+    # rotation error as it was but moved a camera on 9 pairs by 8 deg, and the positioning
+    # from the points then took 5.0 s instead of 2.4 s and ended 1.84 mm off instead of 1.53.
+    step_tolerance_deg: float = 1e-3
 
     def __post_init__(self) -> None:
         check_bool(self, "enabled")
         check_enum(self, "loss", RobustLoss, values=False)
         check_number(self, "loss_scale_deg", low=0, low_open=True, optional=True)
         check_positive(self, "noise_scale_multiple", "min_loss_scale_deg", "min_residual_deg",
-                       "step_tolerance_of_loss_scale")
+                       "step_tolerance_deg")
         check_number(self, "max_iterations", low=1, integer=True)
 
 
@@ -99,7 +97,7 @@ class RefineResult:
     residuals_deg: np.ndarray  # (m,) residual angle of every edge at the end
     weights: np.ndarray  # (m,) IRLS weight of every edge at the last iteration
     iterations: int
-    status: Status  # SOLVED when the step fell below step_tolerance_of_loss_scale * s
+    status: Status  # SOLVED when the step fell below step_tolerance_deg
     last_step_deg: float  # root mean square of the cameras' update angles, last iteration
     loss_scale_deg: float  # the loss scale s used
 
@@ -306,7 +304,7 @@ def refine_rotations(
         step_deg = float(np.sqrt(np.mean(angles**2)))
         logger.debug("rotation IRLS: iteration %d, step rms %.2e deg, max %.2e deg", iteration,
                      step_deg, angles.max())
-        if step_deg < options.step_tolerance_of_loss_scale * scale:
+        if step_deg < options.step_tolerance_deg:
             status = Status.SOLVED
             break
     residual = residual_vectors(current, edges, relative_rotations)
