@@ -20,10 +20,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
 import multiprocessing
 import os
 import pickle
+import queue as queue_module
 import subprocess
 import sys
 import time
@@ -121,7 +123,12 @@ def main() -> None:
     args = parser.parse_args()
     commit = subprocess.run(["git", "-C", str(REPO_ROOT), "rev-parse", "--short", "HEAD"],
                             capture_output=True, text=True, check=True).stdout.strip()
-    job_path = REPO_ROOT / "data" / args.set / f"refinement_job-{commit}.pkl"
+    # The job depends on the working tree, not only the commit: an uncommitted change of the
+    # stages or of RefineSettings needs a job of its own.
+    diff = subprocess.run(["git", "-C", str(REPO_ROOT), "diff", "HEAD", "--", "colmap_sdr"],
+                          capture_output=True, check=True).stdout
+    tree = commit + (f"-{hashlib.sha1(diff).hexdigest()[:7]}" if diff else "")
+    job_path = REPO_ROOT / "data" / args.set / f"refinement_job-{tree}.pkl"
     if not job_path.is_file():
         print(f"{args.set}: numerical stages ...", flush=True)
         build_job(args.set, job_path)
@@ -132,7 +139,14 @@ def main() -> None:
         queue = context.Queue()
         process = context.Process(target=run_variant, args=(job_path, args.set, changes, queue))
         process.start()
-        figures = queue.get()
+        figures = None
+        while figures is None:
+            try:
+                figures = queue.get(timeout=1.0)
+            except queue_module.Empty:
+                if not process.is_alive():
+                    raise SystemExit(f"variant {text!r}: its process ended with exit code "
+                                     f"{process.exitcode} before reporting") from None
         process.join()
         steps = figures["steps"]
         rows.append([

@@ -87,11 +87,11 @@ def test_every_options_tree_is_plain_data():
 def test_bundle_adjustment_solver_switch_reaches_ceres():
     """ba_max_direct_sparse_images is the image count up to which pycolmap's bundle adjuster
     keeps the sparse direct Schur solver; it must be a positive integer."""
-    from colmap_sdr.colmap.refine import _bundle_adjustment_options
+    from colmap_sdr.colmap.adjustment import bundle_adjustment_options
     from colmap_sdr.pipeline.options import MapperOptions
 
     settings = MapperOptions(ba_max_direct_sparse_images=2500).refine_settings()
-    ba = _bundle_adjustment_options(settings)
+    ba = bundle_adjustment_options(settings)
     assert ba.ceres.max_num_images_direct_sparse_cpu_solver == 2500
     assert ba.ceres.auto_select_solver_type
     with pytest.raises(ValueError, match="ba_max_direct_sparse_images"):

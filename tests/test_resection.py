@@ -286,8 +286,11 @@ def test_the_capped_rounds_move_the_poses_on_the_subset_alone(tmp_path):
     """Rounds on 20 of each image's tracks take perturbed poses back near the truth; the
     model's own points are left where they were (the caller triangulates them again)."""
     from colmap_sdr.colmap.positioning import capped_adjustment, positioning_subset
-    from colmap_sdr.colmap.refine import GlobalAdjustment, _bundle_adjustment_options, \
-        _mapper_options
+    from colmap_sdr.colmap.adjustment import (
+        GlobalAdjustment,
+        bundle_adjustment_options,
+        incremental_mapper_options,
+    )
 
     cache, model, truth = _perturbed_posed_model(tmp_path)
     settings = MapperOptions(extract_colors=False).refine_settings()
@@ -301,9 +304,10 @@ def test_the_capped_rounds_move_the_poses_on_the_subset_alone(tmp_path):
     subset = positioning_subset(model, 20)
     assert 0 < subset.num_points3D() < model.num_points3D()
     points = {i: model.point3D(i).xyz.copy() for i in model.point3D_ids()}
-    adjust = GlobalAdjustment(_mapper_options(settings), _bundle_adjustment_options(settings))
+    adjust = GlobalAdjustment(incremental_mapper_options(settings),
+                              bundle_adjustment_options(settings))
     rounds = capped_adjustment(model, subset, cache, rounds=5, max_change=0.0005,
-                               mapper_options=_mapper_options(settings), adjust=adjust)
+                               mapper_options=incremental_mapper_options(settings), adjust=adjust)
     mapper.end_reconstruction(False)
     assert 1 <= rounds <= 5
     rotation, centre = errors(model, truth)

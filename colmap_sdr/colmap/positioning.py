@@ -4,7 +4,7 @@ global positioning for location problems the SDR leaves ill-posed or unfinished
 and rounds of bundle adjustment of the poses on those tracks alone (:func:`capped_adjustment`).
 
 Used by :func:`colmap_sdr.colmap.refine.triangulate_and_refine`; the options are its
-:class:`~colmap_sdr.colmap.refine.RefineSettings`.
+:class:`~colmap_sdr.colmap.settings.RefineSettings`.
 """
 
 from __future__ import annotations
@@ -144,7 +144,7 @@ def capped_adjustment(
     triangulates every track once, after them: a Ceres iteration costs a pass over every
     observation, and far fewer points fix the poses. The rounds stop once one filtered fewer
     than ``max_change`` of the subset's observations, after at most ``rounds``. ``adjust`` is
-    one global bundle adjustment (:class:`~.refine.GlobalAdjustment`).
+    one global bundle adjustment (:class:`~.adjustment.GlobalAdjustment`).
 
     Returns
     -------

@@ -8,8 +8,9 @@ high-error observations and retriangulation follow; the model is normalised. The
 is never written: the cache is read from a private, pruned copy.
 
 The options are the refinement fields of :class:`colmap_sdr.pipeline.options.MapperOptions`
-(:class:`RefineSettings`); stage timing is the caller's (``timer``), so this module knows nothing
-of the pipeline.
+(:class:`~.settings.RefineSettings`; bundle adjustment's own options and solver choice are in
+:mod:`.adjustment`); stage timing is the caller's (``timer``), so this module knows nothing of
+the pipeline.
 """
 
 from __future__ import annotations
@@ -17,15 +18,21 @@ from __future__ import annotations
 import contextlib
 import logging
 import sqlite3
-from collections.abc import Callable, Iterable, Mapping
-from dataclasses import dataclass
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pycolmap
 from tqdm import tqdm
 
+from .adjustment import (
+    GlobalAdjustment,
+    bundle_adjustment_options,
+    dense_covisibility,
+    incremental_mapper_options,
+    iterative_schur,
+)
 from .child import signals_kept
 from .database import copy_database, scratch_directory
 from .positioning import (
@@ -35,11 +42,9 @@ from .positioning import (
     tracks_subset,
 )
 from .resection import deregister_weak_frames, register_by_resection
+from .settings import RefineSettings
 
 logger = logging.getLogger(__name__)
-
-# Names of pycolmap's robust losses for MapperOptions.ba_loss_function (any case).
-LOSS_FUNCTIONS = tuple(name.lower() for name in pycolmap.LossFunctionType.__members__)
 
 Timer = Callable[[str], contextlib.AbstractContextManager]
 
@@ -51,121 +56,6 @@ def untimed(name: str) -> contextlib.AbstractContextManager:
 def _progress(iterable=None, **kwargs):
     """A tqdm bar when INFO logging is on and stderr is a terminal (tqdm's disable=None)."""
     return tqdm(iterable, disable=None if logger.isEnabledFor(logging.INFO) else True, **kwargs)
-
-
-def triangulator_options(
-    overrides: Mapping[str, Any], *, random_seed: int = -1, **changes: Any
-) -> pycolmap.IncrementalTriangulatorOptions:
-    """pycolmap's triangulator options: ``random_seed``, then ``overrides`` (its own names),
-    then ``changes``.
-
-    Raises
-    ------
-    ValueError
-        An unknown name or a value of the wrong type in ``overrides``.
-    """
-    try:
-        return pycolmap.IncrementalTriangulatorOptions(
-            **{"random_seed": random_seed, **overrides, **changes}
-        )
-    except (AttributeError, TypeError, ValueError) as exc:
-        raise ValueError(f"triangulation={overrides!r} is not valid: {exc}") from None
-
-
-@dataclass(frozen=True, kw_only=True)
-class RefineSettings:
-    """The refinement fields of :class:`colmap_sdr.pipeline.options.MapperOptions` (documented
-    and checked there; :meth:`~colmap_sdr.pipeline.options.MapperOptions.refine_settings`),
-    without the numerical stages' options: what the refinement's child process needs."""
-
-    min_num_images: int
-    ba_refinements: int
-    ba_max_refinement_change: float
-    ba_max_num_iterations: int
-    ba_function_tolerance: float
-    ba_max_direct_sparse_images: int
-    ba_loss_function: str
-    ba_loss_scale_px: float
-    ba_refine_focal_length: bool
-    ba_refine_principal_point: bool
-    ba_refine_extra_params: bool
-    filter_max_reproj_error_px: float
-    filter_min_tri_angle_deg: float
-    register_left_out: bool
-    max_resection_rounds: int
-    min_image_observations: int
-    min_image_observed_fraction: float
-    initial_max_angle_error_deg: float
-    positioning_tracks_per_image: int
-    ba_tracks_per_image: int
-    ba_tracks_max_share: float
-    prior_stddev_m: float
-    triangulation: Mapping[str, Any]
-    num_threads: int
-    extract_colors: bool
-    random_seed: int
-
-    def triangulator_options(self, **changes: Any) -> pycolmap.IncrementalTriangulatorOptions:
-        """pycolmap's triangulator options: ``random_seed``, the ``triangulation`` overrides,
-        then ``changes``."""
-        return triangulator_options(self.triangulation, random_seed=self.random_seed, **changes)
-
-
-def _bundle_adjustment_options(options: RefineSettings) -> pycolmap.BundleAdjustmentOptions:
-    ba = pycolmap.BundleAdjustmentOptions()
-    ba.print_summary = False
-    ba.refine_focal_length = options.ba_refine_focal_length
-    ba.refine_principal_point = options.ba_refine_principal_point
-    ba.refine_extra_params = options.ba_refine_extra_params
-    ba.ceres.loss_function_type = pycolmap.LossFunctionType.__members__[
-        options.ba_loss_function.upper()
-    ]
-    ba.ceres.loss_function_scale = options.ba_loss_scale_px
-    ba.ceres.solver_options.max_num_iterations = options.ba_max_num_iterations
-    ba.ceres.solver_options.function_tolerance = options.ba_function_tolerance
-    ba.ceres.max_num_images_direct_sparse_cpu_solver = options.ba_max_direct_sparse_images
-    ba.ceres.solver_options.num_threads = options.num_threads
-    return ba
-
-
-@dataclass(frozen=True)
-class GlobalAdjustment:
-    """One global bundle adjustment of a model, then its gauge: COLMAP's (two cameras fixed,
-    then the model normalised) or, with ``pose_priors``, pycolmap's pose-prior bundle adjuster
-    (position priors in the model's metric frame fix the gauge; the model stays in it)."""
-
-    mapper_options: pycolmap.IncrementalMapperOptions
-    ba_options: pycolmap.BundleAdjustmentOptions
-    pose_priors: tuple[pycolmap.PosePrior, ...] = ()
-    # The standard deviation of a prior without a covariance (the location stage's).
-    prior_stddev_m: float = 1.0
-
-    def __call__(self, mapper: pycolmap.IncrementalMapper,
-                 reconstruction: pycolmap.Reconstruction) -> bool:
-        """Whether the solution is usable (Ceres's word)."""
-        if not self.pose_priors:
-            usable = mapper.adjust_global_bundle(self.mapper_options, self.ba_options)
-            reconstruction.normalize()
-            return usable
-        # As adjust_global_bundle does: a point behind a camera would pull it through.
-        mapper.observation_manager.filter_observations_with_negative_depth()
-        config = pycolmap.BundleAdjustmentConfig()
-        for image_id in reconstruction.reg_image_ids():
-            config.add_image(image_id)
-        prior_options = pycolmap.PosePriorBundleAdjustmentOptions()
-        prior_options.prior_position_fallback_stddev = self.prior_stddev_m
-        adjuster = pycolmap.create_pose_prior_bundle_adjuster(
-            self.ba_options, prior_options, config, list(self.pose_priors), reconstruction)
-        return adjuster.solve().is_solution_usable()
-
-
-def _mapper_options(options: RefineSettings) -> pycolmap.IncrementalMapperOptions:
-    mapper_options = pycolmap.IncrementalMapperOptions()
-    mapper_options.filter_max_reproj_error = options.filter_max_reproj_error_px
-    mapper_options.filter_min_tri_angle = options.filter_min_tri_angle_deg
-    mapper_options.num_threads = options.num_threads
-    mapper_options.random_seed = options.random_seed
-    return mapper_options
 
 
 def _restrict_pairs(database_path: Path, keep_image_pairs: np.ndarray) -> None:
@@ -298,8 +188,8 @@ def triangulate_and_refine(
         pycolmap.set_random_seed(options.random_seed)
     mapper = pycolmap.IncrementalMapper(cache)
     mapper.begin_reconstruction(reconstruction)
-    mapper_options = _mapper_options(options)
-    ba_options = _bundle_adjustment_options(options)
+    mapper_options = incremental_mapper_options(options)
+    ba_options = bundle_adjustment_options(options)
     adjust = GlobalAdjustment(mapper_options, ba_options, tuple(pose_priors),
                               options.prior_stddev_m)
     triangulator = options.triangulator_options()
@@ -395,6 +285,15 @@ def triangulate_and_refine(
             reconstruction.compute_mean_reprojection_error(),
             f"; {added} image(s) registered by resection" if added else "",
         )
+        if round_index == 1 and dense_covisibility(reconstruction, options):
+            # The later rounds start near the minimum: a few steps each, where conjugate
+            # gradients on the reduced camera system cost a fraction of a sparse
+            # Cholesky of a nearly dense one (dino, 363 images, 58 % of the pairs
+            # covisible by the sample after round 1: 8.5 s of bundle adjustment against
+            # 13.0 s, 1.530 mm against 1.532). The first round, from the positioning,
+            # takes more steps than CG pays for (dino: 6.1 s against 4.2 s); on a street's
+            # banded system, or a few dozen images, the direct solvers win.
+            adjust = replace(adjust, ba_options=iterative_schur(ba_options))
         settled = bool(before) and changed / before < options.ba_max_refinement_change
         adjusted = settled and not added
         if adjusted or (round_index >= options.ba_refinements and not added):

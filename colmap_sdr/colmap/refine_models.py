@@ -1,7 +1,7 @@
 """Every located model to a refined reconstruction in one call: the mapper's stage 6 as the
 refinement's child process runs it (:mod:`colmap_sdr.colmap.child`).
 
-The call gets a :class:`RefinementJob` (arrays and :class:`~.refine.RefineSettings` only, so the
+The call gets a :class:`RefinementJob` (arrays and :class:`~.settings.RefineSettings` only, so the
 child imports pycolmap and numpy, not the numerical stages) and returns a
 :class:`RefinementOutcome`. Models go largest first; each then registers by resection every image
 with verified pairs that no larger model holds (``register_left_out``). A smaller model keeps only
@@ -21,7 +21,6 @@ import pycolmap
 from ..core.timing import StageTimer
 from .positioning import pose_graph
 from .refine import (
-    RefineSettings,
     Timer,
     untimed,
     extract_colors,
@@ -29,6 +28,7 @@ from .refine import (
     posed_reconstruction,
     triangulate_and_refine,
 )
+from .settings import RefineSettings
 
 __all__ = ["ModelToRefine", "RefinedReconstruction", "RefinementJob", "RefinementOutcome",
            "refine_models", "refine_models_timed"]

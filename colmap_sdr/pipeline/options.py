@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING, Any
 
 from ..colmap.database import ViewGraphOptions
 from ..colmap.features import ExtractionOptions, MatchingOptions, check_random_seed
-from ..colmap.refine import LOSS_FUNCTIONS, RefineSettings, triangulator_options
+from ..colmap.settings import LOSS_FUNCTIONS, RefineSettings, triangulator_options
 from ..core.options import Options, check_bool, check_choice, check_number, check_positive
 from ..locations import LocationOptions
 from ..locations.distributed import DistributedOptions
@@ -77,6 +77,17 @@ class MapperOptions(Options):
     # direct, and less cost decrease per iteration; at 2000 frames the first round did not end
     # in 50 minutes with the iterative solver.
     ba_max_direct_sparse_images: int = 10000
+    # The rounds after the first solve by conjugate gradients on the reduced camera system
+    # (ITERATIVE_SCHUR, Schur-Jacobi) when the model has at least this many images (0: never)
+    # and at least this share of its image pairs see a common point after the first round
+    # (counted over 2000 of its points: a lower bound). Measured (scripts/bench_refinement.py):
+    # dino (363 images, 58 %) 8.5 s of bundle adjustment against 13.0 s, the same errors
+    # (1.530 against 1.532 mm); with the later rounds iterative whatever the share,
+    # Herz-Jesus-P25 (25 images) took 6.0 s against 4.9 s and fountain-P11 (11) 2.6 against
+    # 2.2 s, so small models keep the direct solver; the 500-frame street's model is 7 %
+    # covisible (every point counted).
+    ba_iterative_min_images: int = 100
+    ba_iterative_min_covisible_share: float = 0.25
     # Robust loss of the reprojection residuals: "cauchy", "soft_l1", "huber" or "trivial".
     ba_loss_function: str = "cauchy"
     # Scale of the robust loss in pixels: residuals beyond it are down-weighted.
@@ -190,14 +201,14 @@ class MapperOptions(Options):
         check_number(self, "max_resection_rounds", low=1, integer=True)
         check_number(self, "collinear_ratio_max", "parallel_lines_min", "min_rigid_share",
                      "min_image_observed_fraction", "loose_cameras_max_fraction",
-                     "ba_tracks_max_share", low=0, high=1)
+                     "ba_tracks_max_share", "ba_iterative_min_covisible_share", low=0, high=1)
         check_number(self, "loose_camera_ratio_max", "line_residual_p90_max_deg",
                      "line_triangle_p90_max_deg", low=0)
         check_choice(self, "location_fallback", ("points", "none"))
         check_number(self, "max_num_models", "ba_max_num_iterations", "ba_max_direct_sparse_images",
                      low=1, integer=True)
         check_number(self, "ba_refinements", "positioning_tracks_per_image", "min_image_observations",
-                     "ba_tracks_per_image",
+                     "ba_tracks_per_image", "ba_iterative_min_images",
                      low=0, integer=True)
         loss = self.ba_loss_function
         if not (isinstance(loss, str) and loss.lower() in LOSS_FUNCTIONS):
