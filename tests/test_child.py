@@ -164,17 +164,35 @@ def test_the_refinement_runs_in_a_child_whose_log_reaches_the_caller(tmp_path, c
     # Bundle adjustment is one C++ call per round (tens of seconds on a few hundred images);
     # only in another process can Ctrl-C stop it at once. Its log lines come back as records.
     from colmap_sdr.pipeline.mapper import run_mapper
+    from colmap_sdr.pipeline.options import MapperOptions
 
     from helpers import synthesize
 
     synthesize(tmp_path / "database.db", point2d_stddev_px=0.5)
     with caplog.at_level(logging.INFO, logger="colmap_sdr"):
-        result = run_mapper(tmp_path / "database.db", tmp_path)
+        result = run_mapper(tmp_path / "database.db", tmp_path,
+                            MapperOptions(refine_in_child_min_correspondences=0))
     rounds = [r for r in caplog.records if r.getMessage().startswith("bundle adjustment round")]
     assert rounds and all(r.process != os.getpid() for r in rounds)
     assert {r.name for r in rounds} == {"colmap_sdr.colmap.refine"}
     assert result.report.timings_s["bundle_adjustment"] > 0  # the child's timer came back
     assert result.reconstructions[0].num_reg_images() == 12
+
+
+def test_a_small_refinement_runs_in_the_mappers_process(tmp_path, caplog):
+    # 12 images and a few thousand correspondences: every pycolmap call lasts hundredths of a
+    # second, and waiting for the child's start-up would be most of the refinement's time.
+    from colmap_sdr.pipeline.mapper import run_mapper
+
+    from helpers import synthesize
+
+    synthesize(tmp_path / "database.db", point2d_stddev_px=0.5)
+    with caplog.at_level(logging.INFO, logger="colmap_sdr"):
+        small = run_mapper(tmp_path / "database.db", tmp_path)
+    rounds = [r for r in caplog.records if r.getMessage().startswith("bundle adjustment round")]
+    assert rounds and all(r.process == os.getpid() for r in rounds)
+    assert small.report.timings_s["bundle_adjustment"] > 0
+    assert small.reconstructions[0].num_reg_images() == 12
 
 
 def test_ctrl_c_while_the_refinement_runs_stops_its_child(tmp_path):

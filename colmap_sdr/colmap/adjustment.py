@@ -11,7 +11,6 @@ from dataclasses import dataclass
 import numpy as np
 import pycolmap
 import pycolmap.pyceres
-import scipy.sparse as sp
 
 from .settings import RefineSettings
 
@@ -58,17 +57,15 @@ def covisible_share(reconstruction: pycolmap.Reconstruction, max_points: int = 2
     point_ids = sorted(reconstruction.point3D_ids())
     if n < 2 or not point_ids:
         return 0.0
-    sample = point_ids[:: max(1, -(-len(point_ids) // max_points))]
     index = {image_id: k for k, image_id in enumerate(registered)}
-    rows, cols = [], []
-    for column, point_id in enumerate(sample):
-        for element in reconstruction.point3D(point_id).track.elements:
-            if element.image_id in index:
-                rows.append(index[element.image_id])
-                cols.append(column)
-    incidence = sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, len(sample)))
-    pairs = (incidence @ incidence.T).tocoo()
-    return float(np.count_nonzero(pairs.row != pairs.col)) / (n * (n - 1))
+    codes = []
+    for point_id in point_ids[:: max(1, -(-len(point_ids) // max_points))]:
+        seen = np.unique([index[element.image_id]
+                          for element in reconstruction.point3D(point_id).track.elements
+                          if element.image_id in index])
+        first, second = np.triu_indices(seen.size, k=1)
+        codes.append(seen[first] * n + seen[second])
+    return 2.0 * np.unique(np.concatenate(codes)).size / (n * (n - 1))
 
 
 @dataclass(frozen=True)

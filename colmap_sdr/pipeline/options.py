@@ -188,6 +188,12 @@ class MapperOptions(Options):
     num_threads: int = -1
     # Extract point colours from the image folder (needs the images to be readable).
     extract_colors: bool = True
+    # The refinement runs in a child process (Ctrl-C stops a bundle-adjustment round at once)
+    # when the view graph holds at least this many verified correspondences; a smaller one
+    # runs in the mapper's own process, where each of its pycolmap calls lasts hundredths of
+    # a second and the child's start-up (0.3-0.4 s, the whole refinement's time on
+    # templeSparseRing's 7240) is not waited for. 0: always in the child.
+    refine_in_child_min_correspondences: int = 20000
     # Seed of every randomized pycolmap step: the RANSAC of reconstruct's two-view verification
     # (reconstruct passes it to build_database, which then also numbers the images in name
     # order), of triangulation and of the mapper's estimators. Two runs on the same input give
@@ -209,7 +215,7 @@ class MapperOptions(Options):
                      low=1, integer=True)
         check_number(self, "ba_refinements", "positioning_tracks_per_image", "min_image_observations",
                      "ba_tracks_per_image", "ba_iterative_min_images",
-                     low=0, integer=True)
+                     "refine_in_child_min_correspondences", low=0, integer=True)
         loss = self.ba_loss_function
         if not (isinstance(loss, str) and loss.lower() in LOSS_FUNCTIONS):
             check_choice(self, "ba_loss_function", LOSS_FUNCTIONS)

@@ -138,7 +138,9 @@ def refinement_stage(
         "positioning", "bundle_adjustment", "resection" and "colors". With ``child``, a
         :class:`~colmap_sdr.core.timing.StageTimer` (the child's seconds are added to it).
     child : Child, optional
-        A started child process to refine in (Ctrl-C stops it at once); by default this one.
+        A started child process to refine in (Ctrl-C stops it at once); by default, and for a
+        view graph of fewer than ``options.refine_in_child_min_correspondences`` verified
+        correspondences, this one.
 
     Raises
     ------
@@ -149,6 +151,8 @@ def refinement_stage(
     """
     job, conditionings = refinement_job(database_path, image_path, view_graph, rotations,
                                         locations, options)
+    if view_graph.points1.shape[0] < options.refine_in_child_min_correspondences:
+        child = None  # a small refinement: its pycolmap calls are short (see the option)
     if child is None:
         outcome = refine_models(job, *(() if timer is None else (timer,)))
     else:
