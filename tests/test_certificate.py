@@ -146,3 +146,24 @@ def test_gap_bound_brackets_the_clarabel_optimum(seed):
     slack = 1e-6 * oracle.objective
     assert solution.objective - solution.optimality_gap_bound <= oracle.objective + slack
     assert 0.0 <= solution.optimality_gap_bound <= 1e-4 * oracle.objective
+
+
+def test_inexact_inner_solves_reach_the_same_certified_optimum(problem, optimum):
+    """Inner solves stopped in proportion to the outer merit (the default) and run to a
+    gradient of 1e-12 every time certify the same optimum."""
+    tight = solve_sdr_lowrank(problem, LowRankOptions(inner_tolerance_of_merit=0.0))
+    assert tight.certified and optimum.certified
+    assert optimum.objective == pytest.approx(tight.objective, rel=1e-5)
+    t_tight, t_default = tight.factor @ tight.factor.T, optimum.factor @ optimum.factor.T
+    assert np.linalg.norm(t_default - t_tight) <= 1e-3 * np.linalg.norm(t_tight)
+
+
+@pytest.mark.parametrize("dense_max_dim", [10**6, 0])
+def test_inverse_operator_solves_on_both_paths(dense_max_dim, problem):
+    from colmap_sdr.core.linalg import inverse_operator
+
+    lap = problem.laplacian()
+    matrix = (lap + 1e-3 * sp.identity(lap.shape[0])).tocsr()
+    rhs = np.random.default_rng(0).standard_normal((lap.shape[0], 3))
+    solution = inverse_operator(matrix, dense_max_dim=dense_max_dim) @ rhs
+    np.testing.assert_allclose(matrix @ solution, rhs, atol=1e-8 * np.abs(rhs).max())

@@ -1,8 +1,18 @@
-"""Small dense linear-algebra tests shared by the layers."""
+"""Small linear-algebra pieces shared by the layers."""
 
 from __future__ import annotations
 
 import numpy as np
+import scipy.linalg as sla
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+# Up to this many rows a dense Cholesky (LAPACK potrf, O(size^3 / 3)) factorises the location
+# problems' symmetric matrices (definiteness tests, inverse operators); above it a sparse
+# factorisation. Measured at dn = 3000 (n = 1000, average degree 40): potrf 0.25-0.4 s on one
+# thread, SuperLU's symmetric-mode LU 2.6 s (the Erdos-Renyi graph leaves little sparsity).
+# 4000 rows are 128 MB dense.
+DENSE_FACTOR_MAX_DIM = 4000
 
 
 def is_symmetric_positive_definite(matrix: np.ndarray) -> bool:
@@ -16,3 +26,28 @@ def is_symmetric_positive_definite(matrix: np.ndarray) -> bool:
     except np.linalg.LinAlgError:
         return False
     return True
+
+
+def inverse_operator(matrix: sp.spmatrix, *,
+                     dense_max_dim: int = DENSE_FACTOR_MAX_DIM) -> spla.LinearOperator:
+    """``matrix^-1`` of a symmetric positive definite sparse matrix, as an operator, factorised
+    once: a dense Cholesky (LAPACK, one BLAS thread: a second gains little and loses 5-15x
+    when the cores are busy) up to ``dense_max_dim`` rows, SuperLU above. On the location
+    Laplacians of well-mixed graphs the sparse LU fills in: at dn = 3000 (n = 1000, average
+    degree 50) SuperLU took 1.7 s to factorise, the dense Cholesky a fraction of that.
+    """
+    size = matrix.shape[0]
+    if size > dense_max_dim:
+        factor = spla.splu(matrix.tocsc())
+        return spla.LinearOperator((size, size), matvec=factor.solve, matmat=factor.solve)
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1, user_api="blas"):
+        cholesky = sla.cho_factor(matrix.toarray(order="F"), lower=True, overwrite_a=True,
+                                  check_finite=False)
+
+    def solve(rhs: np.ndarray) -> np.ndarray:
+        with threadpool_limits(limits=1, user_api="blas"):
+            return sla.cho_solve(cholesky, rhs, check_finite=False)
+
+    return spla.LinearOperator((size, size), matvec=solve, matmat=solve)

@@ -67,15 +67,11 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from ..core.graph import weighted_laplacian
+from ..core.linalg import DENSE_FACTOR_MAX_DIM
 from .problem import LocationProblem
 
 logger = logging.getLogger(__name__)
 
-# Up to this many rows a dense Cholesky (LAPACK potrf, O(size^3 / 3)) decides definiteness; above
-# it a sparse LDL^T. Measured at dn = 3000 (n = 1000, average degree 40): potrf 0.25-0.4 s on one
-# thread, SuperLU's symmetric-mode LU 2.6 s (the Erdos-Renyi graph leaves little sparsity).
-# 4000 rows are 128 MB dense.
-DENSE_FACTOR_MAX_DIM = 4000
 # Multiplier shrinkages delta tried for the dual bound, smallest loss first (a pass needs about
 # delta >= -lambda_min(S) / mu; 1e-8 to 1e-5 on the scaling benchmark, n = 50 .. 1000).
 GAP_BOUND_SHRINKAGES = (1e-8, 1e-7, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2)
@@ -238,3 +234,4 @@ def gap_bound(
             if positive_definite(reduced, dense_max_dim=dense_max_dim)[0]:
                 return GapBound(primal=primal, dual=alpha * total, alpha=alpha)
     return GapBound(primal=primal, dual=0.0, alpha=0.0)
+

@@ -11,6 +11,7 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from ..core.linalg import inverse_operator
 from .problem import LocationProblem
 
 # Above this dn the eigenvector is found by shift-invert Lanczos instead of a dense eigh.
@@ -48,7 +49,10 @@ def centred_eigenpairs(lap: sp.spmatrix, num_nodes: int, dim: int,
     # ARPACK's own start vector is random (a new one per call): a fixed start keeps the
     # result the same to the last bit from run to run.
     start = np.cos(np.arange(num_nodes * dim) * 0.7 + 0.3)
-    _, vecs = spla.eigsh(lap.tocsc(), k=k, sigma=sigma, which="LM", v0=start)
+    # Shift-invert by a factorisation of L - sigma I (positive definite: sigma < 0), dense
+    # where SuperLU would fill in (see core.linalg.inverse_operator).
+    shifted = inverse_operator(lap - sigma * sp.identity(lap.shape[0]))
+    _, vecs = spla.eigsh(lap.tocsc(), k=k, sigma=sigma, which="LM", v0=start, OPinv=shifted)
     vecs = vecs - u @ (u.T @ vecs)
     # The translation eigenvectors vanish under the projection: keep the surviving span.
     q, sv, _ = np.linalg.svd(vecs, full_matrices=False)

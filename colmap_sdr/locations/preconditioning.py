@@ -121,15 +121,24 @@ class Preconditioner:
 
 def inner_solve(
     objective: Objective, preconditioner: Preconditioner | None, y: np.ndarray, z: np.ndarray,
-    rho: float, max_iterations: int,
+    rho: float, max_iterations: int, gradient_drop: float = 0.0,
 ) -> np.ndarray:
     """One L-BFGS solve of the augmented Lagrangian at fixed (z, rho), in X = R Y when
-    preconditioned."""
+    preconditioned.
+
+    With ``gradient_drop`` (unpreconditioned solves only) it stops once the gradient's largest
+    entry fell to that fraction of its value at the start: an inexact inner solve, as the
+    augmented Lagrangian method allows while the multipliers are still far off. Otherwise it
+    runs to a gradient of 1e-12 or ``max_iterations``.
+    """
     # Imported here: half a second, which the refinement's child process would pay for nothing.
     import scipy.optimize as so
 
     size, r = y.shape
     settings = {"maxiter": max_iterations, "gtol": 1e-12, "ftol": 1e-15}
+    if preconditioner is None and gradient_drop > 0:
+        start = float(np.abs(objective(y.ravel(), z, rho, r)[1]).max())
+        settings["gtol"] = max(1e-12, gradient_drop * start)
     if preconditioner is None:
         res = so.minimize(objective, y.ravel(), args=(z, rho, r), jac=True, method="L-BFGS-B",
                           options=settings)

@@ -154,6 +154,11 @@ class LowRankOptions(Options):
     curvature_check_every: int = 5  # outer iterations between dual-slack checks before convergence
     max_outer_iterations: int = 100  # augmented Lagrangian multiplier updates
     max_inner_iterations: int = 500  # L-BFGS iterations per multiplier update
+    # Unpreconditioned inner solves stop once the gradient fell to this multiple of the last
+    # update's max(violation, gap) (at most 1e-2) of its start value; 0: to 1e-12 every time.
+    # Measured (issue 25) at n = 1000 (random graph, sigma = 0.05): 2796 evaluations against
+    # 4519, the same certified optimum.
+    inner_tolerance_of_merit: float = 1.0
     feasibility_tolerance: float = 1e-7  # max violation of ||Y_i - Y_j||^2 >= 1 accepted
     gap_tolerance: float = 1e-5  # relative gap between the primal cost and the dual bound sum(z)
     certificate_tolerance: float = 1e-7  # lambda_min(S) >= -tol * ||L||_2 counts as PSD
@@ -179,7 +184,7 @@ class LowRankOptions(Options):
                        "certificate_tolerance", "initial_penalty_scale", "max_penalty_growth",
                        "escape_directions", "curvature_check_every", "stall_iterations")
         check_number(self, "random_seed", low=0, integer=True)
-        check_number(self, "precondition_min_condition", low=0)
+        check_number(self, "precondition_min_condition", "inner_tolerance_of_merit", low=0)
         check_bool(self, "precondition")
         if self.max_rank < self.initial_rank:
             raise ValueError(f"max_rank={self.max_rank} but expected >= initial_rank={self.initial_rank}")
