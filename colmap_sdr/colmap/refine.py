@@ -157,7 +157,9 @@ def triangulate_and_refine(
     early once a round changed fewer than ``ba_max_refinement_change`` of the observations and
     registered no image. Images still
     being added when the ``ba_refinements`` rounds are spent get up to ``max_resection_rounds``
-    more rounds.
+    more rounds. From the second round on, a model of ``ba_iterative_min_images`` or more
+    whose image pairs are at least ``ba_iterative_min_covisible_share`` covisible solves each
+    step by Ceres's iterative Schur (:func:`~.adjustment.dense_covisibility`).
 
     With ``reposition`` (the model's pose graph), the centres are solved again from the tracks
     after triangulation (:func:`position_with_points`, from the model's centres and points
