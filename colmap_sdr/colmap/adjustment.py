@@ -42,7 +42,8 @@ def iterative_schur(ba: pycolmap.BundleAdjustmentOptions) -> pycolmap.BundleAdju
     (Ceres ITERATIVE_SCHUR, Schur-Jacobi preconditioner) whatever the image count."""
     iterative = pycolmap.BundleAdjustmentOptions(ba.todict())
     iterative.ceres.auto_select_solver_type = False
-    iterative.ceres.solver_options.linear_solver_type = pycolmap.pyceres.LinearSolverType.ITERATIVE_SCHUR
+    iterative.ceres.solver_options.linear_solver_type = (
+        pycolmap.pyceres.LinearSolverType.ITERATIVE_SCHUR)
     iterative.ceres.solver_options.preconditioner_type = (
         pycolmap.pyceres.PreconditionerType.SCHUR_JACOBI)
     return iterative

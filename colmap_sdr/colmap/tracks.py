@@ -53,11 +53,15 @@ class Tracks:
     def num_observations(self) -> int:
         return int(self.offsets[-1])
 
-    def lengths_in(self, image_ids: np.ndarray) -> np.ndarray:
-        """(T,) each track's observations in the images ``image_ids``."""
+    def observations_in(self, image_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The image and the track of each observation in the images ``image_ids``."""
         inside = np.isin(self.image_ids, image_ids)
         track_of = np.repeat(np.arange(self.num_tracks), self.lengths)
-        return np.bincount(track_of[inside], minlength=self.num_tracks)
+        return self.image_ids[inside], track_of[inside]
+
+    def lengths_in(self, image_ids: np.ndarray) -> np.ndarray:
+        """(T,) each track's observations in the images ``image_ids``."""
+        return np.bincount(self.observations_in(image_ids)[1], minlength=self.num_tracks)
 
 
 def _consistent_union(num: int, heads: np.ndarray, tails: np.ndarray, images: np.ndarray) -> np.ndarray:
@@ -179,13 +183,14 @@ def longest_tracks(tracks: Tracks, image_ids: np.ndarray, per_image: int) -> np.
     """Indices of the tracks that are among the ``per_image`` longest of an image of
     ``image_ids`` (the union over those images), counting only their observations in those
     images; tracks left with fewer than two such observations are not taken."""
-    inside = np.isin(tracks.image_ids, image_ids)
-    track_of = np.repeat(np.arange(tracks.num_tracks), tracks.lengths)
-    lengths = tracks.lengths_in(image_ids)
+    # One membership pass for both the lengths and the per-image lists (10.9 million
+    # observations at 5000 frames).
+    images, track_of = tracks.observations_in(image_ids)
+    lengths = np.bincount(track_of, minlength=tracks.num_tracks)
     usable = lengths >= 2
     keep: set[int] = set()
     by_image: dict[int, list[int]] = {}
-    for image_id, track in zip(tracks.image_ids[inside], track_of[inside]):
+    for image_id, track in zip(images, track_of):
         if usable[track]:
             by_image.setdefault(int(image_id), []).append(int(track))
     for seen in by_image.values():

@@ -234,4 +234,3 @@ def gap_bound(
             if positive_definite(reduced, dense_max_dim=dense_max_dim)[0]:
                 return GapBound(primal=primal, dual=alpha * total, alpha=alpha)
     return GapBound(primal=primal, dual=0.0, alpha=0.0)
-
