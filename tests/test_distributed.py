@@ -436,7 +436,7 @@ def test_a_patch_failing_every_try_is_dropped_after_the_retries(noisy_instance, 
     patch = serial_run.patches[-1]
     inside = directions[np.isin(edges[:, 0], patch) & np.isin(edges[:, 1], patch)]
     target = inside / np.linalg.norm(inside, axis=1, keepdims=True)
-    options = _serial(max_patch_size=30, max_retries=2)
+    options = _serial(max_patch_size=30, max_retries=2, max_split_depth=0)  # not cut smaller
     result = estimate_locations_distributed(
         edges, directions, truth.shape[0], options, patch_solver=FailOnPatch(tmp_path, target)
     )
@@ -475,7 +475,8 @@ def test_a_patch_stopped_at_its_work_limit_is_stitched_as_the_full_sdr_would_ret
     truth, edges, directions = noisy_instance
     patch = serial_run.patches[-1]
     solver = StatusOnPatch(_patch_directions(edges, directions, patch), Status.MAX_ITERATIONS)
-    result = estimate_locations_distributed(edges, directions, truth.shape[0], _serial(max_patch_size=30),
+    options = _serial(max_patch_size=30, max_split_depth=0)
+    result = estimate_locations_distributed(edges, directions, truth.shape[0], options,
                                             patch_solver=solver)
     assert result.num_failed_patches == 0
     assert any(np.array_equal(p, patch) for p in result.patches)
@@ -490,7 +491,8 @@ def test_a_patch_that_broke_down_is_dropped_not_stitched(noisy_instance, serial_
     truth, edges, directions = noisy_instance
     patch = serial_run.patches[-1]
     solver = StatusOnPatch(_patch_directions(edges, directions, patch), Status.NUMERICAL_ERROR)
-    result = estimate_locations_distributed(edges, directions, truth.shape[0], _serial(max_patch_size=30),
+    options = _serial(max_patch_size=30, max_split_depth=0)
+    result = estimate_locations_distributed(edges, directions, truth.shape[0], options,
                                             patch_solver=solver)
     assert result.num_failed_patches == 1
     assert not any(np.array_equal(p, patch) for p in result.patches)
@@ -504,6 +506,62 @@ def test_a_patch_that_broke_down_is_dropped_not_stitched(noisy_instance, serial_
     covered = np.unique(np.concatenate(result.patches))
     np.testing.assert_array_equal(np.flatnonzero(located), covered)
     assert nrmse(result.locations[located], truth[located]) < 0.3
+
+
+class UnfinishedAbove:
+    """Patch solver whose SDR on more than ``max_nodes`` nodes stops with ``status`` and wrong
+    locations (a piece reflected, as an untight relaxation leaves it); smaller ones solve."""
+
+    def __init__(self, max_nodes: int, status: Status) -> None:
+        self.max_nodes, self.status = max_nodes, status
+
+    def __call__(self, edges, directions, num_nodes, options):
+        result = estimate_locations(edges, directions, num_nodes, options)
+        if num_nodes <= self.max_nodes:
+            return result
+        wrong = result.locations.copy()
+        wrong[: num_nodes // 3] *= -1
+        return dataclasses.replace(result, status=self.status, locations=wrong)
+
+
+@pytest.mark.parametrize("status", [Status.MAX_ITERATIONS, Status.NUMERICAL_ERROR])
+def test_unfinished_patches_are_solved_again_as_smaller_patches(status, caplog):
+    rng = np.random.default_rng(11)
+    n = 90
+    truth = rng.normal(size=(n, 3))
+    edges = random_rigid_graph(n, 20, 6, rng)
+    directions = truth[edges[:, 0]] - truth[edges[:, 1]]
+    solver = UnfinishedAbove(24, status)
+    with caplog.at_level(logging.INFO, logger="colmap_sdr.locations.distributed.splitting"):
+        result = estimate_locations_distributed(edges, directions, n, _serial(max_patch_size=40),
+                                                patch_solver=solver)
+    assert "solved again as" in caplog.text
+    # Every stitched patch is one the solver finished; the noiseless lines are recovered.
+    assert max(p.size for p in result.patches) <= 24
+    assert all(r.status is Status.SOLVED for r in result.patch_results)
+    assert result.status is Status.SOLVED and result.dropped.size == 0
+    assert _congruence_residual(result.locations, truth) < 1e-5
+    # Without the splitting the unfinished patches are stitched as they are (or dropped) and
+    # the locations are wrong.
+    unsplit = estimate_locations_distributed(edges, directions, n,
+                                             _serial(max_patch_size=40, max_split_depth=0),
+                                             patch_solver=solver)
+    assert unsplit.status is not Status.SOLVED
+    if status is Status.MAX_ITERATIONS:
+        assert _congruence_residual(unsplit.locations, truth) > 0.1
+
+
+def test_a_patch_too_small_to_split_is_stitched_as_it_is():
+    rng = np.random.default_rng(3)
+    n = 30
+    truth = rng.normal(size=(n, 3))
+    edges = random_rigid_graph(n, 12, 6, rng)
+    directions = truth[edges[:, 0]] - truth[edges[:, 1]]
+    # min_patch_size 16: no half of a 30-node patch may be a patch.
+    options = _serial(max_patch_size=40, min_patch_size=16)
+    result = estimate_locations_distributed(edges, directions, n, options,
+                                            patch_solver=UnfinishedAbove(10, Status.MAX_ITERATIONS))
+    assert len(result.patches) == 1 and result.status is Status.MAX_ITERATIONS
 
 
 def test_a_stitching_that_did_not_solve_gives_no_locations(noisy_instance, monkeypatch):

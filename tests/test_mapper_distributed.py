@@ -144,7 +144,9 @@ def test_cameras_outside_every_usable_patch_leave_the_model(band_scene, tmp_path
     # The mapper passes no patch solver: the default one, estimate_locations, is replaced where
     # the patch SDRs look it up (the serial executor runs them in this process).
     monkeypatch.setattr(executors, "estimate_locations", third_patch_fails())
-    options = MapperOptions(distributed=dataclasses.replace(distributed(10), max_retries=0),
+    # Not cut into smaller patches (max_split_depth 0): the failed patch's cameras stay out.
+    options = MapperOptions(distributed=dataclasses.replace(distributed(10), max_retries=0,
+                                                            max_split_depth=0),
                             register_left_out=False)
     result = run_mapper(database, tmp_path, options)
     left_out = [e for e in result.report.left_out_images
@@ -165,7 +167,8 @@ def test_cameras_outside_every_usable_patch_are_registered_by_resection(band_sce
     # The same failed patch; with resection (the default) its cameras join the model.
     database, truth = band_scene
     monkeypatch.setattr(executors, "estimate_locations", third_patch_fails())
-    options = MapperOptions(distributed=dataclasses.replace(distributed(10), max_retries=0))
+    options = MapperOptions(distributed=dataclasses.replace(distributed(10), max_retries=0,
+                                                            max_split_depth=0))
     result = run_mapper(database, tmp_path, options)
     assert result.report.left_out_images == []
     assert result.report.num_reg_images == NUM_IMAGES
@@ -173,6 +176,21 @@ def test_cameras_outside_every_usable_patch_are_registered_by_resection(band_sce
     resected = {name for name, how in by.items() if how == "resection"}
     assert resected and resected.isdisjoint(result.sdr_locations)
     assert {how for name, how in by.items() if name not in resected} == {"sdr-distributed"}
+    rotation, _ = errors(result.reconstructions[0], truth)
+    assert rotation.max() < 0.2
+
+
+def test_a_failed_patch_is_solved_again_as_smaller_patches(band_scene, tmp_path, monkeypatch):
+    # The same failed patch with the default max_split_depth: its nodes are cut into smaller
+    # patches that solve, and every camera is posed by the distributed SDR.
+    database, truth = band_scene
+    monkeypatch.setattr(executors, "estimate_locations", third_patch_fails())
+    options = MapperOptions(distributed=dataclasses.replace(distributed(10), max_retries=0))
+    result = run_mapper(database, tmp_path, options)
+    assert result.report.left_out_images == []
+    assert result.report.models[0].location_status == "SOLVED"
+    by = {e["image_name"]: e["posed_by"] for e in result.report.posed_images}
+    assert set(by.values()) == {"sdr-distributed"} and len(by) == NUM_IMAGES
     rotation, _ = errors(result.reconstructions[0], truth)
     assert rotation.max() < 0.2
 

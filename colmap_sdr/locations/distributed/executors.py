@@ -17,16 +17,14 @@ import logging
 import multiprocessing
 import os
 from collections.abc import Iterator
-from typing import TYPE_CHECKING, Any, Callable
+from typing import Any, Callable
 
 import numpy as np
 
 from ...core.graph import induced_edge_mask
 from ..estimate import estimate_locations
 from ..problem import LocationOptions, LocationResult
-
-if TYPE_CHECKING:
-    from .estimate import DistributedOptions
+from .options import DistributedOptions
 
 logger = logging.getLogger(__name__)
 
