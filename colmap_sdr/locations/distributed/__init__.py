@@ -1,6 +1,7 @@
 """The distributed SDR of seed section 3 (Table 1, step 9').
 
-:mod:`.partition` and :mod:`.patches` (3.1), :mod:`.executors` (the patch SDRs), :mod:`.signs`
+:mod:`.partition` and :mod:`.patches` (3.1), :mod:`.executors` (the patch SDRs), :mod:`.splitting`
+(unfinished patches solved again smaller), :mod:`.signs`
 (the patches' signs: 3.2 and EVM over Z2, or the signed lines), :mod:`.stitching` (3.3); :mod:`.estimate` chains them.
 """
 

@@ -2,7 +2,9 @@
 
 The parallel rigid graph is cut into overlapping rigid patches (section 3.1,
 :mod:`.partition` and :mod:`.patches`), the SDR (2.6) is solved on every patch independently
-(in a process pool or on a Dask cluster, :mod:`.executors`), the patches' unknown negations
+(in a process pool or on a Dask cluster, :mod:`.executors`), a patch whose SDR did not end
+SOLVED is cut at half its size and solved again as smaller patches (:mod:`.splitting`), the
+patches' unknown negations
 are fixed by each patch's own cheirality-signed lines, or by the seed's pairwise registrations
 (3.2) and the eigenvector method over Z2 when the lines are not signed (:mod:`.signs`), and
 the sign-corrected patches are stitched by the second-order cone program (3.3)
@@ -80,8 +82,9 @@ def _usable_patch(index: int, result: LocationResult | None) -> bool:
         logger.warning("patch %d: SDR ended %s; patch dropped", index, result.status.name)
         return False
     if result.status is Status.MAX_ITERATIONS:
-        # Dropping it would lose every camera no other patch covers (measured: a 500-frame
-        # synthetic street, 477 of 500 cameras, when five patches stopped at the cap).
+        # One still unfinished after max_split_depth cuts (or too small to cut): dropping it
+        # would lose every camera no other patch covers (measured: a 500-frame synthetic
+        # street, 477 of 500 cameras, when five patches stopped at the cap).
         logger.warning(
             "patch %d (%d nodes): SDR stopped at its work limit, relative optimality gap at most "
             "%.1e; stitched as it is", index, result.locations.shape[0],
