@@ -37,15 +37,6 @@ def bundle_adjustment_options(options: RefineSettings) -> pycolmap.BundleAdjustm
     return ba
 
 
-def converging(ba: pycolmap.BundleAdjustmentOptions, max_num_iterations: int,
-               function_tolerance: float) -> pycolmap.BundleAdjustmentOptions:
-    """A copy of ``ba`` with Ceres's iteration cap and function tolerance replaced."""
-    copy = pycolmap.BundleAdjustmentOptions(ba.todict())
-    copy.ceres.solver_options.max_num_iterations = max_num_iterations
-    copy.ceres.solver_options.function_tolerance = function_tolerance
-    return copy
-
-
 def iterative_schur(ba: pycolmap.BundleAdjustmentOptions) -> pycolmap.BundleAdjustmentOptions:
     """A copy of ``ba`` solving each step by conjugate gradients on the reduced camera system
     (Ceres ITERATIVE_SCHUR, Schur-Jacobi preconditioner) whatever the image count."""

@@ -29,7 +29,6 @@ from tqdm import tqdm
 from .adjustment import (
     GlobalAdjustment,
     bundle_adjustment_options,
-    converging,
     dense_covisibility,
     incremental_mapper_options,
     iterative_schur,
@@ -238,13 +237,10 @@ def triangulate_and_refine(
                         "observations", 100 * share)
         else:
             with timer("bundle_adjustment"):
-                capped = replace(adjust, ba_options=converging(
-                    ba_options, options.ba_capped_max_num_iterations,
-                    options.ba_capped_function_tolerance))
                 if capped_adjustment(reconstruction, subset, cache,
                                      rounds=options.ba_refinements,
                                      max_change=options.ba_max_refinement_change,
-                                     mapper_options=mapper_options, adjust=capped):
+                                     mapper_options=mapper_options, adjust=adjust):
                     again = triangulator
     if again is not None:
         # The cameras moved (the points solved with them were a subset): the tracks are

@@ -62,8 +62,6 @@ class RefineSettings:
     positioning_tracks_per_image: int
     ba_tracks_per_image: int
     ba_tracks_max_share: float
-    ba_capped_max_num_iterations: int
-    ba_capped_function_tolerance: float
     prior_stddev_m: float
     triangulation: Mapping[str, Any]
     num_threads: int

@@ -179,15 +179,6 @@ class MapperOptions(Options):
     # and Herz-Jesus unchanged; dino (two thirds of its observations) 25 s slower, unchanged.
     ba_tracks_per_image: int = 100
     ba_tracks_max_share: float = 0.5
-    # Ceres iterations and function tolerance of those capped rounds: run to convergence,
-    # where an iteration costs a fraction of a full one. A street's centres from the lines
-    # alone are off along soft modes (its spacing along straight segments), which bundle
-    # adjustment removes only slowly. Measured (issue 25) on the 1000-frame synthetic street:
-    # from the true centres the refinement ends at 0.054 m median error, from the SDR's
-    # (5.4 m) at 4.01 m with the full rounds' 100 iterations and 1e-4; with the full rounds at
-    # 300 and 1e-6 at 1.42 m, but in 565 s against 177 s.
-    ba_capped_max_num_iterations: int = 500
-    ba_capped_function_tolerance: float = 1e-6
     # Overrides of pycolmap.IncrementalTriangulatorOptions (its own names; it rejects unknown
     # keys and wrong types).
     triangulation: dict[str, Any] = field(default_factory=dict)
@@ -221,7 +212,7 @@ class MapperOptions(Options):
                      "line_triangle_p90_max_deg", low=0)
         check_choice(self, "location_fallback", ("points", "none"))
         check_number(self, "max_num_models", "ba_max_num_iterations", "ba_max_direct_sparse_images",
-                     "ba_capped_max_num_iterations", low=1, integer=True)
+                     low=1, integer=True)
         check_number(self, "ba_refinements", "positioning_tracks_per_image", "min_image_observations",
                      "ba_tracks_per_image", "ba_iterative_min_images",
                      "refine_in_child_min_correspondences", low=0, integer=True)
@@ -232,8 +223,7 @@ class MapperOptions(Options):
             self, "ba_loss_scale_px", "filter_max_reproj_error_px", "initial_max_angle_error_deg"
         )
         check_number(self, "filter_min_tri_angle_deg", low=0, high=90, high_open=True)
-        check_number(self, "ba_function_tolerance", "ba_max_refinement_change",
-                     "ba_capped_function_tolerance", low=0)
+        check_number(self, "ba_function_tolerance", "ba_max_refinement_change", low=0)
         check_bool(self, "ba_refine_focal_length", "ba_refine_principal_point",
                    "ba_refine_extra_params", "extract_colors", "register_left_out")
         check_bool(self, "calibrate_unknown_focal")
