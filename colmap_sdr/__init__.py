@@ -52,8 +52,8 @@ _PUBLIC = {
     # pipeline
     "MapperOptions": "pipeline.options",
     "ReconstructOptions": "pipeline.options",
-    "MapperReport": "pipeline.report",
-    "MapperResult": "pipeline.mapper",
+    "MapperReport": "pipeline.results",
+    "MapperResult": "pipeline.results",
     "global_mapping": "pipeline.mapper",
     "run_mapper": "pipeline.mapper",
     "map_database": "pipeline.reconstruct",
@@ -115,7 +115,7 @@ if TYPE_CHECKING:  # static checkers and IDEs see the names eagerly
         RotationStop,
         estimate_rotations,
     )
-    from .pipeline.mapper import MapperResult, global_mapping, run_mapper
+    from .pipeline.mapper import global_mapping, run_mapper
     from .pipeline.options import MapperOptions, ReconstructOptions
     from .pipeline.reconstruct import map_database, reconstruct
-    from .pipeline.report import MapperReport
+    from .pipeline.results import MapperReport, MapperResult

@@ -58,7 +58,8 @@ def _evaluate(args: argparse.Namespace) -> int:
     """Compare a reconstruction with reference cameras and print the errors."""
     import json
 
-    from .evaluation.evaluate import evaluate_reconstruction, plot_evaluation
+    from .evaluation.evaluate import evaluate_reconstruction
+    from .evaluation.plots import plot_evaluation
 
     result = evaluate_reconstruction(args.reconstruction, args.reference)
     print(result.summary())
@@ -136,7 +137,8 @@ def _reconstruct(args: argparse.Namespace) -> int:
     models = reconstruct(image_path, output_path, options, overwrite=args.overwrite)
     _print_summary(output_path, output_path / "sparse", len(models))
     if truth is not None:
-        from .evaluation.evaluate import evaluate_reconstruction, plot_evaluation
+        from .evaluation.evaluate import evaluate_reconstruction
+        from .evaluation.plots import plot_evaluation
 
         evaluation = evaluate_reconstruction(models[0], truth)
         print("Against the synthetic truth (similarity-aligned, scene units):")

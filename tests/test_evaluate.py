@@ -14,10 +14,8 @@ from colmap_sdr.evaluation.evaluate import (
     evaluate_reconstruction,
     load_reconstruction,
     load_reference,
-    plot_evaluation,
-    plot_top_view,
-    top_view_axes,
 )
+from colmap_sdr.evaluation.plots import plot_evaluation, plot_top_view, top_view_axes
 
 DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
 

@@ -48,12 +48,30 @@ def _package_modules() -> list[Path]:
     return sorted(PACKAGE.rglob("*.py"))
 
 
-def _top_level_imports(path: Path) -> set[str]:
-    """Package modules imported at module level (not inside functions or TYPE_CHECKING)."""
+def _top_level_imports(path: Path, *, every: bool = False) -> set[str]:
+    """Package modules imported at module level (not inside functions or TYPE_CHECKING);
+    ``every``: also those under TYPE_CHECKING and inside functions."""
     tree = ast.parse(path.read_text())
     name = _module_name(path)
     package = name if path.name == "__init__.py" else name.rpartition(".")[0]
     found: set[str] = set()
+
+    def add(node: ast.Import | ast.ImportFrom) -> None:
+        if isinstance(node, ast.Import):
+            found.update(a.name for a in node.names if a.name.startswith("colmap_sdr"))
+            return
+        if node.level:
+            base = package.split(".")
+            base = base[: len(base) - node.level + 1]
+            module = ".".join(base + ([node.module] if node.module else []))
+        else:
+            module = node.module or ""
+        if not module.startswith("colmap_sdr"):
+            return
+        for alias in node.names:
+            # "from . import x" may name a submodule
+            candidate = f"{module}.{alias.name}"
+            found.add(candidate if _exists(candidate) else module)
 
     def visit(nodes: list[ast.stmt]) -> None:
         for node in nodes:
@@ -64,23 +82,15 @@ def _top_level_imports(path: Path) -> set[str]:
                 visit(getattr(node, "orelse", []))
                 for handler in getattr(node, "handlers", []):
                     visit(handler.body)
-            elif isinstance(node, ast.Import):
-                found.update(a.name for a in node.names if a.name.startswith("colmap_sdr"))
-            elif isinstance(node, ast.ImportFrom):
-                if node.level:
-                    base = package.split(".")
-                    base = base[: len(base) - node.level + 1]
-                    module = ".".join(base + ([node.module] if node.module else []))
-                else:
-                    module = node.module or ""
-                if not module.startswith("colmap_sdr"):
-                    continue
-                for alias in node.names:
-                    # "from . import x" may name a submodule
-                    candidate = f"{module}.{alias.name}"
-                    found.add(candidate if _exists(candidate) else module)
+            elif isinstance(node, (ast.Import, ast.ImportFrom)):
+                add(node)
 
-    visit(tree.body)
+    if every:
+        for node in ast.walk(tree):
+            if isinstance(node, (ast.Import, ast.ImportFrom)):
+                add(node)
+    else:
+        visit(tree.body)
     return found
 
 
@@ -133,13 +143,13 @@ def test_layers_import_only_the_layers_below():
     assert not offences, offences
 
 
-def test_no_import_cycle():
-    graph = {_module_name(p): _top_level_imports(p) for p in _package_modules()}
-    # A package's __init__ runs before its submodules: an import of "a.b" implies "a" first.
+def _cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    """One import cycle of ``graph`` (module -> modules it imports), or None; a package's
+    __init__ re-exporting its own submodules is not a cycle in execution order."""
     state: dict[str, int] = {}
     stack: list[str] = []
 
-    def visit(node: str) -> None:
+    def visit(node: str) -> list[str] | None:
         state[node] = 1
         stack.append(node)
         for nxt in sorted(graph.get(node, ())):
@@ -147,17 +157,38 @@ def test_no_import_cycle():
                 continue
             if state.get(nxt) == 1:
                 cycle = stack[stack.index(nxt):] + [nxt]
-                # __init__ re-exporting its own submodules is not a cycle in execution order
                 if not all(n.startswith(cycle[0] + ".") or n == cycle[0] for n in cycle):
-                    raise AssertionError(" -> ".join(cycle))
+                    return cycle
             elif state.get(nxt) is None:
-                visit(nxt)
+                found = visit(nxt)
+                if found:
+                    return found
         stack.pop()
         state[node] = 2
+        return None
 
     for module in sorted(graph):
         if module not in state:
-            visit(module)
+            found = visit(module)
+            if found:
+                return found
+    return None
+
+
+def test_no_import_cycle():
+    graph = {_module_name(p): _top_level_imports(p) for p in _package_modules()}
+    cycle = _cycle(graph)
+    assert cycle is None, " -> ".join(cycle)
+
+
+def test_no_import_circle_through_types_or_deferred_imports():
+    # Imports under TYPE_CHECKING and inside functions do not run at import time, but a
+    # circle through them is still two modules that each need the other (issue 26). The
+    # package root is left out: its lazy names point at every layer.
+    graph = {_module_name(p): _top_level_imports(p, every=True) - {"colmap_sdr"}
+             for p in _package_modules() if _module_name(p) != "colmap_sdr"}
+    cycle = _cycle(graph)
+    assert cycle is None, " -> ".join(cycle)
 
 
 def test_modules_stay_readable():

@@ -12,7 +12,8 @@ from colmap_sdr import MapperOptions, run_mapper
 from colmap_sdr.colmap.tracks import longest_tracks, tracks_from_matches
 from colmap_sdr.locations.synthetic import erdos_renyi_edges, noisy_directions
 from colmap_sdr.motion.lines.triangles import triangle_residuals_deg
-from colmap_sdr.pipeline.stages import LineStage, rigidity_stage
+from colmap_sdr.pipeline.results import LineStage
+from colmap_sdr.pipeline.stages import rigidity_stage
 from helpers import delete_pairs, errors, synthesize
 
 

@@ -91,7 +91,7 @@ def test_resection_options_are_checked():
 def test_collinear_centres_are_detected():
     from colmap_sdr.core.status import Status
     from colmap_sdr.pipeline.conditioning import assess_location, collinearity
-    from colmap_sdr.pipeline.stages import LocatedModel
+    from colmap_sdr.pipeline.results import LocatedModel
 
     rng = np.random.default_rng(0)
     road = np.c_[np.linspace(0, 50, 20), 0.2 * rng.standard_normal(20), np.zeros(20)]
@@ -128,7 +128,8 @@ def test_centres_that_fit_their_lines_poorly_are_repositioned():
     lines) counts as roughly located; exact lines do not; the residuals are the true angles."""
     from colmap_sdr.core.status import Status
     from colmap_sdr.pipeline.conditioning import assess_location
-    from colmap_sdr.pipeline.stages import LocatedModel, line_residuals_deg
+    from colmap_sdr.pipeline.results import LocatedModel
+    from colmap_sdr.pipeline.stages import line_residuals_deg
 
     rng = np.random.default_rng(1)
     centres = rng.standard_normal((30, 3))

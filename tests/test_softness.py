@@ -10,9 +10,8 @@ from colmap_sdr.locations.softness import line_softness
 from colmap_sdr.locations.synthetic import noisy_directions
 from colmap_sdr.motion.rigidity import is_parallel_rigid
 from colmap_sdr.pipeline.options import MapperOptions
-from colmap_sdr.pipeline.stages import (
-    LOOSE, LineStage, RigidityStage, firm_cameras, location_stage,
-)
+from colmap_sdr.pipeline.results import LineStage, RigidityStage
+from colmap_sdr.pipeline.stages import LOOSE, firm_cameras, location_stage
 
 
 def _nearest_edges(points: np.ndarray, k: int) -> set[tuple[int, int]]:

@@ -25,9 +25,8 @@ import pycolmap
 from ..core.metrics import nrmse
 from ..core.so3 import rotation_angles_deg
 from .alignment import Similarity, align_similarity
-# The poses, their readers and the plots live beside this module; they stay importable from here
-# (pipeline.report and the CLI import the plots from here).
-from .plots import plot_evaluation, plot_top_view, top_view_axes
+# The poses and their readers live beside this module and stay importable from here; the plots
+# (:mod:`.plots`) read its results and are imported from there.
 from .poses import CameraPoses, load_reconstruction, load_reference
 
 logger = logging.getLogger(__name__)
@@ -40,9 +39,6 @@ __all__ = [
     "evaluate_reconstruction",
     "load_reconstruction",
     "load_reference",
-    "plot_evaluation",
-    "plot_top_view",
-    "top_view_axes",
 ]
 
 @dataclass(frozen=True)

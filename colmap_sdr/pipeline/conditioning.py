@@ -13,31 +13,12 @@ adjustment (:func:`colmap_sdr.colmap.positioning.position_with_points`).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 
 import numpy as np
 
 from ..core.status import Status
 from ..locations.distributed import DistributedResult
-from .stages import LocatedModel
-
-
-@dataclass(frozen=True)
-class Conditioning:
-    """How far one model's location result can be trusted."""
-
-    # Second over first singular value of the centred centres: 0 on a line, 1 for a round
-    # cloud (NaN with fewer than three cameras).
-    collinearity: float
-    problems: tuple[str, ...]  # empty when the centres are in general position and certified
-    # The centres are in general position (not collinear, the lines not all parallel): a
-    # problem, if any, is only that the solve did not finish or certify, so the centres are a
-    # good start for solving them again.
-    general_position: bool = True
-
-    @property
-    def ill_posed(self) -> bool:
-        return bool(self.problems)
+from .results import Conditioning, LocatedModel
 
 
 def collinearity(centres: np.ndarray) -> float:

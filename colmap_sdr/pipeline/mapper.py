@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -48,14 +47,21 @@ from ..errors import ReconstructionError
 from ..locations.distributed.executors import check_executor
 from .options import MapperOptions
 from .priors import prior_stage
-from .refinement import RefinedModel, RefinementStage, refinement_stage
-from .report import MapperReport, ModelReport, mapper_report
-from .stages import (
+from .refinement import refinement_stage
+from .report import mapper_report
+from .results import (
     LineStage,
     LocatedModel,
     LocationStage,
+    MapperReport,
+    MapperResult,
+    ModelReport,
+    RefinedModel,
+    RefinementStage,
     RigidityStage,
     RotationStage,
+)
+from .stages import (
     line_stage,
     locate_model,
     locate_rigid_model,
@@ -78,17 +84,6 @@ __all__ = [
 ]
 
 logger = logging.getLogger(__name__)
-
-
-@dataclass
-class MapperResult:
-    """The models, the report and the raw SDR camera centres."""
-
-    reconstructions: dict[int, pycolmap.Reconstruction]  # model index -> reconstruction
-    report: MapperReport
-    # Image name -> camera centre from the location stage before bundle adjustment (its own
-    # scale and frame per model, sign fixed by cheirality).
-    sdr_locations: dict[str, np.ndarray]
 
 
 # ------------------------------------------------------------------------------------------

@@ -15,8 +15,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -24,38 +22,14 @@ from ..colmap.priors import ImagePriors, align_to_priors
 from ..core.status import Status
 from ..core.view_graph import ViewGraph
 from ..locations.priors import PositionPriors, PriorLocationOptions, locate_with_priors
-from .stages import LineStage, LocatedModel, LocationStage, induced_lines
-
-if TYPE_CHECKING:
-    from .refinement import RefinedModel
+from .results import LineStage, LocatedModel, LocationStage, ModelPriors
+from .stages import induced_lines
 
 logger = logging.getLogger(__name__)
 
 # A model needs this many priors to be put in their frame: two fix the scale, a third the
 # rotation about the line through them.
 MIN_PRIORS_PER_MODEL = 3
-
-
-@dataclass(frozen=True)
-class ModelPriors:
-    """The priors of one located model and what the location solve made of them."""
-
-    nodes: np.ndarray  # (k,) view-graph nodes with a prior, sorted
-    positions_m: np.ndarray  # (k, 3) in the priors' frame
-    covariances_m2: np.ndarray  # (k, 3, 3), NaN where none
-    rejected: np.ndarray  # (k,) bool: left out of the solve and of bundle adjustment
-    residuals_m: np.ndarray  # (k,) distance from the solved centre, NaN where not solved
-    status: Status | None = None  # of the location solve; None: too few priors to try
-    message: str = ""
-
-    @property
-    def used(self) -> bool:
-        """The model's centres were solved with the priors: they are metric, in their frame."""
-        return self.status in (Status.SOLVED, Status.MAX_ITERATIONS)
-
-    @property
-    def kept(self) -> np.ndarray:
-        return ~self.rejected
 
 
 def node_priors(view_graph: ViewGraph, priors: ImagePriors) -> dict[int, int]:
@@ -128,53 +102,3 @@ def prior_stage(locations: LocationStage, lines: LineStage, view_graph: ViewGrap
     models = tuple(locate_model_with_priors(model, lines, priors, rows, options)
                    for model in locations.models)
     return dataclasses.replace(locations, models=models)
-
-
-def prior_report(model: RefinedModel, view_graph: ViewGraph, priors: ImagePriors) -> dict:
-    """The priors of one output model for the report: their frame, how many, which images'
-    were rejected, and the distances (m) of the kept ones from the refined centres (empty
-    when the model had none)."""
-    record = model.located.priors
-    if record is None or not record.nodes.size:
-        return {}
-    reconstruction = model.reconstruction
-    distances = []
-    for node, position in zip(record.nodes[record.kept], record.positions_m[record.kept]):
-        image_id = int(view_graph.image_ids[node])
-        if reconstruction.exists_image(image_id) and reconstruction.image(image_id).has_pose:
-            centre = reconstruction.image(image_id).projection_center()
-            distances.append(float(np.linalg.norm(centre - position)))
-    return {
-        "frame": priors.frame if record.used else "none (the model is not metric)",
-        "origin_wgs84": list(priors.origin_wgs84) if record.used and priors.origin_wgs84
-        else None,
-        "num_priors": int(record.nodes.size),
-        "used": record.used,
-        "status": record.status.name if record.status is not None else None,
-        "message": record.message,
-        "num_rejected": int(record.rejected.sum()),
-        "rejected_images": [view_graph.image_names[node] for node in record.nodes[record.rejected]],
-        "residual_median_m": float(np.median(distances)) if distances and record.used else None,
-        "residual_max_m": float(np.max(distances)) if distances and record.used else None,
-    }
-
-
-def prior_text(model: dict) -> str:
-    """One line of the report's text for a model's priors ("" without priors)."""
-    entry = model.get("priors") or {}
-    if not entry:
-        return ""
-    if not entry["used"]:
-        return f"  priors: {entry['num_priors']}, not used ({entry['message']})"
-    origin = entry.get("origin_wgs84")
-    frame = (f"ENU about {origin[0]:.7f}, {origin[1]:.7f}, {origin[2]:.2f} m" if origin
-             else entry["frame"])
-    rejected = entry["rejected_images"]
-    return (f"  priors: {entry['num_priors']} in {frame}; {entry['num_rejected']} rejected"
-            f"{' (' + ', '.join(rejected[:5]) + (', ...' if len(rejected) > 5 else '') + ')' if rejected else ''}"
-            f"; residual median {_metres(entry['residual_median_m'])}, max "
-            f"{_metres(entry['residual_max_m'])}")
-
-
-def _metres(value: float | None) -> str:
-    return "-" if value is None else f"{value:.3g} m"

@@ -11,48 +11,22 @@ classes would make it import every numerical stage) and reads the database itsel
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import pycolmap
 
 from ..colmap.child import Child
 from ..colmap.refine import Timer
 from ..colmap.refine_models import ModelToRefine, RefinementJob, refine_models, refine_models_timed
 from ..core.view_graph import ViewGraph
 from ..errors import ReconstructionError
-from .conditioning import Conditioning, assess_location
+from .conditioning import assess_location
 from .options import MapperOptions
-from .stages import LocatedModel, LocationStage, RotationStage
+from .results import Conditioning, LocationStage, RefinedModel, RefinementStage, RotationStage
 
 __all__ = ["RefinedModel", "RefinementStage", "refinement_job", "refinement_stage"]
 
 logger = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class RefinedModel:
-    """One output model: the refined reconstruction and the located model it came from."""
-
-    reconstruction: pycolmap.Reconstruction
-    located: LocatedModel
-    # Nodes posed by the location stage (the located ones a larger model had not registered),
-    # and nodes registered by resection, both as the refined model holds them.
-    located_nodes: np.ndarray
-    resected_nodes: np.ndarray
-    conditioning: Conditioning  # of the location result
-    repositioned: bool = False  # centres solved again from the points (location_fallback)
-
-
-@dataclass(frozen=True)
-class RefinementStage:
-    """The output models, largest first, and the cameras bundle adjustment deregistered."""
-
-    models: tuple[RefinedModel, ...]
-    left_out: dict[int, str]  # node -> reason, of located nodes no model holds
-    registered: np.ndarray  # (k,) nodes registered in some model, sorted
-    resection_tried: bool = False  # left-out images were offered to resection
 
 
 def refinement_job(

@@ -16,7 +16,6 @@ import json
 import logging
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -26,94 +25,19 @@ from ..colmap.output import PYCOLMAP_VERSION
 from ..colmap.refine import model_statistics
 from ..core.graph import induced_edge_mask
 from ..core.status import Status
-from ..evaluation.evaluate import CameraPoses, plot_top_view
+from ..evaluation.plots import plot_top_view
+from ..evaluation.poses import CameraPoses
 from ..locations.distributed import DistributedResult
-from .priors import prior_report, prior_text
+from .results import (LineStage, LocationStage, MapperReport, MapperResult, ModelReport,
+                      RefinedModel, RefinementStage, RigidityStage, RotationStage)
 
 if TYPE_CHECKING:
     import pycolmap
 
     from ..colmap.priors import ImagePriors
     from ..core.view_graph import ViewGraph
-    from .mapper import MapperResult
-    from .refinement import RefinedModel, RefinementStage
-    from .stages import LineStage, LocationStage, RigidityStage, RotationStage
 
 logger = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class ModelReport:
-    """What the mapper did for one output model (one rigid component)."""
-
-    index: int  # key of the model in MapperResult.reconstructions
-    num_cameras_rigid: int  # cameras of the rigid component given to the SDR
-    num_reg_images: int  # images registered in the final model
-    num_resected: int  # of those, registered by resection after bundle adjustment
-    num_points3D: int
-    num_observations: int
-    mean_reprojection_error_px: float
-    location_method: str  # "sdr", "ls", "sdr-distributed" or "points" (no SDR solved)
-    # Status name of the location solver (of the whole distributed SDR when distributed).
-    location_status: str
-    # (lambda_1 - lambda_2) / lambda_1 of T*: 1 means a tight relaxation (distributed: the
-    # smallest over the patch SDRs).
-    spectral_gap: float
-    # Whether the low-rank SDR's optimality certificate held (distributed: for every patch).
-    certified: bool | None
-    num_lines: int  # pairwise lines inside the component
-    # Patches of the distributed SDR (section 3); 0 when one SDR located the whole model.
-    num_patches: int = 0
-    # "good", or "suspect" when any of ``problems`` holds: no 3D points, a location solve that
-    # did not end SOLVED (iteration limit, PARTIAL, numerical error), or an SDR whose optimality
-    # certificate failed. A suspect model is written, but not reported like a good one.
-    verdict: str = "good"
-    problems: list[str] = dataclasses.field(default_factory=list)
-    # Second over first singular value of the centred SDR centres (0: on a line).
-    collinearity: float = float("nan")
-    # What made the location result doubtful (nearly collinear centres, an unfinished or
-    # uncertified solve), and whether the centres were then solved again from the points
-    # (location_fallback "points"), which takes those problems off the verdict.
-    location_problems: list[str] = dataclasses.field(default_factory=list)
-    repositioned: bool = False
-    # Its position priors (pipeline.priors.prior_report): frame, rejected, residuals.
-    priors: dict[str, Any] = dataclasses.field(default_factory=dict)
-
-
-@dataclass(frozen=True)
-class MapperReport:
-    """Counts per stage, diagnostics and timings of one mapper run (JSON-ready via to_dict)."""
-
-    num_images: int  # images in the database
-    num_verified_pairs: int  # view-graph edges read
-    num_images_with_pairs: int
-    num_rotation_nodes: int  # cameras kept by rotation averaging
-    num_rotation_edges: int  # edges kept by rotation averaging
-    rotation_outlier_edges: int  # edges removed as rotation outliers
-    rotation_status: str  # Status name of the largest part's rotation averaging
-    rotation_stop_reason: str  # why its outlier loop stopped (RotationStop name)
-    num_lines: int  # lines estimated (on the rotation-inlier edges)
-    num_degenerate_lines: int
-    rigid_component_sizes: list[int]  # all maximal parallel rigid components, largest first
-    num_models: int
-    num_reg_images: int  # registered images over all models
-    spectral_gap: float  # of the main model's SDR (NaN without a model)
-    certified: bool | None  # of the main model's SDR
-    mean_reprojection_error_px: float  # of the main model
-    models: list[ModelReport]
-    timings_s: dict[str, float]  # seconds per stage, and "total"
-    left_out_images: list[dict[str, str]]  # {"image_name", "reason"} of images in no model
-    # {"image_name", "model", "posed_by"} of every registered image; posed_by is the model's
-    # location method ("sdr", "sdr-distributed", "ls", "points") or "resection".
-    posed_images: list[dict[str, Any]] = dataclasses.field(default_factory=list)
-    # The focal-length calibration of cameras without a prior before the view graph was read
-    # (colmap.calibration.FocalCalibration.to_dict: status, per camera focal_before_px and
-    # focal_after_px, pairs upgraded and rejected); empty when not asked for.
-    focal_calibration: dict[str, Any] = dataclasses.field(default_factory=dict)
-
-    def to_dict(self) -> dict[str, Any]:
-        """Plain types only (json.dump-able)."""
-        return dataclasses.asdict(self)
 
 
 def _model_report(index: int, model: RefinedModel, lines: LineStage) -> ModelReport:
@@ -299,6 +223,60 @@ def _json_ready(value: Any) -> Any:
     if isinstance(value, enum.Enum):
         return value.value
     return value
+
+
+# ------------------------------------------------------------------------------------------
+# position priors (issue 14)
+
+
+def prior_report(model: RefinedModel, view_graph: ViewGraph, priors: ImagePriors) -> dict:
+    """The priors of one output model for the report: their frame, how many, which images'
+    were rejected, and the distances (m) of the kept ones from the refined centres (empty
+    when the model had none)."""
+    record = model.located.priors
+    if record is None or not record.nodes.size:
+        return {}
+    reconstruction = model.reconstruction
+    distances = []
+    for node, position in zip(record.nodes[record.kept], record.positions_m[record.kept]):
+        image_id = int(view_graph.image_ids[node])
+        if reconstruction.exists_image(image_id) and reconstruction.image(image_id).has_pose:
+            centre = reconstruction.image(image_id).projection_center()
+            distances.append(float(np.linalg.norm(centre - position)))
+    return {
+        "frame": priors.frame if record.used else "none (the model is not metric)",
+        "origin_wgs84": list(priors.origin_wgs84) if record.used and priors.origin_wgs84
+        else None,
+        "num_priors": int(record.nodes.size),
+        "used": record.used,
+        "status": record.status.name if record.status is not None else None,
+        "message": record.message,
+        "num_rejected": int(record.rejected.sum()),
+        "rejected_images": [view_graph.image_names[node] for node in record.nodes[record.rejected]],
+        "residual_median_m": float(np.median(distances)) if distances and record.used else None,
+        "residual_max_m": float(np.max(distances)) if distances and record.used else None,
+    }
+
+
+def prior_text(model: dict) -> str:
+    """One line of the report's text for a model's priors ("" without priors)."""
+    entry = model.get("priors") or {}
+    if not entry:
+        return ""
+    if not entry["used"]:
+        return f"  priors: {entry['num_priors']}, not used ({entry['message']})"
+    origin = entry.get("origin_wgs84")
+    frame = (f"ENU about {origin[0]:.7f}, {origin[1]:.7f}, {origin[2]:.2f} m" if origin
+             else entry["frame"])
+    rejected = entry["rejected_images"]
+    return (f"  priors: {entry['num_priors']} in {frame}; {entry['num_rejected']} rejected"
+            f"{' (' + ', '.join(rejected[:5]) + (', ...' if len(rejected) > 5 else '') + ')' if rejected else ''}"
+            f"; residual median {_metres(entry['residual_median_m'])}, max "
+            f"{_metres(entry['residual_max_m'])}")
+
+
+def _metres(value: float | None) -> str:
+    return "-" if value is None else f"{value:.3g} m"
 
 
 def build_report(

@@ -9,8 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
@@ -25,11 +24,9 @@ from ..locations.softness import firm_nodes
 from ..motion.lines import estimate_lines
 from ..motion.lines.triangles import triangle_residuals_deg
 from ..motion.rigidity import maximal_rigid_components
-from ..motion.rotations import RotationStop, estimate_rotations
+from ..motion.rotations import estimate_rotations
 from .options import MapperOptions
-
-if TYPE_CHECKING:
-    from .priors import ModelPriors
+from .results import LineStage, LocatedModel, LocationStage, RigidityStage, RotationStage
 
 logger = logging.getLogger(__name__)
 
@@ -40,19 +37,6 @@ LOOSE = ("its centre is only loosely fixed by the lines (a nearly collinear chai
 
 # ------------------------------------------------------------------------------------------
 # rotations (section 4.1)
-
-
-@dataclass(frozen=True)
-class RotationStage:
-    """Rotation averaging over every large enough connected part of the view graph."""
-
-    rotations: np.ndarray  # (n, 3, 3) cam_from_world, one gauge per part; NaN where dropped
-    kept_nodes: np.ndarray  # (k,) int64 nodes with a rotation
-    inlier_edges: np.ndarray  # (m_kept,) int64 rows of ViewGraph.edges kept
-    in_large_part: np.ndarray  # (n,) bool, node in a part of at least min_num_images images
-    num_outlier_edges: int  # edges of those parts removed as rotation outliers
-    status: Status  # of the largest part (its EVM passes and refinement)
-    stop_reason: RotationStop  # of the largest part's EVM passes
 
 
 def rotation_stage(view_graph: ViewGraph, options: MapperOptions) -> RotationStage:
@@ -106,16 +90,6 @@ def rotation_stage(view_graph: ViewGraph, options: MapperOptions) -> RotationSta
 # lines (section 4.2)
 
 
-@dataclass(frozen=True)
-class LineStage:
-    """The non-degenerate pairwise lines, which the rigidity and location stages use."""
-
-    edges: np.ndarray  # (m, 2) int64 node pairs of the non-degenerate lines
-    directions: np.ndarray  # (m, 3) unit vectors along c_i - c_j (cheirality-signed)
-    num_lines: int  # lines estimated, on the rotation-inlier edges
-    num_degenerate: int  # of those, dropped as degenerate
-
-
 def line_stage(
     view_graph: ViewGraph, rotations: RotationStage, options: MapperOptions
 ) -> LineStage:
@@ -134,21 +108,6 @@ def line_stage(
 
 # ------------------------------------------------------------------------------------------
 # parallel rigidity (section 2.1)
-
-
-@dataclass(frozen=True)
-class RigidityStage:
-    """The disjoint node sets to reconstruct, largest first: parallel rigid components of the
-    line graph, or a whole connected part of the view graph that the lines split into small
-    rigid pieces (its centres then come from the points alone)."""
-
-    models: tuple[np.ndarray, ...]  # sorted node ids of each model
-    component_sizes: tuple[int, ...]  # all maximal rigid components of the line graph
-    # Per model, why the lines cannot locate it ("" for a rigid component; () for all "").
-    unlocated_by_lines: tuple[str, ...] = ()
-
-    def why_not_by_lines(self, index: int) -> str:
-        return self.unlocated_by_lines[index] if index < len(self.unlocated_by_lines) else ""
 
 
 def select_rigid_models(
@@ -233,42 +192,6 @@ def rigidity_stage(lines: LineStage, num_nodes: int, options: MapperOptions, *,
 
 # ------------------------------------------------------------------------------------------
 # locations (section 2, and section 3 for large models)
-
-
-@dataclass(frozen=True)
-class LocatedModel:
-    """One rigid model's camera centres from the location stage."""
-
-    nodes: np.ndarray  # (k,) sorted node ids located
-    centres: np.ndarray  # (k, 3) their centres, sign fixed by the lines
-    unlocated: np.ndarray  # node ids a distributed run left outside every usable patch
-    result: LocationResult | DistributedResult
-    # Share of the lines' scatter sum d d^T along its main axis: 1 when every line is parallel
-    # (forward motion), about 1/2 or less for cameras around an object.
-    line_alignment: float = float("nan")
-    # Node ids of the rigid model left out before the solve as loosely fixed by the lines
-    # (:func:`firm_cameras`), for resection.
-    loose: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, dtype=np.int64))
-    # 90th percentile of the angles (degrees) between the model's lines and its centres'
-    # baselines (:func:`line_residuals_deg`): how well the located centres fit the lines.
-    line_residual_p90_deg: float = float("nan")
-    # The rotation from the rotations' frame to the centres' (identity, or the priors' frame
-    # when position priors made the centres metric: :mod:`.priors`), and those priors.
-    frame_rotation: np.ndarray = dataclasses.field(default_factory=lambda: np.eye(3))
-    priors: ModelPriors | None = None
-    # Why the SDR was not solved for this model (its centres are then solved from the points,
-    # from a random start; ``result`` is a cheap LS start kept only for a failed positioning),
-    # "" when it was.
-    sdr_skipped: str = ""
-
-
-@dataclass(frozen=True)
-class LocationStage:
-    """The located models to refine, the raw centres, and the cameras the stage left out."""
-
-    models: tuple[LocatedModel, ...]  # those with at least min_num_images located cameras
-    sdr_locations: dict[str, np.ndarray]  # image name -> centre, of every located camera
-    left_out: dict[int, str]  # node -> reason
 
 
 def locate_model(
