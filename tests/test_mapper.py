@@ -155,6 +155,19 @@ def test_disconnected_view_graph_gives_separate_models(tmp_path):
         assert rotation.max() < 0.2
 
 
+def test_global_mapping_takes_a_dict_of_options_as_map_database_does(tmp_path):
+    database, truth, group_a, group_b = split_scene(tmp_path, 7, hinge=False)
+    models = global_mapping(database, tmp_path, tmp_path / "sparse",
+                            {"max_num_models": 1, "extract_colors": False})
+    assert list(models) == [0] and sorted(models[0].reg_image_ids()) == group_a
+    # A bad key is one sentence before any work, and nothing is written.
+    with pytest.raises(ValueError, match="unknown option ba_rounds"):
+        global_mapping(database, tmp_path, tmp_path / "other", {"ba_rounds": 2})
+    assert not (tmp_path / "other").exists()
+    with pytest.raises(TypeError, match="expected MapperOptions, a dict"):
+        global_mapping(database, tmp_path, tmp_path / "other", ["ba_refinements", 2])
+
+
 def test_non_rigid_hinge_gives_models_and_reports_left_out_images(tmp_path):
     # One pair joins the groups: the graph is connected, but the two rigid bodies can scale
     # against each other about it (not parallel rigid). Without resection, two models.

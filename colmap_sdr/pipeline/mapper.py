@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -41,6 +42,7 @@ from ..colmap.child import Child, started_child
 from ..colmap.database import read_view_graph
 from ..colmap.output import active_log_base, write_models
 from ..colmap.priors import no_priors, read_position_priors
+from ..core.options import coerce_options
 from ..core.timing import StageTimer
 from ..core.view_graph import ViewGraph
 from ..errors import ReconstructionError
@@ -118,7 +120,7 @@ def _check_inputs(database_path: str | Path, image_path: str | Path) -> tuple[Pa
 def run_mapper(
     database_path: str | Path,
     image_path: str | Path,
-    options: MapperOptions | None = None,
+    options: MapperOptions | Mapping[str, Any] | None = None,
     *,
     client: Any | None = None,
 ) -> MapperResult:
@@ -130,7 +132,9 @@ def run_mapper(
         A COLMAP database with features and verified matches (never modified).
     image_path : str or Path
         The image folder, read only for point colours.
-    options : MapperOptions, optional
+    options : MapperOptions or dict, optional
+        A dict holds MapperOptions fields (nested tables as dicts); an unknown key or a bad
+        value raises before any work.
     client : dask.distributed.Client, optional
         Solves the patch SDRs of models that go to the distributed SDR (``executor="dask"``).
 
@@ -147,7 +151,7 @@ def run_mapper(
     ReconstructionError
         No verified pair, too few images, or no rigid component of ``min_num_images`` cameras.
     """
-    options = options if options is not None else MapperOptions()
+    options = coerce_options(options, MapperOptions)
     database_path, image_path = _check_inputs(database_path, image_path)
     # A cluster the run cannot reach (no address, no dask) is refused before any work, even
     # though only models above max_patch_size would use it.
@@ -208,7 +212,7 @@ def global_mapping(
     database_path: str | Path,
     image_path: str | Path,
     output_path: str | Path,
-    options: MapperOptions | None = None,
+    options: MapperOptions | Mapping[str, Any] | None = None,
 ) -> dict[int, pycolmap.Reconstruction]:
     """The drop-in for ``pycolmap.global_mapping``: map a database and write every model.
 
@@ -221,7 +225,8 @@ def global_mapping(
     output_path : str or Path
         Model ``k`` is written to ``output_path/k/`` in COLMAP's binary format (created if
         missing).
-    options : MapperOptions, optional
+    options : MapperOptions or dict, optional
+        A dict holds MapperOptions fields (nested tables as dicts), as for :func:`map_database`.
 
     Returns
     -------
