@@ -17,8 +17,19 @@ from __future__ import annotations
 import numpy as np
 
 from ..core.status import Status
-from ..locations.distributed import DistributedResult
 from .results import Conditioning, LocatedModel
+
+
+def solve_problems(status: Status, certified: bool | None) -> list[str]:
+    """What makes a location solve's result doubtful, the one rule the conditioning and the
+    report's verdict share: it did not end SOLVED, or its optimality certificate failed (None:
+    a solver without one, nothing to fail)."""
+    problems = []
+    if status is not Status.SOLVED:
+        problems.append(f"the location solve ended {status.name}")
+    if certified is False:
+        problems.append("the SDR optimum is not certified")
+    return problems
 
 
 def collinearity(centres: np.ndarray) -> float:
@@ -54,14 +65,7 @@ def assess_location(model: LocatedModel, collinear_ratio_max: float,
     if np.isfinite(ratio) and ratio < collinear_ratio_max:
         problems.append(f"nearly collinear centres (singular value ratio {ratio:.3g})")
     general_position = not problems
-    result = model.result
-    if result.status is not Status.SOLVED:
-        problems.append(f"the location solve ended {result.status.name}")
-    certified = result.certified
-    if isinstance(result, DistributedResult):
-        certified = None if None in certified else all(certified)
-    if certified is False:
-        problems.append("the SDR optimum is not certified")
+    problems += solve_problems(model.result.status, model.result.certified)
     if model.line_residual_p90_deg > line_residual_p90_max_deg:
         problems.append(f"the centres fit their lines poorly (a tenth of the lines more than "
                         f"{model.line_residual_p90_deg:.2f} deg off)")

@@ -28,6 +28,7 @@ from ..core.status import Status
 from ..evaluation.plots import plot_top_view
 from ..evaluation.poses import CameraPoses
 from ..locations.distributed import DistributedResult
+from .conditioning import solve_problems
 from .results import (LineStage, LocationStage, MapperReport, MapperResult, ModelReport,
                       RefinedModel, RefinementStage, RigidityStage, RotationStage)
 
@@ -42,16 +43,14 @@ logger = logging.getLogger(__name__)
 
 def _model_report(index: int, model: RefinedModel, lines: LineStage) -> ModelReport:
     result, nodes = model.located.result, model.located.nodes
+    certified = result.certified
     if isinstance(result, DistributedResult):
         gaps = [r.spectral_gap for r in result.patch_results]
-        certificates = result.certified
         # The smallest gap of the patches that have one (an LS patch's is NaN).
         gap = min((g for g in gaps if not math.isnan(g)), default=math.nan)
         method, num_patches = "sdr-distributed", len(gaps)
-        certified = None if None in certificates else all(certificates)
     else:
         method, gap, num_patches = result.method, result.spectral_gap, 0
-        certified = result.certified
     if model.located.sdr_skipped:
         # No SDR ran: the centres are the points' (the LS start only stood by).
         method, gap, certified = "points", math.nan, None
@@ -87,14 +86,8 @@ def _model_report(index: int, model: RefinedModel, lines: LineStage) -> ModelRep
 
 def model_problems(num_points3D: int, location_status: Status, certified: bool | None) -> list[str]:
     """Why a model should not be trusted like a good one (empty when nothing is wrong)."""
-    problems = []
-    if num_points3D == 0:
-        problems.append("no 3D points")
-    if location_status is not Status.SOLVED:
-        problems.append(f"the location solve ended {location_status.name}")
-    if certified is False:
-        problems.append("the SDR optimum is not certified")
-    return problems
+    return (["no 3D points"] if num_points3D == 0 else []) + solve_problems(location_status,
+                                                                           certified)
 
 
 def _first_dropping_stage(

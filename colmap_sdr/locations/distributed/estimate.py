@@ -63,9 +63,19 @@ class DistributedResult:
     components: tuple[np.ndarray, ...] = ()
 
     @property
-    def certified(self) -> list[bool | None]:
+    def patch_certified(self) -> list[bool | None]:
         """The optimality certificate of every patch SDR (low-rank solver only)."""
         return [r.certified for r in self.patch_results]
+
+    @property
+    def certified(self) -> bool | None:
+        """Whether every patch SDR's certificate held, as ``LocationResult.certified`` says it
+        of one SDR: None when some patch has no certificate (a solver other than the low-rank
+        one) or there is no patch."""
+        certificates = self.patch_certified
+        if not certificates or None in certificates:
+            return None
+        return all(certificates)
 
 
 # ------------------------------------------------------------------------------------------
