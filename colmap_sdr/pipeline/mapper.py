@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass
+from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -42,20 +42,28 @@ from ..colmap.child import Child, started_child
 from ..colmap.database import read_view_graph
 from ..colmap.output import active_log_base, write_models
 from ..colmap.priors import no_priors, read_position_priors
+from ..core.options import coerce_options
 from ..core.timing import StageTimer
 from ..core.view_graph import ViewGraph
 from ..errors import ReconstructionError
 from ..locations.distributed.executors import check_executor
 from .options import MapperOptions
 from .priors import prior_stage
-from .refinement import RefinedModel, RefinementStage, refinement_stage
-from .report import MapperReport, ModelReport, mapper_report
-from .stages import (
+from .refinement import refinement_stage
+from .report import mapper_report
+from .results import (
     LineStage,
     LocatedModel,
     LocationStage,
+    MapperReport,
+    MapperResult,
+    ModelReport,
+    RefinedModel,
+    RefinementStage,
     RigidityStage,
     RotationStage,
+)
+from .stages import (
     line_stage,
     locate_model,
     locate_rigid_model,
@@ -78,17 +86,6 @@ __all__ = [
 ]
 
 logger = logging.getLogger(__name__)
-
-
-@dataclass
-class MapperResult:
-    """The models, the report and the raw SDR camera centres."""
-
-    reconstructions: dict[int, pycolmap.Reconstruction]  # model index -> reconstruction
-    report: MapperReport
-    # Image name -> camera centre from the location stage before bundle adjustment (its own
-    # scale and frame per model, sign fixed by cheirality).
-    sdr_locations: dict[str, np.ndarray]
 
 
 # ------------------------------------------------------------------------------------------
@@ -123,7 +120,7 @@ def _check_inputs(database_path: str | Path, image_path: str | Path) -> tuple[Pa
 def run_mapper(
     database_path: str | Path,
     image_path: str | Path,
-    options: MapperOptions | None = None,
+    options: MapperOptions | Mapping[str, Any] | None = None,
     *,
     client: Any | None = None,
 ) -> MapperResult:
@@ -135,7 +132,9 @@ def run_mapper(
         A COLMAP database with features and verified matches (never modified).
     image_path : str or Path
         The image folder, read only for point colours.
-    options : MapperOptions, optional
+    options : MapperOptions or dict, optional
+        A dict holds MapperOptions fields (nested tables as dicts); an unknown key or a bad
+        value raises before any work.
     client : dask.distributed.Client, optional
         Solves the patch SDRs of models that go to the distributed SDR (``executor="dask"``).
 
@@ -152,7 +151,7 @@ def run_mapper(
     ReconstructionError
         No verified pair, too few images, or no rigid component of ``min_num_images`` cameras.
     """
-    options = options if options is not None else MapperOptions()
+    options = coerce_options(options, MapperOptions)
     database_path, image_path = _check_inputs(database_path, image_path)
     # A cluster the run cannot reach (no address, no dask) is refused before any work, even
     # though only models above max_patch_size would use it.
@@ -213,7 +212,7 @@ def global_mapping(
     database_path: str | Path,
     image_path: str | Path,
     output_path: str | Path,
-    options: MapperOptions | None = None,
+    options: MapperOptions | Mapping[str, Any] | None = None,
 ) -> dict[int, pycolmap.Reconstruction]:
     """The drop-in for ``pycolmap.global_mapping``: map a database and write every model.
 
@@ -226,7 +225,8 @@ def global_mapping(
     output_path : str or Path
         Model ``k`` is written to ``output_path/k/`` in COLMAP's binary format (created if
         missing).
-    options : MapperOptions, optional
+    options : MapperOptions or dict, optional
+        A dict holds MapperOptions fields (nested tables as dicts), as for :func:`map_database`.
 
     Returns
     -------
