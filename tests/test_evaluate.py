@@ -300,3 +300,43 @@ def test_shared_ground_truth_loads_and_aligns_to_itself(relative, count):
     scale, rotation, translation = 0.5, Rotation.from_rotvec([0.0, 0.0, 1.0]).as_matrix(), np.ones(3)
     result = evaluate_reconstruction(transformed(reference, scale, rotation, translation), reference)
     assert result.num_registered == count and result.max_centre_error_m < 1e-9
+
+
+def test_ransac_centre_errors_are_exact_on_the_right_cameras_and_repeatable():
+    import pycolmap
+
+    from colmap_sdr.evaluation.evaluate import ransac_centre_errors
+
+    options = pycolmap.SyntheticDatasetOptions()
+    options.num_frames_per_rig = 12
+    options.num_points3D = 60
+    options.num_rigs = 1
+    options.num_cameras_per_rig = 1
+    truth = pycolmap.synthesize_dataset(options)
+    model = pycolmap.Reconstruction(truth)
+    # The model in another frame (a similarity), one camera 40 units off.
+    moved = pycolmap.Sim3d(2.5, pycolmap.Rotation3d(np.array([0.1, 0.2, 0.3, 0.9])), [1.0, -2.0, 3.0])
+    model.transform(moved)
+    frame_id = sorted(model.reg_frame_ids())[5]
+    frame = model.frame(frame_id)
+    pose = frame.rig_from_world
+    frame.rig_from_world = pycolmap.Rigid3d(pose.rotation, pose.translation + [40.0, 0.0, 0.0])
+    first = ransac_centre_errors(model, truth, 1.0)
+    assert first.size == 12
+    assert np.sum(first > 1.0) == 1 and np.sort(first)[-2] < 1e-6
+    # A model that drifts (each camera further off along z, as a bent street is) has many
+    # alignments with about as many inliers: the errors must not depend on the RANSAC's draws.
+    options.num_frames_per_rig = 40
+    truth = pycolmap.synthesize_dataset(options)
+    drifting = pycolmap.Reconstruction(truth)
+    rng = np.random.default_rng(0)
+    for k, frame_id in enumerate(sorted(drifting.reg_frame_ids())):
+        frame = drifting.frame(frame_id)
+        pose = frame.rig_from_world
+        centre = -(pose.rotation.inverse() * pose.translation)
+        centre = centre + [0.0, 0.0, 0.05 * k] + rng.normal(0, 0.05, 3)
+        frame.rig_from_world = pycolmap.Rigid3d(pose.rotation, -(pose.rotation * centre))
+    runs = [ransac_centre_errors(drifting, truth, 0.5) for _ in range(6)]
+    for errors in runs[1:]:
+        np.testing.assert_array_equal(errors, runs[0])
+

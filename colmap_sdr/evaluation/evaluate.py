@@ -269,14 +269,27 @@ def ransac_centre_errors(
     The least-squares alignment of :func:`evaluate_reconstruction` lets a few far-off cameras
     pull the whole model away from the truth (on a 500-frame street collection one camera 69 m
     off made the median error 1.8 m of a model whose cameras are 95 % within 0.5 m); this one
-    says how much of the model is right. Empty when no alignment was found.
+    says how much of the model is right. The RANSAC is seeded (COLMAP's random generator is set
+    to 0 first), and its similarity is then fitted again by least squares to its inliers,
+    three times over: unseeded, it left the count within 0.1 m of one 2000-frame street model
+    at 1653, 985 and 138 in four evaluations (1653 every time refitted and seeded). Empty when
+    no alignment was found.
     """
+    pycolmap.set_random_seed(0)
     alignment = pycolmap.align_reconstructions_via_proj_centers(reconstruction, reference, max_error)
     if alignment is None:
         return np.zeros(0)
     truth = {image.name: image.projection_center() for image in reference.images.values()
              if image.has_pose}
-    errors = [np.linalg.norm(alignment * image.projection_center() - truth[image.name])
-              for image in reconstruction.images.values()
-              if image.has_pose and image.name in truth]
-    return np.asarray(errors, dtype=float)
+    names = [image.name for image in reconstruction.images.values()
+             if image.has_pose and image.name in truth]
+    centres = np.array([reconstruction.find_image_with_name(name).projection_center()
+                        for name in names]).reshape(-1, 3)
+    target = np.array([truth[name] for name in names]).reshape(-1, 3)
+    aligned = np.array([alignment * c for c in centres]).reshape(-1, 3)
+    for _ in range(3):
+        inliers = np.linalg.norm(aligned - target, axis=1) < max_error
+        if inliers.sum() < 3:
+            break
+        aligned = align_similarity(centres[inliers], target[inliers]).apply(centres)
+    return np.linalg.norm(aligned - target, axis=1)
