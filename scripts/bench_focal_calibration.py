@@ -145,7 +145,7 @@ def run_variant(variant: str, database: Path, images: Path,
             before = {c.camera_id: c.mean_focal_length() for c in _cameras(database)}
             ok = pycolmap.calibrate_view_graph(database, options)
             after = {c.camera_id: c.mean_focal_length() for c in _cameras(database)}
-            calibration = {"status": "calibrated" if ok else "failed", "cameras": [
+            calibration = {"outcome": "calibrated" if ok else "failed", "cameras": [
                 {"camera_id": k, "focal_before_px": before[k], "focal_after_px": after[k]}
                 for k in before]}
         options = pycolmap.GlobalPipelineOptions()
@@ -202,7 +202,7 @@ def main() -> None:
             calibrated = [c["focal_after_px"] for c in calibration.get("cameras", [])]
             calibrated_text = (f"{np.median(calibrated):.0f} (median of {len(calibrated)})"
                                if calibrated else "-")
-            status = calibration.get("status", "-")
+            status = calibration.get("outcome", "-")
             if status in ("calibrated", "unobservable") and "observability" in calibration:
                 status += f" ({calibration['observability']:.2f})"
             row = f"| {name} | {variant} | {status} |"

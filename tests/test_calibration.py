@@ -126,7 +126,7 @@ def test_calibration_estimates_the_focal_on_a_copy(unknown_focal, caplog):
                 _, geometries = database.read_two_view_geometries()
     assert not copy.exists()
     assert digest(path) == before
-    assert calibration.status == "calibrated"
+    assert calibration.outcome == "calibrated"
     (entry,) = calibration.cameras
     assert entry["focal_before_px"] == pytest.approx(GUESS_PX)
     assert entry["focal_after_px"] == pytest.approx(TRUE_FOCAL_PX, rel=0.03)
@@ -152,10 +152,10 @@ def test_the_mapper_maps_from_the_calibrated_copy(unknown_focal, runs):
     rotation, centre = errors(calibrated.reconstructions[0], truth)
     rotation_guessed, _ = errors(guessed.reconstructions[0], truth)
     report = calibrated.report.focal_calibration
-    assert report["status"] == "calibrated"
+    assert report["outcome"] == "calibrated" and report["status"] == "SOLVED"
     assert report["cameras"][0]["focal_after_px"] == pytest.approx(TRUE_FOCAL_PX, rel=0.03)
     assert "focal_calibration" in calibrated.report.timings_s
-    assert guessed.report.focal_calibration["status"] == "disabled"
+    assert guessed.report.focal_calibration["outcome"] == "disabled"
     # The calibrated run's rays are right before any bundle adjustment: its SDR centres are
     # much closer to the truth than the guess's (bundle adjustment, refining the focal length,
     # brings the guessed run to the truth as well). Measured: 0.006 against 0.10.
@@ -173,9 +173,9 @@ def test_a_database_with_focal_priors_is_not_calibrated(tmp_path):
     assert cameras_without_focal_prior(path) == []
     with calibrated_database(path) as calibration:
         assert calibration.database_path == path
-    assert calibration.status == "not needed" and calibration.cameras == []
+    assert calibration.outcome == "not needed" and calibration.cameras == []
     result = run_mapper(path, tmp_path, MapperOptions(extract_colors=False, ba_refinements=1))
-    assert result.report.focal_calibration["status"] == "not needed"
+    assert result.report.focal_calibration["outcome"] == "not needed"
     assert "focal_calibration" not in result.report.timings_s
 
 
@@ -191,7 +191,7 @@ def test_a_guess_the_pairs_confirm_is_mapped_without_reverifying(tmp_path, monke
                         lambda *a, **k: passes.append(k["reestimate"]) or real(*a, **k))
     with calibrated_database(path) as calibration:
         assert calibration.database_path == path
-    assert calibration.status == "confirmed" and passes == [False]
+    assert calibration.outcome == "confirmed" and passes == [False]
     (entry,) = calibration.cameras
     assert entry["focal_after_px"] == pytest.approx(TRUE_FOCAL_PX, rel=0.02)
     assert digest(path) == before
@@ -201,7 +201,7 @@ def test_a_guess_the_pairs_confirm_is_mapped_without_reverifying(tmp_path, monke
     synthesize_unknown_focal(other)
     with calibrated_database(other) as calibration:
         pass
-    assert calibration.status == "calibrated" and passes == [False, True]
+    assert calibration.outcome == "calibrated" and passes == [False, True]
 
 
 def test_a_focal_length_the_pairs_do_not_see_is_not_used(tmp_path, caplog):
@@ -213,7 +213,7 @@ def test_a_focal_length_the_pairs_do_not_see_is_not_used(tmp_path, caplog):
     with caplog.at_level(logging.WARNING, logger="colmap_sdr.colmap.calibration"):
         with calibrated_database(path) as calibration:
             assert calibration.database_path == path
-    assert calibration.status == "unobservable"
+    assert calibration.outcome == "unobservable"
     assert calibration.observability < 1.5
     assert "barely see the focal length" in caplog.text
     assert digest(path) == before
@@ -237,11 +237,11 @@ def test_a_failed_calibration_maps_from_the_input(unknown_focal, monkeypatch, ca
     with caplog.at_level(logging.WARNING, logger="colmap_sdr.colmap.calibration"):
         with calibrated_database(path) as calibration:
             assert calibration.database_path == path
-    assert calibration.status == "failed" and "Check failed" in calibration.message
+    assert calibration.outcome == "failed" and "Check failed" in calibration.message
     assert "focal calibration failed" in caplog.text
     monkeypatch.setattr(calibration_module, "run_in_child", lambda *a, **k: False)
     with calibrated_database(path) as calibration:
-        assert calibration.database_path == path and calibration.status == "failed"
+        assert calibration.database_path == path and calibration.outcome == "failed"
 
 
 def test_a_crash_in_the_child_is_a_failed_calibration(unknown_focal, monkeypatch):
@@ -253,7 +253,7 @@ def test_a_crash_in_the_child_is_a_failed_calibration(unknown_focal, monkeypatch
     monkeypatch.setattr(calibration_module, "_calibrate_view_graph", _crash)
     with calibrated_database(path) as calibration:
         assert calibration.database_path == path
-    assert calibration.status == "failed" and "SIGSEGV" in calibration.message
+    assert calibration.outcome == "failed" and "SIGSEGV" in calibration.message
 
 
 def test_a_signal_during_calibration_is_not_a_failure(unknown_focal, monkeypatch):
@@ -284,7 +284,7 @@ def test_matches_past_the_keypoints_are_left_to_the_view_graph(unknown_focal, tm
     cut_keypoints(path, 2, keep=5)
     with calibrated_database(path) as calibration:
         assert calibration.database_path == path
-    assert calibration.status == "skipped" and "past the keypoints" in calibration.message
+    assert calibration.outcome == "skipped" and "past the keypoints" in calibration.message
 
 
 def test_the_option_is_checked():
@@ -299,9 +299,9 @@ def test_report_text_names_the_focal_calibration():
               "rotation_outlier_edges": 0, "num_lines": 3, "num_degenerate_lines": 0,
               "rigid_component_sizes": [3], "models": [], "left_out_images": []}
     report = {"database": {}, "skipped_files": [], "timings_s": {}, "mapper": mapper}
-    mapper["focal_calibration"] = {"status": "calibrated", "cameras": [
+    mapper["focal_calibration"] = {"outcome": "calibrated", "cameras": [
         {"camera_id": 1, "focal_before_px": 1228.8, "focal_after_px": 1597.2}]}
     assert "focal calibration (1 cameras without a prior): calibrated; 1229 -> 1597 px" in \
         report_text(report)
-    mapper["focal_calibration"] = {"status": "not needed", "cameras": []}
+    mapper["focal_calibration"] = {"outcome": "not needed", "cameras": []}
     assert "focal calibration" not in report_text(report)

@@ -38,6 +38,7 @@ The user's database is never written: the copy lives in the current scratch fold
 from __future__ import annotations
 
 import contextlib
+import enum
 import logging
 import sqlite3
 import time
@@ -49,6 +50,7 @@ from typing import Any
 import numpy as np
 import pycolmap
 
+from ..core.status import Status
 from .child import Child, run_in_child, signals_kept
 from .database import copy_database, scratch_directory
 from .output import active_log_base
@@ -61,18 +63,38 @@ _UNCALIBRATED = int(pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED)
 _CALIBRATED = int(pycolmap.TwoViewGeometryConfiguration.CALIBRATED)
 
 
+class CalibrationOutcome(str, enum.Enum):
+    """What the focal-length calibration did (its value is the report's word)."""
+
+    NOT_NEEDED = "not needed"  # every camera has a focal prior
+    DISABLED = "disabled"  # calibrate_unknown_focal off
+    CALIBRATED = "calibrated"  # the estimate is mapped from, on a calibrated copy
+    FAILED = "failed"  # pycolmap's calibration raised or returned False: the input is mapped
+    # The pairs do not see the focal length: the estimate is not used, the input is mapped.
+    UNOBSERVABLE = "unobservable"
+    # The estimate is within 2 % of the input's focal lengths: the input is mapped.
+    CONFIRMED = "confirmed"
+    # Matches that refer past an image's keypoints, which the view graph then refuses.
+    SKIPPED = "skipped"
+
+
+# The solver status of each outcome, as every other result reports it; None where no
+# calibration ran.
+_OUTCOME_STATUS = {
+    CalibrationOutcome.CALIBRATED: Status.SOLVED,
+    CalibrationOutcome.CONFIRMED: Status.SOLVED,
+    CalibrationOutcome.UNOBSERVABLE: Status.SOLVED,
+    CalibrationOutcome.FAILED: Status.NUMERICAL_ERROR,
+}
+
+
 @dataclass(frozen=True)
 class FocalCalibration:
     """What :func:`calibrated_database` did; ``to_dict`` is the mapper report's
     ``focal_calibration``."""
 
     database_path: Path  # the database to map from: the calibrated copy, or the input
-    # "not needed" (every camera has a focal prior), "disabled", "calibrated", "failed"
-    # (pycolmap's calibration raised or returned False), "unobservable" (the pairs do not
-    # see the focal length: the estimate is not used, the input is mapped), "confirmed" (the
-    # estimate is within 2 % of the input's focal lengths: the input is mapped) or "skipped"
-    # (matches that refer past an image's keypoints, which the view graph then refuses).
-    status: str
+    outcome: CalibrationOutcome
     # {"camera_id", "focal_before_px", "focal_after_px"} per camera without a focal prior.
     cameras: list[dict[str, Any]] = field(default_factory=list)
     num_pairs: int = 0  # UNCALIBRATED or CALIBRATED pairs before calibration
@@ -84,10 +106,18 @@ class FocalCalibration:
     message: str = ""  # why calibration failed or was skipped
     seconds: float = 0.0
 
+    @property
+    def status(self) -> Status | None:
+        """How the calibration solve ended (the one :class:`Status` of every result); None
+        when none ran (not needed, disabled, skipped)."""
+        return _OUTCOME_STATUS.get(self.outcome)
+
     def to_dict(self) -> dict[str, Any]:
         """Plain types, without the path (a scratch copy gone after the run)."""
         values = asdict(self)
         del values["database_path"]
+        values["outcome"] = self.outcome.value
+        values["status"] = self.status.name if self.status is not None else None
         return values
 
 
@@ -229,7 +259,7 @@ def _failed(path: Path, message: str, num_pairs: int, start: float,
     """A failed calibration (warned about): the input is mapped with its focal lengths."""
     logger.warning("focal calibration failed (%s); mapping with the database's focal lengths",
                    message)
-    return FocalCalibration(database_path=path, status="failed", cameras=list(cameras or []),
+    return FocalCalibration(database_path=path, outcome=CalibrationOutcome.FAILED, cameras=list(cameras or []),
                             num_pairs=num_pairs, message=message,
                             seconds=time.perf_counter() - start)
 
@@ -258,7 +288,7 @@ def calibrated_database(
     database_path : str or Path
         A COLMAP database; it is not modified.
     enabled : bool
-        False maps from the input as it is (status "disabled").
+        False maps from the input as it is (outcome "disabled").
     random_seed : int
         Seed of the re-verification's RANSAC (-1: unseeded).
     child : Child, optional
@@ -270,16 +300,16 @@ def calibrated_database(
     FocalCalibration
         ``database_path`` is the calibrated copy (deleted when the block ends), or the input
         when no camera lacks a focal prior, calibration is disabled, or pycolmap's calibration
-        failed (then a warning is logged and ``status`` is "failed").
+        failed (then a warning is logged and ``outcome`` is "failed").
     """
     path = Path(database_path)
     if not enabled:
-        yield FocalCalibration(database_path=path, status="disabled")
+        yield FocalCalibration(database_path=path, outcome=CalibrationOutcome.DISABLED)
         return
     unknown = cameras_without_focal_prior(path)
     if not unknown:
         logger.info("focal calibration: every camera has a focal-length prior, not needed")
-        yield FocalCalibration(database_path=path, status="not needed")
+        yield FocalCalibration(database_path=path, outcome=CalibrationOutcome.NOT_NEEDED)
         return
     start = time.perf_counter()
     with scratch_directory("colmap_sdr_calibration_") as folder:
@@ -297,7 +327,7 @@ def _calibrate(path: Path, copy: Path, unknown: list[int], random_seed: int,
         # Reading the view graph refuses such a database with the reason; no warning here.
         logger.info("focal calibration: the matches of %s refer past an image's keypoints; "
                     "not calibrated", inconsistent)
-        return FocalCalibration(database_path=path, status="skipped",
+        return FocalCalibration(database_path=path, outcome=CalibrationOutcome.SKIPPED,
                                 message=f"matches of {inconsistent} past the keypoints",
                                 seconds=time.perf_counter() - start)
     logger.info("focal calibration: %d camera(s) without a focal-length prior, calibrating a "
@@ -328,11 +358,11 @@ def _calibrate(path: Path, copy: Path, unknown: list[int], random_seed: int,
             "only %.2f-fold when it is scaled by %.1f; optical axes that meet, as on a ring "
             "around an object?); the estimate is not used, mapping with the database's focal "
             "lengths", observability, _OBSERVABILITY_STEP)
-        status, copy = "unobservable", path
+        outcome, copy = CalibrationOutcome.UNOBSERVABLE, path
     elif change < _MAX_UNCHANGED_FOCAL_CHANGE:
         logger.info("focal calibration: the estimate is within %.1f %% of the database's focal "
                     "lengths; mapping with those, the pairs as verified", 100 * change)
-        status, copy = "confirmed", path
+        outcome, copy = CalibrationOutcome.CONFIRMED, path
     else:
         # A fresh copy (its old write-ahead log removed with it): the first pass already
         # marked the pairs CALIBRATED.
@@ -350,13 +380,13 @@ def _calibrate(path: Path, copy: Path, unknown: list[int], random_seed: int,
                        and configs_after.get(p) == _CALIBRATED for p in epipolar)
         rejected = sum(configs_after.get(p) not in (_UNCALIBRATED, _CALIBRATED)
                        for p in epipolar)
-        status = "calibrated"
+        outcome = CalibrationOutcome.CALIBRATED
     seconds = time.perf_counter() - start
     logger.info("focal calibration: %s; %d of %d epipolar pairs upgraded to CALIBRATED, %d "
-                "rejected; observability %.2f ... done in %.2f s", status, upgraded,
+                "rejected; observability %.2f ... done in %.2f s", outcome.value, upgraded,
                 len(epipolar), rejected, observability, seconds)
     return FocalCalibration(
-        database_path=copy, status=status, cameras=cameras, num_pairs=len(epipolar),
+        database_path=copy, outcome=outcome, cameras=cameras, num_pairs=len(epipolar),
         num_pairs_upgraded=upgraded, num_pairs_rejected=rejected, observability=observability,
         seconds=seconds,
     )

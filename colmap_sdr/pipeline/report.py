@@ -341,12 +341,12 @@ def report_text(report: Mapping[str, Any]) -> str:
         f"{mapper['rotation_outlier_edges']} outlier pairs"
     )
     calibration = mapper.get("focal_calibration") or {}
-    if calibration.get("status") not in (None, "not needed", "disabled"):
+    if calibration.get("outcome") not in (None, "not needed", "disabled"):
         focal = ", ".join(f"{_number(c.get('focal_before_px'), '.0f')} -> "
                           f"{_number(c.get('focal_after_px'), '.0f')} px"
                           for c in calibration.get("cameras", [])[:4])
         lines.append(f"focal calibration ({len(calibration.get('cameras', []))} cameras without "
-                     f"a prior): {calibration['status']}{f'; {focal}' if focal else ''}")
+                     f"a prior): {calibration['outcome']}{f'; {focal}' if focal else ''}")
     lines.append(
         f"lines: {mapper['num_lines']} ({mapper['num_degenerate_lines']} degenerate); "
         f"rigid components: {', '.join(map(str, mapper['rigid_component_sizes'][:8])) or 'none'}"
