@@ -87,8 +87,8 @@ def _reconstruct_overrides(args: argparse.Namespace) -> dict:
         mapper["num_threads"] = args.num_threads
     if args.camera_params is not None:
         # Known intrinsics stay fixed in bundle adjustment (COLMAP's ba_refine_* off).
-        mapper.update({name: False for name in (
-            "ba_refine_focal_length", "ba_refine_principal_point", "ba_refine_extra_params")})
+        mapper["refinement"] = {name: False for name in (
+            "ba_refine_focal_length", "ba_refine_principal_point", "ba_refine_extra_params")}
     mapper.update(_mapper_flag_overrides(args))
     if mapper:
         overrides["mapper"] = mapper

@@ -124,8 +124,9 @@ def run_variant(variant: str, database: Path, images: Path,
     start = time.perf_counter()
     calibration: dict = {}
     if variant.startswith("ours"):
-        options = MapperOptions(random_seed=0, extract_colors=False,
-                                calibrate_unknown_focal=variant != "ours-no-calibration")
+        options = MapperOptions.from_dict({
+            "random_seed": 0, "refinement": {"extract_colors": False},
+            "calibrate_unknown_focal": variant != "ours-no-calibration"})
         limit = module._MIN_OBSERVABILITY
         module._MIN_OBSERVABILITY = 0.0 if variant == "ours-forced" else limit
         try:

@@ -31,7 +31,7 @@ Usage, from the repository root (under the shared benchmark lock)::
     python scripts/bench_mapper_scale.py --sizes 60 --no_write           # a quick check
     python scripts/bench_mapper_scale.py --sizes 500 --mappers ours --blas_threads 1
     python scripts/bench_mapper_scale.py --sizes 1000 --mappers ours \
-        --ours_option ba_tracks_per_image=100             # a variant row beside the default
+        --ours_option refinement.ba_tracks_per_image=100  # a variant row beside the default
     python scripts/bench_mapper_scale.py --sizes 500 --reevaluate     # errors from the kept models
 
 Results are kept per (size, mapper, variant) in ``data/scale-results.json``; a run replaces the rows it
@@ -140,7 +140,7 @@ def bench_size(size: int, folder: Path, stamp: str, mapper: str, threads: int, t
         try:
             run = run_mapper_on_copy(mapper, folder / "database.db", folder / "images", Path(work),
                                      threads, timeout_s=timeout_s, measure_memory=True, log=True,
-                                     blas_threads=blas_threads, ours_options=ours_options)
+                                     blas_threads=blas_threads, ours_options=nested(ours_options or {}))
         except Exception as exc:  # noqa: BLE001 - one failed run is a row, not a crash
             return {**row, "failure": one_line(exc)}
         # The log and the largest model are kept beside the collection for a look afterwards.
@@ -227,6 +227,19 @@ def kept_name(row: dict) -> str:
 def label(row: dict) -> str:
     text = MAPPER_LABELS[row["mapper"]]
     return text + (f" ({variant(row)})" if variant(row) else "")
+
+
+def nested(options: dict) -> dict:
+    """``--ours_option`` keys, dotted for a table (``refinement.ba_refinements``), as the nested
+    dict ``MapperOptions.from_dict`` reads."""
+    tree: dict = {}
+    for key, value in options.items():
+        *tables, name = key.split(".")
+        node = tree
+        for table in tables:
+            node = node.setdefault(table, {})
+        node[name] = value
+    return tree
 
 
 def parse_option(text: str) -> tuple[str, object]:
@@ -419,7 +432,8 @@ def main() -> None:
                         help="BLAS threads in our mapper's process (default: the library's)")
     parser.add_argument("--ours_option", type=parse_option, action="append", default=[],
                         metavar="KEY=VALUE",
-                        help="a MapperOptions field of our mapper (repeatable); the row is a "
+                        help="a MapperOptions field of our mapper, dotted for a table "
+                             "(refinement.ba_refinements=3; repeatable); the row is a "
                              "variant beside the default one")
     parser.add_argument("--random_seed", type=int, default=0, help="of the collections")
     parser.add_argument("--no_write", action="store_true", help="print only, leave BENCHMARKS.md")
@@ -430,7 +444,7 @@ def main() -> None:
         # A misspelt option fails here, not in the mapper's child after the collection is built.
         from colmap_sdr.pipeline.options import MapperOptions
         try:
-            MapperOptions(**dict(args.ours_option))
+            MapperOptions.from_dict(nested(dict(args.ours_option)))
         except (TypeError, ValueError) as exc:
             parser.error(f"--ours_option: {exc}")
     if args.reevaluate:

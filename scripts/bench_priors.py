@@ -137,7 +137,7 @@ def bench(layout: str, noise: float, fraction: float, mappers: list[str], thread
     rows = []
     for mapper in mappers:
         kind = "ours" if mapper.startswith("ours") else mapper
-        options = {"extract_colors": False}
+        options = {"refinement": {"extract_colors": False}}
         if mapper == "ours-nopriors":
             options["priors"] = {"use_priors": False}
         work = setting / mapper

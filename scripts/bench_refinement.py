@@ -79,7 +79,7 @@ def build_job(name: str, path: Path) -> None:
     from colmap_sdr.pipeline.refinement import refinement_job
 
     database = REPO_ROOT / "data" / name / "database.db"
-    options = MapperOptions(extract_colors=False)
+    options = MapperOptions.from_dict({"refinement": {"extract_colors": False}})
     with calibrated_database(database, random_seed=options.random_seed) as calibration:
         if calibration.database_path != database:
             raise SystemExit(f"{name}: its cameras need focal calibration; not supported here")

@@ -100,3 +100,14 @@ def cut_keypoints(path: Path, image_id: int, keep: int) -> None:
         connection.execute("UPDATE keypoints SET rows = ?, data = ? WHERE image_id = ?",
                            (keep, kept.tobytes(), image_id))
     connection.close()
+
+
+def mapper_options(**fields):
+    """MapperOptions from flat keyword arguments, those of the refinement
+    (``MapperOptions.MOVED``) given to its ``refinement`` table."""
+    from colmap_sdr.colmap.settings import RefinementOptions
+    from colmap_sdr.pipeline.options import MapperOptions
+
+    refinement = {k: fields.pop(k) for k in list(fields) if k in MapperOptions.MOVED}
+    return MapperOptions(**fields, refinement=RefinementOptions(**refinement))
+

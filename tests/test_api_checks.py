@@ -26,7 +26,7 @@ def test_nested_options_must_be_options_not_dicts():
 
 def test_map_database_takes_a_dict_of_options(database, tmp_path):
     models = map_database(database, tmp_path / "images", tmp_path / "out",
-                          {"locations": {"method": "ls"}, "ba_refinements": 1})
+                          {"locations": {"method": "ls"}, "refinement": {"ba_refinements": 1}})
     assert models[0].num_reg_images() == 6
     assert (tmp_path / "out" / "0" / "images.bin").is_file()
 
@@ -91,6 +91,6 @@ def test_config_files_that_are_not_toml_name_the_file(tmp_path):
     with pytest.raises(ValueError, match="latin1.toml is not UTF-8 text"):
         build_options(config=latin1)
     typo = tmp_path / "typo.toml"
-    typo.write_text("[mapper]\nba_refinements = \"five\"\n")
-    with pytest.raises(ValueError, match="mapper.ba_refinements='five' but expected an integer"):
+    typo.write_text("[mapper.refinement]\nba_refinements = \"five\"\n")
+    with pytest.raises(ValueError, match="mapper.refinement.ba_refinements='five' but expected an integer"):
         build_options(config=typo)

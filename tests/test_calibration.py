@@ -18,7 +18,7 @@ from colmap_sdr.evaluation.alignment import align_similarity
 from colmap_sdr.pipeline.mapper import run_mapper
 from colmap_sdr.pipeline.options import MapperOptions
 
-from helpers import cut_keypoints, digest, errors
+from helpers import cut_keypoints, digest, errors, mapper_options
 
 WIDTH, HEIGHT = 1024, 768
 GUESS_PX = 1.2 * max(WIDTH, HEIGHT)  # COLMAP's focal length without a prior: 1228.8 px
@@ -97,8 +97,8 @@ def runs(unknown_focal, tmp_path_factory):
     path, _ = unknown_focal
     images = tmp_path_factory.mktemp("images")
     before = digest(path)
-    calibrated = run_mapper(path, images, MapperOptions(extract_colors=False))
-    guessed = run_mapper(path, images, MapperOptions(extract_colors=False,
+    calibrated = run_mapper(path, images, mapper_options(extract_colors=False))
+    guessed = run_mapper(path, images, mapper_options(extract_colors=False,
                                                      calibrate_unknown_focal=False))
     return calibrated, guessed, before, digest(path)
 
@@ -174,7 +174,7 @@ def test_a_database_with_focal_priors_is_not_calibrated(tmp_path):
     with calibrated_database(path) as calibration:
         assert calibration.database_path == path
     assert calibration.outcome == "not needed" and calibration.cameras == []
-    result = run_mapper(path, tmp_path, MapperOptions(extract_colors=False, ba_refinements=1))
+    result = run_mapper(path, tmp_path, mapper_options(extract_colors=False, ba_refinements=1))
     assert result.report.focal_calibration["outcome"] == "not needed"
     assert "focal_calibration" not in result.report.timings_s
 

@@ -22,7 +22,7 @@ from colmap_sdr.colmap.child import run_in_child
 from colmap_sdr.colmap.features import check_vocab_tree
 from colmap_sdr.errors import ReconstructionError
 
-from helpers import write_noise_images
+from helpers import mapper_options, write_noise_images
 
 COMMAND = [sys.executable, "-m", "colmap_sdr.cli", "--log_level", "WARNING"]
 
@@ -164,14 +164,13 @@ def test_the_refinement_runs_in_a_child_whose_log_reaches_the_caller(tmp_path, c
     # Bundle adjustment is one C++ call per round (tens of seconds on a few hundred images);
     # only in another process can Ctrl-C stop it at once. Its log lines come back as records.
     from colmap_sdr.pipeline.mapper import run_mapper
-    from colmap_sdr.pipeline.options import MapperOptions
 
     from helpers import synthesize
 
     synthesize(tmp_path / "database.db", point2d_stddev_px=0.5)
     with caplog.at_level(logging.INFO, logger="colmap_sdr"):
         result = run_mapper(tmp_path / "database.db", tmp_path,
-                            MapperOptions(refine_in_child_min_correspondences=0))
+                            mapper_options(refine_in_child_min_correspondences=0))
     rounds = [r for r in caplog.records if r.getMessage().startswith("bundle adjustment round")]
     assert rounds and all(r.process != os.getpid() for r in rounds)
     assert {r.name for r in rounds} == {"colmap_sdr.colmap.refine"}

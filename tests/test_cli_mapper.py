@@ -69,8 +69,8 @@ def test_reconstruct_cli_with_known_intrinsics(scene, tmp_path, capsys):
     assert rotation.max() < 0.5 and np.median(centre) < 0.02
     report = json.loads((output / "report.json").read_text())
     mapper_options = report["inputs"]["options"]["mapper"]
-    assert mapper_options["ba_refinements"] == 8  # the small preset
-    assert not mapper_options["ba_refine_focal_length"]  # known intrinsics stay fixed
+    assert mapper_options["refinement"]["ba_refinements"] == 8  # the small preset
+    assert not mapper_options["refinement"]["ba_refine_focal_length"]  # known intrinsics fixed
     np.testing.assert_allclose(model.cameras[min(model.cameras)].params, camera.params)
 
 

@@ -32,7 +32,7 @@ from colmap_sdr.pipeline.mapper import (
     select_rigid_models,
     view_graph_stage,
 )
-from helpers import REPO_ROOT, STRECHA, delete_pairs, digest, errors, synthesize
+from helpers import REPO_ROOT, STRECHA, delete_pairs, digest, errors, mapper_options, synthesize
 
 FOUNTAIN_DB = REPO_ROOT / "data" / "fountain-P11" / "database.db"
 
@@ -158,7 +158,7 @@ def test_disconnected_view_graph_gives_separate_models(tmp_path):
 def test_global_mapping_takes_a_dict_of_options_as_map_database_does(tmp_path):
     database, truth, group_a, group_b = split_scene(tmp_path, 7, hinge=False)
     models = global_mapping(database, tmp_path, tmp_path / "sparse",
-                            {"max_num_models": 1, "extract_colors": False})
+                            {"max_num_models": 1, "refinement": {"extract_colors": False}})
     assert list(models) == [0] and sorted(models[0].reg_image_ids()) == group_a
     # A bad key is one sentence before any work, and nothing is written.
     with pytest.raises(ValueError, match="unknown option ba_rounds"):
@@ -172,13 +172,13 @@ def test_non_rigid_hinge_gives_models_and_reports_left_out_images(tmp_path):
     # One pair joins the groups: the graph is connected, but the two rigid bodies can scale
     # against each other about it (not parallel rigid). Without resection, two models.
     database, truth, group_a, group_b = split_scene(tmp_path, 9, hinge=True)
-    alone = MapperOptions(register_left_out=False)
+    alone = mapper_options(register_left_out=False)
     result = run_mapper(database, tmp_path, alone)
     assert result.report.rigid_component_sizes == [9, 3, 2]
     models = [sorted(r.reg_image_ids()) for r in result.reconstructions.values()]
     assert models == [group_a, group_b]
 
-    result = run_mapper(database, tmp_path, MapperOptions(min_num_images=4, register_left_out=False))
+    result = run_mapper(database, tmp_path, mapper_options(min_num_images=4, register_left_out=False))
     assert list(result.reconstructions) == [0]
     names = {truth.image(k).name for k in group_b}
     assert {e["image_name"] for e in result.report.left_out_images} == names
@@ -228,30 +228,35 @@ def test_missing_inputs(tmp_path):
 
 def test_options_from_dict():
     options = MapperOptions.from_dict({
-        "ba_refinements": 2,
+        "refinement": {"ba_refinements": 2, "triangulation": {"min_angle": 2.0}},
         "rotations": {"outlier_rule": "fraction", "outlier_fraction": 0.2},
         "lines": {"solver": "pca"},
         "locations": {"solver": "admm", "admm": {"max_iterations": 50}},
-        "triangulation": {"min_angle": 2.0},
     })
-    assert options.ba_refinements == 2
+    assert options.refinement.ba_refinements == 2
     assert options.rotations.outlier_rule is OutlierRule.FRACTION
     assert options.lines.solver.value == "pca"
     assert options.locations.admm.max_iterations == 50
-    assert options.triangulator_options().min_angle == 2.0
+    assert options.refine_settings().triangulator_options().min_angle == 2.0
     assert MapperOptions.from_dict({}) == MapperOptions()
     with pytest.raises(ValueError, match="unknown option ba_rounds"):
         MapperOptions.from_dict({"ba_rounds": 2})
+    # The refinement's keys of earlier releases, at the top level: a sentence naming the table.
+    with pytest.raises(ValueError, match=r"option ba_refinements is now refinement.ba_refinements "
+                                         r"\(key ba_refinements of the table \[refinement\]"):
+        MapperOptions.from_dict({"ba_refinements": 2})
+    with pytest.raises(ValueError, match=r"option triangulation is now refinement.triangulation"):
+        MapperOptions.from_dict({"triangulation": {"min_angle": 2.0}})
     with pytest.raises(ValueError, match="unknown option locations.lowrank.tolerence"):
         MapperOptions.from_dict({"locations": {"lowrank": {"tolerence": 1.0}}})
     with pytest.raises(ValueError, match="outlier_rule"):
         MapperOptions.from_dict({"rotations": {"outlier_rule": "median"}})
     with pytest.raises(ValueError, match="triangulation"):
-        MapperOptions(triangulation={"min_angel": 2.0})
+        mapper_options(triangulation={"min_angel": 2.0})
     with pytest.raises(ValueError, match="min_num_images"):
         MapperOptions(min_num_images=2)
     with pytest.raises(ValueError, match="ba_loss_function"):
-        MapperOptions(ba_loss_function="tukey")
+        mapper_options(ba_loss_function="tukey")
 
 
 def test_select_rigid_models_takes_disjoint_components():
@@ -351,7 +356,7 @@ def test_location_stage_leaves_out_unlocated_cameras_and_shrunken_models(tmp_pat
 def test_refinement_stage_alone(tmp_path):
     database = tmp_path / "database.db"
     truth = synthesize(database, point2d_stddev_px=0.5)
-    options = MapperOptions(ba_refinements=1)
+    options = mapper_options(ba_refinements=1)
     view_graph, rotations, lines, rigidity = numerical_stages(database, options)
     located = location_stage(view_graph, lines, rigidity, options)
     refined = refinement_stage(database, tmp_path, view_graph, rotations, located, options)
@@ -369,7 +374,7 @@ def test_fountain_p11_end_to_end(tmp_path):
     if not FOUNTAIN_DB.is_file():
         pytest.skip("data/fountain-P11/database.db is built by scripts/build_strecha_database.py")
     images = STRECHA / "fountain-P11" / "images"
-    options = MapperOptions(ba_refine_focal_length=False, ba_refine_extra_params=False)
+    options = mapper_options(ba_refine_focal_length=False, ba_refine_extra_params=False)
     result = run_mapper(FOUNTAIN_DB, images, options)
     reconstruction = result.reconstructions[0]
     assert reconstruction.num_reg_images() == 11

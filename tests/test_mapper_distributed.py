@@ -18,7 +18,7 @@ from colmap_sdr.cli import _reconstruct_overrides, build_parser, main
 from colmap_sdr.locations.distributed import DistributedOptions
 from colmap_sdr.locations.distributed import executors
 from colmap_sdr.pipeline.presets import build_options
-from helpers import delete_pairs, errors, synthesize
+from helpers import delete_pairs, errors, mapper_options, synthesize
 
 NUM_IMAGES = 20
 BANDWIDTH = 4  # images i and j are matched when |i - j| <= BANDWIDTH
@@ -145,7 +145,7 @@ def test_cameras_outside_every_usable_patch_leave_the_model(band_scene, tmp_path
     # the patch SDRs look it up (the serial executor runs them in this process).
     monkeypatch.setattr(executors, "estimate_locations", third_patch_fails())
     # Not cut into smaller patches (max_split_depth 0): the failed patch's cameras stay out.
-    options = MapperOptions(distributed=dataclasses.replace(distributed(10), max_retries=0,
+    options = mapper_options(distributed=dataclasses.replace(distributed(10), max_retries=0,
                                                             max_split_depth=0),
                             register_left_out=False)
     result = run_mapper(database, tmp_path, options)
@@ -206,7 +206,7 @@ def test_patch_graph_components_become_models_and_merge_by_resection(band_scene,
     halves = [np.arange(0, 12), np.arange(11, NUM_IMAGES)]
     monkeypatch.setattr(distributed_estimate, "partition_graph", lambda *args, **kwargs: halves)
     split = dataclasses.replace(distributed(10), disconnected_patch_graph="largest")
-    apart = run_mapper(database, tmp_path, MapperOptions(distributed=split,
+    apart = run_mapper(database, tmp_path, mapper_options(distributed=split,
                                                          register_left_out=False))
     assert [m.num_reg_images() for m in apart.reconstructions.values()] == [12, 8]
     assert apart.report.left_out_images == []

@@ -88,11 +88,11 @@ def test_bundle_adjustment_solver_switch_reaches_ceres():
     """ba_max_direct_sparse_images is the image count up to which pycolmap's bundle adjuster
     keeps the sparse direct Schur solver; it must be a positive integer."""
     from colmap_sdr.colmap.adjustment import bundle_adjustment_options
-    from colmap_sdr.pipeline.options import MapperOptions
+    from helpers import mapper_options
 
-    settings = MapperOptions(ba_max_direct_sparse_images=2500).refine_settings()
+    settings = mapper_options(ba_max_direct_sparse_images=2500).refine_settings()
     ba = bundle_adjustment_options(settings)
     assert ba.ceres.max_num_images_direct_sparse_cpu_solver == 2500
     assert ba.ceres.auto_select_solver_type
     with pytest.raises(ValueError, match="ba_max_direct_sparse_images"):
-        MapperOptions(ba_max_direct_sparse_images=0)
+        mapper_options(ba_max_direct_sparse_images=0)

@@ -14,7 +14,7 @@ from colmap_sdr.locations.synthetic import erdos_renyi_edges, noisy_directions
 from colmap_sdr.motion.lines.triangles import triangle_residuals_deg
 from colmap_sdr.pipeline.results import LineStage
 from colmap_sdr.pipeline.stages import rigidity_stage
-from helpers import delete_pairs, errors, synthesize
+from helpers import delete_pairs, errors, mapper_options, synthesize
 
 
 def as_sets(tracks):
@@ -103,7 +103,7 @@ def test_a_chain_rigid_only_at_one_end_is_one_model_from_the_points(tmp_path):
     ids = sorted(truth.images)
     keep = {(a, b) for a, b in zip(ids, ids[1:])} | {(a, b) for a, b in zip(ids[:5], ids[2:5])}
     delete_pairs(database, [p for p in itertools.combinations(ids, 2) if p not in keep])
-    result = run_mapper(database, tmp_path, MapperOptions(extract_colors=False))
+    result = run_mapper(database, tmp_path, mapper_options(extract_colors=False))
     assert list(result.reconstructions) == [0]
     model = result.reconstructions[0]
     assert sorted(model.reg_image_ids()) == ids
@@ -125,7 +125,7 @@ def test_noisy_lines_skip_the_sdr_only_with_the_points_fallback(tmp_path, fallba
     real = stages.locate_model
     monkeypatch.setattr(stages, "locate_model",
                         lambda *a, **k: solved.append(1) or real(*a, **k))
-    options = MapperOptions(extract_colors=False, line_triangle_p90_max_deg=1e-9,
+    options = mapper_options(extract_colors=False, line_triangle_p90_max_deg=1e-9,
                             location_fallback=fallback)
     result = run_mapper(database, tmp_path, options)
     model = result.reconstructions[0]

@@ -293,6 +293,7 @@ def test_the_mapper_with_priors_is_metric_and_flags_gross_priors(tmp_path):
 
     from colmap_sdr.pipeline.mapper import run_mapper
     from colmap_sdr.pipeline.options import MapperOptions
+    from helpers import mapper_options
 
     path = tmp_path / "database.db"
     truth = synthesize_database(path, relative_pose=True, num_frames=12, point2d_stddev_px=0.5)
@@ -300,7 +301,7 @@ def test_the_mapper_with_priors_is_metric_and_flags_gross_priors(tmp_path):
     stddev = 0.05  # the scene is a few units across
     _noisy_priors(path, truth, stddev, gross=(victim,))
     (tmp_path / "images").mkdir()
-    result = run_mapper(path, tmp_path / "images", MapperOptions(extract_colors=False))
+    result = run_mapper(path, tmp_path / "images", mapper_options(extract_colors=False))
     model = result.reconstructions[0]
     assert model.num_reg_images() == 12
     error = _metric_errors(model, truth)
@@ -312,7 +313,7 @@ def test_the_mapper_with_priors_is_metric_and_flags_gross_priors(tmp_path):
     assert "priors: 12 in CARTESIAN; 1 rejected" in report_lines(result)
 
     ignored = run_mapper(path, tmp_path / "images", MapperOptions.from_dict(
-        {"extract_colors": False, "priors": {"use_priors": False}}))
+        {"refinement": {"extract_colors": False}, "priors": {"use_priors": False}}))
     assert np.median(_metric_errors(ignored.reconstructions[0], truth)) > 10 * stddev
     assert ignored.report.models[0].priors == {}
 
@@ -336,7 +337,8 @@ def test_without_priors_nothing_changes(tmp_path):
     synthesize_database(path, relative_pose=True, num_frames=8, point2d_stddev_px=0.5)
     (tmp_path / "images").mkdir()
     models = [run_mapper(path, tmp_path / "images", MapperOptions.from_dict(
-        {"extract_colors": False, "num_threads": 1, "priors": {"use_priors": use}}))
+        {"refinement": {"extract_colors": False}, "num_threads": 1,
+         "priors": {"use_priors": use}}))
         .reconstructions[0] for use in (True, False)]
     for image_id in models[0].reg_image_ids():
         np.testing.assert_array_equal(models[0].image(image_id).projection_center(),
@@ -388,12 +390,12 @@ def test_a_wgs84_mapped_model_goes_back_to_its_gps_positions(tmp_path):
     names the origin), and its centres taken back to WGS84 land on the GPS positions."""
     from colmap_sdr.colmap.priors import ImagePriors
     from colmap_sdr.pipeline.mapper import run_mapper
-    from colmap_sdr.pipeline.options import MapperOptions
+    from helpers import mapper_options
 
     path = tmp_path / "database.db"
     _database_with_priors(path, "WGS84")
     (tmp_path / "images").mkdir()
-    result = run_mapper(path, tmp_path / "images", MapperOptions(extract_colors=False))
+    result = run_mapper(path, tmp_path / "images", mapper_options(extract_colors=False))
     model = result.reconstructions[0]
     entry = result.report.models[0].priors
     assert entry["frame"] == "ENU" and entry["num_rejected"] == 0

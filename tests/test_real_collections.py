@@ -19,9 +19,8 @@ from colmap_sdr.evaluation.datasets import load_middlebury_ground_truth
 from colmap_sdr.evaluation.evaluate import evaluate_reconstruction
 from colmap_sdr.evaluation.poses import CameraPoses
 from colmap_sdr.pipeline.mapper import run_mapper
-from colmap_sdr.pipeline.options import MapperOptions
 
-from helpers import REPO_ROOT, digest
+from helpers import REPO_ROOT, digest, mapper_options
 
 DATASETS = REPO_ROOT.parent / "shared" / "datasets"
 
@@ -39,7 +38,7 @@ def test_dino_gives_one_accurate_model_of_every_view():
     """363 views of an untextured object: one model, every view, GLOMAP's accuracy (measured
     363 / 363, median centre error 1.55 mm, rotation 0.158 deg; GLOMAP 1.80 mm, 0.192 deg)."""
     folder = DATASETS / "middlebury" / "dino"
-    result = run_mapper(database_of("dino"), folder, MapperOptions(extract_colors=False))
+    result = run_mapper(database_of("dino"), folder, mapper_options(extract_colors=False))
     assert len(result.reconstructions) == 1
     model = result.reconstructions[0]
     assert model.num_reg_images() >= 360
@@ -54,7 +53,7 @@ def test_kitti_forward_driving_gives_one_model_of_every_frame():
     (measured 51 / 51, median centre error 23.6 mm; GLOMAP 21.8 mm)."""
     folder = DATASETS / "kitti" / "clip_1"
     result = run_mapper(database_of("kitti-clip_1"), folder / "image_l",
-                        MapperOptions(extract_colors=False))
+                        mapper_options(extract_colors=False))
     assert len(result.reconstructions) == 1
     model = result.reconstructions[0]
     assert model.num_reg_images() == 51

@@ -216,17 +216,17 @@ def test_config_files_match_the_presets(name):
 def test_presets_differ_where_they_say():
     large, small = build_options("large"), build_options("small")
     assert large.extraction.max_num_features < small.extraction.max_num_features
-    assert large.mapper.ba_refinements < small.mapper.ba_refinements
+    assert large.mapper.refinement.ba_refinements < small.mapper.refinement.ba_refinements
     assert large.mapper.view_graph.min_num_inliers > small.mapper.view_graph.min_num_inliers
 
 
 def test_config_overrides_preset_and_flags_override_config(tmp_path):
     config = tmp_path / "c.toml"
-    config.write_text('[matching]\nmatcher = "sequential"\n[mapper]\nba_refinements = 1\n'
+    config.write_text('[matching]\nmatcher = "sequential"\n[mapper.refinement]\nba_refinements = 1\n'
                       '[mapper.locations]\nmethod = "ls"\n')
     options = build_options("large", config, {"matching": {"sequential_overlap": 3}})
     assert options.matching.matcher == "sequential" and options.matching.sequential_overlap == 3
-    assert options.mapper.ba_refinements == 1 and options.mapper.locations.method == "ls"
+    assert options.mapper.refinement.ba_refinements == 1 and options.mapper.locations.method == "ls"
     assert options.extraction.max_num_features == 4096  # from the preset
     assert merge_options({"a": {"b": 1, "c": 2}}, {"a": {"c": 3}}) == {"a": {"b": 1, "c": 3}}
 
@@ -236,7 +236,8 @@ def test_config_overrides_preset_and_flags_override_config(tmp_path):
     [
         ("[extraction]\ncamera_modle = 'PINHOLE'\n", "unknown option extraction.camera_modle"),
         ("[matcher]\nmatcher = 'exhaustive'\n", "unknown option matcher"),
-        ("[mapper]\nba_refinements = -1\n", "ba_refinements=-1"),
+        ("[mapper.refinement]\nba_refinements = -1\n", "ba_refinements=-1"),
+        ("[mapper]\nba_refinements = 5\n", "option mapper.ba_refinements is now mapper.refinement"),
         ("[matching]\nmatcher = 'nearest'\n", "matcher='nearest'"),
         ("[extraction]\nsingle_camera = 'yes'\n", "single_camera='yes'"),
         ("[extraction\n", "not valid TOML"),

@@ -13,9 +13,8 @@ import pytest
 
 from colmap_sdr.colmap.adjustment import covisible_share, iterative_schur
 from colmap_sdr.pipeline.mapper import run_mapper
-from colmap_sdr.pipeline.options import MapperOptions
 
-from helpers import errors, synthesize_database
+from helpers import errors, mapper_options, synthesize_database
 
 
 def _windowed(reconstruction: pycolmap.Reconstruction, width: int) -> pycolmap.Reconstruction:
@@ -79,9 +78,9 @@ def test_iterative_later_rounds_recover_the_cameras(tmp_path, caplog):
     truth = synthesize_database(path, relative_pose=True, num_frames=12, point2d_stddev_px=0.5)
     (tmp_path / "images").mkdir()
     base = {"extract_colors": False, "ba_max_refinement_change": 0.0}
-    direct = run_mapper(path, tmp_path / "images", MapperOptions(**base))
+    direct = run_mapper(path, tmp_path / "images", mapper_options(**base))
     with caplog.at_level(logging.INFO, logger="colmap_sdr"):
-        iterative = run_mapper(path, tmp_path / "images", MapperOptions(
+        iterative = run_mapper(path, tmp_path / "images", mapper_options(
             **base, ba_iterative_min_images=3, ba_iterative_min_covisible_share=0.0))
     assert "the later rounds solve iteratively" in caplog.text
     model = iterative.reconstructions[0]

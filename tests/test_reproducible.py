@@ -17,6 +17,8 @@ from colmap_sdr.pipeline.mapper import run_mapper
 from colmap_sdr.pipeline.options import MapperOptions
 from colmap_sdr.pipeline.reconstruct import reconstruct
 
+from helpers import mapper_options
+
 NUM_IMAGES = 6
 
 # The tables extraction writes, in a comparable form (rows sorted).
@@ -111,7 +113,7 @@ def test_run_mapper_twice_on_one_database_gives_the_same_cameras(two_runs):
     # One thread: Ceres then adds up the costs in one order, and the models agree bit for bit
     # (with more, to round-off: the CLI test).
     results = [run_mapper(first / "database.db", first,
-                          MapperOptions(extract_colors=False, num_threads=1))
+                          mapper_options(extract_colors=False, num_threads=1))
                for _ in range(2)]
     a, b = (poses(result.reconstructions[0]) for result in results)
     assert len(a) == NUM_IMAGES and a.keys() == b.keys()

@@ -8,9 +8,8 @@ import pycolmap
 import pytest
 
 from colmap_sdr.pipeline.mapper import run_mapper
-from colmap_sdr.pipeline.options import MapperOptions
 
-from helpers import delete_pairs, errors, synthesize_database
+from helpers import delete_pairs, errors, mapper_options, synthesize_database
 
 NUM_FRAMES = 10
 
@@ -39,13 +38,13 @@ def posed_by(result, name: str) -> str | None:
 def test_a_camera_only_resection_can_register(weakly_attached):
     database, images, truth, victim = weakly_attached
     name = truth.image(victim).name
-    alone = run_mapper(database, images, MapperOptions(extract_colors=False,
+    alone = run_mapper(database, images, mapper_options(extract_colors=False,
                                                        register_left_out=False))
     assert alone.reconstructions[0].num_reg_images() == NUM_FRAMES - 1
     assert [e["image_name"] for e in alone.report.left_out_images] == [name]
     assert "rigid component" in alone.report.left_out_images[0]["reason"]
 
-    result = run_mapper(database, images, MapperOptions(extract_colors=False))
+    result = run_mapper(database, images, mapper_options(extract_colors=False))
     model = result.reconstructions[0]
     assert len(result.reconstructions) == 1 and model.num_reg_images() == NUM_FRAMES
     assert result.report.left_out_images == []
@@ -71,10 +70,10 @@ def test_a_smaller_model_is_merged_by_resection(tmp_path):
     cut = [(a, b) for a in first for b in second if not (a == first[-1] and b == second[0])]
     delete_pairs(path, cut)
     (tmp_path / "images").mkdir()
-    apart = run_mapper(path, tmp_path / "images", MapperOptions(extract_colors=False,
+    apart = run_mapper(path, tmp_path / "images", mapper_options(extract_colors=False,
                                                                 register_left_out=False))
     assert len(apart.reconstructions) == 2
-    merged = run_mapper(path, tmp_path / "images", MapperOptions(extract_colors=False))
+    merged = run_mapper(path, tmp_path / "images", mapper_options(extract_colors=False))
     assert len(merged.reconstructions) == 1
     assert merged.reconstructions[0].num_reg_images() == NUM_FRAMES
     rotation, centre = errors(merged.reconstructions[0], truth)
@@ -83,9 +82,9 @@ def test_a_smaller_model_is_merged_by_resection(tmp_path):
 
 def test_resection_options_are_checked():
     with pytest.raises(ValueError, match="max_resection_rounds"):
-        MapperOptions(max_resection_rounds=0)
+        mapper_options(max_resection_rounds=0)
     with pytest.raises((TypeError, ValueError), match="register_left_out"):
-        MapperOptions(register_left_out="yes")
+        mapper_options(register_left_out="yes")
 
 
 def test_collinear_centres_are_detected():
@@ -172,7 +171,7 @@ def test_an_unfinished_location_solve_is_repositioned_from_its_centres(weakly_at
 
     database, images, truth, _ = weakly_attached
     capped = LocationOptions(lowrank=LowRankOptions(max_outer_iterations=1))
-    result = run_mapper(database, images, MapperOptions(extract_colors=False, locations=capped))
+    result = run_mapper(database, images, mapper_options(extract_colors=False, locations=capped))
     report = result.report.models[0]
     assert report.repositioned and report.verdict == "good"
     assert any(p.startswith("the location solve ended MAX_ITERATIONS") for p in report.location_problems)
@@ -185,14 +184,14 @@ def test_the_fallback_positions_cameras_from_the_points(weakly_attached):
     from the tracks before bundle adjustment, and the model is as accurate; with the fallback
     off the doubt stays on the verdict."""
     database, images, truth, _ = weakly_attached
-    result = run_mapper(database, images, MapperOptions(extract_colors=False,
+    result = run_mapper(database, images, mapper_options(extract_colors=False,
                                                         collinear_ratio_max=1.0))
     report = result.report.models[0]
     assert report.repositioned and report.verdict == "good"
     assert report.location_problems and report.location_problems[0].startswith("nearly collinear")
     rotation, centre = errors(result.reconstructions[0], truth)
     assert np.max(rotation) < 0.5 and np.max(centre) < 0.05
-    kept = run_mapper(database, images, MapperOptions(extract_colors=False, collinear_ratio_max=1.0,
+    kept = run_mapper(database, images, mapper_options(extract_colors=False, collinear_ratio_max=1.0,
                                                       location_fallback="none"))
     assert not kept.report.models[0].repositioned
     assert kept.report.models[0].verdict == "suspect"
@@ -230,7 +229,7 @@ def _refined_with_one_camera_misplaced(tmp_path, min_image_observations: int,
     pairs = np.array([(a, b) for k, a in enumerate(ids) for b in ids[k + 1:]])
     cache = load_database_cache(path, pairs, {truth.image(int(i)).name for i in ids})
     model = posed_reconstruction(cache, ids, rotations, centres)
-    settings = MapperOptions(
+    settings = mapper_options(
         extract_colors=False, min_image_observations=min_image_observations,
         min_image_observed_fraction=min_image_observed_fraction).refine_settings()
     resected = triangulate_and_refine(cache, model, settings)
@@ -294,7 +293,7 @@ def test_the_capped_rounds_move_the_poses_on_the_subset_alone(tmp_path):
     )
 
     cache, model, truth = _perturbed_posed_model(tmp_path)
-    settings = MapperOptions(extract_colors=False).refine_settings()
+    settings = mapper_options(extract_colors=False).refine_settings()
     mapper = pycolmap.IncrementalMapper(cache)
     mapper.begin_reconstruction(model)
     loose = settings.triangulator_options(create_max_angle_error=4.0,
@@ -331,7 +330,7 @@ def test_the_capped_rounds_then_the_full_ones_refine_as_the_full_rounds_alone(tm
         folder = tmp_path / f"{per_image}-{share}"
         folder.mkdir()
         cache, model, truth = _perturbed_posed_model(folder)
-        settings = MapperOptions(extract_colors=False, ba_tracks_per_image=per_image,
+        settings = mapper_options(extract_colors=False, ba_tracks_per_image=per_image,
                                  ba_tracks_max_share=share).refine_settings()
         caplog.clear()
         with caplog.at_level("INFO", logger="colmap_sdr"):

@@ -1,14 +1,17 @@
-"""The refinement's settings: the fields of :class:`colmap_sdr.pipeline.options.MapperOptions`
-that the refinement's child process reads (:class:`RefineSettings`), and pycolmap's triangulator
-options built from them. Every module of the refinement reads them from here."""
+"""The refinement's options (:class:`RefinementOptions`, ``MapperOptions.refinement``), what the
+refinement's child process reads (:class:`RefineSettings`: those and a few mapper-wide
+settings), and pycolmap's triangulator options built from them. Every module of the refinement
+reads them from here."""
 
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import pycolmap
+
+from ..core.options import Options, check_bool, check_choice, check_number, check_positive
 
 # Names of pycolmap's robust losses for MapperOptions.ba_loss_function (any case).
 LOSS_FUNCTIONS = tuple(name.lower() for name in pycolmap.LossFunctionType.__members__)
@@ -33,40 +36,138 @@ def triangulator_options(
         raise ValueError(f"triangulation={overrides!r} is not valid: {exc}") from None
 
 
-@dataclass(frozen=True, kw_only=True)
-class RefineSettings:
-    """The refinement fields of :class:`colmap_sdr.pipeline.options.MapperOptions` (documented
-    and checked there; :meth:`~colmap_sdr.pipeline.options.MapperOptions.refine_settings`),
-    without the numerical stages' options: what the refinement's child process needs."""
+@dataclass(kw_only=True)
+class RefinementOptions(Options):
+    """Options of the refinement (the mapper's stage 6): bundle-adjustment rounds, filtering,
+    resection, the capped rounds on the longest tracks, triangulation and colours; the
+    ``[mapper.refinement]`` table of a configuration, ``MapperOptions.refinement``."""
 
-    min_num_images: int
-    ba_refinements: int
-    ba_max_refinement_change: float
-    ba_max_num_iterations: int
-    ba_function_tolerance: float
-    ba_max_direct_sparse_images: int
-    ba_iterative_min_images: int
-    ba_iterative_min_covisible_share: float
-    ba_loss_function: str
-    ba_loss_scale_px: float
-    ba_refine_focal_length: bool
-    ba_refine_principal_point: bool
-    ba_refine_extra_params: bool
-    filter_max_reproj_error_px: float
-    filter_min_tri_angle_deg: float
-    register_left_out: bool
-    max_resection_rounds: int
-    min_image_observations: int
-    min_image_observed_fraction: float
-    initial_max_angle_error_deg: float
-    positioning_tracks_per_image: int
-    ba_tracks_per_image: int
-    ba_tracks_max_share: float
-    prior_stddev_m: float
-    triangulation: Mapping[str, Any]
-    num_threads: int
-    extract_colors: bool
-    random_seed: int
+    # Rounds of global bundle adjustment, each followed by track completion and merging,
+    # filtering, retriangulation and resection (min_image_observations, register_left_out).
+    ba_refinements: int = 5
+    # Stop the rounds early once fewer than this fraction of observations changed in a round
+    # (COLMAP's incremental mapper stops at 0.0005; its rounds start from far worse poses).
+    ba_max_refinement_change: float = 0.01
+    # Ceres iterations per bundle adjustment.
+    ba_max_num_iterations: int = 100
+    # Ceres stops when the cost decreases by less than this fraction in an iteration.
+    # Measured (issue 25, scripts/bench_refinement.py, the refinement alone on one located
+    # model): with 1e-4 and a refinement change of 0.01, dino's bundle adjustment took 12.5 s
+    # against 23.6 s with 1e-5 and 0.0005 (1.53 against 1.56 mm, 0.162 deg both),
+    # Herz-Jesus-P25's 4.8 s against 11.0 s (5.49 mm, 0.037 deg both); kitti, fountain and
+    # templeSparseRing kept their errors. 3e-4 lost accuracy on dino (1.66 mm, 0.167 deg).
+    ba_function_tolerance: float = 1e-4
+    # Up to this many images bundle adjustment solves each step with a sparse direct Schur
+    # factorisation (Ceres SPARSE_SCHUR); past it pycolmap's choice, an iterative Schur with a
+    # Schur-Jacobi preconditioner. pycolmap switches at 1000. Measured on the 983-image
+    # synthetic street model (issue 13): 22.6 s per Ceres iteration iterative against 6.4 s
+    # direct, and less cost decrease per iteration; at 2000 frames the first round did not end
+    # in 50 minutes with the iterative solver.
+    ba_max_direct_sparse_images: int = 10000
+    # The rounds after the first solve by conjugate gradients on the reduced camera system
+    # (ITERATIVE_SCHUR, Schur-Jacobi) when the model has at least this many images (0: never)
+    # and at least this share of its image pairs see a common point after the first round
+    # (counted over 2000 of its points: a lower bound). Measured (scripts/bench_refinement.py):
+    # dino (363 images, 58 %) 8.5 s of bundle adjustment against 13.0 s, the same errors
+    # (1.530 against 1.532 mm); with the later rounds iterative whatever the share,
+    # Herz-Jesus-P25 (25 images) took 6.0 s against 4.9 s and fountain-P11 (11) 2.6 against
+    # 2.2 s, so small models keep the direct solver; the 500-frame street's model is 7 %
+    # covisible (every point counted).
+    ba_iterative_min_images: int = 100
+    ba_iterative_min_covisible_share: float = 0.25
+    # Robust loss of the reprojection residuals: "cauchy", "soft_l1", "huber" or "trivial".
+    ba_loss_function: str = "cauchy"
+    # Scale of the robust loss in pixels: residuals beyond it are down-weighted.
+    ba_loss_scale_px: float = 1.0
+    # Intrinsics refined by bundle adjustment (COLMAP's ba_refine_* flags); turn them off for
+    # known calibrations.
+    ba_refine_focal_length: bool = True
+    ba_refine_principal_point: bool = False
+    ba_refine_extra_params: bool = True
+    # Observations with a larger reprojection error are removed after each round.
+    filter_max_reproj_error_px: float = 4.0
+    # Points whose rays meet at a smaller angle are removed after each round.
+    filter_min_tri_angle_deg: float = 1.5
+    # After bundle adjustment, register by absolute pose against the model's points the images
+    # the global stages left out (rotation outliers, outside every rigid component or usable
+    # patch, only degenerate lines) and those of smaller models, as COLMAP's incremental mapper
+    # registers its next images; each round adds what it can, then bundle-adjusts, until none
+    # is added. A smaller model whose images all join a larger one is merged into it.
+    register_left_out: bool = True
+    # Rounds beyond ba_refinements while resection still registers images, at most.
+    max_resection_rounds: int = 10
+    # A registered image left with fewer observations than this after a round, or observing
+    # less than this fraction of the model's points its matches see (bundle adjustment and
+    # filtering removed what its pose disagrees with), is taken out of the model and offered
+    # to resection again. COLMAP's resection needs 30 inliers and 25 %. Measured on a
+    # 500-frame synthetic street: every well-placed camera keeps 97 % or more, misplaced ones
+    # 0.3 to 83 %. 0 and 0: images are kept as they are.
+    min_image_observations: int = 30
+    min_image_observed_fraction: float = 0.25
+    # Largest angle (degrees) between a ray and its triangulated point when tracks are first
+    # made from the SDR poses, before any bundle adjustment; later rounds use the
+    # triangulation table's (tighter) values.
+    initial_max_angle_error_deg: float = 4.0
+    # Global positioning (location_fallback "points") solves on each image's longest tracks,
+    # this many of them (the union over the images), not on every point; 0: every point.
+    positioning_tracks_per_image: int = 100
+    # Before the full rounds, up to ba_refinements rounds of bundle adjustment and filtering
+    # on each image's longest tracks, this many of them (the union over the images), then
+    # every track triangulated again from those poses (as COLMAP's global mapper caps its
+    # tracks); 0: none. Skipped when those tracks hold more than ba_tracks_max_share of the
+    # observations. Measured (issue 13): the 1000-frame synthetic street 2.51 m median
+    # centre error against 9.41 m without (the long tracks fix the model's large-scale
+    # shape; 1457 s against 1042 s), templeSparseRing 0.59 against 0.85 mm, kitti, fountain
+    # and Herz-Jesus unchanged; dino (two thirds of its observations) 25 s slower, unchanged.
+    ba_tracks_per_image: int = 100
+    ba_tracks_max_share: float = 0.5
+    # Overrides of pycolmap.IncrementalTriangulatorOptions (its own names; it rejects unknown
+    # keys and wrong types).
+    triangulation: dict[str, Any] = field(default_factory=dict)
+    # Extract point colours from the image folder (needs the images to be readable).
+    extract_colors: bool = True
+    # The refinement runs in a child process (Ctrl-C stops a bundle-adjustment round at once)
+    # when the view graph holds at least this many verified correspondences; a smaller one
+    # runs in the mapper's own process, where each of its pycolmap calls lasts hundredths of
+    # a second and the child's start-up (0.3-0.4 s, the whole refinement's time on
+    # templeSparseRing's 7240) is not waited for. 0: always in the child.
+    refine_in_child_min_correspondences: int = 20000
+
+    def __post_init__(self) -> None:
+        check_number(self, "max_resection_rounds", low=1, integer=True)
+        check_number(self, "min_image_observed_fraction", "ba_tracks_max_share",
+                     "ba_iterative_min_covisible_share", low=0, high=1)
+        check_number(self, "ba_max_num_iterations", "ba_max_direct_sparse_images", low=1,
+                     integer=True)
+        check_number(self, "ba_refinements", "positioning_tracks_per_image", "min_image_observations",
+                     "ba_tracks_per_image", "ba_iterative_min_images",
+                     "refine_in_child_min_correspondences", low=0, integer=True)
+        loss = self.ba_loss_function
+        if not (isinstance(loss, str) and loss.lower() in LOSS_FUNCTIONS):
+            check_choice(self, "ba_loss_function", LOSS_FUNCTIONS)
+        check_positive(
+            self, "ba_loss_scale_px", "filter_max_reproj_error_px", "initial_max_angle_error_deg"
+        )
+        check_number(self, "filter_min_tri_angle_deg", low=0, high=90, high_open=True)
+        check_number(self, "ba_function_tolerance", "ba_max_refinement_change", low=0)
+        check_bool(self, "ba_refine_focal_length", "ba_refine_principal_point",
+                   "ba_refine_extra_params", "extract_colors", "register_left_out")
+        # Fail at construction, not mid-run, on a bad triangulation override.
+        triangulator_options(self.triangulation)
+
+
+@dataclass(kw_only=True)
+class RefineSettings(RefinementOptions):
+    """What the refinement's child process reads: the refinement's options and the few
+    mapper-wide settings it needs (:meth:`colmap_sdr.pipeline.options.MapperOptions.refine_settings`)."""
+
+    min_num_images: int = 3
+    num_threads: int = -1
+    random_seed: int = 0
+    prior_stddev_m: float = 1.0
+
+    def __post_init__(self) -> None:
+        RefinementOptions.__post_init__(self)
 
     def triangulator_options(self, **changes: Any) -> pycolmap.IncrementalTriangulatorOptions:
         """pycolmap's triangulator options: ``random_seed``, the ``triangulation`` overrides,

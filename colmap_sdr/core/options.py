@@ -133,6 +133,12 @@ def from_dict(cls: type[T], values: Mapping[str, Any], prefix: str = "") -> T:
     hints = typing.get_type_hints(cls)
     fields = {f.name for f in dataclasses.fields(cls) if f.init}  # type: ignore[arg-type]
     unknown = sorted(set(values) - fields)
+    moved = getattr(cls, "MOVED", {})
+    for key in unknown:
+        if key in moved:
+            table, _, name = moved[key].rpartition(".")
+            raise ValueError(f"option {prefix}{key} is now {prefix}{moved[key]} (key {name} of "
+                             f"the table [{prefix}{table}] in a configuration file)")
     if unknown:
         raise ValueError(f"unknown option {prefix}{unknown[0]}; expected one of {sorted(fields)}")
     kwargs = {key: _convert(hints[key], value, f"{prefix}{key}") for key, value in values.items()}

@@ -29,15 +29,14 @@ PRESETS: dict[str, dict[str, Any]] = {
     # pairs and refine longer.
     "small": {
         "matching": {"matcher": "exhaustive", "min_num_inliers": 15, "guided_matching": True},
-        "mapper": {"ba_refinements": 8, "view_graph": {"min_num_inliers": 20}},
+        "mapper": {"refinement": {"ba_refinements": 8}, "view_graph": {"min_num_inliers": 20}},
     },
     # Hundreds of images and more: smaller images and fewer features for extraction and matching
     # time, only well-supported pairs, fewer and shorter bundle adjustments.
     "large": {
         "extraction": {"max_image_size_px": 1600, "max_num_features": 4096},
         "mapper": {
-            "ba_refinements": 3,
-            "ba_max_num_iterations": 50,
+            "refinement": {"ba_refinements": 3, "ba_max_num_iterations": 50},
             "view_graph": {"min_num_inliers": 50},
         },
     },

@@ -45,7 +45,7 @@ def refinement_job(
     # Tracks come from the rotation-inlier pairs, plus every pair of an image outside the
     # located models: all such an image has, and what resection needs to see the points.
     touching = np.flatnonzero((~in_model)[view_graph.edges].any(axis=1)) \
-        if options.register_left_out else np.zeros(0, dtype=np.int64)
+        if options.refinement.register_left_out else np.zeros(0, dtype=np.int64)
     pairs = np.union1d(rotations.inlier_edges, touching).astype(np.int64)
     conditionings, models = [], []
     for model in locations.models:
@@ -100,7 +100,7 @@ def refinement_stage(
     first (:func:`~colmap_sdr.colmap.refine_models.refine_models`); a model left with fewer
     than min_num_images registered images is dropped.
 
-    With ``options.register_left_out``, each model then registers by resection every image with
+    With ``options.refinement.register_left_out``, each model then registers by resection every image with
     verified pairs that no larger model holds: the images the global stages left out and those
     of smaller models. A smaller model keeps only its images no larger model registered, and
     is merged (dropped) when fewer than ``min_num_images`` remain.
@@ -113,7 +113,7 @@ def refinement_stage(
         :class:`~colmap_sdr.core.timing.StageTimer` (the child's seconds are added to it).
     child : Child, optional
         A started child process to refine in (Ctrl-C stops it at once); by default, and for a
-        view graph of fewer than ``options.refine_in_child_min_correspondences`` verified
+        view graph of fewer than ``options.refinement.refine_in_child_min_correspondences`` verified
         correspondences, this one.
 
     Raises
@@ -125,7 +125,7 @@ def refinement_stage(
     """
     job, conditionings = refinement_job(database_path, image_path, view_graph, rotations,
                                         locations, options)
-    if view_graph.points1.shape[0] < options.refine_in_child_min_correspondences:
+    if view_graph.points1.shape[0] < options.refinement.refine_in_child_min_correspondences:
         child = None  # a small refinement: its pycolmap calls are short (see the option)
     if child is None:
         outcome = refine_models(job, *(() if timer is None else (timer,)))
@@ -159,5 +159,5 @@ def refinement_stage(
                for node in outcome.merged if not registered[node]},
         },
         registered=outcome.registered,
-        resection_tried=options.register_left_out,
+        resection_tried=options.refinement.register_left_out,
     )
