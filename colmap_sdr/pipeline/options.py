@@ -12,7 +12,7 @@ from typing import ClassVar
 from ..colmap.database import ViewGraphOptions
 from ..colmap.features import ExtractionOptions, MatchingOptions, check_random_seed
 from ..colmap.settings import RefinementOptions, RefineSettings
-from ..core.options import Options, check_bool, check_choice, check_number, check_positive
+from ..core.options import Options, check_bool, check_choice, check_number
 from ..locations import LocationOptions
 from ..locations.distributed import DistributedOptions
 from ..locations.priors import PriorLocationOptions
