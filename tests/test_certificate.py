@@ -23,7 +23,8 @@ from colmap_sdr.locations.certificate import (
 )
 from colmap_sdr.locations.clarabel import solve_sdr_clarabel
 from colmap_sdr.locations.ls import DENSE_MAX_DIM, centroid_basis, lift_translations
-from colmap_sdr.locations.lowrank import _lobpcg_min_eigen, _lobpcg_start, solve_sdr_lowrank
+from colmap_sdr.locations.dual_slack import lobpcg_min_eigen, lobpcg_start
+from colmap_sdr.locations.lowrank import solve_sdr_lowrank
 from colmap_sdr.locations.synthetic import noisy_directions, random_rigid_graph
 
 PATHS = {"dense": 10**6, "sparse": 0}  # dense_max_dim selecting potrf or the sparse LDL^T
@@ -101,8 +102,8 @@ def test_an_early_stopped_eigensolver_cannot_certify_a_non_optimal_point(monkeyp
     tau = LowRankOptions().certificate_tolerance * laplacian_scale(problem)
     slack = dual_slack(problem, stuck.multipliers)
     u = centroid_basis(problem.num_nodes, problem.dim)
-    start = _lobpcg_start(stuck.factor, u, np.random.default_rng(0), 4)
-    assert _lobpcg_min_eigen(problem, slack, start, u, 4)[0].min() >= -tau
+    start = lobpcg_start(stuck.factor, u, np.random.default_rng(0), 4)
+    assert lobpcg_min_eigen(problem, slack, start, u, 4)[0].min() >= -tau
     # ... but it is not: the factorisation says so, and the solver does not certify it.
     assert dense_slack_spectrum(problem, stuck.multipliers)[0] < -tau
     assert slack_is_psd(problem, stuck.multipliers, tau)[0] is False

@@ -12,10 +12,12 @@ logger = logging.getLogger(__name__)
 
 class StageTimer:
     """``with timer("name"):`` adds the block's seconds to ``timer.seconds["name"]`` and logs
-    "stage name ... done in N s"."""
+    "stage name ... done in N s" (not with ``log=False``: the steps inside one stage, which
+    the benchmarks must not read as stages of the mapper's log)."""
 
-    def __init__(self) -> None:
+    def __init__(self, *, log: bool = True) -> None:
         self.seconds: dict[str, float] = {}
+        self.log = log
 
     @contextmanager
     def __call__(self, name: str) -> Iterator[None]:
@@ -23,7 +25,8 @@ class StageTimer:
         yield
         seconds = time.perf_counter() - start
         self.add({name: seconds})
-        logger.info("stage %s ... done in %.2f s", name, seconds)
+        if self.log:
+            logger.info("stage %s ... done in %.2f s", name, seconds)
 
     def add(self, seconds: Mapping[str, float]) -> None:
         """Add seconds timed elsewhere (another process's timer), per name."""

@@ -32,19 +32,16 @@ from __future__ import annotations
 
 import functools
 import logging
-import warnings
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
 from ..core.graph import signed_incidence
-from ..core.linalg import inverse_operator
 from ..core.status import Status
-from .certificate import dual_slack, gap_bound, laplacian_scale, slack_is_psd
-from .ls import DENSE_MAX_DIM, centroid_basis, lift_translations, solve_ls
+from .certificate import gap_bound, laplacian_scale
+from .dual_slack import check_dual_slack, laplacian_inverse
+from .ls import centroid_basis, solve_ls
 from .preconditioning import (
     PRECONDITION_MAX_DIM,
     Preconditioner,
@@ -55,10 +52,6 @@ from .problem import LocationProblem, LowRankOptions, SdrSolution
 
 logger = logging.getLogger(__name__)
 
-# LOBPCG's stop for the escape directions (relative residual, iterations); see
-# _lobpcg_min_eigen.
-_ESCAPE_TOLERANCE = 1e-3
-_ESCAPE_MAX_ITERATIONS = 40
 # The largest gradient drop asked of an inner solve (the first one, and the first after an
 # escape, when no merit says how far off the multipliers are).
 _MAX_GRADIENT_DROP = 1e-2
@@ -82,16 +75,6 @@ class LowRankSolution(SdrSolution):
     optimality_gap_bound: float = float("nan")
     rank: int = 0  # columns of Y at the end
     multipliers: np.ndarray | None = None  # (m,) z >= 0 of (2.6b), the dual point certified
-
-
-@dataclass(frozen=True)
-class _SlackCheck:
-    """What one look at the dual slack S established."""
-
-    psd: bool | None  # lambda_min(S) >= -tau proven (None: the factorisation was inconclusive)
-    min_eig: float  # see LowRankSolution.min_dual_slack_eigenvalue
-    lower_bound: float  # see LowRankSolution.dual_slack_lower_bound
-    escapes: np.ndarray  # (dn, k) centred unit directions with Rayleigh quotient < -tau
 
 
 class _Objective:
@@ -171,93 +154,6 @@ class _StallWatch:
         return self.since_halved >= self.window
 
 
-def _check_dual_slack(
-    problem: LocationProblem, z: np.ndarray, y: np.ndarray, rng: np.random.Generator, count: int,
-    tau: float, precond: Callable[[], spla.LinearOperator],
-) -> _SlackCheck:
-    """Whether lambda_min(S) >= -tau for S = L - B*(z) off the translations, and if not, up to
-    ``count`` escape directions; ``precond()`` gives LOBPCG's preconditioner."""
-    n, d = problem.num_nodes, problem.dim
-    slack = dual_slack(problem, z)
-    u = centroid_basis(n, d)
-    size = n * d
-    if size <= DENSE_MAX_DIM:
-        vals, vecs = np.linalg.eigh(lift_translations(slack.toarray(), u))
-        vals, vecs = vals[:count], vecs[:, :count]
-        return _SlackCheck(psd=bool(vals[0] >= -tau), min_eig=float(vals[0]),
-                           lower_bound=float(vals[0]), escapes=vecs[:, vals < -tau])
-    # LOBPCG's start is drawn whether or not it runs, so that the generator (and with it every
-    # later escape) does not depend on which checks the factorisation settled alone.
-    x0 = _lobpcg_start(y, u, rng, count)
-    psd, direction = slack_is_psd(problem, z, tau)
-    if psd:
-        return _SlackCheck(psd=True, min_eig=float("nan"), lower_bound=-tau, escapes=np.empty((size, 0)))
-    vals, vecs = _lobpcg_min_eigen(problem, slack, x0, u, count, precond())
-    if direction is not None and not np.any(vals < -tau):
-        # The factorisation found negative curvature that LOBPCG missed (stalled or stopped
-        # early): restart it from that direction, whose Rayleigh quotient is below -tau.
-        logger.debug("low-rank: LOBPCG missed the negative curvature the factorisation found")
-        start = np.linalg.qr(np.concatenate([direction[:, None], vecs], axis=1))[0]
-        vals, vecs = _lobpcg_min_eigen(problem, slack, start, u, count, precond())
-        if not np.any(vals < -tau):
-            unit = direction / np.linalg.norm(direction)
-            vals, vecs = np.array([float(unit @ (slack @ unit))]), unit[:, None]
-    return _SlackCheck(psd=psd, min_eig=float(vals.min()), lower_bound=float("nan"),
-                       escapes=vecs[:, vals < -tau])
-
-
-def _lobpcg_start(y: np.ndarray, u: np.ndarray, rng: np.random.Generator, count: int) -> np.ndarray:
-    """The range of Y (where S is ~0 at a KKT point) plus random directions, orthonormal and
-    centred."""
-    size = y.shape[0]
-    u_y, sv, _ = np.linalg.svd(y, full_matrices=False)
-    basis = u_y[:, sv > 1e-6 * sv.max()]
-    k = min(basis.shape[1] + count + 2, size // 4)
-    x0 = np.concatenate([basis, rng.standard_normal((size, k - basis.shape[1]))], axis=1)
-    x0 -= u @ (u.T @ x0)
-    return np.linalg.qr(x0)[0]
-
-
-def laplacian_inverse(problem: LocationProblem, lap: sp.csr_matrix | None = None) -> spla.LinearOperator:
-    """(L + eps I)^-1 as an operator: LOBPCG's preconditioner for S, which differs from L only on
-    the edges whose multipliers are nonzero. Factorised once per solve: rebuilt at every
-    certificate check it took 42 % of a 1000-camera solve."""
-    lap = problem.laplacian() if lap is None else lap
-    size = lap.shape[0]
-    eps = 1e-6 * float(lap.diagonal().mean())
-    return inverse_operator(lap + eps * sp.identity(size))
-
-
-def _lobpcg_min_eigen(
-    problem: LocationProblem, slack: sp.csr_matrix, x0: np.ndarray, u: np.ndarray, count: int,
-    precond: spla.LinearOperator | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
-    """The ``count`` smallest Ritz pairs of S off the translations, ascending.
-
-    The values returned are the Rayleigh quotients of the vectors returned, so each bounds
-    lambda_min from above whether LOBPCG converged or not: a negative one proves negative
-    curvature, a positive one proves nothing (hence the factorisation test before).
-    ``precond`` is :func:`laplacian_inverse` of the problem (built here when not given).
-    """
-    precond = laplacian_inverse(problem) if precond is None else precond
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        # Loosely: any negative Rayleigh quotient is an escape, and the certificate itself is
-        # the factorisation's. Measured at n = 1000 (random graph, sigma = 0.05): the one
-        # escaping check took 3.8 s against 9.3 s at tol 1e-9 and 300 iterations, and the
-        # solve after it needed as many evaluations.
-        vals, vecs = spla.lobpcg(slack, x0, M=precond, Y=u, largest=False,
-                                 tol=_ESCAPE_TOLERANCE, maxiter=_ESCAPE_MAX_ITERATIONS)
-    order = np.argsort(vals)[:count]
-    vecs = vecs[:, order]
-    image = slack @ vecs
-    quotients = np.einsum("ik,ik->k", vecs, image) / np.einsum("ik,ik->k", vecs, vecs)
-    residuals = np.linalg.norm(image - vecs * quotients, axis=0) / np.linalg.norm(vecs, axis=0)
-    if residuals.max() > 1e-6 * laplacian_scale(problem):
-        logger.debug("low-rank: LOBPCG stopped unconverged (largest residual %.1e)", residuals.max())
-    return quotients, vecs
-
-
 def _polish_multipliers(
     objective: _Objective, lap: sp.csr_matrix, y: np.ndarray, z: np.ndarray, norms: np.ndarray
 ) -> np.ndarray:
@@ -295,6 +191,60 @@ def _polish_multipliers(
     return out
 
 
+def _start(problem: LocationProblem, objective: _Objective, initial_rank: int,
+           rng: np.random.Generator) -> np.ndarray:
+    """The start Y (dn, initial_rank): the LS solution, scaled, and small random columns."""
+    n, d = problem.num_nodes, problem.dim
+    # Start from the LS solution scaled so that (nearly) every constraint holds: by its shortest
+    # edge, but never more than 100x its median edge, so that one near-zero LS edge cannot blow
+    # the start up. Where LS has collapsed (most edges of near-zero length, the seed's failure
+    # mode of (2.2)) it carries no useful shape, and the extra columns get full weight instead.
+    # Collapse shows as the norm sitting on a few nodes: Gaussian locations spread it over about
+    # 0.6 n of them (the inverse participation ratio), a collapsed solution over one or two.
+    locations, _ = solve_ls(problem)
+    y = locations.reshape(n * d, 1)
+    start_norms = objective.parts(objective.differences(y))[1]
+    median = float(np.median(start_norms))
+    share = np.sum(locations**2, axis=1) / np.sum(locations**2)
+    collapsed = 1.0 / float(np.sum(share**2)) < 0.25 * n
+    scale = float(start_norms.mean()) if collapsed else max(float(start_norms.min()), 1e-4 * median)
+    y = y / np.sqrt(scale)
+    extra = max(initial_rank - 1, 0 if not collapsed else 1)
+    if extra:
+        noise = rng.standard_normal((n * d, extra)) / np.sqrt(2.0 * extra)
+        y = np.concatenate([y, (1.0 if collapsed else 1e-3) * noise], axis=1)
+    return y
+
+
+def _solution(problem: LocationProblem, objective: _Objective, y: np.ndarray, z: np.ndarray,
+              status: Status, iterations: int, cost: float, certified: bool, min_eig: float,
+              lower_bound: float) -> LowRankSolution:
+    """The solver's result from the last iterate: Y centred, its proven optimality gap bound
+    (:mod:`.certificate`) and the dual slack's smallest eigenvalue."""
+    n, d = problem.num_nodes, problem.dim
+    y = y - centroid_basis(n, d) @ (centroid_basis(n, d).T @ y)
+    final_costs, norms, _ = objective.parts(objective.differences(y))
+    bound = float("nan")
+    if norms.min() > 0:
+        bound = gap_bound(problem, float(np.sum(final_costs)), float(norms.min()), z).gap
+    slack_eig = min_eig if np.isfinite(min_eig) else lower_bound
+    return LowRankSolution(
+        factor=y,
+        status=status,
+        iterations=iterations,
+        objective=cost,
+        dual_objective=float(np.sum(z)),
+        primal_infeasibility=float(np.max(np.maximum(1.0 - norms, 0.0))),
+        dual_infeasibility=max(-slack_eig, 0.0) if np.isfinite(slack_eig) else float("nan"),
+        certified=certified,
+        min_dual_slack_eigenvalue=min_eig,
+        dual_slack_lower_bound=lower_bound,
+        optimality_gap_bound=bound,
+        rank=y.shape[1],
+        multipliers=z,
+    )
+
+
 def solve_sdr_lowrank(problem: LocationProblem, options: LowRankOptions | None = None) -> LowRankSolution:
     """Solve the SDR (2.6) by a certified Burer-Monteiro factorisation.
 
@@ -315,24 +265,7 @@ def solve_sdr_lowrank(problem: LocationProblem, options: LowRankOptions | None =
     lap = problem.laplacian()
     tau = options.certificate_tolerance * laplacian_scale(problem)  # lambda_min(S) >= -tau: PSD
 
-    # Start from the LS solution scaled so that (nearly) every constraint holds: by its shortest
-    # edge, but never more than 100x its median edge, so that one near-zero LS edge cannot blow
-    # the start up. Where LS has collapsed (most edges of near-zero length, the seed's failure
-    # mode of (2.2)) it carries no useful shape, and the extra columns get full weight instead.
-    # Collapse shows as the norm sitting on a few nodes: Gaussian locations spread it over about
-    # 0.6 n of them (the inverse participation ratio), a collapsed solution over one or two.
-    locations, _ = solve_ls(problem)
-    y = locations.reshape(n * d, 1)
-    start_norms = objective.parts(objective.differences(y))[1]
-    median = float(np.median(start_norms))
-    share = np.sum(locations**2, axis=1) / np.sum(locations**2)
-    collapsed = 1.0 / float(np.sum(share**2)) < 0.25 * n
-    scale = float(start_norms.mean()) if collapsed else max(float(start_norms.min()), 1e-4 * median)
-    y = y / np.sqrt(scale)
-    extra = max(options.initial_rank - 1, 0 if not collapsed else 1)
-    if extra:
-        noise = rng.standard_normal((n * d, extra)) / np.sqrt(2.0 * extra)
-        y = np.concatenate([y, (1.0 if collapsed else 1e-3) * noise], axis=1)
+    y = _start(problem, objective, options.initial_rank, rng)
     start_cost = float(np.sum(objective.parts(objective.differences(y))[0]))
     rho = options.initial_penalty_scale * max(start_cost, 1e-3) / m
     rho_start = rho
@@ -381,7 +314,7 @@ def solve_sdr_lowrank(problem: LocationProblem, options: LowRankOptions | None =
         # curvature to escape along early.
         probe = feasible and (iteration % options.curvature_check_every == 0 or watch.stalled)
         if converged or probe:
-            check = _check_dual_slack(problem, z, y, rng, options.escape_directions, tau,
+            check = check_dual_slack(problem, z, y, rng, options.escape_directions, tau,
                                       lobpcg_precond)
             min_eig, lower_bound = check.min_eig, check.lower_bound
             if check.psd:
@@ -420,24 +353,5 @@ def solve_sdr_lowrank(problem: LocationProblem, options: LowRankOptions | None =
             rho = min(4.0 * rho, options.max_penalty_growth * rho_start)
         violation_before = violation
 
-    y = y - centroid_basis(n, d) @ (centroid_basis(n, d).T @ y)
-    final_costs, norms, _ = objective.parts(objective.differences(y))
-    bound = float("nan")
-    if norms.min() > 0:
-        bound = gap_bound(problem, float(np.sum(final_costs)), float(norms.min()), z).gap
-    slack_eig = min_eig if np.isfinite(min_eig) else lower_bound
-    return LowRankSolution(
-        factor=y,
-        status=status,
-        iterations=iteration,
-        objective=cost,
-        dual_objective=float(np.sum(z)),
-        primal_infeasibility=float(np.max(np.maximum(1.0 - norms, 0.0))),
-        dual_infeasibility=max(-slack_eig, 0.0) if np.isfinite(slack_eig) else float("nan"),
-        certified=certified,
-        min_dual_slack_eigenvalue=min_eig,
-        dual_slack_lower_bound=lower_bound,
-        optimality_gap_bound=bound,
-        rank=y.shape[1],
-        multipliers=z,
-    )
+    return _solution(problem, objective, y, z, status, iteration, cost, certified, min_eig,
+                     lower_bound)

@@ -18,13 +18,13 @@ This package takes numpy arrays only and never imports pycolmap.
 from __future__ import annotations
 
 import logging
-import time
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from ...core.status import Status
+from ...core.timing import StageTimer
 from ..problem import LocationProblem, LocationResult
 from .executors import PatchSolver, check_executor, solve_patches
 from .options import DistributedOptions
@@ -166,67 +166,73 @@ def estimate_locations_distributed(
     if num_nodes is None:
         num_nodes = int(np.max(np.asarray(edges))) + 1 if np.size(edges) else 0
     problem = LocationProblem(edges=edges, directions=directions, num_nodes=num_nodes)
-    edges, directions, n, dim = problem.edges, problem.directions, problem.num_nodes, problem.dim
+    edges, directions, n = problem.edges, problem.directions, problem.num_nodes
     rng = np.random.default_rng(options.random_seed)
-    timings: dict[str, float] = {}
+    timer = StageTimer(log=False)
+    timer.seconds.update(signs=0.0, stitching=0.0)
+    with timer("partition"):
+        parts = partition_graph(n, edges, options.max_patch_size, rng,
+                                core_fraction=options.core_fraction)
+    logger.info("partition: %d parts of %d nodes", len(parts), n)
+    with timer("rigid_patches"):
+        chosen = rigid_patch_components if options.separate_components else _main_component
+        components = chosen(
+            n, edges, parts, dim=problem.dim, min_patch_size=options.min_patch_size,
+            disconnected=options.disconnected_patch_graph,
+            max_extension_rounds=options.max_extension_rounds,
+        )
+    logger.info("rigid patches: %d patches, %d patch-graph edges, %d component(s)",
+                sum(len(c[0]) for c in components), sum(len(c[1]) for c in components),
+                len(components))
+    with timer("patch_sdrs"):
+        components, results = _solve(edges, directions, n, components, options, rng, client,
+                                     patch_solver)
+    logger.info("patch SDRs ... done in %.2f s", timer.seconds["patch_sdrs"])
+    return _stitch(problem, components, results, options, timer)
 
-    start = time.perf_counter()
-    parts = partition_graph(n, edges, options.max_patch_size, rng, core_fraction=options.core_fraction)
-    timings["partition"] = time.perf_counter() - start
-    logger.info("partition ... done in %.2f s: %d parts of %d nodes", timings["partition"], len(parts), n)
 
-    start = time.perf_counter()
-    chosen = rigid_patch_components if options.separate_components else _main_component
-    components = chosen(
-        n, edges, parts, dim=dim, min_patch_size=options.min_patch_size,
-        disconnected=options.disconnected_patch_graph, max_extension_rounds=options.max_extension_rounds,
-    )
-    timings["rigid_patches"] = time.perf_counter() - start
-    logger.info(
-        "rigid patches ... done in %.2f s: %d patches, %d patch-graph edges, %d component(s)",
-        timings["rigid_patches"], sum(len(c[0]) for c in components),
-        sum(len(c[1]) for c in components), len(components),
-    )
-
-    start = time.perf_counter()
+def _solve(edges: np.ndarray, directions: np.ndarray, num_nodes: int,
+           components: list[tuple[list[np.ndarray], np.ndarray]], options: DistributedOptions,
+           rng: np.random.Generator, client: Any | None, patch_solver: PatchSolver | None,
+           ) -> tuple[list[tuple[list[np.ndarray], np.ndarray]],
+                      dict[tuple[int, ...], LocationResult | None]]:
+    """The patch SDRs, the unfinished ones solved again smaller (:mod:`.splitting`): the
+    components of the patch graph over the final patches, and each patch's result by its
+    nodes."""
     every_patch = [p for patches, _ in components for p in patches]
-    solved = (
-        solve_patches(edges, directions, every_patch, options, client=client, patch_solver=patch_solver)
-        if every_patch else []
-    )
+    solved = (solve_patches(edges, directions, every_patch, options, client=client,
+                            patch_solver=patch_solver) if every_patch else [])
     every_patch, solved, num_split = split_unfinished(
         edges, directions, every_patch, solved, options, rng, client=client,
         patch_solver=patch_solver,
     )
     if num_split:
         # The smaller patches change the patch graph: its components again, as at the start.
-        components = (patch_graph_components(every_patch, n) if options.separate_components
-                      else [patch_graph(every_patch, n)])
-    timings["patch_sdrs"] = time.perf_counter() - start
-    logger.info("patch SDRs ... done in %.2f s", timings["patch_sdrs"])
-    by_nodes = {tuple(p.tolist()): (i, r) for i, (p, r) in enumerate(zip(every_patch, solved))}
-    usable = {key: _usable_patch(i, r) for key, (i, r) in by_nodes.items()}
-    failed = list(usable.values()).count(False)
+        components = (patch_graph_components(every_patch, num_nodes)
+                      if options.separate_components else [patch_graph(every_patch, num_nodes)])
+    return components, {tuple(p.tolist()): r for p, r in zip(every_patch, solved)}
 
-    timings["signs"] = timings["stitching"] = 0.0
+
+def _stitch(problem: LocationProblem, components: list[tuple[list[np.ndarray], np.ndarray]],
+            results: dict[tuple[int, ...], LocationResult | None], options: DistributedOptions,
+            timer: StageTimer) -> DistributedResult:
+    """Signs and stitching (3.3) of every component of the patch graph, its usable patches
+    only, and the result with its status."""
+    edges, directions, n, dim = problem.edges, problem.directions, problem.num_nodes, problem.dim
+    usable = {key: _usable_patch(i, r) for i, (key, r) in enumerate(results.items())}
     locations = np.full((n, dim), np.nan)
     kept_patches, kept_signs, kept_scales, kept_results, located = [], [], [], [], []
     stitch_status = Status.NUMERICAL_ERROR
     for index, (patches, patch_edges) in enumerate(components):
-        keys = [tuple(p.tolist()) for p in patches]
-        results = [by_nodes[key][1] for key in keys]
-        ok = [usable[key] for key in keys]
-        if not all(ok):
+        if not all(usable[tuple(p.tolist())] for p in patches):
             # A failed patch leaves the patch graph; recompute its connected part without it
             # (the largest component: extending patches now would mean solving new SDRs).
-            good = [p for p, keep in zip(patches, ok) if keep]
-            lookup = {tuple(p.tolist()): r for p, r, keep in zip(patches, results, ok) if keep}
-            patches, patch_edges = patch_graph(good, n)
-            results = [lookup[tuple(p.tolist())] for p in patches]
+            patches, patch_edges = patch_graph([p for p in patches if usable[tuple(p.tolist())]], n)
         if not patches:
             continue
-        stitched, component_signs = _stitch_component(patches, patch_edges, results, edges,
-                                                      directions, options, timings)
+        patch_results = [results[tuple(p.tolist())] for p in patches]
+        stitched, component_signs = _stitch_component(patches, patch_edges, patch_results, edges,
+                                                      directions, options, timer)
         if index == 0:
             stitch_status = stitched.status
         if stitched.status is not Status.SOLVED:
@@ -245,8 +251,8 @@ def estimate_locations_distributed(
         kept_patches += patches
         kept_signs.append(component_signs)
         kept_scales.append(stitched.scales * component_signs)
-        kept_results += results
-    logger.info("stitching ... done in %.2f s: %s", timings["stitching"], stitch_status.name)
+        kept_results += patch_results
+    logger.info("stitching ... done in %.2f s: %s", timer.seconds["stitching"], stitch_status.name)
     if stitch_status is not Status.SOLVED:
         locations[:] = np.nan
         located = []
@@ -254,50 +260,47 @@ def estimate_locations_distributed(
         logger.warning("distributed SDR: the patch graph stays in %d components (%s nodes), each "
                        "located in a frame of its own", len(located),
                        ", ".join(str(c.size) for c in located))
-
     dropped = np.flatnonzero(np.isnan(locations[:, 0]))
-    if stitch_status is not Status.SOLVED:
-        status = Status.NUMERICAL_ERROR
-        logger.warning("stitching program (3.3) ended with status %s", stitch_status.name)
-    elif dropped.size or failed or len(located) > 1:
-        status = Status.PARTIAL
-        if dropped.size:
-            logger.warning("distributed SDR: %d of %d nodes outside every usable patch", dropped.size, n)
-    elif any(r.status is not Status.SOLVED for r in kept_results):
-        status = Status.MAX_ITERATIONS
-    else:
-        status = Status.SOLVED
+    failed = list(usable.values()).count(False)
+    status = _status(stitch_status, dropped, n, failed, len(located), kept_results)
     signs = np.concatenate(kept_signs) if kept_signs else np.zeros(0)
     scales = (np.concatenate(kept_scales) if kept_scales and stitch_status is Status.SOLVED
               else np.full(len(kept_patches), np.nan))
     return DistributedResult(
-        locations=locations,
-        dropped=dropped,
-        patches=kept_patches,
-        patch_signs=signs,
-        patch_scales=scales,
-        patch_results=kept_results,
-        status=status,
-        stitch_status=stitch_status,
-        timings=timings,
-        num_failed_patches=failed,
+        locations=locations, dropped=dropped, patches=kept_patches, patch_signs=signs,
+        patch_scales=scales, patch_results=kept_results, status=status,
+        stitch_status=stitch_status, timings=dict(timer.seconds), num_failed_patches=failed,
         components=tuple(located),
     )
+
+
+def _status(stitch_status: Status, dropped: np.ndarray, num_nodes: int, failed: int,
+            num_components: int, results: list[LocationResult]) -> Status:
+    """The distributed result's status (``DistributedResult.status`` says what each means)."""
+    if stitch_status is not Status.SOLVED:
+        logger.warning("stitching program (3.3) ended with status %s", stitch_status.name)
+        return Status.NUMERICAL_ERROR
+    if dropped.size or failed or num_components > 1:
+        if dropped.size:
+            logger.warning("distributed SDR: %d of %d nodes outside every usable patch",
+                           dropped.size, num_nodes)
+        return Status.PARTIAL
+    if any(r.status is not Status.SOLVED for r in results):
+        return Status.MAX_ITERATIONS
+    return Status.SOLVED
 
 
 def _stitch_component(patches: list[np.ndarray], patch_edges: np.ndarray,
                       results: list[LocationResult], edges: np.ndarray, directions: np.ndarray,
                       options: DistributedOptions,
-                      timings: dict[str, float]) -> tuple[StitchResult, np.ndarray]:
+                      timer: StageTimer) -> tuple[StitchResult, np.ndarray]:
     """Signs (``options.patch_signs``) and the stitching (3.3) of one connected patch graph:
     the stitching's result and the signs z^i of the patches."""
-    start = time.perf_counter()
-    coords = [_unit_rms(r.locations) for r in results]
-    signs = _patch_signs(patches, patch_edges, coords, edges, directions, options.patch_signs)
-    timings["signs"] += time.perf_counter() - start
-    start = time.perf_counter()
-    stitched = stitch_patches(patches, coords, signs, tolerance=options.stitch_tolerance)
-    timings["stitching"] += time.perf_counter() - start
+    with timer("signs"):
+        coords = [_unit_rms(r.locations) for r in results]
+        signs = _patch_signs(patches, patch_edges, coords, edges, directions, options.patch_signs)
+    with timer("stitching"):
+        stitched = stitch_patches(patches, coords, signs, tolerance=options.stitch_tolerance)
     return stitched, signs
 
 
