@@ -132,6 +132,133 @@ def _observation_share(subset: pycolmap.Reconstruction,
     return subset.compute_num_observations() / max(reconstruction.compute_num_observations(), 1)
 
 
+def _first_tracks(mapper: pycolmap.IncrementalMapper, cache: pycolmap.DatabaseCache,
+                  reconstruction: pycolmap.Reconstruction, options: RefineSettings,
+                  reposition: pycolmap.PoseGraph | None, reposition_from_model: bool,
+                  adjust: GlobalAdjustment, first: pycolmap.IncrementalTriangulatorOptions,
+                  timer: Timer) -> pycolmap.IncrementalMapper:
+    """The tracks before the full rounds (:func:`triangulate_and_refine`): triangulated from
+    the located poses with the loose thresholds ``first``, or the centres solved again from the
+    points (``reposition``); then the capped rounds on each image's longest tracks, and every
+    track triangulated again from the poses they gave. The mapper the rounds go on with."""
+    mapper_options = adjust.mapper_options
+    triangulator = options.triangulator_options()
+    subset = None  # the points fixing the poses before the full rounds
+    share = 1.0  # of all the observations that subset holds
+    if reposition is not None and not reposition_from_model:
+        # A random start ignores the poses: the tracks come from the correspondence graph,
+        # and every track is triangulated once, from the solved poses.
+        with timer("positioning"):
+            subset, share = tracks_subset(reconstruction, cache,
+                                          options.positioning_tracks_per_image)
+            subset = position_with_points(reconstruction, subset, reposition,
+                                          from_model=False, random_seed=options.random_seed)
+    if subset is None:
+        with timer("triangulation"):
+            _triangulate_all(mapper, reconstruction, first)
+        if reposition is not None and reposition_from_model:
+            with timer("positioning"):
+                subset = positioning_subset(reconstruction, options.positioning_tracks_per_image)
+                share = _observation_share(subset, reconstruction)
+                subset = position_with_points(reconstruction, subset, reposition,
+                                              from_model=True, random_seed=options.random_seed)
+    # The tracks to triangulate (again), from the new poses, before the full rounds: the loose
+    # thresholds while the poses are not yet adjusted.
+    again = first if subset is not None else None
+    if options.ba_tracks_per_image and options.ba_refinements:
+        if subset is None or options.ba_tracks_per_image != options.positioning_tracks_per_image:
+            if subset is not None and not reconstruction.num_points3D():
+                # The points are the positioning's: triangulate them from its poses first.
+                with timer("triangulation"):
+                    _triangulate_all(mapper, reconstruction, first)
+            subset = positioning_subset(reconstruction, options.ba_tracks_per_image)
+            share = _observation_share(subset, reconstruction)
+        if share > options.ba_tracks_max_share:
+            # Rounds on most of the observations cost what full ones do (measured on dino:
+            # two thirds, 25 s more, the same model).
+            logger.info("capped rounds skipped: the longest tracks hold %.0f %% of the "
+                        "observations", 100 * share)
+        else:
+            with timer("bundle_adjustment"):
+                if capped_adjustment(reconstruction, subset, cache,
+                                     rounds=options.ba_refinements,
+                                     max_change=options.ba_max_refinement_change,
+                                     mapper_options=mapper_options, adjust=adjust):
+                    again = triangulator
+    if again is not None:
+        # The cameras moved (the points solved with them were a subset): the tracks are
+        # triangulated again from the new poses, by a fresh mapper on the cleared model.
+        mapper.end_reconstruction(False)
+        for point_id in list(reconstruction.point3D_ids()):
+            reconstruction.delete_point3D(point_id)
+        mapper = pycolmap.IncrementalMapper(cache)
+        mapper.begin_reconstruction(reconstruction)
+        with timer("triangulation"):
+            _triangulate_all(mapper, reconstruction, again)
+    return mapper
+
+
+def _adjustment_rounds(mapper: pycolmap.IncrementalMapper,
+                       reconstruction: pycolmap.Reconstruction, options: RefineSettings,
+                       adjust: GlobalAdjustment, candidates: set[int],
+                       timer: Timer) -> tuple[GlobalAdjustment, bool]:
+    """The full rounds of :func:`triangulate_and_refine`: bundle adjustment, tracks,
+    filtering, weak frames out and resection of ``candidates`` (updated in place), until a
+    round changes too little or the rounds run out. The adjustment the last round used (the
+    iterative one on a dense model), and whether the model as it stands is adjusted."""
+    mapper_options, ba_options = adjust.mapper_options, adjust.ba_options
+    triangulator = options.triangulator_options()
+    # Rounds that register images but would exceed ba_refinements: at most this many.
+    extra_rounds = options.max_resection_rounds
+    adjusted = False  # the model as it stands has been bundle-adjusted
+    round_index = 0
+    bar = _progress(total=options.ba_refinements, desc="bundle adjustment")
+    while round_index < options.ba_refinements + extra_rounds:
+        with timer("bundle_adjustment"):
+            before = reconstruction.compute_num_observations()
+            with signals_kept():
+                converged = adjust(mapper, reconstruction)
+            round_index += 1
+            bar.update()
+            if not converged:
+                logger.warning("bundle adjustment round %d did not converge", round_index)
+            changed = mapper.complete_and_merge_tracks(triangulator)
+            changed += mapper.retriangulate(triangulator)
+            changed += mapper.filter_points(mapper_options)
+        if options.min_image_observations or options.min_image_observed_fraction:
+            weak = deregister_weak_frames(mapper, options.min_image_observations,
+                                          options.min_image_observed_fraction)
+            candidates.update(weak)
+            changed += len(weak)
+        added = 0
+        if candidates - set(reconstruction.reg_image_ids()):
+            with timer("resection"):
+                added = register_by_resection(mapper, candidates, mapper_options, ba_options,
+                                              triangulator)
+        logger.info(
+            "bundle adjustment round %d: %d points, %d observations (%d changed), "
+            "mean error %.3f px%s", round_index, reconstruction.num_points3D(),
+            reconstruction.compute_num_observations(), changed,
+            reconstruction.compute_mean_reprojection_error(),
+            f"; {added} image(s) registered by resection" if added else "",
+        )
+        if round_index == 1 and dense_covisibility(reconstruction, options):
+            # The later rounds start near the minimum: a few steps each, where conjugate
+            # gradients on the reduced camera system cost a fraction of a sparse
+            # Cholesky of a nearly dense one (dino, 363 images, 58 % of the pairs
+            # covisible by the sample after round 1: 8.5 s of bundle adjustment against
+            # 13.0 s, 1.530 mm against 1.532). The first round, from the positioning,
+            # takes more steps than CG pays for (dino: 6.1 s against 4.2 s); on a street's
+            # banded system, or a few dozen images, the direct solvers win.
+            adjust = replace(adjust, ba_options=iterative_schur(ba_options))
+        settled = bool(before) and changed / before < options.ba_max_refinement_change
+        adjusted = settled and not added
+        if adjusted or (round_index >= options.ba_refinements and not added):
+            break
+    bar.close()
+    return adjust, adjusted
+
+
 def triangulate_and_refine(
     cache: pycolmap.DatabaseCache,
     reconstruction: pycolmap.Reconstruction,
@@ -200,107 +327,11 @@ def triangulate_and_refine(
     first = options.triangulator_options(
         create_max_angle_error=loose, continue_max_angle_error=loose
     )
-    subset = None  # the points fixing the poses before the full rounds
-    share = 1.0  # of all the observations that subset holds
-    if reposition is not None and not reposition_from_model:
-        # A random start ignores the poses: the tracks come from the correspondence graph,
-        # and every track is triangulated once, from the solved poses.
-        with timer("positioning"):
-            subset, share = tracks_subset(reconstruction, cache,
-                                          options.positioning_tracks_per_image)
-            subset = position_with_points(reconstruction, subset, reposition,
-                                          from_model=False, random_seed=options.random_seed)
-    if subset is None:
-        with timer("triangulation"):
-            _triangulate_all(mapper, reconstruction, first)
-        if reposition is not None and reposition_from_model:
-            with timer("positioning"):
-                subset = positioning_subset(reconstruction, options.positioning_tracks_per_image)
-                share = _observation_share(subset, reconstruction)
-                subset = position_with_points(reconstruction, subset, reposition,
-                                              from_model=True, random_seed=options.random_seed)
-    # The tracks to triangulate (again), from the new poses, before the full rounds: the loose
-    # thresholds while the poses are not yet adjusted.
-    again = first if subset is not None else None
-    if options.ba_tracks_per_image and options.ba_refinements:
-        if subset is None or options.ba_tracks_per_image != options.positioning_tracks_per_image:
-            if subset is not None and not reconstruction.num_points3D():
-                # The points are the positioning's: triangulate them from its poses first.
-                with timer("triangulation"):
-                    _triangulate_all(mapper, reconstruction, first)
-            subset = positioning_subset(reconstruction, options.ba_tracks_per_image)
-            share = _observation_share(subset, reconstruction)
-        if share > options.ba_tracks_max_share:
-            # Rounds on most of the observations cost what full ones do (measured on dino:
-            # two thirds, 25 s more, the same model).
-            logger.info("capped rounds skipped: the longest tracks hold %.0f %% of the "
-                        "observations", 100 * share)
-        else:
-            with timer("bundle_adjustment"):
-                if capped_adjustment(reconstruction, subset, cache,
-                                     rounds=options.ba_refinements,
-                                     max_change=options.ba_max_refinement_change,
-                                     mapper_options=mapper_options, adjust=adjust):
-                    again = triangulator
-    if again is not None:
-        # The cameras moved (the points solved with them were a subset): the tracks are
-        # triangulated again from the new poses, by a fresh mapper on the cleared model.
-        mapper.end_reconstruction(False)
-        for point_id in list(reconstruction.point3D_ids()):
-            reconstruction.delete_point3D(point_id)
-        mapper = pycolmap.IncrementalMapper(cache)
-        mapper.begin_reconstruction(reconstruction)
-        with timer("triangulation"):
-            _triangulate_all(mapper, reconstruction, again)
+    mapper = _first_tracks(mapper, cache, reconstruction, options, reposition,
+                           reposition_from_model, adjust, first, timer)
     candidates = set(map(int, candidates))
-    # Rounds that register images but would exceed ba_refinements: at most this many.
-    extra_rounds = options.max_resection_rounds
-    adjusted = False  # the model as it stands has been bundle-adjusted
-    round_index = 0
-    bar = _progress(total=options.ba_refinements, desc="bundle adjustment")
-    while round_index < options.ba_refinements + extra_rounds:
-        with timer("bundle_adjustment"):
-            before = reconstruction.compute_num_observations()
-            with signals_kept():
-                converged = adjust(mapper, reconstruction)
-            round_index += 1
-            bar.update()
-            if not converged:
-                logger.warning("bundle adjustment round %d did not converge", round_index)
-            changed = mapper.complete_and_merge_tracks(triangulator)
-            changed += mapper.retriangulate(triangulator)
-            changed += mapper.filter_points(mapper_options)
-        if options.min_image_observations or options.min_image_observed_fraction:
-            weak = deregister_weak_frames(mapper, options.min_image_observations,
-                                          options.min_image_observed_fraction)
-            candidates.update(weak)
-            changed += len(weak)
-        added = 0
-        if candidates - set(reconstruction.reg_image_ids()):
-            with timer("resection"):
-                added = register_by_resection(mapper, candidates, mapper_options, ba_options,
-                                              triangulator)
-        logger.info(
-            "bundle adjustment round %d: %d points, %d observations (%d changed), "
-            "mean error %.3f px%s", round_index, reconstruction.num_points3D(),
-            reconstruction.compute_num_observations(), changed,
-            reconstruction.compute_mean_reprojection_error(),
-            f"; {added} image(s) registered by resection" if added else "",
-        )
-        if round_index == 1 and dense_covisibility(reconstruction, options):
-            # The later rounds start near the minimum: a few steps each, where conjugate
-            # gradients on the reduced camera system cost a fraction of a sparse
-            # Cholesky of a nearly dense one (dino, 363 images, 58 % of the pairs
-            # covisible by the sample after round 1: 8.5 s of bundle adjustment against
-            # 13.0 s, 1.530 mm against 1.532). The first round, from the positioning,
-            # takes more steps than CG pays for (dino: 6.1 s against 4.2 s); on a street's
-            # banded system, or a few dozen images, the direct solvers win.
-            adjust = replace(adjust, ba_options=iterative_schur(ba_options))
-        settled = bool(before) and changed / before < options.ba_max_refinement_change
-        adjusted = settled and not added
-        if adjusted or (round_index >= options.ba_refinements and not added):
-            break
-    bar.close()
+    adjust, adjusted = _adjustment_rounds(mapper, reconstruction, options, adjust, candidates,
+                                          timer)
     if options.ba_refinements and not adjusted:
         # The last round's filtering, new tracks or images moved the minimum: polish, so that
         # the reported errors are of a bundle-adjusted model.
