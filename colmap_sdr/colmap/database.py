@@ -20,7 +20,7 @@ import sqlite3
 import shutil
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -200,62 +200,75 @@ def _read(database: pycolmap.Database, options: ViewGraphOptions) -> ViewGraph:
     records = []
     skipped = {"config": 0, "inliers": 0, "no_pose": 0}
     for pair_id, geometry in zip(pair_ids, geometries):
-        config = geometry.config
-        if config in REJECTED_CONFIGS or (
-            not options.include_planar_and_panoramic and config not in EPIPOLAR_CONFIGS
-        ):
-            skipped["config"] += 1
-            continue
-        matches = np.asarray(geometry.inlier_matches, dtype=np.int64).reshape(-1, 2)
-        if matches.shape[0] < options.min_num_inliers:
-            skipped["inliers"] += 1
-            continue
-        id1, id2 = pycolmap.pair_id_to_image_pair(pair_id)
-        if id1 not in node_of or id2 not in node_of:
-            skipped["config"] += 1
-            continue
-        i, j = node_of[id1], node_of[id2]
-        pose = geometry.cam2_from_cam1 if options.use_stored_relative_pose else None
-        if i > j:
-            # Keep edges as (i < j) with image i as camera 1.
-            i, j = j, i
-            matches = matches[:, ::-1]
-            if pose is not None:
-                pose = pose.inverse()
-            swapped = True
+        record = _pair_record(pair_id, geometry, node_of, images, points_of, calibrations, options)
+        if isinstance(record, str):
+            skipped[record] += 1
         else:
-            swapped = False
-        for node, column in ((i, 0), (j, 1)):
-            _check_match_indices(matches[:, column], points_of(node).shape[0], images[node].name,
-                                 (images[i].name, images[j].name))
-        p1 = points_of(i)[matches[:, 0]]
-        p2 = points_of(j)[matches[:, 1]]
-        finite = np.all(np.isfinite(p1), axis=1) & np.all(np.isfinite(p2), axis=1)
-        p1, p2 = p1[finite], p2[finite]
-        if p1.shape[0] < options.min_num_inliers:
-            skipped["inliers"] += 1
-            continue
-        if pose is not None:
-            rotation = np.asarray(pose.rotation.matrix(), dtype=np.float64)
-            translation = np.asarray(pose.translation, dtype=np.float64)
-        else:
-            recovered = recover_pose(geometry, calibrations, i, j, swapped, p1, p2)
-            if recovered is None:
-                skipped["no_pose"] += 1
-                continue
-            rotation, translation = recovered
-        norm = np.linalg.norm(translation)
-        if not np.isfinite(norm) or norm == 0.0:
-            # Pure rotation: the line stage flags the edge, the rotation is still valid.
-            translation = np.zeros(3)
-        else:
-            translation = translation / norm
-        records.append((i, j, rotation, translation, p1, p2))
+            records.append(record)
     if any(skipped.values()):
         logger.info(
             "read_view_graph: dropped %d pairs by configuration, %d with too few inliers, "
             "%d without a recoverable pose", skipped["config"], skipped["inliers"], skipped["no_pose"],
         )
+    return _view_graph(images, calibrations, records)
+
+
+def _pair_record(pair_id: int, geometry: pycolmap.TwoViewGeometry, node_of: dict[int, int],
+                 images: list[pycolmap.Image], points_of: Callable[[int], np.ndarray],
+                 calibrations: np.ndarray, options: ViewGraphOptions) -> tuple | str:
+    """One verified pair as an edge ``(i, j, rotation, translation, points1, points2)``,
+    ``i < j``, or the reason it is dropped: "config", "inliers" or "no_pose"."""
+    config = geometry.config
+    if config in REJECTED_CONFIGS or (
+        not options.include_planar_and_panoramic and config not in EPIPOLAR_CONFIGS
+    ):
+        return "config"
+    matches = np.asarray(geometry.inlier_matches, dtype=np.int64).reshape(-1, 2)
+    if matches.shape[0] < options.min_num_inliers:
+        return "inliers"
+    id1, id2 = pycolmap.pair_id_to_image_pair(pair_id)
+    if id1 not in node_of or id2 not in node_of:
+        return "config"
+    i, j = node_of[id1], node_of[id2]
+    pose = geometry.cam2_from_cam1 if options.use_stored_relative_pose else None
+    if i > j:
+        # Keep edges as (i < j) with image i as camera 1.
+        i, j = j, i
+        matches = matches[:, ::-1]
+        if pose is not None:
+            pose = pose.inverse()
+        swapped = True
+    else:
+        swapped = False
+    for node, column in ((i, 0), (j, 1)):
+        _check_match_indices(matches[:, column], points_of(node).shape[0], images[node].name,
+                             (images[i].name, images[j].name))
+    p1 = points_of(i)[matches[:, 0]]
+    p2 = points_of(j)[matches[:, 1]]
+    finite = np.all(np.isfinite(p1), axis=1) & np.all(np.isfinite(p2), axis=1)
+    p1, p2 = p1[finite], p2[finite]
+    if p1.shape[0] < options.min_num_inliers:
+        return "inliers"
+    if pose is not None:
+        rotation = np.asarray(pose.rotation.matrix(), dtype=np.float64)
+        translation = np.asarray(pose.translation, dtype=np.float64)
+    else:
+        recovered = recover_pose(geometry, calibrations, i, j, swapped, p1, p2)
+        if recovered is None:
+            return "no_pose"
+        rotation, translation = recovered
+    norm = np.linalg.norm(translation)
+    if not np.isfinite(norm) or norm == 0.0:
+        # Pure rotation: the line stage flags the edge, the rotation is still valid.
+        translation = np.zeros(3)
+    else:
+        translation = translation / norm
+    return i, j, rotation, translation, p1, p2
+
+
+def _view_graph(images: list[pycolmap.Image], calibrations: np.ndarray,
+                records: list[tuple]) -> ViewGraph:
+    """The view graph of the pairs' records (:func:`_pair_record`), edges in node order."""
     records.sort(key=lambda r: (r[0], r[1]))
     counts = np.array([r[4].shape[0] for r in records], dtype=np.int64)
     offsets = np.zeros(len(records) + 1, dtype=np.int64)
@@ -274,7 +287,6 @@ def _read(database: pycolmap.Database, options: ViewGraphOptions) -> ViewGraph:
         points1=np.concatenate([r[4] for r in records]) if m else np.zeros((0, 2)),
         points2=np.concatenate([r[5] for r in records]) if m else np.zeros((0, 2)),
     )
-
 
 
 _REQUIRED_TABLES = ("cameras", "images", "keypoints", "matches", "two_view_geometries")
