@@ -248,6 +248,60 @@ def _initial_factor(problem: LocationProblem, ops: _EdgeOperators, warm_start: b
     return w / np.sqrt(median) if median > 0 else w
 
 
+def _residuals(ops: _EdgeOperators, projections: np.ndarray, lap_norm: float, w_hat: np.ndarray,
+               nu_hat: np.ndarray, b_t_hat: np.ndarray, w: np.ndarray, signs: np.ndarray,
+               nu: np.ndarray, z: np.ndarray, mu: float) -> tuple[float, float, float, float, float]:
+    """Relative primal and dual infeasibility, primal and dual objective and relative gap of
+    one ADM iteration: the residuals of the standard form (C.2)/(C.5) at the PSD iterate
+    X_hat, primal A(X) = b, dual A*(y) + S - W = (X_hat - X^k) / mu."""
+    m, n, d = ops.m, ops.n, ops.d
+    pinf = float(np.linalg.norm(b_t_hat - nu_hat - 1.0) / (1.0 + np.sqrt(m)))
+    change = _signed_distance_sq(w_hat, np.ones(w_hat.shape[1]), w, signs)
+    change += float(np.sum((nu_hat - nu) ** 2))
+    dinf = float(np.sqrt(change) / mu / (1.0 + lap_norm))
+    w3 = w_hat.reshape(n, d, -1)
+    diff = w3[ops.i] - w3[ops.j]
+    pobj = float(np.einsum("mar,mab,mbr->", diff, projections, diff))
+    dobj = float(np.sum(z))
+    gap = abs(pobj - dobj) / (1.0 + abs(pobj) + abs(dobj))
+    return pinf, dinf, pobj, dobj, gap
+
+
+class _PenaltyBalance:
+    """The adaptive penalty of the ADM (``AdmmOptions.adapt_penalty``): every
+    ``penalty_update_every`` iterations, mu moves by ``penalty_factor`` towards balancing the
+    primal-side and the dual-side errors, their medians over those iterations."""
+
+    def __init__(self, options: AdmmOptions, num_edges: int, lap_norm: float) -> None:
+        self.options, self.num_edges, self.lap_norm = options, num_edges, lap_norm
+        self.primal: list[float] = []
+        self.dual: list[float] = []
+
+    def update(self, iteration: int, mu: float, pinf: float, dinf: float, pobj: float,
+               dobj: float, w_hat: np.ndarray, nu_hat: np.ndarray, z: np.ndarray) -> float:
+        """The penalty for the next iteration."""
+        # The gap splits as Tr(L T) - sum(z) = -<X_hat, A*(y) + S - W> + z^T (A(X_hat) - b)
+        # (X_hat S = 0): primal infeasibility enters it weighted by ||z||, dual
+        # infeasibility by ||X_hat||. Balance the primal-side error max(pinf, its gap term)
+        # against the dual-side one; a ratio of pinf to dinf alone ignores these weights.
+        options = self.options
+        scale = 1.0 + abs(pobj) + abs(dobj)
+        x_norm = np.sqrt(float(np.sum((w_hat.T @ w_hat) ** 2)) + float(np.sum(nu_hat**2)))
+        self.primal.append(max(pinf, pinf * (1.0 + np.sqrt(self.num_edges))
+                               * float(np.linalg.norm(z)) / scale))
+        self.dual.append(max(dinf, dinf * (1.0 + self.lap_norm) * x_norm / scale))
+        if iteration % options.penalty_update_every == 0:
+            ratio = np.median(self.primal) / max(np.median(self.dual), 1e-300)
+            # mu weighs dual feasibility in (C.6): raise it when the dual side lags.
+            if ratio > options.penalty_balance_ratio:
+                mu /= options.penalty_factor
+            elif ratio < 1.0 / options.penalty_balance_ratio:
+                mu *= options.penalty_factor
+            self.primal.clear()
+            self.dual.clear()
+        return mu
+
+
 def solve_sdr_admm(
     problem: LocationProblem,
     options: AdmmOptions | None = None,
@@ -305,8 +359,7 @@ def solve_sdr_admm(
     w_hat = w
     pinf = dinf = gap = np.inf
     pobj = dobj = np.nan
-    pinf_history: list[float] = []
-    dinf_history: list[float] = []
+    balance = _PenaltyBalance(options, m, lap_norm)
     iteration = 0
     for iteration in range(1, options.max_iterations + 1):
         # (C.18a)
@@ -329,17 +382,8 @@ def solve_sdr_admm(
         # B~(R^{k+1}) - B~(L) with R^{k+1} = F^{k+1} + T_hat^{k+1}/mu (C.18b), without forming R.
         b_r_minus_b_l = -ops.bbstar(z) + (b_t_hat - b_t) / mu
 
-        # Residuals of the standard form (C.2)/(C.5) at the PSD iterate X_hat: primal
-        # A(X) = b; dual A*(y) + S - W = (X_hat - X^k) / mu.
-        pinf = float(np.linalg.norm(b_t_hat - nu_hat - 1.0) / (1.0 + np.sqrt(m)))
-        change = _signed_distance_sq(w_hat, np.ones(w_hat.shape[1]), w, signs)
-        change += float(np.sum((nu_hat - nu) ** 2))
-        dinf = float(np.sqrt(change) / mu / (1.0 + lap_norm))
-        w3 = w_hat.reshape(n, d, -1)
-        diff = w3[ops.i] - w3[ops.j]
-        pobj = float(np.einsum("mar,mab,mbr->", diff, projections, diff))
-        dobj = float(np.sum(z))
-        gap = abs(pobj - dobj) / (1.0 + abs(pobj) + abs(dobj))
+        pinf, dinf, pobj, dobj, gap = _residuals(ops, projections, lap_norm, w_hat, nu_hat,
+                                                 b_t_hat, w, signs, nu, z, mu)
         # The step of Wen et al.: X^{k+1} = (1 - rho) X^k + rho X_hat^{k+1}.
         if rho == 1.0:
             w, signs, b_t, nu = w_hat, np.ones(w_hat.shape[1]), b_t_hat, nu_hat
@@ -362,25 +406,7 @@ def solve_sdr_admm(
             status = Status.SOLVED
             break
         if options.adapt_penalty:
-            # The gap splits as Tr(L T) - sum(z) = -<X_hat, A*(y) + S - W> + z^T (A(X_hat) - b)
-            # (X_hat S = 0): primal infeasibility enters it weighted by ||z||, dual
-            # infeasibility by ||X_hat||. Balance the primal-side error max(pinf, its gap term)
-            # against the dual-side one; a ratio of pinf to dinf alone ignores these weights.
-            scale = 1.0 + abs(pobj) + abs(dobj)
-            x_norm = np.sqrt(float(np.sum((w_hat.T @ w_hat) ** 2)) + float(np.sum(nu_hat**2)))
-            primal_side = max(pinf, pinf * (1.0 + np.sqrt(m)) * float(np.linalg.norm(z)) / scale)
-            dual_side = max(dinf, dinf * (1.0 + lap_norm) * x_norm / scale)
-            pinf_history.append(primal_side)
-            dinf_history.append(dual_side)
-            if iteration % options.penalty_update_every == 0:
-                ratio = np.median(pinf_history) / max(np.median(dinf_history), 1e-300)
-                # mu weighs dual feasibility in (C.6): raise it when the dual side lags.
-                if ratio > options.penalty_balance_ratio:
-                    mu /= options.penalty_factor
-                elif ratio < 1.0 / options.penalty_balance_ratio:
-                    mu *= options.penalty_factor
-                pinf_history.clear()
-                dinf_history.clear()
+            mu = balance.update(iteration, mu, pinf, dinf, pobj, dobj, w_hat, nu_hat, z)
     return SdrSolution(
         factor=w_hat,
         status=status,
