@@ -292,6 +292,13 @@ def _os_error_text(exc: OSError) -> str:
     return f"{exc.filename}: {what.lower()}" if exc.filename else str(exc)
 
 
+# What an interrupted run leaves: the output folder holds only the run's own files, which the
+# same command takes up again without --overwrite (reconstruct from the features and matches
+# its database already holds; mapper from the start, its database untouched).
+_RESUME = ("run the same command again to go on (reconstruct resumes from the features and "
+           "matches already in its database)")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -313,12 +320,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"colmap-sdr: error: {_os_error_text(exc)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("colmap-sdr: interrupted (Ctrl-C); rerun with --overwrite to resume from the "
-              "features and matches already in the database", file=sys.stderr)
+        print(f"colmap-sdr: interrupted (Ctrl-C); {_RESUME}", file=sys.stderr)
         return 130
     except _Terminated:
-        print("colmap-sdr: terminated (SIGTERM); rerun with --overwrite to resume from the "
-              "features and matches already in the database", file=sys.stderr)
+        print(f"colmap-sdr: terminated (SIGTERM); {_RESUME}", file=sys.stderr)
         return 143
     except Exception as exc:  # noqa: BLE001 - the last line of defence: one sentence and a log
         print(f"colmap-sdr: error: unexpected {type(exc).__name__}: {exc}; the traceback is in "

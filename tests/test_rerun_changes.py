@@ -217,3 +217,9 @@ def test_an_interrupted_extraction_leaves_a_consistent_database(tmp_path):
     connection.close()
     assert extracted < 11  # it was stopped, not run to the end
     assert record_path(output / "database.db").is_file()
+    # The sentence says what is true: the same command, without --overwrite, goes on.
+    assert "run the same command again" in lines[-1] and "--overwrite" not in lines[-1], err
+    again = subprocess.run([*COMMAND, "reconstruct", images, "--output_path", output],
+                           capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0, again.stderr
+    assert pycolmap.Reconstruction(output / "sparse" / "0").num_reg_images() == 11
