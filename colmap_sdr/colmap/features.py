@@ -20,7 +20,8 @@ from pathlib import Path
 
 import pycolmap
 
-from ..core.options import Options, check_bool, check_choice, check_number, check_positive
+from ..core.options import (Options, check_bool, check_choice, check_number, check_positive,
+                            check_random_seed)
 from ..errors import ReconstructionError
 from .child import run_in_child
 from .numbering import number_in_name_order
@@ -336,12 +337,6 @@ def _num_verified_pairs(database: pycolmap.Database) -> int:
     failed = (pycolmap.TwoViewGeometryConfiguration.UNDEFINED,
               pycolmap.TwoViewGeometryConfiguration.DEGENERATE)
     return sum(1 for g in geometries if g.config not in failed and len(g.inlier_matches) > 0)
-
-
-def check_random_seed(random_seed: int) -> None:
-    """Raise ValueError unless ``random_seed`` is -1 (unseeded) or a seed in [0, 2**31)."""
-    check_number({"random_seed": random_seed}, "random_seed", low=-1, high=2**31 - 1,
-                 integer=True)
 
 
 def database_image_names(database_path: Path, *, extracted_only: bool = True) -> dict[str, int]:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
@@ -51,3 +53,21 @@ def inverse_operator(matrix: sp.spmatrix, *,
             return sla.cho_solve(cholesky, rhs, check_finite=False)
 
     return spla.LinearOperator((size, size), matvec=solve, matmat=solve)
+
+
+# Dense eigensolvers are exact and fast up to this many rows (spectral bisection, EVM).
+DENSE_EIG_MAX = 400
+
+
+def leading_eigenvectors(
+    matrix: sp.spmatrix, k: int, start: Callable[[int], np.ndarray]
+) -> np.ndarray:
+    """Eigenvectors of the ``k`` largest eigenvalues of a symmetric matrix, ascending order.
+
+    Dense up to :data:`DENSE_EIG_MAX` rows; beyond, Lanczos started from ``start(size)``, which
+    is only called then (a random draw there leaves the generator alone for small inputs).
+    """
+    size = matrix.shape[0]
+    if size <= DENSE_EIG_MAX:
+        return np.linalg.eigh(matrix.toarray())[1][:, -k:]
+    return spla.eigsh(matrix.tocsr(), k=k, which="LA", v0=start(size))[1]

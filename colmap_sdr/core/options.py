@@ -94,6 +94,13 @@ def coerce_options(value: Any, cls: type[T], name: str = "options") -> T:
     raise TypeError(f"{name}={value!r} but expected {cls.__name__}, a dict of its fields, or None")
 
 
+def check_random_seed(random_seed: int) -> None:
+    """Raise ValueError unless ``random_seed`` is -1 (unseeded, COLMAP's default) or a seed in
+    [0, 2**31)."""
+    check_number({"random_seed": random_seed}, "random_seed", low=-1, high=2**31 - 1,
+                 integer=True)
+
+
 def check_path(value: Any, name: str) -> None:
     """Raise TypeError unless ``value`` is a path (str or os.PathLike)."""
     if not isinstance(value, (str, os.PathLike)):

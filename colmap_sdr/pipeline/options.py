@@ -10,9 +10,9 @@ from dataclasses import dataclass, field, fields
 from typing import ClassVar
 
 from ..colmap.database import ViewGraphOptions
-from ..colmap.features import ExtractionOptions, MatchingOptions, check_random_seed
+from ..colmap.features import ExtractionOptions, MatchingOptions
 from ..colmap.settings import RefinementOptions, RefineSettings
-from ..core.options import Options, check_bool, check_choice, check_number
+from ..core.options import Options, check_bool, check_choice, check_number, check_random_seed
 from ..locations import LocationOptions
 from ..locations.distributed import DistributedOptions
 from ..locations.priors import PriorLocationOptions

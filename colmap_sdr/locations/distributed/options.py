@@ -1,5 +1,5 @@
-"""Options of the distributed SDR (:func:`.estimate.estimate_locations_distributed`), in a
-module of their own: the executors and the patch splitting read them too."""
+"""Options of the distributed SDR (:func:`.estimate.estimate_locations_distributed`) and the
+least overlap of two patches, in a module of their own: every stage of the package reads them."""
 
 from __future__ import annotations
 
@@ -8,7 +8,10 @@ from typing import Literal
 
 from ...core.options import Options, check_bool, check_choice, check_number, check_positive
 from ..problem import LocationOptions
-from ._shared import MIN_OVERLAP
+
+# A patch needs at least two nodes shared with a neighbour (Proposition 3.1) and enough nodes of
+# its own for a meaningful SDR; a single edge is rigid but carries no scale information.
+MIN_OVERLAP = 2
 
 
 @dataclass(kw_only=True)

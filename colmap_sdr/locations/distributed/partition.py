@@ -18,7 +18,8 @@ import scipy.sparse as sp
 from scipy.cluster.vq import kmeans2
 
 from ...core.graph import adjacency, validate_edges
-from ._shared import MIN_OVERLAP, leading_eigenvectors
+from ...core.linalg import leading_eigenvectors
+from .options import MIN_OVERLAP
 
 
 def _bisect(nodes: np.ndarray, adj: sp.csr_matrix, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:

@@ -16,7 +16,7 @@ import scipy.sparse as sp
 
 from ...core.graph import adjacency, connected_components, induced_edge_mask, validate_edges
 from ...motion.rigidity import maximal_rigid_components
-from ._shared import MIN_OVERLAP
+from .options import MIN_OVERLAP
 from .partition import extend_by_neighbours
 
 logger = logging.getLogger(__name__)

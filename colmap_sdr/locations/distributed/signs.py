@@ -17,7 +17,8 @@ import numpy as np
 import scipy.sparse as sp
 
 from ...core.graph import induced_edge_mask
-from ._shared import MIN_OVERLAP, leading_eigenvectors
+from ...core.linalg import leading_eigenvectors
+from .options import MIN_OVERLAP
 
 # The lines are taken as signed when, in every patch, at least this share of them agree with
 # the patch's solution up to its one sign (about 1/2 for unsigned or randomly signed lines).

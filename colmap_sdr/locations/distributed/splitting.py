@@ -25,7 +25,7 @@ import numpy as np
 from ...core.graph import induced_edge_mask
 from ...core.status import Status
 from ..problem import LocationResult
-from ._shared import MIN_OVERLAP
+from .options import MIN_OVERLAP
 from .executors import PatchSolver, solve_patches
 from .options import DistributedOptions
 from .partition import partition_graph
