@@ -65,25 +65,13 @@ _PUBLIC = {
     "load_reference": "evaluation.poses",
 }
 
-# Names of the previous release, kept for one release: the four status enums are one now.
-_RENAMED = {
-    "SolverStatus": ("core.status", "Status"),
-    "LineStatus": ("core.status", "Status"),
-    "DistributedStatus": ("core.status", "Status"),
-    "RotationStatus": ("motion.rotations", "RotationStop"),
-}
-
 __all__ = sorted(_PUBLIC) + ["__version__"]
 
 
 def __getattr__(name: str) -> Any:
-    if name in _PUBLIC:
-        value = getattr(importlib.import_module(f".{_PUBLIC[name]}", __name__), name)
-    elif name in _RENAMED:
-        module, target = _RENAMED[name]
-        value = getattr(importlib.import_module(f".{module}", __name__), target)
-    else:
+    if name not in _PUBLIC:
         raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{_PUBLIC[name]}", __name__), name)
     globals()[name] = value  # later lookups skip __getattr__
     return value
 

@@ -123,10 +123,6 @@ def test_the_numerical_core_never_loads_pycolmap():
 def test_every_public_name_resolves_lazily():
     for name in colmap_sdr.__all__:
         assert getattr(colmap_sdr, name) is not None, name
-    # Names of the previous release, kept for one release.
-    assert colmap_sdr.SolverStatus is colmap_sdr.Status
-    assert colmap_sdr.DistributedStatus is colmap_sdr.Status
-    assert colmap_sdr.RotationStatus is colmap_sdr.RotationStop
     with pytest.raises(AttributeError, match="no attribute 'nonexistent'"):
         colmap_sdr.nonexistent  # noqa: B018
 
