@@ -136,13 +136,14 @@ def _first_tracks(mapper: pycolmap.IncrementalMapper, cache: pycolmap.DatabaseCa
                   reconstruction: pycolmap.Reconstruction, options: RefineSettings,
                   reposition: pycolmap.PoseGraph | None, reposition_from_model: bool,
                   adjust: GlobalAdjustment, first: pycolmap.IncrementalTriangulatorOptions,
+                  triangulator: pycolmap.IncrementalTriangulatorOptions,
                   timer: Timer) -> pycolmap.IncrementalMapper:
     """The tracks before the full rounds (:func:`triangulate_and_refine`): triangulated from
     the located poses with the loose thresholds ``first``, or the centres solved again from the
     points (``reposition``); then the capped rounds on each image's longest tracks, and every
-    track triangulated again from the poses they gave. The mapper the rounds go on with."""
+    track triangulated again from the poses they gave (``triangulator``). The mapper the
+    rounds go on with."""
     mapper_options = adjust.mapper_options
-    triangulator = options.triangulator_options()
     subset = None  # the points fixing the poses before the full rounds
     share = 1.0  # of all the observations that subset holds
     if reposition is not None and not reposition_from_model:
@@ -200,14 +201,14 @@ def _first_tracks(mapper: pycolmap.IncrementalMapper, cache: pycolmap.DatabaseCa
 
 def _adjustment_rounds(mapper: pycolmap.IncrementalMapper,
                        reconstruction: pycolmap.Reconstruction, options: RefineSettings,
-                       adjust: GlobalAdjustment, candidates: set[int],
-                       timer: Timer) -> tuple[GlobalAdjustment, bool]:
+                       adjust: GlobalAdjustment,
+                       triangulator: pycolmap.IncrementalTriangulatorOptions,
+                       candidates: set[int], timer: Timer) -> tuple[GlobalAdjustment, bool]:
     """The full rounds of :func:`triangulate_and_refine`: bundle adjustment, tracks,
     filtering, weak frames out and resection of ``candidates`` (updated in place), until a
     round changes too little or the rounds run out. The adjustment the last round used (the
     iterative one on a dense model), and whether the model as it stands is adjusted."""
     mapper_options, ba_options = adjust.mapper_options, adjust.ba_options
-    triangulator = options.triangulator_options()
     # Rounds that register images but would exceed ba_refinements: at most this many.
     extra_rounds = options.max_resection_rounds
     adjusted = False  # the model as it stands has been bundle-adjusted
@@ -328,10 +329,10 @@ def triangulate_and_refine(
         create_max_angle_error=loose, continue_max_angle_error=loose
     )
     mapper = _first_tracks(mapper, cache, reconstruction, options, reposition,
-                           reposition_from_model, adjust, first, timer)
+                           reposition_from_model, adjust, first, triangulator, timer)
     candidates = set(map(int, candidates))
-    adjust, adjusted = _adjustment_rounds(mapper, reconstruction, options, adjust, candidates,
-                                          timer)
+    adjust, adjusted = _adjustment_rounds(mapper, reconstruction, options, adjust, triangulator,
+                                          candidates, timer)
     if options.ba_refinements and not adjusted:
         # The last round's filtering, new tracks or images moved the minimum: polish, so that
         # the reported errors are of a bundle-adjusted model.

@@ -281,11 +281,10 @@ def ransac_centre_errors(
         return np.zeros(0)
     truth = {image.name: image.projection_center() for image in reference.images.values()
              if image.has_pose}
-    names = [image.name for image in reconstruction.images.values()
+    posed = [image for image in reconstruction.images.values()
              if image.has_pose and image.name in truth]
-    centres = np.array([reconstruction.find_image_with_name(name).projection_center()
-                        for name in names]).reshape(-1, 3)
-    target = np.array([truth[name] for name in names]).reshape(-1, 3)
+    centres = np.array([image.projection_center() for image in posed]).reshape(-1, 3)
+    target = np.array([truth[image.name] for image in posed]).reshape(-1, 3)
     aligned = np.array([alignment * c for c in centres]).reshape(-1, 3)
     for _ in range(3):
         inliers = np.linalg.norm(aligned - target, axis=1) < max_error
