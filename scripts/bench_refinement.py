@@ -88,21 +88,19 @@ def build_job(name: str, path: Path) -> None:
     lines = line_stage(view_graph, rotations, options)
     rigidity = rigidity_stage(lines, view_graph.num_nodes, options)
     locations = location_stage(view_graph, lines, rigidity, options)
-    job, _ = refinement_job(database, SETS[name][0], view_graph, rotations, locations, options)
+    job = refinement_job(database, SETS[name][0], view_graph, rotations, locations, options)
     path.write_bytes(pickle.dumps(job))
 
 
 def run_variant(job_path: Path, name: str, changes: dict[str, object], queue) -> None:
     """One refinement of the cached job with ``changes``; its figures go on ``queue``."""
     from colmap_sdr.colmap.refine_models import refine_models
-    from colmap_sdr.core.timing import StageTimer
     from colmap_sdr.evaluation.evaluate import evaluate_reconstruction
 
     job = pickle.loads(job_path.read_bytes())
     job = dataclasses.replace(job, settings=dataclasses.replace(job.settings, **changes))
-    timer = StageTimer()
     start = time.perf_counter()
-    outcome = refine_models(job, timer)
+    outcome = refine_models(job)
     seconds = time.perf_counter() - start
     model = outcome.models[0].reconstruction
     errors = evaluate_reconstruction(model, ground_truth(name))
@@ -111,7 +109,7 @@ def run_variant(job_path: Path, name: str, changes: dict[str, object], queue) ->
         "reprojection_px": float(model.compute_mean_reprojection_error()),
         "centre_m": float(np.median(errors.centre_errors_m)),
         "rotation_deg": float(np.median(errors.rotation_errors_deg)),
-        "seconds": seconds, "steps": timer.seconds,
+        "seconds": seconds, "steps": outcome.seconds,
     })
 
 

@@ -17,7 +17,7 @@ from filelock import FileLock
 from colmap_sdr import cli
 from colmap_sdr.colmap.output import LOCK_NAME
 from colmap_sdr.core.status import Status
-from colmap_sdr.pipeline.report import model_problems
+from colmap_sdr.pipeline.mapper_report import model_problems
 
 COMMAND = [sys.executable, "-m", "colmap_sdr.cli", "--log_level", "WARNING"]
 

@@ -361,7 +361,8 @@ def test_refinement_stage_alone(tmp_path):
     located = location_stage(view_graph, lines, rigidity, options)
     refined = refinement_stage(database, tmp_path, view_graph, rotations, located, options)
     (model,) = refined.models
-    assert model.located is located.models[0] and refined.left_out == {}
+    assert model.model_index == 0 and refined.left_out == {}
+    assert np.array_equal(model.located_nodes, located.models[0].nodes)
     assert model.reconstruction.num_reg_images() == 12
     rotation, _ = errors(model.reconstruction, truth)
     assert rotation.max() < 0.2

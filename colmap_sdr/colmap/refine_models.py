@@ -3,7 +3,7 @@ refinement's child process runs it (:mod:`colmap_sdr.colmap.child`).
 
 The call gets a :class:`RefinementJob` (arrays and :class:`~.settings.RefineSettings` only, so the
 child imports pycolmap and numpy, not the numerical stages) and returns a
-:class:`RefinementOutcome`. Models go largest first; each then registers by resection every image
+:class:`RefinementOutcome` of :class:`RefinedModel` objects. Models go largest first; each then registers by resection every image
 with verified pairs that no larger model holds (``register_left_out``). A smaller model keeps only
 its images no larger model registered, and is merged (dropped) when fewer than
 ``min_num_images`` remain.
@@ -21,8 +21,6 @@ import pycolmap
 from ..core.timing import StageTimer
 from .positioning import pose_graph
 from .refine import (
-    Timer,
-    untimed,
     extract_colors,
     load_database_cache,
     posed_reconstruction,
@@ -30,20 +28,20 @@ from .refine import (
 )
 from .settings import RefineSettings
 
-__all__ = ["ModelToRefine", "RefinedReconstruction", "RefinementJob", "RefinementOutcome",
-           "refine_models", "refine_models_timed"]
+__all__ = ["ModelToRefine", "RefinedModel", "RefinementJob", "RefinementOutcome",
+           "refine_models"]
 
 logger = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
 class ModelToRefine:
-    """One located model: its cameras and their centres."""
+    """One located model as the refinement reads it: its cameras and their centres (the
+    arrays of the mapper's ``LocatedModel``)."""
 
     nodes: np.ndarray  # (k,) sorted node ids
     centres: np.ndarray  # (k, 3)
-    # Solve the centres again from the tracks first (location_fallback "points" on an
-    # ill-posed or unfinished location problem).
+    # Solve the centres again from the tracks first (decided by the stage that located them).
     reposition: bool = False
     # Start that solve from ``centres`` and their triangulated points (centres in general
     # position, the solve only unfinished or uncertified) rather than from random ones (nearly
@@ -80,24 +78,28 @@ class RefinementJob:
 
 
 @dataclass(frozen=True)
-class RefinedReconstruction:
-    """One output model and the located model it came from."""
+class RefinedModel:
+    """One output model: the refined reconstruction and the located model it came from."""
 
     reconstruction: pycolmap.Reconstruction
-    model_index: int  # into RefinementJob.models
-    located_nodes: np.ndarray  # nodes posed by the location stage, as the model holds them
-    resected_nodes: np.ndarray  # nodes registered by resection
-    repositioned: bool
+    model_index: int  # into RefinementJob.models (the location stage's models)
+    # Nodes posed by the location stage (the located ones a larger model had not registered),
+    # and nodes registered by resection, both as the refined model holds them.
+    located_nodes: np.ndarray
+    resected_nodes: np.ndarray
 
 
 @dataclass(frozen=True)
 class RefinementOutcome:
     """The output models, largest first, and where the other located cameras went."""
 
-    models: tuple[RefinedReconstruction, ...]
+    models: tuple[RefinedModel, ...]
     registered: np.ndarray  # (k,) nodes registered in some model, sorted
     merged: np.ndarray  # nodes of models merged into larger ones that those did not take
-    seconds: dict[str, float]  # per refinement step, when timed (refine_models_timed)
+    # Per refinement step ("database_cache", "triangulation", "positioning",
+    # "bundle_adjustment", "resection", "colors"), for the caller's timer: the refinement may
+    # run in another process.
+    seconds: dict[str, float]
 
 
 def _reposition_graph(job: RefinementJob, nodes: np.ndarray) -> pycolmap.PoseGraph:
@@ -125,14 +127,21 @@ def _pose_priors(cache: pycolmap.DatabaseCache, image_ids: np.ndarray,
     return priors
 
 
-def refine_models(job: RefinementJob, timer: Timer = untimed) -> RefinementOutcome:
+def refine_models(job: RefinementJob) -> RefinementOutcome:
     """Posed, triangulated, bundle-adjusted and resection-extended reconstructions of the job's
     models, largest first; a model left with fewer than ``min_num_images`` registered images is
-    dropped.
+    dropped. The same call in this process or in the refinement's child process.
 
-    ``timer(name)``, a context manager factory, times "database_cache", "triangulation",
-    "positioning", "bundle_adjustment", "resection" and "colors".
+    Parameters
+    ----------
+    job : RefinementJob
+
+    Returns
+    -------
+    RefinementOutcome
+        With the seconds of each refinement step (each also logged as it ends).
     """
+    timer = StageTimer()
     settings = job.settings
     num_nodes = job.image_ids.shape[0]
     ids = job.image_ids
@@ -181,19 +190,10 @@ def refine_models(job: RefinementJob, timer: Timer = untimed) -> RefinementOutco
         held = np.array(sorted(node_of[i] for i in reconstruction.reg_image_ids()), dtype=np.int64)
         registered[held] = True
         resected_nodes = np.array(sorted(node_of[i] for i in resected), dtype=np.int64)
-        refined.append(RefinedReconstruction(
+        refined.append(RefinedModel(
             reconstruction=reconstruction, model_index=index,
             located_nodes=np.setdiff1d(np.intersect1d(held, nodes), resected_nodes),
-            resected_nodes=resected_nodes, repositioned=reposition is not None,
+            resected_nodes=resected_nodes,
         ))
     return RefinementOutcome(models=tuple(refined), registered=np.flatnonzero(registered),
-                             merged=np.array(merged, dtype=np.int64), seconds={})
-
-
-def refine_models_timed(job: RefinementJob) -> RefinementOutcome:
-    """:func:`refine_models` with its own stage timer, whose seconds come back in the outcome
-    (the call of the refinement's child process)."""
-    timer = StageTimer()
-    outcome = refine_models(job, timer)
-    return RefinementOutcome(models=outcome.models, registered=outcome.registered,
-                             merged=outcome.merged, seconds=timer.seconds)
+                             merged=np.array(merged, dtype=np.int64), seconds=timer.seconds)

@@ -1,4 +1,5 @@
-"""Is a located model's location problem well posed and solved? (issue 12)
+"""Is a located model's location problem well posed and solved, and are its centres therefore
+solved again from the points before bundle adjustment?
 
 Directions alone fix camera centres up to one scale only when the line graph is parallel rigid
 and the centres are in general position. Nearly collinear centres (forward motion, corridors,
@@ -13,10 +14,12 @@ adjustment (:func:`colmap_sdr.colmap.positioning.position_with_points`).
 
 from __future__ import annotations
 
+import dataclasses
 
 import numpy as np
 
 from ..core.status import Status
+from .options import MapperOptions
 from .results import Conditioning, LocatedModel
 
 
@@ -71,3 +74,16 @@ def assess_location(model: LocatedModel, collinear_ratio_max: float,
                         f"{model.line_residual_p90_deg:.2f} deg off)")
     return Conditioning(collinearity=ratio, problems=tuple(problems),
                         general_position=general_position)
+
+
+def conditioned(model: LocatedModel, options: MapperOptions) -> LocatedModel:
+    """``model`` with its :class:`Conditioning` (:func:`assess_location`) and the decision it
+    makes: with ``location_fallback`` "points", an ill-posed model's centres are solved again
+    from the points, unless position priors made them metric (the priors fix what an
+    ill-posed problem leaves free, such as the spacing along a road)."""
+    conditioning = assess_location(model, options.collinear_ratio_max,
+                                   options.line_residual_p90_max_deg)
+    metric = model.priors is not None and model.priors.used
+    reposition = (conditioning.ill_posed and options.location_fallback == "points"
+                  and not metric)
+    return dataclasses.replace(model, conditioning=conditioning, reposition=reposition)

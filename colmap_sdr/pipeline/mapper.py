@@ -42,15 +42,16 @@ from ..colmap.child import Child, started_child
 from ..colmap.database import read_view_graph
 from ..colmap.output import active_log_base, write_models
 from ..colmap.priors import no_priors, read_position_priors
+from ..colmap.refine_models import RefinedModel
 from ..core.options import coerce_options
 from ..core.timing import StageTimer
 from ..core.view_graph import ViewGraph
 from ..errors import ReconstructionError
 from ..locations.distributed.executors import check_executor
+from .mapper_report import mapper_report
 from .options import MapperOptions
 from .priors import prior_stage
 from .refinement import refinement_stage
-from .report import mapper_report
 from .results import (
     LineStage,
     LocatedModel,
@@ -58,7 +59,6 @@ from .results import (
     MapperReport,
     MapperResult,
     ModelReport,
-    RefinedModel,
     RefinementStage,
     RigidityStage,
     RotationStage,
@@ -189,7 +189,7 @@ def _run_stages(calibration: FocalCalibration, image_path: Path, options: Mapper
         locations = location_stage(view_graph, lines, rigidity, options, client=client)
     if priors.num_priors:
         with stage("priors"):
-            locations = prior_stage(locations, lines, view_graph, priors, options.priors)
+            locations = prior_stage(locations, lines, view_graph, priors, options)
     refined = refinement_stage(database_path, image_path, view_graph, rotations, locations,
                                options, timer=stage, child=refiner)
     report = mapper_report(

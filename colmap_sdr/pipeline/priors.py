@@ -1,4 +1,4 @@
-"""Position priors in the mapper (issue 14): the database's priors on each located model's
+"""Position priors in the mapper: the database's priors on each located model's
 cameras, its centres solved again with them in their metric frame
 (:func:`colmap_sdr.locations.priors.locate_with_priors`), and what they did, for the report.
 
@@ -22,6 +22,8 @@ from ..colmap.priors import ImagePriors, align_to_priors
 from ..core.status import Status
 from ..core.view_graph import ViewGraph
 from ..locations.priors import PositionPriors, PriorLocationOptions, locate_with_priors
+from .conditioning import conditioned
+from .options import MapperOptions
 from .results import LineStage, LocatedModel, LocationStage, ModelPriors
 from .stages import induced_lines
 
@@ -93,12 +95,15 @@ def locate_model_with_priors(model: LocatedModel, lines: LineStage, priors: Imag
 
 
 def prior_stage(locations: LocationStage, lines: LineStage, view_graph: ViewGraph,
-                priors: ImagePriors, options: PriorLocationOptions) -> LocationStage:
-    """Every located model with its priors (:func:`locate_model_with_priors`); the stage as
-    it was when the database has none or ``use_priors`` is off."""
-    if not options.use_priors or not priors.num_priors:
+                priors: ImagePriors, options: MapperOptions) -> LocationStage:
+    """Every located model with its priors (:func:`locate_model_with_priors`), conditioned
+    again on its new centres (:func:`.conditioning.conditioned`: metric centres are not
+    solved again from the points); the stage as it was when the database has none or
+    ``priors.use_priors`` is off."""
+    if not options.priors.use_priors or not priors.num_priors:
         return locations
     rows = node_priors(view_graph, priors)
-    models = tuple(locate_model_with_priors(model, lines, priors, rows, options)
-                   for model in locations.models)
+    models = tuple(
+        conditioned(locate_model_with_priors(model, lines, priors, rows, options.priors), options)
+        for model in locations.models)
     return dataclasses.replace(locations, models=models)

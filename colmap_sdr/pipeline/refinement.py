@@ -5,7 +5,8 @@ The mapper runs it in a child process (:mod:`colmap_sdr.colmap.child`): a bundle
 is one C++ call of tens of seconds on a few hundred images, which a Ctrl-C or SIGTERM could only
 stop at its end; the parent waits for the child and stops it within a second. The child gets a
 :class:`~colmap_sdr.colmap.refine_models.RefinementJob` of arrays (not the stages' results, whose
-classes would make it import every numerical stage) and reads the database itself.
+classes would make it import every numerical stage), reads the database itself and returns the
+:class:`~colmap_sdr.colmap.refine_models.RefinedModel` objects the stage hands on.
 """
 
 from __future__ import annotations
@@ -16,17 +17,32 @@ from pathlib import Path
 import numpy as np
 
 from ..colmap.child import Child
-from ..colmap.refine import Timer
-from ..colmap.refine_models import ModelToRefine, RefinementJob, refine_models, refine_models_timed
+from ..colmap.refine_models import ModelToRefine, RefinedModel, RefinementJob, refine_models
+from ..core.timing import StageTimer
 from ..core.view_graph import ViewGraph
 from ..errors import ReconstructionError
-from .conditioning import assess_location
 from .options import MapperOptions
-from .results import Conditioning, LocationStage, RefinedModel, RefinementStage, RotationStage
+from .results import LocatedModel, LocationStage, RefinementStage, RotationStage
 
 __all__ = ["RefinedModel", "RefinementStage", "refinement_job", "refinement_stage"]
 
 logger = logging.getLogger(__name__)
+
+
+def _model_to_refine(model: LocatedModel, use_covariances: bool) -> ModelToRefine:
+    """The arrays of one located model the refinement reads."""
+    metric = model.priors is not None and model.priors.used
+    kept = model.priors.kept if metric else np.zeros(0, dtype=bool)
+    return ModelToRefine(
+        nodes=model.nodes, centres=model.centres, reposition=model.reposition,
+        reposition_from_centres=model.conditioning is not None
+        and model.conditioning.general_position,
+        frame_rotation=model.frame_rotation,
+        prior_nodes=model.priors.nodes[kept] if metric else np.zeros(0, dtype=np.int64),
+        prior_positions_m=model.priors.positions_m[kept] if metric else np.zeros((0, 3)),
+        # Covariances not trusted: NaN, so that bundle adjustment takes prior_stddev_m.
+        prior_covariances_m2=(model.priors.covariances_m2[kept] if metric and use_covariances
+                              else np.full((int(kept.sum()), 3, 3), np.nan)))
 
 
 def refinement_job(
@@ -36,9 +52,9 @@ def refinement_job(
     rotations: RotationStage,
     locations: LocationStage,
     options: MapperOptions,
-) -> tuple[RefinementJob, tuple[Conditioning, ...]]:
-    """The refinement's input, and each located model's conditioning
-    (:func:`~.conditioning.assess_location`), which decides its repositioning."""
+) -> RefinementJob:
+    """The refinement's input: the located models' arrays, the relative poses and the pairs
+    whose matches make the tracks."""
     in_model = np.zeros(view_graph.num_nodes, dtype=bool)
     for model in locations.models:
         in_model[model.nodes] = True
@@ -47,42 +63,19 @@ def refinement_job(
     touching = np.flatnonzero((~in_model)[view_graph.edges].any(axis=1)) \
         if options.refinement.register_left_out else np.zeros(0, dtype=np.int64)
     pairs = np.union1d(rotations.inlier_edges, touching).astype(np.int64)
-    conditionings, models = [], []
-    for model in locations.models:
-        conditioning = assess_location(model, options.collinear_ratio_max,
-                                       options.line_residual_p90_max_deg)
-        metric = model.priors is not None and model.priors.used
-        # Priors fix what an ill-posed problem leaves free (the spacing along a road): the
-        # centres solved with them are kept.
-        reposition = (conditioning.ill_posed and options.location_fallback == "points"
-                      and not metric)
-        if reposition:
-            logger.warning("a %d-camera model: %s; its centres are solved again from the points",
-                           model.nodes.size, "; ".join(conditioning.problems))
-        conditionings.append(conditioning)
-        kept = model.priors.kept if metric else np.zeros(0, dtype=bool)
-        models.append(ModelToRefine(
-            nodes=model.nodes, centres=model.centres, reposition=reposition,
-            reposition_from_centres=conditioning.general_position,
-            frame_rotation=model.frame_rotation,
-            prior_nodes=model.priors.nodes[kept] if metric else np.zeros(0, dtype=np.int64),
-            prior_positions_m=model.priors.positions_m[kept] if metric else np.zeros((0, 3)),
-            # Covariances not trusted: NaN, so that bundle adjustment takes prior_stddev_m.
-            prior_covariances_m2=(model.priors.covariances_m2[kept]
-                                  if metric and options.priors.use_covariances
-                                  else np.full((int(kept.sum()), 3, 3), np.nan))))
     inlier = rotations.inlier_edges
-    job = RefinementJob(
+    return RefinementJob(
         database_path=Path(database_path), image_path=Path(image_path),
         image_ids=view_graph.image_ids, image_names=view_graph.image_names,
         rotations=rotations.rotations, track_pairs=view_graph.edges[pairs],
         pose_pairs=view_graph.edges[inlier],
         relative_rotations=view_graph.relative_rotations[inlier],
         relative_translations=view_graph.relative_translations[inlier],
-        num_inliers=view_graph.num_inliers[inlier], models=tuple(models),
+        num_inliers=view_graph.num_inliers[inlier],
+        models=tuple(_model_to_refine(model, options.priors.use_covariances)
+                     for model in locations.models),
         settings=options.refine_settings(),
     )
-    return job, tuple(conditionings)
 
 
 def refinement_stage(
@@ -93,28 +86,29 @@ def refinement_stage(
     locations: LocationStage,
     options: MapperOptions,
     *,
-    timer: Timer | None = None,
+    timer: StageTimer | None = None,
     child: Child | None = None,
 ) -> RefinementStage:
     """Posed, triangulated and bundle-adjusted reconstructions of the located models, largest
     first (:func:`~colmap_sdr.colmap.refine_models.refine_models`); a model left with fewer
-    than min_num_images registered images is dropped.
+    than min_num_images registered images is dropped. A model the location stage marked for
+    repositioning (``LocatedModel.reposition``) has its centres solved again from the points
+    first.
 
-    With ``options.refinement.register_left_out``, each model then registers by resection every image with
-    verified pairs that no larger model holds: the images the global stages left out and those
-    of smaller models. A smaller model keeps only its images no larger model registered, and
-    is merged (dropped) when fewer than ``min_num_images`` remain.
+    With ``options.refinement.register_left_out``, each model then registers by resection
+    every image with verified pairs that no larger model holds: the images the global stages
+    left out and those of smaller models. A smaller model keeps only its images no larger
+    model registered, and is merged (dropped) when fewer than ``min_num_images`` remain.
 
     Parameters
     ----------
-    timer : callable, optional
-        ``timer(name)``, a context manager factory, times "database_cache", "triangulation",
-        "positioning", "bundle_adjustment", "resection" and "colors". With ``child``, a
-        :class:`~colmap_sdr.core.timing.StageTimer` (the child's seconds are added to it).
+    timer : StageTimer, optional
+        Gets the seconds of "database_cache", "triangulation", "positioning",
+        "bundle_adjustment", "resection" and "colors".
     child : Child, optional
         A started child process to refine in (Ctrl-C stops it at once); by default, and for a
-        view graph of fewer than ``options.refinement.refine_in_child_min_correspondences`` verified
-        correspondences, this one.
+        view graph of fewer than ``options.refinement.refine_in_child_min_correspondences``
+        verified correspondences, this one.
 
     Raises
     ------
@@ -123,17 +117,17 @@ def refinement_stage(
     KeyboardInterrupt
         Ctrl-C (and the CLI's SIGTERM exception); a child is stopped at once.
     """
-    job, conditionings = refinement_job(database_path, image_path, view_graph, rotations,
-                                        locations, options)
+    job = refinement_job(database_path, image_path, view_graph, rotations, locations, options)
+    for model in locations.models:
+        if model.reposition:
+            logger.warning("a %d-camera model: %s; its centres are solved again from the points",
+                           model.nodes.size, "; ".join(model.conditioning.problems))
     if view_graph.points1.shape[0] < options.refinement.refine_in_child_min_correspondences:
         child = None  # a small refinement: its pycolmap calls are short (see the option)
-    if child is None:
-        outcome = refine_models(job, *(() if timer is None else (timer,)))
-    else:
-        outcome = child.run(refine_models_timed, job,
-                            what="triangulation and bundle adjustment")
-        if timer is not None:
-            timer.add(outcome.seconds)
+    outcome = (refine_models(job) if child is None else
+               child.run(refine_models, job, what="triangulation and bundle adjustment"))
+    if timer is not None:
+        timer.add(outcome.seconds)
     if not outcome.models:
         raise ReconstructionError(
             f"bundle adjustment left no model with {options.min_num_images} registered images; "
@@ -142,15 +136,7 @@ def refinement_stage(
     registered = np.zeros(view_graph.num_nodes, dtype=bool)
     registered[outcome.registered] = True
     return RefinementStage(
-        models=tuple(
-            RefinedModel(
-                reconstruction=model.reconstruction,
-                located=locations.models[model.model_index],
-                located_nodes=model.located_nodes, resected_nodes=model.resected_nodes,
-                conditioning=conditionings[model.model_index], repositioned=model.repositioned,
-            )
-            for model in outcome.models
-        ),
+        models=outcome.models,
         left_out={
             **{int(node): "deregistered after bundle adjustment: too few well-triangulated points"
                for model in locations.models for node in model.nodes if not registered[node]},

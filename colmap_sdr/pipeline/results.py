@@ -23,6 +23,8 @@ from ..motion.rotations import RotationStop
 if TYPE_CHECKING:
     import pycolmap
 
+    from ..colmap.refine_models import RefinedModel
+
 __all__ = [
     "RotationStage",
     "LineStage",
@@ -31,7 +33,6 @@ __all__ = [
     "LocatedModel",
     "LocationStage",
     "Conditioning",
-    "RefinedModel",
     "RefinementStage",
     "ModelReport",
     "MapperReport",
@@ -100,6 +101,24 @@ class ModelPriors:
 
 
 @dataclass(frozen=True)
+class Conditioning:
+    """How far one model's location result can be trusted."""
+
+    # Second over first singular value of the centred centres: 0 on a line, 1 for a round
+    # cloud (NaN with fewer than three cameras).
+    collinearity: float
+    problems: tuple[str, ...]  # empty when the centres are in general position and certified
+    # The centres are in general position (not collinear, the lines not all parallel): a
+    # problem, if any, is only that the solve did not finish or certify, so the centres are a
+    # good start for solving them again.
+    general_position: bool = True
+
+    @property
+    def ill_posed(self) -> bool:
+        return bool(self.problems)
+
+
+@dataclass(frozen=True)
 class LocatedModel:
     """One rigid model's camera centres from the location stage."""
 
@@ -124,6 +143,11 @@ class LocatedModel:
     # from a random start; ``result`` is a cheap LS start kept only for a failed positioning),
     # "" when it was.
     sdr_skipped: str = ""
+    # How far the location result can be trusted, and whether the refinement therefore solves
+    # the centres again from the points: decided by the stage that made the centres (the
+    # location stage, or the prior stage when it replaced them; :func:`.conditioning.conditioned`).
+    conditioning: Conditioning | None = None
+    reposition: bool = False
 
 
 @dataclass(frozen=True)
@@ -136,40 +160,9 @@ class LocationStage:
 
 
 @dataclass(frozen=True)
-class Conditioning:
-    """How far one model's location result can be trusted."""
-
-    # Second over first singular value of the centred centres: 0 on a line, 1 for a round
-    # cloud (NaN with fewer than three cameras).
-    collinearity: float
-    problems: tuple[str, ...]  # empty when the centres are in general position and certified
-    # The centres are in general position (not collinear, the lines not all parallel): a
-    # problem, if any, is only that the solve did not finish or certify, so the centres are a
-    # good start for solving them again.
-    general_position: bool = True
-
-    @property
-    def ill_posed(self) -> bool:
-        return bool(self.problems)
-
-
-@dataclass(frozen=True)
-class RefinedModel:
-    """One output model: the refined reconstruction and the located model it came from."""
-
-    reconstruction: pycolmap.Reconstruction
-    located: LocatedModel
-    # Nodes posed by the location stage (the located ones a larger model had not registered),
-    # and nodes registered by resection, both as the refined model holds them.
-    located_nodes: np.ndarray
-    resected_nodes: np.ndarray
-    conditioning: Conditioning  # of the location result
-    repositioned: bool = False  # centres solved again from the points (location_fallback)
-
-
-@dataclass(frozen=True)
 class RefinementStage:
-    """The output models, largest first, and the cameras bundle adjustment deregistered."""
+    """The output models, largest first, and the cameras bundle adjustment deregistered; each
+    model's ``model_index`` is that of its located model in :attr:`LocationStage.models`."""
 
     models: tuple[RefinedModel, ...]
     left_out: dict[int, str]  # node -> reason, of located nodes no model holds
@@ -211,7 +204,7 @@ class ModelReport:
     # (location_fallback "points"), which takes those problems off the verdict.
     location_problems: list[str] = dataclasses.field(default_factory=list)
     repositioned: bool = False
-    # Its position priors (pipeline.report.prior_report): frame, rejected, residuals.
+    # Its position priors (pipeline.mapper_report.prior_report): frame, rejected, residuals.
     priors: dict[str, Any] = dataclasses.field(default_factory=dict)
 
 

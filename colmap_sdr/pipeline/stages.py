@@ -25,6 +25,7 @@ from ..motion.lines import estimate_lines
 from ..motion.lines.triangles import triangle_residuals_deg
 from ..motion.rigidity import maximal_rigid_components
 from ..motion.rotations import estimate_rotations
+from .conditioning import conditioned
 from .options import MapperOptions
 from .results import LineStage, LocatedModel, LocationStage, RigidityStage, RotationStage
 
@@ -343,13 +344,15 @@ def location_stage(
     view_graph: ViewGraph, lines: LineStage, rigidity: RigidityStage, options: MapperOptions,
     *, client: Any | None = None,
 ) -> LocationStage:
-    """Every rigid model located; a model the distributed SDR shrank below min_num_images is
-    left out with its cameras."""
+    """Every rigid model located and conditioned (:func:`.conditioning.conditioned`: whether the
+    refinement solves its centres again from the points); a model the distributed SDR shrank
+    below min_num_images is left out with its cameras."""
     located = [
         model for index, nodes in enumerate(rigidity.models)
         for model in locate_rigid_model(nodes, lines, options, client=client,
                                         unlocated_by_lines=rigidity.why_not_by_lines(index))
     ]
+    located = [conditioned(model, options) for model in located]
     # Largest first, as the rigid models: a component a distributed run split off may be
     # smaller than the next model, and refinement merges smaller models into larger ones.
     located.sort(key=lambda model: -model.nodes.size)
