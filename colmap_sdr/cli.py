@@ -11,8 +11,12 @@ import os
 import signal
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from .errors import ReconstructionError
+
+if TYPE_CHECKING:
+    from .pipeline.reconstruct import RunOutput
 
 logger = logging.getLogger("colmap_sdr")
 
@@ -115,7 +119,7 @@ def _reconstruct(args: argparse.Namespace) -> int:
 
     from .pipeline.presets import build_options
     from .colmap.scene import synthesize_scene
-    from .pipeline.reconstruct import reconstruct
+    from .pipeline.reconstruct import run_reconstruct
 
     overrides = _reconstruct_overrides(args)
     truth = None
@@ -134,13 +138,13 @@ def _reconstruct(args: argparse.Namespace) -> int:
             raise ValueError("reconstruct needs IMAGE_DIR and --output_path (or --demo)")
         image_path, output_path = Path(args.image_path), Path(args.output_path)
     options = build_options(args.preset, args.config, overrides)
-    models = reconstruct(image_path, output_path, options, overwrite=args.overwrite)
-    _print_summary(output_path, output_path / "sparse", len(models))
+    output = run_reconstruct(image_path, output_path, options, overwrite=args.overwrite)
+    _print_summary(output, output_path / "sparse")
     if truth is not None:
         from .evaluation.evaluate import evaluate_reconstruction
         from .evaluation.plots import plot_evaluation
 
-        evaluation = evaluate_reconstruction(models[0], truth)
+        evaluation = evaluate_reconstruction(output.reconstructions[0], truth)
         print("Against the synthetic truth (similarity-aligned, scene units):")
         print(evaluation.summary())
         print(f"plot: {plot_evaluation(evaluation, output_path / 'cameras_vs_truth.png')}")
@@ -149,27 +153,24 @@ def _reconstruct(args: argparse.Namespace) -> int:
 
 def _mapper(args: argparse.Namespace) -> int:
     """The drop-in for ``colmap global_mapper`` on an existing database."""
-    from .pipeline.presets import build_options
-    from .pipeline.reconstruct import map_database
+    from .pipeline.presets import build_mapper_options
+    from .pipeline.reconstruct import run_map_database
 
-    overrides = {"mapper": _mapper_flag_overrides(args)}
-    options = build_options(args.preset, args.config, overrides).mapper
-    models = map_database(args.database_path, args.image_path, args.output_path, options,
-                          overwrite=args.overwrite)
-    output_path = Path(args.output_path)
-    _print_summary(output_path, output_path, len(models))
+    options = build_mapper_options(args.preset, args.config, _mapper_flag_overrides(args))
+    output = run_map_database(args.database_path, args.image_path, args.output_path, options,
+                              overwrite=args.overwrite)
+    _print_summary(output, Path(args.output_path))
     return 0
 
 
-def _print_summary(output_path: Path, models_path: Path, num_models: int) -> None:
+def _print_summary(output: RunOutput, models_path: Path) -> None:
     """The report's text, where the models are, and last the models not to trust blindly."""
-    import json
+    from .pipeline.report import report_text, verdict_text
 
-    from .pipeline.report import verdict_text
-
-    print((output_path / "report.txt").read_text().rstrip())
-    print(f"{num_models} model(s) in {models_path}/<k>/, report {output_path / 'report.json'}")
-    report = json.loads((output_path / "report.json").read_text())
+    report = output.report
+    print(report_text(report))
+    print(f"{len(output.reconstructions)} model(s) in {models_path}/<k>/, report "
+          f"{output.files['json']}")
     for model in report["mapper"]["models"]:
         if model["verdict"] != "good":
             print(f"model {model['index']} is {verdict_text(model)}")

@@ -143,7 +143,10 @@ def test_mapper_cli_is_a_drop_in_global_mapper(noisy_database, tmp_path, capsys)
     before = folder_state(database.parent)
     output = tmp_path / "sparse"
     assert main(mapper_args(database, output)) == 0
-    assert "1 model(s)" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "1 model(s)" in printed
+    # What it printed is the report it wrote.
+    assert (output / "report.txt").read_text().rstrip() in printed
     # COLMAP's layout: OUTPUT_PATH/0/ readable by pycolmap, plus the report and the log.
     model = pycolmap.Reconstruction(output / "0")
     rotation, centre = errors(model, truth)

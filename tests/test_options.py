@@ -72,6 +72,55 @@ def test_check_choice_words_its_error():
         check_choice({"mode": "x"}, "mode", ("fast", "exact"))
 
 
+def test_a_literal_field_is_checked_from_its_annotation():
+    @dataclass(kw_only=True)
+    class Choosy(Options):
+        mode: Literal["fast", "exact"] = "fast"
+        maybe: Literal["a", "b"] | None = None
+
+    assert Choosy(mode="exact", maybe=None).mode == "exact"
+    with pytest.raises(ValueError, match=r"mode='slow' but expected one of 'fast', 'exact'"):
+        Choosy(mode="slow")
+    with pytest.raises(ValueError, match=r"maybe='c' but expected one of 'a', 'b'"):
+        Choosy(maybe="c")
+
+
+def test_every_fixed_choice_option_is_a_literal():
+    # One way to write a fixed choice: a Literal annotation, which the base class checks. No
+    # options dataclass keeps an enum or repeats its choices in __post_init__.
+    import enum
+    import typing
+
+    from colmap_sdr.core.options import choices
+
+    def walk(cls):
+        hints = typing.get_type_hints(cls)
+        for f in dataclasses.fields(cls):
+            hint = hints[f.name]
+            if dataclasses.is_dataclass(hint):
+                yield from walk(hint)
+            else:
+                yield cls, f.name, hint
+
+    for cls, name, hint in walk(ReconstructOptions):
+        args = typing.get_args(hint) or (hint,)
+        assert not any(isinstance(a, type) and issubclass(a, enum.Enum) for a in args), (cls, name)
+        if choices(hint):
+            assert all(isinstance(c, str) for c in choices(hint)), (cls, name)
+
+
+def test_the_bundle_adjustment_losses_are_pycolmaps():
+    import typing
+
+    import pycolmap
+
+    from colmap_sdr.colmap.settings import RefinementOptions
+    from colmap_sdr.core.options import choices
+
+    hint = typing.get_type_hints(RefinementOptions)["ba_loss_function"]
+    assert sorted(c.upper() for c in choices(hint)) == sorted(pycolmap.LossFunctionType.__members__)
+
+
 def test_every_options_tree_is_plain_data():
     # The whole reconstruct options tree: no runtime object (clients, callbacks) hides in it,
     # so the report can serialise it and a TOML file can say everything it holds.

@@ -213,6 +213,26 @@ def test_config_files_match_the_presets(name):
         assert build_options("default", CONFIGS / "default.toml") == ReconstructOptions()
 
 
+@pytest.mark.parametrize("name", sorted(PRESETS))
+def test_the_mapper_options_are_the_mapper_table_of_the_same_configuration(name, tmp_path):
+    from colmap_sdr.pipeline.presets import build_mapper_options
+
+    config = tmp_path / "c.toml"
+    config.write_text('[extraction]\nmax_num_features = 100\n[mapper.refinement]\n'
+                      'ba_refinements = 2\n')
+    overrides = {"random_seed": 7}
+    assert build_mapper_options(name, config, overrides) == build_options(
+        name, config, {"mapper": overrides}).mapper
+    typo = tmp_path / "typo.toml"
+    typo.write_text("[mappper]\nrandom_seed = 1\n")
+    with pytest.raises(ValueError, match="unknown option mappper"):
+        build_mapper_options(name, typo)
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[mapper]\nrandom_seed = \"x\"\n")
+    with pytest.raises(ValueError, match="mapper.random_seed='x'"):
+        build_mapper_options(name, bad)
+
+
 def test_presets_differ_where_they_say():
     large, small = build_options("large"), build_options("small")
     assert large.extraction.max_num_features < small.extraction.max_num_features

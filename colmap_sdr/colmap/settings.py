@@ -7,14 +7,11 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import pycolmap
 
-from ..core.options import Options, check_bool, check_choice, check_number, check_positive
-
-# Names of pycolmap's robust losses for MapperOptions.ba_loss_function (any case).
-LOSS_FUNCTIONS = tuple(name.lower() for name in pycolmap.LossFunctionType.__members__)
+from ..core.options import Options, check_bool, check_number, check_positive
 
 
 def triangulator_options(
@@ -75,8 +72,8 @@ class RefinementOptions(Options):
     # covisible (every point counted).
     ba_iterative_min_images: int = 100
     ba_iterative_min_covisible_share: float = 0.25
-    # Robust loss of the reprojection residuals: "cauchy", "soft_l1", "huber" or "trivial".
-    ba_loss_function: str = "cauchy"
+    # Robust loss of the reprojection residuals (pycolmap.LossFunctionType, lower case).
+    ba_loss_function: Literal["cauchy", "soft_l1", "huber", "trivial"] = "cauchy"
     # Scale of the robust loss in pixels: residuals beyond it are down-weighted.
     ba_loss_scale_px: float = 1.0
     # Intrinsics refined by bundle adjustment (COLMAP's ba_refine_* flags); turn them off for
@@ -142,9 +139,6 @@ class RefinementOptions(Options):
         check_number(self, "ba_refinements", "positioning_tracks_per_image", "min_image_observations",
                      "ba_tracks_per_image", "ba_iterative_min_images",
                      "refine_in_child_min_correspondences", low=0, integer=True)
-        loss = self.ba_loss_function
-        if not (isinstance(loss, str) and loss.lower() in LOSS_FUNCTIONS):
-            check_choice(self, "ba_loss_function", LOSS_FUNCTIONS)
         check_positive(
             self, "ba_loss_scale_px", "filter_max_reproj_error_px", "initial_max_angle_error_deg"
         )

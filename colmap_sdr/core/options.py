@@ -29,8 +29,10 @@ class Options:
     """Base of every options dataclass: construction from nested dicts and back.
 
     Every subclass checks, before its own ``__post_init__``, that its nested options fields hold
-    options of the declared class: ``MapperOptions(locations={...})`` fails at construction with
-    a TypeError naming the field, not mid-run (a dict is what :meth:`from_dict` is for).
+    options of the declared class (``MapperOptions(locations={...})`` fails at construction with
+    a TypeError naming the field, not mid-run: a dict is what :meth:`from_dict` is for), and
+    that each fixed-choice field, annotated ``Literal[...]``, holds one of its choices (the
+    annotation is the one list of them).
     """
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
@@ -39,6 +41,7 @@ class Options:
 
         def __post_init__(self: Options) -> None:
             _check_nested(self)
+            _check_choices(self)
             if own is not None:
                 own(self)
 
@@ -70,7 +73,32 @@ def _check_nested(options: Options) -> None:
             )
 
 
+def _check_choices(options: Options) -> None:
+    for name, (choices, optional) in _choice_fields(type(options)).items():
+        value = getattr(options, name)
+        if not (value is None and optional):
+            check_choice(options, name, choices)
+
+
 _NESTED: dict[type, dict[str, type]] = {}
+_CHOICES: dict[type, dict[str, tuple[tuple[Any, ...], bool]]] = {}
+
+
+def choices(hint: Any) -> tuple[Any, ...]:
+    """The values of a ``Literal[...]`` type (or of ``Literal[...] | None``), in order."""
+    if typing.get_origin(hint) in (Union, types.UnionType):
+        return tuple(value for arg in typing.get_args(hint) for value in choices(arg))
+    return typing.get_args(hint) if typing.get_origin(hint) is Literal else ()
+
+
+def _choice_fields(cls: type) -> dict[str, tuple[tuple[Any, ...], bool]]:
+    """The fixed-choice fields of ``cls``: name -> (choices, None allowed), cached per class."""
+    if cls not in _CHOICES:
+        hints = typing.get_type_hints(cls) if dataclasses.is_dataclass(cls) else {}
+        _CHOICES[cls] = {
+            f.name: (choices(hints[f.name]), type(None) in typing.get_args(hints[f.name]))
+            for f in dataclasses.fields(cls) if choices(hints.get(f.name))}
+    return _CHOICES[cls]
 
 
 def _nested_fields(cls: type) -> dict[str, type]:

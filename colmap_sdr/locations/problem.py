@@ -16,7 +16,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..core.graph import require_connected, validate_edges
-from ..core.options import Options, check_bool, check_choice, check_number, check_positive
+from ..core.options import Options, check_bool, check_number, check_positive
 from ..core.status import Status
 
 
@@ -204,8 +204,6 @@ class LocationOptions(Options):
     num_eigenvalues: int = 5  # leading eigenvalues of T* to report
 
     def __post_init__(self) -> None:
-        check_choice(self, "method", ("sdr", "ls"))
-        check_choice(self, "solver", ("lowrank", "admm", "clarabel"))
         check_positive(self, "clarabel_tolerance")
         check_positive(self, "num_eigenvalues", integer=True)
 

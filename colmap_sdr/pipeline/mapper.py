@@ -81,7 +81,8 @@ __all__ = [
     "LineStage", "LocatedModel", "LocationStage", "MapperReport", "MapperResult", "ModelReport",
     "RefinedModel", "RefinementStage", "RigidityStage", "RotationStage", "global_mapping",
     "line_stage", "locate_model", "locate_rigid_model", "location_stage", "orient_by_lines",
-    "refinement_stage", "rigidity_stage", "rotation_stage", "run_mapper", "select_rigid_models",
+    "refinement_stage", "rigidity_stage", "rotation_stage", "run_checked_mapper", "run_mapper",
+    "select_rigid_models",
     "view_graph_stage",
 ]
 
@@ -156,6 +157,13 @@ def run_mapper(
     # A cluster the run cannot reach (no address, no dask) is refused before any work, even
     # though only models above max_patch_size would use it.
     check_executor(options.distributed, client if options.distributed.executor == "dask" else None)
+    return run_checked_mapper(database_path, image_path, options, client=client)
+
+
+def run_checked_mapper(database_path: Path, image_path: Path, options: MapperOptions, *,
+                       client: Any | None = None) -> MapperResult:
+    """:func:`run_mapper` on arguments its caller has checked as it does (``reconstruct`` and
+    ``map_database`` check more, before they write anything)."""
     # One child process calibrates and refines; started first, its start-up overlaps the
     # database checks and the numerical stages.
     with started_child(active_log_base(), preload=(refine_models.__name__,)) as refiner:

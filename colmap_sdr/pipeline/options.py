@@ -7,12 +7,12 @@ configuration files are read by :mod:`.presets`.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, fields
-from typing import ClassVar
+from typing import ClassVar, Literal
 
 from ..colmap.database import ViewGraphOptions
 from ..colmap.features import ExtractionOptions, MatchingOptions
 from ..colmap.settings import RefinementOptions, RefineSettings
-from ..core.options import Options, check_bool, check_choice, check_number, check_random_seed
+from ..core.options import Options, check_bool, check_number, check_random_seed
 from ..locations import LocationOptions
 from ..locations.distributed import DistributedOptions
 from ..locations.priors import PriorLocationOptions
@@ -114,7 +114,7 @@ class MapperOptions(Options):
     # For a model with nearly collinear centres, centres that fit the lines poorly, or whose
     # location solve did not end SOLVED and certified: "points" solves its centres again from the tracks before bundle
     # adjustment (GLOMAP's global positioning, our rotations held); "none" keeps the SDR's.
-    location_fallback: str = "points"
+    location_fallback: Literal["points", "none"] = "points"
     # Threads for pycolmap's triangulation and bundle adjustment (-1: all cores). Ceres adds
     # up a multi-threaded bundle adjustment's costs in any order, so two runs agree to round-off
     # (~1e-14); 1 gives bit-identical models.
@@ -133,7 +133,6 @@ class MapperOptions(Options):
                      "loose_cameras_max_fraction", low=0, high=1)
         check_number(self, "loose_camera_ratio_max", "line_residual_p90_max_deg",
                      "line_triangle_p90_max_deg", low=0)
-        check_choice(self, "location_fallback", ("points", "none"))
         check_number(self, "max_num_models", low=1, integer=True)
         check_bool(self, "calibrate_unknown_focal")
         check_random_seed(self.random_seed)

@@ -9,6 +9,7 @@ of both.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import sys
 from collections.abc import Mapping
 from pathlib import Path
@@ -19,7 +20,8 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover - Python 3.10
     import tomli as tomllib
 
-from .options import ReconstructOptions
+from ..core.options import from_dict
+from .options import MapperOptions, ReconstructOptions
 
 PRESETS: dict[str, dict[str, Any]] = {
     # Every stage at its defaults: exhaustive matching, certified low-rank SDR, 5 BA rounds.
@@ -76,6 +78,19 @@ def load_config(path: str | Path) -> dict[str, Any]:
         raise ValueError(f"{path} is not UTF-8 text, so not a TOML file") from None
 
 
+def _merged(preset: str, config: str | Path | None,
+            overrides: Mapping[str, Any] | None) -> dict[str, Any]:
+    """The preset, then the configuration file, then the overrides, as one nested dict."""
+    if preset not in PRESETS:
+        raise ValueError(f"preset={preset!r} but expected one of {', '.join(PRESETS)}")
+    values = PRESETS[preset]
+    if config is not None:
+        values = merge_options(values, load_config(config))
+    if overrides:
+        values = merge_options(values, overrides)
+    return values
+
+
 def build_options(
     preset: str = "default",
     config: str | Path | None = None,
@@ -107,11 +122,27 @@ def build_options(
     >>> build_options("large", overrides={"matching": {"matcher": "sequential"}}).matching.matcher
     'sequential'
     """
-    if preset not in PRESETS:
-        raise ValueError(f"preset={preset!r} but expected one of {', '.join(PRESETS)}")
-    values = PRESETS[preset]
-    if config is not None:
-        values = merge_options(values, load_config(config))
-    if overrides:
-        values = merge_options(values, overrides)
-    return ReconstructOptions.from_dict(values)
+    return ReconstructOptions.from_dict(_merged(preset, config, overrides))
+
+
+def build_mapper_options(
+    preset: str = "default",
+    config: str | Path | None = None,
+    overrides: Mapping[str, Any] | None = None,
+) -> MapperOptions:
+    """The ``[mapper]`` part of :func:`build_options`, for ``colmap-sdr mapper``: the same
+    preset and configuration file, ``overrides`` being of :class:`MapperOptions`. The other
+    tables of the file are not for the mapper and are not read, but an unknown table is
+    refused as by :func:`build_options`.
+
+    Raises
+    ------
+    ValueError
+        Unknown preset, unknown table or key, or a bad value of the mapper's options.
+    """
+    values = _merged(preset, config, {"mapper": overrides} if overrides else None)
+    tables = [f.name for f in dataclasses.fields(ReconstructOptions)]
+    unknown = sorted(set(values) - set(tables))
+    if unknown:
+        raise ValueError(f"unknown option {unknown[0]}; expected one of {tables}")
+    return from_dict(MapperOptions, values.get("mapper", {}), "mapper.")

@@ -6,7 +6,9 @@ SIFT, matching, verification with relative poses), runs the global mapper
 COLMAP's binary format with a PLY of its points, plus the run report (``report.json``,
 ``report.txt``, ``cameras.png``). pycolmap's own log goes to ``OUT/pycolmap.log``.
 ``map_database`` is the drop-in for ``colmap global_mapper``: the user's database is checked first
-(:func:`colmap_sdr.colmap.database.check_database`) and never written.
+(:func:`colmap_sdr.colmap.database.check_database`) and never written. Each checks its arguments
+once, before anything is written; ``run_reconstruct`` and ``run_map_database`` do the same and
+also return the report they wrote (the CLI prints it).
 """
 
 from __future__ import annotations
@@ -14,8 +16,9 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
-from pathlib import Path
 from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from ..colmap.database import check_database, scratch_folder_in
@@ -42,7 +45,7 @@ from ..colmap.output import (
 from ..colmap.provenance import record_path
 from ..core.options import check_path, coerce_options
 from ..locations.distributed.executors import check_executor
-from .mapper import MapperResult, run_mapper
+from .mapper import run_checked_mapper
 from .options import MapperOptions, ReconstructOptions
 from .report import build_report, write_report
 
@@ -50,6 +53,15 @@ if TYPE_CHECKING:
     import pycolmap
 
 logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class RunOutput:
+    """What one ``reconstruct`` or ``map_database`` run wrote."""
+
+    reconstructions: dict[int, pycolmap.Reconstruction]  # models largest first
+    report: dict[str, Any]  # as written to report.json
+    files: dict[str, Path]  # the report's files by kind ("json", "text", "plot")
 
 
 def _map_and_report(
@@ -64,12 +76,13 @@ def _map_and_report(
     timings_s: dict[str, float] | None = None,
     listing: ImageListing | None = None,
     summary: DatabaseSummary | None = None,
-) -> MapperResult:
-    """Run the mapper, export the models and write the report (pycolmap's log already captured).
+) -> RunOutput:
+    """Run the mapper, export the models and write the report (pycolmap's log already captured;
+    the arguments checked).
 
     ``recorded_options`` are the run's options as the report names them.
     """
-    result = run_mapper(database_path, image_path, options)
+    result = run_checked_mapper(database_path, image_path, options)
     export_start = time.perf_counter()
     # Only now, with the new results in hand, do the old ones go: a failed run keeps them.
     replace_previous_outputs(folder, model_folders=model_folders)
@@ -96,7 +109,7 @@ def _map_and_report(
     )
     logger.info("%d model(s) written to %s ... done in %.1f s",
                 len(result.reconstructions), models_path, time.perf_counter() - start)
-    return result
+    return RunOutput(reconstructions=result.reconstructions, report=report, files=written)
 
 
 def reconstruct(
@@ -139,6 +152,17 @@ def reconstruct(
     >>> models = reconstruct("images", "out")  # doctest: +SKIP
     >>> models[0].num_reg_images()  # doctest: +SKIP
     """
+    return run_reconstruct(image_path, output_path, options, overwrite=overwrite).reconstructions
+
+
+def run_reconstruct(
+    image_path: str | Path,
+    output_path: str | Path,
+    options: ReconstructOptions | Mapping[str, Any] | None = None,
+    *,
+    overwrite: bool = False,
+) -> RunOutput:
+    """:func:`reconstruct`, returning the report it wrote beside the models."""
     check_path(image_path, "image_path")
     check_path(output_path, "output_path")
     options = coerce_options(options, ReconstructOptions)
@@ -163,12 +187,11 @@ def reconstruct(
             min_num_images=options.mapper.min_num_images, image_names=listing.names,
             random_seed=options.mapper.random_seed,
         )
-        result = _map_and_report(
+        return _map_and_report(
             database_path, image_path, folder, "sparse", options.mapper,
             recorded_options=options, start=start, listing=listing, summary=summary,
             timings_s={"extraction": summary.extraction_s, "matching": summary.matching_s},
         )
-    return result.reconstructions
 
 
 def map_database(
@@ -195,6 +218,19 @@ def map_database(
     ReconstructionError
         The database is locked, or the mapper cannot go on.
     """
+    return run_map_database(database_path, image_path, output_path, options,
+                            overwrite=overwrite).reconstructions
+
+
+def run_map_database(
+    database_path: str | Path,
+    image_path: str | Path,
+    output_path: str | Path,
+    options: MapperOptions | Mapping[str, Any] | None = None,
+    *,
+    overwrite: bool = False,
+) -> RunOutput:
+    """:func:`map_database`, returning the report it wrote beside the models."""
     start = time.perf_counter()
     for value, name in ((database_path, "database_path"), (image_path, "image_path"),
                         (output_path, "output_path")):
@@ -210,8 +246,7 @@ def map_database(
         inputs={"database": database_path, "image folder": image_path},
     )
     with output_lock(folder), scratch_folder_in(folder), pycolmap_log_to(folder / LOG_NAME):
-        result = _map_and_report(
+        return _map_and_report(
             database_path, image_path, folder, "", options, recorded_options=options,
             start=start,
         )
-    return result.reconstructions

@@ -6,7 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
-from ...core.options import Options, check_bool, check_choice, check_number, check_positive
+from ...core.options import Options, check_bool, check_number, check_positive
 from ..problem import LocationOptions
 
 # A patch needs at least two nodes shared with a neighbour (Proposition 3.1) and enough nodes of
@@ -61,11 +61,8 @@ class DistributedOptions(Options):
         check_number(self, "max_patch_size", low=2 * MIN_OVERLAP, integer=True)
         check_number(self, "core_fraction", low=0, high=1, low_open=True, high_open=True)
         check_number(self, "min_patch_size", low=3, integer=True)
-        check_choice(self, "disconnected_patch_graph", ("extend", "largest"))
         check_number(self, "max_extension_rounds", "max_retries", "max_split_depth", low=0,
                      integer=True)
-        check_choice(self, "executor", ("process", "dask", "serial"))
-        check_choice(self, "patch_signs", ("lines", "evm"))
         check_number(self, "num_workers", "threads_per_patch", low=1, integer=True, optional=True)
         check_bool(self, "show_progress", "separate_components")
         check_positive(self, "stitch_tolerance")
