@@ -156,10 +156,10 @@ def test_known_intrinsics_that_fit_no_model_are_refused_before_any_work(tmp_path
 def test_two_reconstruct_runs_give_the_same_cameras(scene_images, cli_run, tmp_path):
     # Same input, same output: the default random_seed seeds every RANSAC of the verification
     # and of the mapper, so two runs on the same images agree up to the order in which Ceres'
-    # threads add up the bundle adjustment's costs (README, "Same input, same output"; measured
-    # up to 1.5e-10 under load, where an unseeded verification moved the poses by a quarter of
-    # their error against the truth). The first run is the shared ``cli_run`` (the same command
-    # on the same images), the second runs here.
+    # threads add up the bundle adjustment's costs (docs/reliability.md, "Same input, same
+    # output"; measured up to 1.5e-10 under load, where an unseeded verification moved the
+    # poses by a quarter of their error against the truth). The first run is the shared
+    # ``cli_run`` (the same command on the same images), the second runs here.
     import numpy as np
     import pycolmap
 

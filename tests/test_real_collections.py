@@ -2,7 +2,7 @@
 
 The databases are those of ``scripts/bench_real.py`` (``data/<set>/database.db``, built on its
 first run); a test is skipped when its database is not there. The bounds leave a margin over
-what BENCHMARKS.md ("Real collections (issue 12)") measured.
+what BENCHMARKS.md ("Real collections and a synthetic set (issue 25)") measured.
 """
 
 from __future__ import annotations
