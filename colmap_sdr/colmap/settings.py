@@ -47,29 +47,22 @@ class RefinementOptions(Options):
     ba_max_refinement_change: float = 0.01
     # Ceres iterations per bundle adjustment.
     ba_max_num_iterations: int = 100
-    # Ceres stops when the cost decreases by less than this fraction in an iteration.
-    # Measured (issue 25, scripts/bench_refinement.py, the refinement alone on one located
-    # model): with 1e-4 and a refinement change of 0.01, dino's bundle adjustment took 12.5 s
-    # against 23.6 s with 1e-5 and 0.0005 (1.53 against 1.56 mm, 0.162 deg both),
-    # Herz-Jesus-P25's 4.8 s against 11.0 s (5.49 mm, 0.037 deg both); kitti, fountain and
-    # templeSparseRing kept their errors. 3e-4 lost accuracy on dino (1.66 mm, 0.167 deg).
+    # Ceres stops when the cost decreases by less than this fraction in an iteration: 1e-4
+    # halves dino's and Herz-Jesus-P25's bundle adjustment against 1e-5 at the same errors,
+    # 3e-4 loses accuracy (BENCHMARKS.md, "Measurements behind the defaults").
     ba_function_tolerance: float = 1e-4
     # Up to this many images bundle adjustment solves each step with a sparse direct Schur
     # factorisation (Ceres SPARSE_SCHUR); past it pycolmap's choice, an iterative Schur with a
-    # Schur-Jacobi preconditioner. pycolmap switches at 1000. Measured on the 983-image
-    # synthetic street model (issue 13): 22.6 s per Ceres iteration iterative against 6.4 s
-    # direct, and less cost decrease per iteration; at 2000 frames the first round did not end
-    # in 50 minutes with the iterative solver.
+    # Schur-Jacobi preconditioner. pycolmap switches at 1000, but on a long street the
+    # iterative solver costs more per iteration and gains less (BENCHMARKS.md, "Measurements
+    # behind the defaults").
     ba_max_direct_sparse_images: int = 10000
     # The rounds after the first solve by conjugate gradients on the reduced camera system
     # (ITERATIVE_SCHUR, Schur-Jacobi) when the model has at least this many images (0: never)
     # and at least this share of its image pairs see a common point after the first round
-    # (counted over 2000 of its points: a lower bound). Measured (scripts/bench_refinement.py):
-    # dino (363 images, 58 %) 8.5 s of bundle adjustment against 13.0 s, the same errors
-    # (1.530 against 1.532 mm); with the later rounds iterative whatever the share,
-    # Herz-Jesus-P25 (25 images) took 6.0 s against 4.9 s and fountain-P11 (11) 2.6 against
-    # 2.2 s, so small models keep the direct solver; the 500-frame street's model is 7 %
-    # covisible (every point counted).
+    # (counted over 2000 of its points: a lower bound). A large, densely covisible model
+    # (dino) gains; small models and sparse streets keep the direct solver (BENCHMARKS.md,
+    # "Measurements behind the defaults").
     ba_iterative_min_images: int = 100
     ba_iterative_min_covisible_share: float = 0.25
     # Robust loss of the reprojection residuals (pycolmap.LossFunctionType, lower case).
@@ -96,9 +89,9 @@ class RefinementOptions(Options):
     # A registered image left with fewer observations than this after a round, or observing
     # less than this fraction of the model's points its matches see (bundle adjustment and
     # filtering removed what its pose disagrees with), is taken out of the model and offered
-    # to resection again. COLMAP's resection needs 30 inliers and 25 %. Measured on a
-    # 500-frame synthetic street: every well-placed camera keeps 97 % or more, misplaced ones
-    # 0.3 to 83 %. 0 and 0: images are kept as they are.
+    # to resection again. COLMAP's resection needs 30 inliers and 25 %; well-placed cameras
+    # keep far more (BENCHMARKS.md, "Measurements behind the defaults"). 0 and 0: images are
+    # kept as they are.
     min_image_observations: int = 30
     min_image_observed_fraction: float = 0.25
     # Largest angle (degrees) between a ray and its triangulated point when tracks are first
@@ -112,10 +105,8 @@ class RefinementOptions(Options):
     # on each image's longest tracks, this many of them (the union over the images), then
     # every track triangulated again from those poses (as COLMAP's global mapper caps its
     # tracks); 0: none. Skipped when those tracks hold more than ba_tracks_max_share of the
-    # observations. Measured (issue 13): the 1000-frame synthetic street 2.51 m median
-    # centre error against 9.41 m without (the long tracks fix the model's large-scale
-    # shape; 1457 s against 1042 s), templeSparseRing 0.59 against 0.85 mm, kitti, fountain
-    # and Herz-Jesus unchanged; dino (two thirds of its observations) 25 s slower, unchanged.
+    # observations. The long tracks fix a long model's large-scale shape (BENCHMARKS.md,
+    # "Measurements behind the defaults").
     ba_tracks_per_image: int = 100
     ba_tracks_max_share: float = 0.5
     # Overrides of pycolmap.IncrementalTriangulatorOptions (its own names; it rejects unknown

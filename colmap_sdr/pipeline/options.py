@@ -76,15 +76,14 @@ class MapperOptions(Options):
     collinear_ratio_max: float = 0.05
     # Lines this aligned (the share of their scatter on its main axis; 1: all parallel) mark
     # a forward-moving model before any solve: with location_fallback "points" its SDR is
-    # skipped for an LS start. Measured: kitti/clip_1 0.99995, the Strecha and Middlebury
-    # scenes 0.57 to 0.87.
+    # skipped for an LS start. Driving clips come near 1, object and facade captures well
+    # below 0.9 (BENCHMARKS.md, "Measurements behind the defaults").
     parallel_lines_min: float = 0.99
     # Lines whose triangles leave their planes by more than this many degrees at the 90th
     # percentile (motion.lines.triangles, read before any solve) are too noisy for their SDR
     # centres to be kept: with location_fallback "points" the SDR is skipped and the centres
-    # are solved from the points. Measured before any solve: Strecha, templeSparseRing and
-    # kitti/clip_1 0.003 to 0.18; dino 2.08 (its SDR centres had left a tenth of the lines
-    # 3.2 deg off and were solved again from the points).
+    # are solved from the points. Well-textured sets stay far below 1 deg, untextured dino
+    # is above (BENCHMARKS.md, "Measurements behind the defaults").
     line_triangle_p90_max_deg: float = 1.0
     # A connected part of the view graph whose largest parallel rigid component holds fewer
     # than this share of its cameras is one model located from the points alone (with
@@ -93,27 +92,22 @@ class MapperOptions(Options):
     min_rigid_share: float = 0.5
     # A model whose located centres leave a tenth of its lines more than this many degrees
     # off counts as roughly located (repositioned with location_fallback "points"), even at a
-    # certified optimum. Measured 90th percentiles: Strecha and templeSparseRing 0.00 to 0.03;
-    # dino 3.2, whose bundle adjustment from the SDR centres ends in a wrong model (7.9 deg
-    # median rotation error) and from the repositioned ones in the right one (0.17 deg).
+    # certified optimum: bundle adjustment from such centres can end in a wrong model
+    # (BENCHMARKS.md, "Measurements behind the defaults").
     line_residual_p90_max_deg: float = 1.0
     # Cameras of a rigid model whose centre the lines fix only loosely (the location
     # Laplacian's soft modes, locations/softness.py: this many times the median softness; a
     # nearly collinear chain, a dead end, a branch attached through one) are left out of the
     # location solve and registered by resection from the points. Nothing is left out when
     # more than loose_cameras_max_fraction of the cameras are loose (the whole model is soft,
-    # e.g. a straight road). 0: off, the default. Measured at 10 (issue 13): on a 1000-frame
-    # synthetic street it took out 154 cameras, among them all 65 SDR centres more than 20 m
-    # off, and the model's median error went from 9.41 to 7.26 m (max 375 to 55 m), still
-    # bent; on dino it took out 12 of 350 cameras and the model came out wrong (7.76 deg
-    # median rotation error against 0.165 without it: with all its patches solved, the
-    # model was not repositioned from the points, which dino needs); Herz-Jesus-P25 was
-    # unchanged.
+    # e.g. a straight road). 0: off, the default: it helped a long street without fixing it,
+    # and broke dino (BENCHMARKS.md, "Measurements behind the defaults").
     loose_camera_ratio_max: float = 0.0
     loose_cameras_max_fraction: float = 0.25
     # For a model with nearly collinear centres, centres that fit the lines poorly, or whose
-    # location solve did not end SOLVED and certified: "points" solves its centres again from the tracks before bundle
-    # adjustment (GLOMAP's global positioning, our rotations held); "none" keeps the SDR's.
+    # location solve did not end SOLVED and certified: "points" solves its centres again from
+    # the tracks before bundle adjustment (GLOMAP's global positioning, our rotations held);
+    # "none" keeps the SDR's.
     location_fallback: Literal["points", "none"] = "points"
     # Threads for pycolmap's triangulation and bundle adjustment (-1: all cores). Ceres adds
     # up a multi-threaded bundle adjustment's costs in any order, so two runs agree to round-off
