@@ -3,6 +3,8 @@ a smaller model whose cameras the larger one registers is merged into it (issue 
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pycolmap
 import pytest
@@ -120,6 +122,38 @@ def test_collinear_centres_are_detected():
                          result=Unfinished())
     conditioning = assess_location(model, collinear_ratio_max=0.05)
     assert conditioning.ill_posed and not conditioning.general_position
+
+
+def test_the_stage_that_locates_a_model_decides_its_repositioning():
+    """conditioned(): an ill-posed model is repositioned with location_fallback "points" only,
+    and never once position priors made its centres metric."""
+    from colmap_sdr.core.status import Status
+    from colmap_sdr.pipeline.conditioning import conditioned
+    from colmap_sdr.pipeline.results import LocatedModel, ModelPriors
+
+    road = np.c_[np.linspace(0, 50, 20), 0.2 * np.random.default_rng(0).standard_normal(20),
+                 np.zeros(20)]
+
+    class Solved:
+        status, certified = Status.SOLVED, True
+
+    model = LocatedModel(nodes=np.arange(20), centres=road, unlocated=np.zeros(0, int),
+                         result=Solved())
+    assert model.conditioning is None and not model.reposition
+    decided = conditioned(model, mapper_options())
+    assert decided.reposition and decided.conditioning.ill_posed
+    assert not conditioned(model, mapper_options(location_fallback="none")).reposition
+
+    def priors(status):
+        return ModelPriors(nodes=np.arange(3), positions_m=road[:3],
+                           covariances_m2=np.full((3, 3, 3), np.nan),
+                           rejected=np.zeros(3, bool), residuals_m=np.zeros(3), status=status)
+
+    metric = dataclasses.replace(model, priors=priors(Status.SOLVED))
+    decided = conditioned(metric, mapper_options())
+    assert decided.conditioning.ill_posed and not decided.reposition
+    unused = dataclasses.replace(model, priors=priors(None))  # too few priors to try
+    assert conditioned(unused, mapper_options()).reposition
 
 
 def test_centres_that_fit_their_lines_poorly_are_repositioned():
