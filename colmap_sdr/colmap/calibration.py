@@ -32,7 +32,7 @@ synthetic scene and 15 on fountain-P11, below 1 on the temple). Otherwise the in
 with its guess, which bundle adjustment still refines.
 
 The user's database is never written: the copy lives in the current scratch folder
-(:func:`.database.scratch_directory`) and is deleted when the block ends.
+(:func:`.scratch.scratch_directory`) and is deleted when the block ends.
 """
 
 from __future__ import annotations
@@ -52,7 +52,7 @@ import pycolmap
 
 from ..core.status import Status
 from .child import Child, run_in_child, signals_kept
-from .database import copy_database, scratch_directory
+from .scratch import copy_database, scratch_directory
 from .output import active_log_base
 
 __all__ = ["FocalCalibration", "calibrated_database", "cameras_without_focal_prior"]

@@ -44,7 +44,7 @@ from typing import Any
 import pycolmap
 
 from ..errors import ReconstructionError
-from .database import current_scratch_folder, scratch_directory, scratch_folder_at
+from .scratch import current_scratch_folder, scratch_directory, scratch_folder_at
 
 logger = logging.getLogger(__name__)
 

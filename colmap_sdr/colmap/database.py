@@ -8,19 +8,16 @@ recovered by :mod:`.two_view` (from E, F and the intrinsics by cheirality, or fr
 homography of planar and panoramic pairs).
 
 The input database is never written: pycolmap's ``Database.open`` creates missing tables and
-migrates old schemas in place, so it is opened on a private copy.
+migrates old schemas in place, so it is opened on a private copy (:mod:`.scratch`).
 """
 
 from __future__ import annotations
 
 import contextlib
-import contextvars
 import logging
 import sqlite3
-import shutil
-import tempfile
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,6 +27,9 @@ import pycolmap
 from ..core.options import Options, check_bool, check_number
 from ..core.view_graph import ViewGraph
 from ..errors import ReconstructionError
+from .scratch import copy_database, scratch_directory
+# pipeline.reconstruct imports scratch_folder_in from here.
+from .scratch import scratch_folder_in  # noqa: F401
 # essential_from_fundamental and pose_from_essential are public here as before the split.
 from .two_view import (
     EPIPOLAR_CONFIGS,
@@ -40,9 +40,8 @@ from .two_view import (
 )
 
 __all__ = [
-    "ViewGraphOptions", "check_database", "copy_database", "essential_from_fundamental",
-    "current_scratch_folder", "scratch_directory", "scratch_folder_at", "scratch_folder_in",
-    "pose_from_essential", "read_view_graph",
+    "ViewGraphOptions", "check_database", "essential_from_fundamental", "pose_from_essential",
+    "read_view_graph",
 ]
 
 logger = logging.getLogger(__name__)
@@ -71,59 +70,6 @@ def _normalised_keypoints(database: pycolmap.Database, image, camera) -> np.ndar
     if keypoints.shape[0] == 0:
         return np.zeros((0, 2))
     return np.asarray(camera.cam_from_img(np.ascontiguousarray(keypoints[:, :2])), dtype=np.float64)
-
-
-# Where private database copies go: the system temp folder, or, while a run holds an output
-# folder, a scratch folder inside it (see :func:`scratch_folder_in`), so that a run killed with
-# SIGKILL leaves its copies where the next run into that folder sweeps them, not in /tmp.
-_SCRATCH: contextvars.ContextVar[Path | None] = contextvars.ContextVar("scratch", default=None)
-SCRATCH_NAME = ".colmap-sdr-tmp"
-
-
-@contextlib.contextmanager
-def scratch_folder_in(folder: Path) -> Iterator[Path]:
-    """Put this block's private copies in ``folder/.colmap-sdr-tmp`` (emptied first: what is
-    there was left by a run that was killed); removed at the end."""
-    scratch = folder / SCRATCH_NAME
-    shutil.rmtree(scratch, ignore_errors=True)
-    scratch.mkdir(parents=True)
-    try:
-        with scratch_folder_at(scratch):
-            yield scratch
-    finally:
-        shutil.rmtree(scratch, ignore_errors=True)
-
-
-@contextlib.contextmanager
-def scratch_folder_at(scratch: Path | None) -> Iterator[None]:
-    """Put this block's private copies in the existing folder ``scratch`` (None: the system's
-    temporary folder); a child process takes its parent's scratch folder this way."""
-    token = _SCRATCH.set(scratch)
-    try:
-        yield
-    finally:
-        _SCRATCH.reset(token)
-
-
-def current_scratch_folder() -> Path | None:
-    """The scratch folder private copies go to now (None: the system's temporary folder)."""
-    return _SCRATCH.get()
-
-
-def scratch_directory(prefix: str) -> tempfile.TemporaryDirectory:
-    """A temporary folder for a private copy, inside the current scratch folder if any."""
-    return tempfile.TemporaryDirectory(prefix=prefix, dir=_SCRATCH.get())
-
-
-def copy_database(path: Path, folder: Path) -> Path:
-    """Copy the database and its write-ahead log (if any) into ``folder``."""
-    target = folder / path.name
-    shutil.copyfile(path, target)
-    for suffix in ("-wal", "-shm"):
-        side = path.with_name(path.name + suffix)
-        if side.exists():
-            shutil.copyfile(side, folder / side.name)
-    return target
 
 
 def read_view_graph(database_path: str | Path, options: ViewGraphOptions | None = None) -> ViewGraph:

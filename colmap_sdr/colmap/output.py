@@ -13,7 +13,7 @@ from pathlib import Path
 import pycolmap
 
 from ..errors import ReconstructionError
-from .database import SCRATCH_NAME
+from .scratch import SCRATCH_NAME
 
 PYCOLMAP_VERSION: str = pycolmap.__version__  # for the run report
 

@@ -22,7 +22,7 @@ import pycolmap
 
 from ..core.linalg import is_symmetric_positive_definite
 from ..errors import ReconstructionError
-from .database import copy_database, scratch_directory
+from .scratch import copy_database, scratch_directory
 
 logger = logging.getLogger(__name__)
 

@@ -34,7 +34,7 @@ from .adjustment import (
     iterative_schur,
 )
 from .child import signals_kept
-from .database import copy_database, scratch_directory
+from .scratch import copy_database, scratch_directory
 from .positioning import (
     capped_adjustment,
     position_with_points,
