@@ -20,8 +20,8 @@ _PUBLIC = {
     "nrmse": "core.metrics",
     "ViewGraph": "core.view_graph",
     # images and database (pycolmap)
-    "ExtractionOptions": "colmap.features",
-    "MatchingOptions": "colmap.features",
+    "ExtractionOptions": "colmap.feature_options",
+    "MatchingOptions": "colmap.feature_options",
     "ViewGraphOptions": "colmap.database",
     "read_view_graph": "colmap.database",
     # camera motion
@@ -82,7 +82,7 @@ def __dir__() -> list[str]:
 
 if TYPE_CHECKING:  # static checkers and IDEs see the names eagerly
     from .colmap.database import ViewGraphOptions, read_view_graph
-    from .colmap.features import ExtractionOptions, MatchingOptions
+    from .colmap.feature_options import ExtractionOptions, MatchingOptions
     from .core.metrics import nrmse
     from .core.status import Status
     from .core.view_graph import ViewGraph

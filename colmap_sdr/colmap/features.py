@@ -13,17 +13,16 @@ threads number them as they finish; pair directions and the mapper's node order 
 from __future__ import annotations
 
 import logging
-import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import pycolmap
 
-from ..core.options import (Options, check_bool, check_choice, check_number, check_positive,
-                            check_random_seed)
+from ..core.options import check_random_seed
 from ..errors import ReconstructionError
 from .child import run_in_child
+from .feature_options import ExtractionOptions, MatchingOptions
 from .numbering import number_in_name_order
 from .images import IMAGE_SUFFIXES, ImageListing, check_image_count, image_size_px, list_images
 from .output import active_log_base
@@ -37,130 +36,6 @@ __all__ = [
     "build_database", "check_image_count", "check_vocab_tree", "database_image_names",
     "list_images", "number_in_name_order",
 ]
-
-MATCHERS = ("exhaustive", "sequential", "vocabtree")
-
-DEVICES = ("auto", "cpu", "cuda")
-
-
-@dataclass(kw_only=True)
-class ExtractionOptions(Options):
-    """Image reading and SIFT extraction (pycolmap ``ImageReaderOptions`` and
-    ``FeatureExtractionOptions``; names as COLMAP's flags)."""
-
-    # COLMAP camera model of the images, e.g. SIMPLE_RADIAL, PINHOLE, OPENCV; empty: SIMPLE_RADIAL,
-    # except that known camera_params must name their model (their count alone fits several).
-    camera_model: str = ""
-    # One camera shared by all images (COLMAP's ImageReader.single_camera).
-    single_camera: bool = False
-    # Known intrinsics as COLMAP's comma-separated parameter list of camera_model (PINHOLE:
-    # "fx,fy,cx,cy"); empty: focal length from EXIF, else 1.2 * max(width, height).
-    camera_params: str = ""
-    # Images larger than this are downscaled for extraction (COLMAP's default 3200).
-    max_image_size_px: int = 3200
-    # At most this many SIFT features per image.
-    max_num_features: int = 8192
-    # Worker threads; -1 uses every core.
-    num_threads: int = -1
-    # "auto" uses a GPU when pycolmap was built with CUDA, "cpu" never does.
-    device: str = "auto"
-
-    def __post_init__(self) -> None:
-        check_bool(self, "single_camera")
-        models = set(pycolmap.CameraModelId.__members__) - {"INVALID"}
-        if not isinstance(self.camera_model, str) or (self.camera_model and self.camera_model not in models):
-            raise ValueError(f"camera_model={self.camera_model!r} is not a COLMAP camera model")
-        if self.camera_params:
-            _check_camera_params(self.camera_params, self.camera_model)
-        check_positive(self, "max_image_size_px", "max_num_features", integer=True)
-        _check_threads_and_device(self)
-
-
-    @property
-    def model_name(self) -> str:
-        """The COLMAP camera model used: ``camera_model``, SIMPLE_RADIAL when empty."""
-        return self.camera_model or "SIMPLE_RADIAL"
-
-
-def _camera_probe(model: str) -> pycolmap.Camera:
-    return pycolmap.Camera.create_from_model_name(0, model, 1.0, 1, 1)
-
-
-def _check_camera_params(text: str, model: str) -> None:
-    """Refuse known intrinsics that do not fit ``model``: a count another model takes, values
-    that are not numbers or not finite, focal lengths that are not positive."""
-    try:
-        values = [float(v) for v in text.split(",")]
-    except ValueError:
-        raise ValueError(f"camera_params={text!r} but expected comma-separated numbers") from None
-    if not model:
-        fitting = [f"{m} ({_camera_probe(m).params_info})" for m in sorted(pycolmap.CameraModelId.__members__)
-                   if m != "INVALID" and len(_camera_probe(m).params) == len(values)]
-        raise ValueError(
-            f"camera_params={text!r} needs its camera_model (--camera_model): {len(values)} numbers "
-            f"fit {', '.join(fitting) or 'no COLMAP camera model'}"
-        )
-    probe = _camera_probe(model)
-    if len(values) != len(probe.params):
-        raise ValueError(
-            f"camera_params={text!r} but {model} takes {len(probe.params)} comma-separated "
-            f"numbers ({probe.params_info})"
-        )
-    if not all(math.isfinite(v) for v in values):
-        raise ValueError(f"camera_params={text!r} holds a value that is not finite")
-    focal = [values[i] for i in probe.focal_length_idxs()]
-    if any(f <= 0 for f in focal):
-        raise ValueError(f"camera_params={text!r} but the focal length(s) {focal} of {model} must be positive")
-
-
-@dataclass(kw_only=True)
-class MatchingOptions(Options):
-    """Pair selection, descriptor matching and two-view verification (pycolmap
-    ``FeatureMatchingOptions``, the pairing options and ``TwoViewGeometryOptions``)."""
-
-    # "exhaustive" (every pair), "sequential" (neighbours in file-name order, for videos) or
-    # "vocabtree" (nearest neighbours by a vocabulary tree, for large collections).
-    matcher: str = "exhaustive"
-    # Vocabulary tree file for matcher="vocabtree"; never downloaded at run time.
-    vocab_tree_path: str = ""
-    # Sequential matcher: each image is matched with this many successors.
-    sequential_overlap: int = 10
-    # Vocabulary-tree matcher: candidate images retrieved per image.
-    vocabtree_num_images: int = 100
-    # Re-match each verified pair guided by its epipolar geometry (COLMAP's guided_matching):
-    # more inliers on weakly textured scenes for about twice the matching time.
-    guided_matching: bool = False
-    # A pair is verified with at least this many inlier matches (COLMAP's default 15).
-    min_num_inliers: int = 15
-    # RANSAC threshold on the epipolar error, in pixels (COLMAP's default 4).
-    max_error_px: float = 4.0
-    # Worker threads; -1 uses every core.
-    num_threads: int = -1
-    # "auto" uses a GPU when pycolmap was built with CUDA, "cpu" never does.
-    device: str = "auto"
-
-    def __post_init__(self) -> None:
-        check_choice(self, "matcher", MATCHERS)
-        if self.matcher == "vocabtree":
-            if not self.vocab_tree_path:
-                raise ValueError(
-                    "the vocabulary-tree matcher needs a vocabulary file (--vocab_tree_path), "
-                    "and none is downloaded at run time"
-                )
-            if not Path(self.vocab_tree_path).is_file():
-                raise FileNotFoundError(f"no vocabulary tree file at {self.vocab_tree_path}")
-        check_bool(self, "guided_matching")
-        check_positive(self, "sequential_overlap", "vocabtree_num_images", integer=True)
-        check_positive(self, "max_error_px")
-        check_number(self, "min_num_inliers", low=5, integer=True)
-        _check_threads_and_device(self)
-
-
-def _check_threads_and_device(options: ExtractionOptions | MatchingOptions) -> None:
-    check_number(options, "num_threads", low=-1, integer=True)
-    if options.num_threads == 0:
-        raise ValueError(f"num_threads={options.num_threads} but expected -1 (all cores) or >= 1")
-    check_choice(options, "device", DEVICES)
 
 
 @dataclass(frozen=True)
@@ -232,6 +107,44 @@ def build_database(
     check_random_seed(random_seed)
     database_path = Path(database_path)
     existing = database_image_names(database_path)
+    image_names, min_images = _checked_images(image_path, database_path, image_names, existing,
+                                              min_num_images, matching)
+    existing = _applied_changes(image_path, database_path, image_names, existing, extraction,
+                                matching, random_seed)
+    new_names = [name for name in image_names if name not in existing]
+    extraction_s = _extract_new(image_path, database_path, new_names, extraction, existing,
+                                random_seed)
+    logger.info("extraction of %d new images (%d reused) ... done in %.1f s",
+                len(new_names), len(image_names) - len(new_names), extraction_s)
+    summary = _match_all(database_path, matching, random_seed, len(existing), extraction_s)
+    if summary.num_images < min_images:
+        raise ReconstructionError(
+            f"only {summary.num_images} of {len(image_names)} images gave features; at least "
+            f"{min_images} are needed"
+        )
+    if summary.num_verified_pairs == 0:
+        raise ReconstructionError(
+            f"no pair of the {summary.num_images} images passed geometric verification with "
+            f"{matching.min_num_inliers} inliers; the images may not overlap"
+        )
+    return summary
+
+
+def _checked_images(image_path: str | Path, database_path: Path,
+                    image_names: tuple[str, ...] | None, existing: dict[str, int],
+                    min_num_images: int, matching: MatchingOptions) -> tuple[tuple[str, ...], int]:
+    """The images to use (``image_names``, default every readable image in the folder; those
+    with features in the database, ``existing``, are not decoded again) and the least number the
+    mapper needs, once the images, the database and the vocabulary tree are checked: nothing
+    may be written before.
+
+    Raises
+    ------
+    ReconstructionError
+        Too few images, or the database holds images not among them.
+    ValueError
+        A vocabulary tree this pycolmap cannot read.
+    """
     if image_names is None:
         image_names = list_images(image_path, known=frozenset(existing)).names
     min_images = check_image_count(len(image_names), image_path, min_num_images)
@@ -243,14 +156,29 @@ def build_database(
         )
     if matching.matcher == "vocabtree":
         check_vocab_tree(matching.vocab_tree_path)
-    # Everything is checked; only now may stale rows go (colmap.provenance).
+    return image_names, min_images
+
+
+def _applied_changes(image_path: str | Path, database_path: Path, image_names: tuple[str, ...],
+                     existing: dict[str, int], extraction: ExtractionOptions,
+                     matching: MatchingOptions, random_seed: int) -> dict[str, int]:
+    """Drop what changed since the database was built (colmap.provenance) and record how it
+    is built now; the images it then holds with their features (name -> camera id), which were
+    ``existing`` before."""
     changes, record = plan_changes(database_path, Path(image_path), list(image_names),
                                    extraction, matching, random_seed)
     apply_changes(database_path, changes)
     write_record(database_path, record)
     if changes.any:
         existing = database_image_names(database_path)
-    new_names = [name for name in image_names if name not in existing]
+    return existing
+
+
+def _extract_new(image_path: str | Path, database_path: Path, new_names: list[str],
+                 extraction: ExtractionOptions, existing: dict[str, int],
+                 random_seed: int) -> float:
+    """Extract the features of ``new_names`` in a child process, number them in name order
+    when seeded and say which pycolmap left out; the seconds the extraction took."""
     start = time.perf_counter()
     if new_names:
         logger.info("extracting SIFT features of %d images ...", len(new_names))
@@ -261,8 +189,12 @@ def build_database(
     extraction_s = time.perf_counter() - start
     if new_names:
         _check_extracted(image_path, database_path, new_names, extraction)
-    logger.info("extraction of %d new images (%d reused) ... done in %.1f s",
-                len(new_names), len(image_names) - len(new_names), extraction_s)
+    return extraction_s
+
+
+def _match_all(database_path: Path, matching: MatchingOptions, random_seed: int,
+               num_reused: int, extraction_s: float) -> DatabaseSummary:
+    """Match and verify the pairs in a child process; what the database then holds."""
     start = time.perf_counter()
     logger.info("matching (%s) ...", matching.matcher)
     run_in_child(_match, database_path, matching, random_seed,
@@ -272,8 +204,8 @@ def build_database(
         summary = DatabaseSummary(
             path=database_path,
             num_images=database.num_images(),
-            num_extracted=database.num_images() - len(existing),
-            num_reused=len(existing),
+            num_extracted=database.num_images() - num_reused,
+            num_reused=num_reused,
             num_keypoints=database.num_keypoints(),
             num_verified_pairs=_num_verified_pairs(database),
             extraction_s=extraction_s,
@@ -283,16 +215,6 @@ def build_database(
         "matching (%s): %d verified pairs ... done in %.1f s",
         matching.matcher, summary.num_verified_pairs, matching_s,
     )
-    if summary.num_images < min_images:
-        raise ReconstructionError(
-            f"only {summary.num_images} of {len(image_names)} images gave features; at least "
-            f"{min_images} are needed"
-        )
-    if summary.num_verified_pairs == 0:
-        raise ReconstructionError(
-            f"no pair of the {summary.num_images} images passed geometric verification with "
-            f"{matching.min_num_inliers} inliers; the images may not overlap"
-        )
     return summary
 
 
