@@ -1,7 +1,7 @@
 """pycolmap's long C++ calls and signals: extraction, matching, calibration and the refinement
 (triangulation, bundle adjustment, resection) in a child process, so that Ctrl-C and SIGTERM stop
 them within a second and a crash in C++ (SIGABRT on a bad file) becomes one sentence; a C++ call
-made in this process keeps the signal for its end (:func:`signals_kept`).
+made in this process keeps the signal for its end (:func:`.signals.signals_kept`).
 
 A signal reaches Python only when the C++ call it interrupts returns: extraction or matching
 would run to its end (tens of seconds to hours) after Ctrl-C. Here the parent waits for the
@@ -36,7 +36,6 @@ import socket
 import struct
 import subprocess
 import sys
-import threading
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -45,6 +44,8 @@ import pycolmap
 
 from ..errors import ReconstructionError
 from .scratch import current_scratch_folder, scratch_directory, scratch_folder_at
+# The stages import signals_kept from here, beside the calls that run in the child.
+from .signals import signals_kept  # noqa: F401
 
 logger = logging.getLogger(__name__)
 
@@ -194,55 +195,6 @@ def child_main(folder: str, log_base: str, scratch: str, log_fd: str, log_level:
         # After the call's records on the same socket: the parent has them all when it returns.
         with sender.lock:
             sender.sock.sendall(_frame({_DONE: name}))
-
-
-@contextlib.contextmanager
-def signals_kept() -> Iterator[None]:
-    """Deliver a Ctrl-C or SIGTERM that arrives during the block once it ends, even if a
-    pycolmap call in it swallowed the exception.
-
-    A signal that arrives while pycolmap's bundle adjustment runs is handled when the solve
-    returns (measured on dino: a 46 s round ran to its end), and the exception raised then did
-    not always come out of the call: the caller went on to the next round, Ctrl-C was lost. Here
-    the signal is recorded, and the handler installed before is called with it as the block
-    ends (a ``KeyboardInterrupt``, the CLI's SIGTERM exception). Outside the main thread
-    signals cannot be handled and the block runs as it is.
-    """
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    received: list[int] = []
-    # An ignored signal stays ignored (SIGINT in a background job of a script).
-    previous = {s: h for s in (signal.SIGINT, signal.SIGTERM)
-                if (h := signal.getsignal(s)) != signal.SIG_IGN}
-
-    def record(signum: int, frame: object) -> None:
-        received.append(signum)
-        raise KeyboardInterrupt  # what stops pycolmap's solver at its next check
-
-    for signum in previous:
-        signal.signal(signum, record)
-    try:
-        yield
-    except KeyboardInterrupt:
-        if not received:
-            raise
-    finally:
-        for signum, handler in previous.items():
-            signal.signal(signum, handler)
-    if received:
-        _deliver(received[0], previous[received[0]])
-
-
-def _deliver(signum: int, handler: Any) -> None:
-    """Act on ``signum`` as ``handler`` (what ``signal.getsignal`` returned) would have."""
-    if callable(handler):
-        handler(signum, None)
-    elif handler == signal.SIG_DFL:
-        if signum == signal.SIGINT:
-            raise KeyboardInterrupt
-        signal.signal(signum, signal.SIG_DFL)
-        os.kill(os.getpid(), signum)
 
 
 def _cause(returncode: int) -> str:
