@@ -318,21 +318,39 @@ def triangulate_and_refine(
         pycolmap.set_random_seed(options.random_seed)
     mapper = pycolmap.IncrementalMapper(cache)
     mapper.begin_reconstruction(reconstruction)
-    mapper_options = incremental_mapper_options(options)
-    ba_options = bundle_adjustment_options(options)
-    adjust = GlobalAdjustment(mapper_options, ba_options, tuple(pose_priors),
+    adjust = GlobalAdjustment(incremental_mapper_options(options),
+                              bundle_adjustment_options(options), tuple(pose_priors),
                               options.prior_stddev_m)
+    first, triangulator = _triangulator_options(options)
+    mapper = _first_tracks(mapper, cache, reconstruction, options, reposition,
+                           reposition_from_model, adjust, first, triangulator, timer)
+    candidates = set(map(int, candidates))
+    adjust, adjusted = _adjustment_rounds(mapper, reconstruction, options, adjust, triangulator,
+                                          candidates, timer)
+    _finish(mapper, reconstruction, options, adjust, adjusted, timer)
+    return {i for i in candidates if reconstruction.exists_image(i)
+            and reconstruction.image(i).has_pose}
+
+
+def _triangulator_options(options: RefineSettings) -> tuple[
+        pycolmap.IncrementalTriangulatorOptions, pycolmap.IncrementalTriangulatorOptions]:
+    """The triangulator's options for the first tracks (loose angles) and for the rest."""
     triangulator = options.triangulator_options()
     # The SDR poses are not yet refined: accept rays a few degrees off for the first tracks.
     loose = max(options.initial_max_angle_error_deg, triangulator.create_max_angle_error)
     first = options.triangulator_options(
         create_max_angle_error=loose, continue_max_angle_error=loose
     )
-    mapper = _first_tracks(mapper, cache, reconstruction, options, reposition,
-                           reposition_from_model, adjust, first, triangulator, timer)
-    candidates = set(map(int, candidates))
-    adjust, adjusted = _adjustment_rounds(mapper, reconstruction, options, adjust, triangulator,
-                                          candidates, timer)
+    return first, triangulator
+
+
+def _finish(mapper: pycolmap.IncrementalMapper, reconstruction: pycolmap.Reconstruction,
+            options: RefineSettings, adjust: GlobalAdjustment, adjusted: bool,
+            timer: Timer) -> None:
+    """After the rounds: a last adjustment unless the model as it stands is adjusted
+    (``adjusted``), the frames filtered, the model normalised (without pose priors) and the
+    mapper ended."""
+    mapper_options = adjust.mapper_options
     if options.ba_refinements and not adjusted:
         # The last round's filtering, new tracks or images moved the minimum: polish, so that
         # the reported errors are of a bundle-adjusted model.
@@ -344,8 +362,6 @@ def triangulate_and_refine(
         reconstruction.normalize()
     mapper.end_reconstruction(False)
     reconstruction.tear_down()
-    return {i for i in candidates if reconstruction.exists_image(i)
-            and reconstruction.image(i).has_pose}
 
 
 def extract_colors(
