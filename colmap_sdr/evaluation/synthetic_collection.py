@@ -59,8 +59,8 @@ import scipy.spatial
 from threadpoolctl import threadpool_limits
 
 from ..core.options import Options, check_choice, check_number, coerce_options
-from .synthetic_city import CityOptions, PointIndex, build_city, camera_path, grid_blocks, \
-    visible_points
+from .synthetic_city import CityOptions, PointIndex, build_city, grid_blocks, visible_points
+from .synthetic_path import camera_path
 from .synthetic_two_view import refine_relative_poses, sampson_errors_px, skew
 
 __all__ = ["SyntheticCollection", "SyntheticCollectionOptions", "write_synthetic_collection"]
