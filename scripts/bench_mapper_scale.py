@@ -71,7 +71,7 @@ TABLE_HEADER = ["frames", "mapper", "registered (largest / all / frames)", "mode
                 "cameras within 0.1 / 1 m (RANSAC)", "mapper s",
                 "peak RSS GiB (tree / largest process)", "dominant stage (ours)"]
 GENERATOR_SOURCES = ("synthetic_collection.py", "synthetic_city.py", "synthetic_path.py",
-                     "synthetic_two_view.py")
+                     "synthetic_pairs.py", "synthetic_two_view.py")
 # Stage order of our mapper's report, for the per-stage table.
 STAGES = ("view_graph", "rotations", "lines", "rigidity", "locations", "database_cache",
           "triangulation", "positioning", "bundle_adjustment", "resection")

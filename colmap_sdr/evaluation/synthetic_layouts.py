@@ -27,14 +27,8 @@ import pycolmap
 from threadpoolctl import threadpool_limits
 
 from ..core.options import Options, check_choice, check_number, coerce_options
-from .synthetic_collection import (
-    SyntheticCollectionOptions,
-    _camera,
-    _retrieval_pairs,
-    _truth,
-    _write_frames,
-    _write_pairs,
-)
+from .synthetic_collection import SyntheticCollectionOptions, _camera, _truth, _write_frames
+from .synthetic_pairs import _retrieval_pairs, _write_pairs
 
 LAYOUTS = ("free", "strip", "road")
 
