@@ -138,7 +138,7 @@ def test_a_bad_vocabulary_tree_is_one_sentence_before_extraction(tmp_path):
 def test_a_signal_swallowed_inside_the_block_is_delivered_after_it(signum, expected):
     """A call that catches the exception the signal raised (as pycolmap's bundle adjustment
     did) does not lose the signal: the previous handler gets it when the block ends."""
-    from colmap_sdr.colmap.child import signals_kept
+    from colmap_sdr.colmap.signals import signals_kept
 
     def on_sigterm(number, frame):
         raise LookupError("terminated")

@@ -16,7 +16,7 @@ from collections.abc import Callable
 import numpy as np
 import pycolmap
 
-from .child import signals_kept
+from .signals import signals_kept
 from .tracks import add_tracks, correspondence_tracks, longest_tracks
 
 logger = logging.getLogger(__name__)

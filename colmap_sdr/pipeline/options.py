@@ -10,7 +10,7 @@ from dataclasses import dataclass, field, fields
 from typing import ClassVar, Literal
 
 from ..colmap.database import ViewGraphOptions
-from ..colmap.features import ExtractionOptions, MatchingOptions
+from ..colmap.feature_options import ExtractionOptions, MatchingOptions
 from ..colmap.settings import RefinementOptions, RefineSettings
 from ..core.options import Options, check_bool, check_number, check_random_seed
 from ..locations import LocationOptions

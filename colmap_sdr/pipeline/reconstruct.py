@@ -21,7 +21,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from ..colmap.database import check_database, scratch_folder_in
+from ..colmap.database import check_database
+from ..colmap.scratch import scratch_folder_in
 from ..colmap.features import (
     DatabaseSummary,
     ImageListing,
