@@ -118,7 +118,7 @@ def _reconstruct(args: argparse.Namespace) -> int:
     import tempfile
 
     from .pipeline.presets import build_options
-    from .colmap.scene import synthesize_scene
+    from .colmap.demo_scene import synthesize_scene
     from .pipeline.reconstruct import run_reconstruct
 
     overrides = _reconstruct_overrides(args)

@@ -36,7 +36,7 @@ def ray_problem(name: str, per_image: int):
     """The rays of ``name``'s longest tracks: (edges, directions, number of nodes, camera
     mask of the nodes, true centres of the cameras)."""
     import bench_real
-    from colmap_sdr.colmap.refine import load_database_cache
+    from colmap_sdr.colmap.model_refinement import load_database_cache
     from colmap_sdr.colmap.tracks import correspondence_tracks, longest_tracks
     from colmap_sdr.pipeline.mapper import view_graph_stage
     from colmap_sdr.pipeline.options import MapperOptions

@@ -2,9 +2,9 @@
 changed refinement settings on the same located models.
 
 The numerical stages (view graph to locations) run once per set and code version; their
-refinement job (:class:`colmap_sdr.colmap.refine_models.RefinementJob`) is cached in
+refinement job (:class:`colmap_sdr.colmap.refinement_job.RefinementJob`) is cached in
 ``data/<set>/refinement_job-<commit>.pkl``. Each variant then runs
-:func:`colmap_sdr.colmap.refine_models.refine_models` on that job in a fresh process, and is
+:func:`colmap_sdr.colmap.refinement_job.refine_models` on that job in a fresh process, and is
 timed per step and scored against the ground truth (largest model, similarity-aligned).
 
 Usage::
@@ -13,7 +13,7 @@ Usage::
     python scripts/bench_refinement.py --set fountain-P11 --variants "" "ba_refinements=3"
 
 A variant is a space-separated list of ``field=value`` of
-:class:`colmap_sdr.colmap.refine.RefineSettings` (values in JSON); "" is the default settings.
+:class:`colmap_sdr.colmap.model_refinement.RefineSettings` (values in JSON); "" is the default settings.
 """
 
 from __future__ import annotations
@@ -76,7 +76,7 @@ def build_job(name: str, path: Path) -> None:
         line_stage, location_stage, rigidity_stage, rotation_stage, view_graph_stage,
     )
     from colmap_sdr.pipeline.options import MapperOptions
-    from colmap_sdr.pipeline.refinement import refinement_job
+    from colmap_sdr.pipeline.refinement_stage import refinement_job
 
     database = REPO_ROOT / "data" / name / "database.db"
     options = MapperOptions.from_dict({"refinement": {"extract_colors": False}})
@@ -94,7 +94,7 @@ def build_job(name: str, path: Path) -> None:
 
 def run_variant(job_path: Path, name: str, changes: dict[str, object], queue) -> None:
     """One refinement of the cached job with ``changes``; its figures go on ``queue``."""
-    from colmap_sdr.colmap.refine_models import refine_models
+    from colmap_sdr.colmap.refinement_job import refine_models
     from colmap_sdr.evaluation.evaluate import evaluate_reconstruction
 
     job = pickle.loads(job_path.read_bytes())

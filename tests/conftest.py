@@ -48,7 +48,7 @@ SCENE_NUM_IMAGES = 6
 def scene_images(tmp_path_factory) -> Path:
     """Six rendered synthetic images (seed 5), never modified: tests that change the folder
     copy it first."""
-    from colmap_sdr.colmap.scene import synthesize_scene
+    from colmap_sdr.colmap.demo_scene import synthesize_scene
 
     folder = tmp_path_factory.mktemp("scene6") / "images"
     synthesize_scene(folder, num_images=SCENE_NUM_IMAGES, random_seed=5)

@@ -173,7 +173,7 @@ def test_the_refinement_runs_in_a_child_whose_log_reaches_the_caller(tmp_path, c
                             mapper_options(refine_in_child_min_correspondences=0))
     rounds = [r for r in caplog.records if r.getMessage().startswith("bundle adjustment round")]
     assert rounds and all(r.process != os.getpid() for r in rounds)
-    assert {r.name for r in rounds} == {"colmap_sdr.colmap.refine"}
+    assert {r.name for r in rounds} == {"colmap_sdr.colmap.model_refinement"}
     assert result.report.timings_s["bundle_adjustment"] > 0  # the child's timer came back
     assert result.reconstructions[0].num_reg_images() == 12
 

@@ -15,7 +15,7 @@ import pycolmap
 import pytest
 
 from colmap_sdr.cli import main
-from colmap_sdr.colmap.scene import synthesize_scene
+from colmap_sdr.colmap.demo_scene import synthesize_scene
 from helpers import digest, errors, synthesize_database
 
 NUM_IMAGES = 6

@@ -36,7 +36,7 @@ def _isotropic(n: int, stddev: float) -> np.ndarray:
 
 def _locate(n, edges, lines, priors, options, lines_only_centres, threshold_m=3.0):
     """The mapper's way: the lines-only centres aligned to the priors, then the solve."""
-    from colmap_sdr.colmap.priors import align_to_priors
+    from colmap_sdr.colmap.pose_priors import align_to_priors
 
     alignment = align_to_priors(lines_only_centres, priors.nodes, priors.positions, threshold_m)
     return locate_with_priors(n, edges, lines, priors, options, rotation=alignment.rotation,
@@ -148,7 +148,7 @@ def test_two_priors_for_one_node_are_refused():
         PositionPriors([2, 2], np.zeros((2, 3)), np.full((2, 3, 3), np.nan))
 
 
-# The database's priors (colmap_sdr.colmap.priors).
+# The database's priors (colmap_sdr.colmap.pose_priors).
 
 def _database_with_priors(path, system="CARTESIAN"):
     """An 8-frame synthetic database whose pose priors hold the true centres (Cartesian), or
@@ -175,7 +175,7 @@ def _database_with_priors(path, system="CARTESIAN"):
 
 
 def test_cartesian_priors_are_read_per_image(tmp_path):
-    from colmap_sdr.colmap.priors import read_position_priors
+    from colmap_sdr.colmap.pose_priors import read_position_priors
 
     truth = _database_with_priors(tmp_path / "database.db")
     priors = read_position_priors(tmp_path / "database.db")
@@ -188,7 +188,7 @@ def test_cartesian_priors_are_read_per_image(tmp_path):
 
 
 def test_wgs84_priors_go_to_a_local_enu_frame_and_back(tmp_path):
-    from colmap_sdr.colmap.priors import read_position_priors
+    from colmap_sdr.colmap.pose_priors import read_position_priors
 
     truth = _database_with_priors(tmp_path / "database.db", "WGS84")
     priors = read_position_priors(tmp_path / "database.db")
@@ -212,7 +212,7 @@ def test_wgs84_priors_go_to_a_local_enu_frame_and_back(tmp_path):
     ("dangling", "which it does not hold"),
 ])
 def test_bad_database_priors_are_one_sentence(tmp_path, change, words):
-    from colmap_sdr.colmap.priors import read_position_priors
+    from colmap_sdr.colmap.pose_priors import read_position_priors
     from colmap_sdr.errors import ReconstructionError
 
     path = tmp_path / "database.db"
@@ -237,7 +237,7 @@ def test_exif_gps_of_photos_becomes_enu_priors(tmp_path):
     from PIL import Image
 
     from colmap_sdr.colmap.features import build_database
-    from colmap_sdr.colmap.priors import read_position_priors
+    from colmap_sdr.colmap.pose_priors import read_position_priors
     from colmap_sdr.errors import ReconstructionError
 
     folder = tmp_path / "images"
@@ -262,7 +262,7 @@ def test_exif_gps_of_photos_becomes_enu_priors(tmp_path):
     np.testing.assert_allclose(priors.origin_wgs84[0], 47 + 22 / 60 + 37 / 3600, atol=1e-9)
 
 
-# The mapper with priors (pipeline.priors, the pose-prior bundle adjustment).
+# The mapper with priors (pipeline.prior_stage, the pose-prior bundle adjustment).
 
 def _noisy_priors(path, truth, stddev, gross=()):
     """Cartesian priors: the true centres plus noise, the images ``gross`` moved 5 units."""
@@ -388,7 +388,7 @@ def test_layout_collections_have_the_layouts_shape(tmp_path):
 def test_a_wgs84_mapped_model_goes_back_to_its_gps_positions(tmp_path):
     """WGS84 priors: the model comes out in ENU metres about the priors' centroid (the report
     names the origin), and its centres taken back to WGS84 land on the GPS positions."""
-    from colmap_sdr.colmap.priors import ImagePriors
+    from colmap_sdr.colmap.pose_priors import ImagePriors
     from colmap_sdr.pipeline.mapper import run_mapper
     from helpers import mapper_options
 

@@ -20,7 +20,7 @@ from colmap_sdr.pipeline.presets import PRESETS, build_options, load_config, mer
 from colmap_sdr.colmap.database import check_database
 from colmap_sdr.colmap.features import ExtractionOptions, MatchingOptions, build_database, list_images
 from colmap_sdr.colmap.output import pycolmap_log_to
-from colmap_sdr.colmap.scene import synthesize_scene
+from colmap_sdr.colmap.demo_scene import synthesize_scene
 from colmap_sdr.colmap.provenance import record_path
 from colmap_sdr.pipeline.options import ReconstructOptions
 from colmap_sdr.pipeline.reconstruct import reconstruct

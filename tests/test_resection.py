@@ -247,7 +247,7 @@ def _refined_with_one_camera_misplaced(tmp_path, min_image_observations: int,
                                        min_image_observed_fraction: float):
     """The true poses of a synthetic scene, but one camera moved across the scene and turned by
     40 deg, triangulated and bundle-adjusted; returns the model, the truth and that camera."""
-    from colmap_sdr.colmap.refine import load_database_cache, posed_reconstruction, \
+    from colmap_sdr.colmap.model_refinement import load_database_cache, posed_reconstruction, \
         triangulate_and_refine
 
     path = tmp_path / "database.db"
@@ -298,7 +298,7 @@ def test_without_the_rule_the_misplaced_camera_stays_wrong(tmp_path):
 def _perturbed_posed_model(tmp_path):
     """A noisy synthetic scene's cache and its model with every pose turned by about 1 deg
     and moved by 0.05 (the scene is a few units across), no points yet."""
-    from colmap_sdr.colmap.refine import load_database_cache, posed_reconstruction
+    from colmap_sdr.colmap.model_refinement import load_database_cache, posed_reconstruction
 
     path = tmp_path / "database.db"
     truth = synthesize_database(path, relative_pose=True, num_frames=NUM_FRAMES,
@@ -355,7 +355,7 @@ def test_the_capped_rounds_move_the_poses_on_the_subset_alone(tmp_path):
 def test_the_capped_rounds_then_the_full_ones_refine_as_the_full_rounds_alone(tmp_path, caplog):
     """triangulate_and_refine with ba_tracks_per_image: the capped rounds run, every track is
     triangulated again, and the refined model is as close to the truth as without them."""
-    from colmap_sdr.colmap.refine import triangulate_and_refine
+    from colmap_sdr.colmap.model_refinement import triangulate_and_refine
 
     results = {}
     # Every point of this scene is seen by every frame: the rule that skips rounds on most of

@@ -3,7 +3,7 @@ global positioning for location problems the SDR leaves ill-posed or unfinished
 (:func:`position_with_points`), on each image's longest tracks (:func:`positioning_subset`),
 and rounds of bundle adjustment of the poses on those tracks alone (:func:`capped_adjustment`).
 
-Used by :func:`colmap_sdr.colmap.refine.triangulate_and_refine`; the options are its
+Used by :func:`colmap_sdr.colmap.model_refinement.triangulate_and_refine`; the options are its
 :class:`~colmap_sdr.colmap.settings.RefineSettings`.
 """
 

@@ -3,7 +3,7 @@ terms, in a metric frame.
 
 Problem. The lines give unit directions gamma_ij along t_i - t_j in the rotations' frame; the
 priors give positions p_k with covariances S_k, in a local metric frame (ENU for WGS84 priors,
-:mod:`colmap_sdr.colmap.priors`). The two frames differ by a rotation R (the rotation
+:mod:`colmap_sdr.colmap.pose_priors`). The two frames differ by a rotation R (the rotation
 averaging fixes its frame only up to one), so the lines read R gamma_ij in the priors' frame.
 For a fixed R the estimate is
 
@@ -32,7 +32,7 @@ distinct priors on a parallel rigid graph; on a collinear set of centres, as a s
 one prior per camera pins the spacing the lines cannot).
 
 R is found first from the centres of the lines-only solve (the SDR), by a robust similarity
-to the priors (:func:`colmap_sdr.colmap.priors.align_to_priors`), then refined between solves by Procrustes on the signed
+to the priors (:func:`colmap_sdr.colmap.pose_priors.align_to_priors`), then refined between solves by Procrustes on the signed
 lines (the sign each line has in the current estimate). Robustness: Cauchy weights omega on the
 priors' Mahalanobis residuals and on the lines' angles (IRLS); then the priors farther than the
 outlier test allows (chi-square on the covariance, or ``max_prior_error_m``) are rejected and
@@ -245,7 +245,7 @@ def locate_with_priors(
     ----------
     rotation : ndarray
         R (3, 3), lines' frame to priors' frame (refined here); needed unless there are no
-        lines. :func:`colmap_sdr.colmap.priors.align_to_priors` finds it from the lines-only
+        lines. :func:`colmap_sdr.colmap.pose_priors.align_to_priors` finds it from the lines-only
         centres.
     start : ndarray, optional
         Centres (n, 3) in the priors' frame to take the first baselines from (the lines-only

@@ -20,7 +20,7 @@ to 5 are numerical (:mod:`.stages`); 1 and 6 go through pycolmap (:mod:`colmap_s
    ``distributed.max_patch_size`` is located by the distributed SDR (seed section 3, Table 1
    step 9'); cameras outside every usable patch leave the model.
 6. :func:`refinement_stage` -> :class:`RefinementStage`: triangulation, rounds of robust
-   bundle adjustment and resection by pycolmap (:mod:`.refinement`), in a child process started
+   bundle adjustment and resection by pycolmap (:mod:`.refinement_stage`), in a child process started
    before stage 1 so that Ctrl-C stops it at once and its start-up overlaps stages 1 to 5.
 
 The input database is never written: everything reads private copies.
@@ -36,13 +36,13 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ..colmap import refine_models
+from ..colmap import refinement_job
 from ..colmap.calibration import FocalCalibration, calibrated_database
 from ..colmap.child import Child, started_child
 from ..colmap.database import read_view_graph
 from ..colmap.output import active_log_base, write_models
-from ..colmap.priors import no_priors, read_position_priors
-from ..colmap.refine_models import RefinedModel
+from ..colmap.pose_priors import no_priors, read_position_priors
+from ..colmap.refinement_job import RefinedModel
 from ..core.options import coerce_options
 from ..core.timing import StageTimer
 from ..core.view_graph import ViewGraph
@@ -50,8 +50,8 @@ from ..errors import ReconstructionError
 from ..locations.distributed.executors import check_executor
 from .mapper_report import mapper_report
 from .options import MapperOptions
-from .priors import prior_stage
-from .refinement import refinement_stage
+from .prior_stage import prior_stage
+from .refinement_stage import refinement_stage
 from .results import (
     LineStage,
     LocatedModel,
@@ -166,7 +166,7 @@ def run_checked_mapper(database_path: Path, image_path: Path, options: MapperOpt
     ``map_database`` check more, before they write anything)."""
     # One child process calibrates and refines; started first, its start-up overlaps the
     # database checks and the numerical stages.
-    with started_child(active_log_base(), preload=(refine_models.__name__,)) as refiner:
+    with started_child(active_log_base(), preload=(refinement_job.__name__,)) as refiner:
         # Cameras without a focal prior are calibrated on a private copy, which the whole run
         # reads.
         with calibrated_database(database_path, enabled=options.calibrate_unknown_focal,

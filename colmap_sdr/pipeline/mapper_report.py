@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ..colmap.refine import model_statistics
+from ..colmap.model_refinement import model_statistics
 from ..core.graph import induced_edge_mask
 from ..core.status import Status
 from ..locations.distributed import DistributedResult
@@ -20,8 +20,8 @@ from .results import (LineStage, LocatedModel, LocationStage, MapperReport, Mode
                       RefinementStage, RigidityStage, RotationStage)
 
 if TYPE_CHECKING:
-    from ..colmap.priors import ImagePriors
-    from ..colmap.refine_models import RefinedModel
+    from ..colmap.pose_priors import ImagePriors
+    from ..colmap.refinement_job import RefinedModel
     from ..core.view_graph import ViewGraph
 
 logger = logging.getLogger(__name__)

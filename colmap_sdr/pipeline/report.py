@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from ..colmap.output import PYCOLMAP_VERSION
-from ..colmap.refine import model_statistics
+from ..colmap.model_refinement import model_statistics
 from ..evaluation.plots import plot_top_view
 from ..evaluation.poses import CameraPoses
 from .results import MapperResult

@@ -23,7 +23,7 @@ from ..motion.rotations import RotationStop
 if TYPE_CHECKING:
     import pycolmap
 
-    from ..colmap.refine_models import RefinedModel
+    from ..colmap.refinement_job import RefinedModel
 
 __all__ = [
     "RotationStage",
@@ -136,7 +136,7 @@ class LocatedModel:
     # baselines (:func:`.stages.line_residuals_deg`): how well the located centres fit the lines.
     line_residual_p90_deg: float = float("nan")
     # The rotation from the rotations' frame to the centres' (identity, or the priors' frame
-    # when position priors made the centres metric: :mod:`.priors`), and those priors.
+    # when position priors made the centres metric: :mod:`.prior_stage`), and those priors.
     frame_rotation: np.ndarray = dataclasses.field(default_factory=lambda: np.eye(3))
     priors: ModelPriors | None = None
     # Why the SDR was not solved for this model (its centres are then solved from the points,

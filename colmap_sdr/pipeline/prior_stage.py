@@ -3,7 +3,7 @@ cameras, its centres solved again with them in their metric frame
 (:func:`colmap_sdr.locations.priors.locate_with_priors`), and what they did, for the report.
 
 A model with three or more priors is made metric: the lines-only centres are aligned to the
-priors (a robust similarity, :func:`colmap_sdr.colmap.priors.align_to_priors`), which gives the
+priors (a robust similarity, :func:`colmap_sdr.colmap.pose_priors.align_to_priors`), which gives the
 rotation from the rotations' frame to the priors'; then the centres are solved from the lines
 and the priors together, and the priors the solve finds far off are rejected. The refinement
 then poses the cameras in the priors' frame (each rotation R_i becomes R_i R^T) and holds every
@@ -18,7 +18,7 @@ import logging
 
 import numpy as np
 
-from ..colmap.priors import ImagePriors, align_to_priors
+from ..colmap.pose_priors import ImagePriors, align_to_priors
 from ..core.status import Status
 from ..core.view_graph import ViewGraph
 from ..locations.priors import PositionPriors, PriorLocationOptions, locate_with_priors

@@ -1,12 +1,12 @@
 """Stage 6 of the mapper: triangulation, rounds of robust bundle adjustment and resection by
-pycolmap, per located model, largest first (:mod:`colmap_sdr.colmap.refine_models`).
+pycolmap, per located model, largest first (:mod:`colmap_sdr.colmap.refinement_job`).
 
 The mapper runs it in a child process (:mod:`colmap_sdr.colmap.child`): a bundle-adjustment round
 is one C++ call of tens of seconds on a few hundred images, which a Ctrl-C or SIGTERM could only
 stop at its end; the parent waits for the child and stops it within a second. The child gets a
-:class:`~colmap_sdr.colmap.refine_models.RefinementJob` of arrays (not the stages' results, whose
+:class:`~colmap_sdr.colmap.refinement_job.RefinementJob` of arrays (not the stages' results, whose
 classes would make it import every numerical stage), reads the database itself and returns the
-:class:`~colmap_sdr.colmap.refine_models.RefinedModel` objects the stage hands on.
+:class:`~colmap_sdr.colmap.refinement_job.RefinedModel` objects the stage hands on.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from ..colmap.child import Child
-from ..colmap.refine_models import ModelToRefine, RefinedModel, RefinementJob, refine_models
+from ..colmap.refinement_job import ModelToRefine, RefinedModel, RefinementJob, refine_models
 from ..core.timing import StageTimer
 from ..core.view_graph import ViewGraph
 from ..errors import ReconstructionError
@@ -90,7 +90,7 @@ def refinement_stage(
     child: Child | None = None,
 ) -> RefinementStage:
     """Posed, triangulated and bundle-adjusted reconstructions of the located models, largest
-    first (:func:`~colmap_sdr.colmap.refine_models.refine_models`); a model left with fewer
+    first (:func:`~colmap_sdr.colmap.refinement_job.refine_models`); a model left with fewer
     than min_num_images registered images is dropped. A model the location stage marked for
     repositioning (``LocatedModel.reposition``) has its centres solved again from the points
     first.

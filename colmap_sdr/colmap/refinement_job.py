@@ -20,7 +20,7 @@ import pycolmap
 
 from ..core.timing import StageTimer
 from .positioning import pose_graph
-from .refine import (
+from .model_refinement import (
     extract_colors,
     load_database_cache,
     posed_reconstruction,
