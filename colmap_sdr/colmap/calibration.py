@@ -1,5 +1,5 @@
 """Focal lengths of cameras without a prior (no EXIF), estimated from the view graph before the
-mapper reads rays and lines (issue 12).
+mapper reads rays and lines.
 
 COLMAP gives a camera without a focal-length prior the guess ``1.2 * max(width, height)``; the
 rays :mod:`.database` normalises through it, and so the relative poses, rotations and lines,

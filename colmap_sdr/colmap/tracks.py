@@ -1,4 +1,4 @@
-"""Feature tracks from the correspondence graph, before any camera centre is known (issue 25).
+"""Feature tracks from the correspondence graph, before any camera centre is known.
 
 Global positioning from the points (:func:`~.positioning.position_with_points`) needs tracks,
 not triangulated points: GLOMAP's track establishment joins the verified inlier matches of the

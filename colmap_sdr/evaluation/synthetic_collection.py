@@ -1,4 +1,4 @@
-"""Synthetic image collections at scale, written into a COLMAP database (issue 13).
+"""Synthetic image collections at scale, written into a COLMAP database.
 
 pycolmap's ``synthesize_dataset`` makes every point visible in every frame, so its databases
 grow with frames x points (200 frames and 8000 points came out at 3 GB) and every pair overlaps.

@@ -1,4 +1,4 @@
-"""Small synthetic collections on three camera layouts, with position priors (issue 14).
+"""Small synthetic collections on three camera layouts, with position priors.
 
 The scene is about 100 m across; the camera (PINHOLE, focal-length prior) follows one of
 

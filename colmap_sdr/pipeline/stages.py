@@ -41,7 +41,7 @@ LOOSE = ("its centre is only loosely fixed by the lines (a nearly collinear chai
 
 
 def rotation_stage(view_graph: ViewGraph, options: MapperOptions) -> RotationStage:
-    """Robust rotations (section 4.1 and issue 12) on each connected part with enough images.
+    """Robust rotations (section 4.1, then IRLS) on each connected part with enough images.
 
     :func:`estimate_rotations` with ``options.rotations``: by default the iterative EVM with
     the ROBUST outlier rule (which keeps each part connected) and the Geman-McClure IRLS
