@@ -202,6 +202,9 @@ def _add_options_flags(parser: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .colmap.feature_options import MATCHERS
+    from .locations.problem import SDR_SOLVERS
+
     parser = argparse.ArgumentParser(
         prog="colmap-sdr",
         description="Global structure from motion by the semidefinite relaxation of "
@@ -217,7 +220,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--average_degree", type=float, default=None, help="default min(n/4, 40)")
     demo.add_argument("--noise_sigma", type=float, default=0.05)
     demo.add_argument("--outlier_probability", type=float, default=0.0)
-    demo.add_argument("--solver", default="lowrank", choices=["lowrank", "admm", "clarabel"])
+    demo.add_argument("--solver", default="lowrank", choices=SDR_SOLVERS)
     demo.add_argument("--random_seed", type=int, default=0)
     demo.set_defaults(func=_demo)
     evaluate = sub.add_parser(
@@ -245,7 +248,7 @@ def build_parser() -> argparse.ArgumentParser:
     recon.add_argument("--camera_params", default=None,
                        help="known intrinsics in the model's order, e.g. \"fx,fy,cx,cy\" for "
                        "PINHOLE; bundle adjustment keeps them fixed")
-    recon.add_argument("--matcher", default=None, choices=["exhaustive", "sequential", "vocabtree"],
+    recon.add_argument("--matcher", default=None, choices=MATCHERS,
                        help="image pairs to match (default exhaustive)")
     recon.add_argument("--vocab_tree_path", default=None,
                        help="vocabulary tree file for --matcher vocabtree (never downloaded)")

@@ -6,18 +6,22 @@ features extracted (:class:`ExtractionOptions`), and how pairs are chosen, match
 from __future__ import annotations
 
 import math
+import typing
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import pycolmap
 
-from ..core.options import Options, check_bool, check_choice, check_number, check_positive
+from ..core.options import Options, check_bool, check_number, check_positive
 
 __all__ = ["DEVICES", "MATCHERS", "ExtractionOptions", "MatchingOptions"]
 
-MATCHERS = ("exhaustive", "sequential", "vocabtree")
+Matcher = Literal["exhaustive", "sequential", "vocabtree"]
+MATCHERS: tuple[str, ...] = typing.get_args(Matcher)
 
-DEVICES = ("auto", "cpu", "cuda")
+Device = Literal["auto", "cpu", "cuda"]
+DEVICES: tuple[str, ...] = typing.get_args(Device)
 
 
 @dataclass(kw_only=True)
@@ -40,7 +44,7 @@ class ExtractionOptions(Options):
     # Worker threads; -1 uses every core.
     num_threads: int = -1
     # "auto" uses a GPU when pycolmap was built with CUDA, "cpu" never does.
-    device: str = "auto"
+    device: Device = "auto"
 
     def __post_init__(self) -> None:
         check_bool(self, "single_camera")
@@ -97,7 +101,7 @@ class MatchingOptions(Options):
 
     # "exhaustive" (every pair), "sequential" (neighbours in file-name order, for videos) or
     # "vocabtree" (nearest neighbours by a vocabulary tree, for large collections).
-    matcher: str = "exhaustive"
+    matcher: Matcher = "exhaustive"
     # Vocabulary tree file for matcher="vocabtree"; never downloaded at run time.
     vocab_tree_path: str = ""
     # Sequential matcher: each image is matched with this many successors.
@@ -114,10 +118,9 @@ class MatchingOptions(Options):
     # Worker threads; -1 uses every core.
     num_threads: int = -1
     # "auto" uses a GPU when pycolmap was built with CUDA, "cpu" never does.
-    device: str = "auto"
+    device: Device = "auto"
 
     def __post_init__(self) -> None:
-        check_choice(self, "matcher", MATCHERS)
         if self.matcher == "vocabtree":
             if not self.vocab_tree_path:
                 raise ValueError(
@@ -137,4 +140,3 @@ def _check_threads_and_device(options: ExtractionOptions | MatchingOptions) -> N
     check_number(options, "num_threads", low=-1, integer=True)
     if options.num_threads == 0:
         raise ValueError(f"num_threads={options.num_threads} but expected -1 (all cores) or >= 1")
-    check_choice(options, "device", DEVICES)

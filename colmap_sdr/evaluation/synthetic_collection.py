@@ -51,12 +51,13 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import pycolmap
 from threadpoolctl import threadpool_limits
 
-from ..core.options import Options, check_choice, check_number, coerce_options
+from ..core.options import Options, check_number, coerce_options
 from .synthetic_city import CityOptions, PointIndex, build_city, grid_blocks, visible_points
 from .synthetic_pairs import Frame, _retrieval_pairs, _write_pairs
 from .synthetic_path import camera_path
@@ -72,7 +73,7 @@ class SyntheticCollectionOptions(Options):
 
     num_frames: int = 500
     random_seed: int = 0
-    camera_model: str = "SIMPLE_RADIAL"  # or "PINHOLE"
+    camera_model: Literal["SIMPLE_RADIAL", "PINHOLE"] = "SIMPLE_RADIAL"
     image_width_px: int = 1024
     image_height_px: int = 768
     focal_length_px: float = 870.0  # written as a prior (has_prior_focal_length)
@@ -94,7 +95,6 @@ class SyntheticCollectionOptions(Options):
     def __post_init__(self) -> None:
         check_number(self, "num_frames", low=3, integer=True)
         check_number(self, "random_seed", low=0, integer=True)
-        check_choice(self, "camera_model", ("PINHOLE", "SIMPLE_RADIAL"))
         check_number(self, "image_width_px", "image_height_px", low=16, integer=True)
         check_number(self, "focal_length_px", low=0.0, low_open=True)
         check_number(self, "radial_distortion", low=-0.2, high=0.2)

@@ -19,18 +19,21 @@ priors with their covariance.
 from __future__ import annotations
 
 import types
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import pycolmap
 from threadpoolctl import threadpool_limits
 
-from ..core.options import Options, check_choice, check_number, coerce_options
+from ..core.options import Options, check_number, coerce_options
 from .synthetic_collection import SyntheticCollectionOptions, _camera, _truth, _write_frames
 from .synthetic_pairs import _retrieval_pairs, _write_pairs
 
-LAYOUTS = ("free", "strip", "road")
+Layout = Literal["free", "strip", "road"]
+LAYOUTS: tuple[str, ...] = typing.get_args(Layout)
 
 
 @dataclass(kw_only=True)
@@ -38,7 +41,7 @@ class LayoutOptions(Options):
     """A layout collection: the layout, its size and the matching of
     :class:`~.synthetic_collection.SyntheticCollectionOptions` (``collection``)."""
 
-    layout: str = "free"
+    layout: Layout = "free"
     num_frames: int = 80
     num_points: int = 6000
     max_depth_m: float = 60.0
@@ -48,7 +51,6 @@ class LayoutOptions(Options):
         num_clutter_keypoints=300))
 
     def __post_init__(self) -> None:
-        check_choice(self, "layout", LAYOUTS)
         check_number(self, "num_frames", low=8, integer=True)
         check_number(self, "num_points", low=100, integer=True)
         check_number(self, "max_depth_m", low=0.0, low_open=True)

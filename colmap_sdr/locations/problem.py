@@ -10,6 +10,7 @@ the options of every solver and the result types; the solvers live beside it and
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+import typing
 from typing import Literal
 
 import numpy as np
@@ -18,6 +19,10 @@ import scipy.sparse as sp
 from ..core.graph import require_connected, validate_edges
 from ..core.options import Options, check_bool, check_number, check_positive
 from ..core.status import Status
+
+# The SDR's solvers (LocationOptions.solver).
+SdrSolver = Literal["lowrank", "admm", "clarabel"]
+SDR_SOLVERS: tuple[str, ...] = typing.get_args(SdrSolver)
 
 
 @dataclass(frozen=True)
@@ -197,7 +202,7 @@ class LocationOptions(Options):
     method: Literal["sdr", "ls"] = "sdr"  # (2.6) or the LS baseline (2.2)
     # SDR solver: "lowrank" (certified Burer-Monteiro, the fastest measured), "admm"
     # (Algorithm 1) or "clarabel" (interior point, a handful of nodes only).
-    solver: Literal["lowrank", "admm", "clarabel"] = "lowrank"
+    solver: SdrSolver = "lowrank"
     admm: AdmmOptions = field(default_factory=AdmmOptions)  # ADM settings
     lowrank: LowRankOptions = field(default_factory=LowRankOptions)  # Burer-Monteiro settings
     clarabel_tolerance: float = 1e-8  # Clarabel's gap and feasibility tolerances
