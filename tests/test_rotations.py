@@ -8,7 +8,6 @@ from scipy.spatial.transform import Rotation
 
 from colmap_sdr.core.status import Status
 from colmap_sdr.motion import evm
-from colmap_sdr.motion import rotations as rot
 from colmap_sdr.motion.rotations import (
     OutlierRule,
     RotationOptions,
@@ -84,7 +83,7 @@ def test_convention_matches_seed_consistency_error(rng):
         (np.swapaxes(s[edges[:, 0]], 1, 2) @ s[edges[:, 1]] - np.swapaxes(relative, 1, 2)).reshape(-1, 9),
         axis=1,
     )
-    np.testing.assert_allclose(rot._chordal_errors(truth, edges, relative), seed, atol=1e-12)
+    np.testing.assert_allclose(evm._chordal_errors(truth, edges, relative), seed, atol=1e-12)
 
 
 def test_noisy_measurements_within_noise(rng):

@@ -15,14 +15,9 @@ rotations ``X = [R_1; ...; R_n]`` and the block degree matrix ``D`` when the mea
 exact, so the three leading eigenvectors of ``D^-1/2 H D^-1/2`` span ``D^1/2 X`` up to a global
 3x3 orthogonal factor (the gauge). Each 3x3 block, projected onto SO(3), gives a rotation.
 
-Outliers (issue 12). The seed's rules (MEAN_STD, FRACTION, THRESHOLD) remove edges for good and
-keep the largest component of what is left; on a graph whose relative rotations are all a few
-degrees off (dino) MEAN_STD keeps cutting the tail of the noise and the graph falls apart. The
-default rule, ROBUST, re-reads every edge of the component at each pass against a threshold
-tied to a robust noise estimate (median + k MAD of the residual angles, never below a floor),
-lets a pass remove at most a fraction of the inliers (the worst first) and re-admit edges that
-fit again, and never removes an edge of the minimum-residual spanning tree, so the graph stays
-connected; it stops when the inlier set no longer changes. The IRLS refinement of
+Outliers (issue 12). The passes and their rules live in :mod:`.rotation_outliers`: by default
+the ROBUST rule re-reads every edge of the component at each pass against a robust noise
+threshold and keeps the graph connected. The IRLS refinement of
 :mod:`colmap_sdr.motion.rotation_refine` (Geman-McClure by default) then polishes the rotations
 on all edges of the component, and the edges whose final residual exceeds the same robust
 threshold are the outliers.
@@ -30,39 +25,30 @@ threshold are the outliers.
 
 from __future__ import annotations
 
-import enum
 import logging
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..core.graph import (
-    induced_edge_mask,
-    largest_connected_component,
-    minimum_spanning_forest_edges,
-    validate_edges,
-)
+from ..core.graph import induced_edge_mask, largest_connected_component, validate_edges
 from ..core.options import Options, check_enum, check_number, check_positive
-from ..core.so3 import (
-    aligned_rotation_errors_deg,
-    angle_deg_from_chordal,
-    chordal_from_angle_deg,
-    project_to_so3,
-    rotation_angles_deg,
-)
+from ..core.so3 import aligned_rotation_errors_deg, project_to_so3, rotation_angles_deg
 from ..core.status import Status
-from .evm import _chordal_errors, _local_edges, eigenvector_method
-from .rotation_refine import (
-    RobustLoss,
-    RotationRefineOptions,
-    refine_rotations,
-    robust_threshold_deg,
+from .evm import _local_edges, eigenvector_method
+from .rotation_outliers import (
+    OutlierRule,
+    RotationIteration,
+    RotationStop,
+    final_inliers,
+    outlier_passes,
 )
+from .rotation_refine import RefineResult, RobustLoss, RotationRefineOptions, refine_rotations
 
 logger = logging.getLogger(__name__)
 
-# The SO(3) helpers live in core.so3 and stay importable from here.
+# The SO(3) helpers live in core.so3 and the pass records in rotation_outliers; both
+# stay importable from here.
 __all__ = [
     "OutlierRule",
     "RobustLoss",
@@ -77,34 +63,6 @@ __all__ = [
     "project_to_so3",
     "rotation_angles_deg",
 ]
-
-
-
-class OutlierRule(enum.Enum):
-    """How an iteration of section 4.1 flags outlier edges from their consistency errors."""
-
-    MEAN_STD = "mean_std"  # error > mean + num_std * std ("significantly larger than the mean")
-    FRACTION = "fraction"  # the outlier_fraction of edges with the largest errors
-    THRESHOLD = "threshold"  # error above max_consistency_error_deg
-    # error > max(min_outlier_error_deg, median + num_mad * 1.4826 MAD), re-read on every edge
-    # at each pass, at most max_pass_removed_fraction of the inliers removed per pass, the
-    # minimum-residual spanning tree always kept (issue 12; the default)
-    ROBUST = "robust"
-
-
-class RotationStop(enum.Enum):
-    """Why the outlier-removal iterations of section 4.1 stopped (beside the result's Status)."""
-
-    # no edge flagged (ROBUST: the inlier set unchanged by a pass), or the consistency errors
-    # settled (the seed's rules): SOLVED
-    CONVERGED = "converged"
-    MAX_ITERATIONS = "max_iterations"  # max_iterations EVM passes without settling
-    MAX_REMOVED = "max_removed"  # removing more edges would exceed max_removed_fraction
-
-    @property
-    def status(self) -> Status:
-        """The common status: SOLVED when converged, MAX_ITERATIONS when a budget ran out."""
-        return Status.SOLVED if self is RotationStop.CONVERGED else Status.MAX_ITERATIONS
 
 
 @dataclass(kw_only=True)
@@ -153,18 +111,6 @@ class RotationOptions(Options):
 
 
 @dataclass(frozen=True)
-class RotationIteration:
-    """One EVM pass of section 4.1."""
-
-    num_nodes: int  # nodes of G_R^k
-    num_edges: int  # edges of G_R^k
-    mean_error_deg: float  # mean consistency error of those edges against this pass's rotations
-    num_flagged: int  # edges this pass flagged as outliers (removed unless the loop stopped)
-    threshold_deg: float = float("nan")  # ROBUST rule: this pass's outlier threshold
-    num_readmitted: int = 0  # ROBUST rule: outliers of earlier passes that fit again
-
-
-@dataclass(frozen=True)
 class RotationResult:
     """Camera rotations (``cam_from_world``) with the graph they were estimated on."""
 
@@ -192,20 +138,6 @@ class RotationResult:
     def spectral_gap(self) -> float:
         """Gap between the third and fourth eigenvalue: near 0 means an ill-posed synchronization."""
         return float(self.eigenvalues[2] - self.eigenvalues[3])
-
-
-def _flag_outliers(errors: np.ndarray, options: RotationOptions) -> np.ndarray:
-    """Boolean mask of the edges this iteration removes (section 4.1, three rules)."""
-    if options.outlier_rule is OutlierRule.MEAN_STD:
-        flagged = errors > errors.mean() + options.num_std * errors.std()
-    elif options.outlier_rule is OutlierRule.FRACTION:
-        count = int(np.floor(options.outlier_fraction * errors.size))
-        flagged = np.zeros(errors.size, dtype=bool)
-        if count:
-            flagged[np.argpartition(errors, errors.size - count)[errors.size - count:]] = True
-    else:
-        flagged = errors > chordal_from_angle_deg(options.max_consistency_error_deg)
-    return flagged & (errors > chordal_from_angle_deg(options.min_outlier_error_deg))
 
 
 def estimate_rotations(
@@ -258,63 +190,27 @@ def estimate_rotations(
     options = options or RotationOptions()
     start_time = time.perf_counter()
     edges, num_nodes = validate_edges(edges, num_nodes)
-    relative = np.asarray(relative_rotations, dtype=np.float64)
     m = edges.shape[0]
-    if relative.shape != (m, 3, 3):
-        raise ValueError(f"relative_rotations.shape={relative.shape} but expected ({m}, 3, 3)")
-    if not np.all(np.isfinite(relative)):
-        raise ValueError("relative_rotations holds non-finite values")
-    orthogonality = np.abs(relative @ np.swapaxes(relative, 1, 2) - np.eye(3)).max(axis=(1, 2))
-    bad = np.flatnonzero((orthogonality > 1e-6) | (np.linalg.det(relative) < 0))
-    if bad.size:
-        raise ValueError(f"relative_rotations[{bad[0]}] is not a rotation matrix")
-
+    relative = _checked_relative_rotations(relative_rotations, m)
     nodes = largest_connected_component(num_nodes, edges)
     active = np.flatnonzero(induced_edge_mask(edges, nodes, num_nodes))
     budget = int(np.floor(options.max_removed_fraction * m))
-    passes = _robust_passes if options.outlier_rule is OutlierRule.ROBUST else _seed_passes
-    nodes, active, local_rotations, eigenvalues, history, stop = passes(
+    nodes, active, local_rotations, eigenvalues, history, stop = outlier_passes(
         nodes, active, edges, relative, options, budget
     )
-    status = stop.status
-    refined = None
-    if options.refine.enabled:
-        # Every edge of the kept nodes takes part: the robust loss, not the EVM's cut, decides
-        # how much an edge counts, and an edge the passes removed may fit the refined rotations.
-        component = np.flatnonzero(induced_edge_mask(edges, nodes, num_nodes))
-        reference = np.isin(component, active)
-        refined = refine_rotations(local_rotations, _local_edges(nodes, edges[component]),
-                                   relative[component], options.refine, reference=reference)
-        local_rotations = refined.rotations
-        keep, threshold = _final_inliers(refined.residuals_deg, reference,
-                                         nodes.size, _local_edges(nodes, edges[component]),
-                                         options, budget - (m - component.size))
-        active = component[keep]
-        if refined.status is not Status.SOLVED:
-            status = refined.status
-
-    rotations = np.full((num_nodes, 3, 3), np.nan)
-    # Fix the gauge (the EVM leaves a global rotation free, and an arbitrary one, since the
-    # leading eigenspace is degenerate): the world frame is the first kept camera's frame.
-    rotations[nodes] = local_rotations @ local_rotations[0].T
-    consistency = np.full(m, np.nan)
-    inside = induced_edge_mask(edges, nodes, num_nodes)
-    predicted = rotations[edges[inside, 1]] @ np.swapaxes(rotations[edges[inside, 0]], 1, 2)
-    consistency[inside] = rotation_angles_deg(predicted, relative[inside])
+    local_rotations, active, refined, threshold = _refine(
+        num_nodes, nodes, active, local_rotations, edges, relative, options, budget
+    )
+    rotations, consistency = _in_world_frame(num_nodes, nodes, local_rotations, edges, relative)
     seconds = time.perf_counter() - start_time
-    if stop is not RotationStop.CONVERGED and options.max_iterations > 1:
-        logger.warning("rotations: stopped with status %s after %d passes", stop.name, len(history))
-    if refined is not None and refined.status is not Status.SOLVED:
-        logger.warning("rotations: refinement ended with status %s after %d iterations",
-                       refined.status.name, refined.iterations)
-    logger.info("rotations: %d of %d nodes, %d of %d edges kept ... done in %.2f s",
-                nodes.size, num_nodes, active.size, m, seconds)
+    _log_outcome(stop, history, refined, options, nodes, num_nodes, active, m, seconds)
     return RotationResult(
         rotations=rotations,
         kept_nodes=nodes.astype(np.int64),
         inlier_edges=np.sort(active).astype(np.int64),
         consistency_errors_deg=consistency,
-        status=status,
+        status=stop.status if refined is None or refined.status is Status.SOLVED
+        else refined.status,
         stop_reason=stop,
         iterations=len(history),
         history=tuple(history),
@@ -322,121 +218,74 @@ def estimate_rotations(
         seconds=seconds,
         refine_iterations=0 if refined is None else refined.iterations,
         refine_status=None if refined is None else refined.status,
-        inlier_threshold_deg=float("nan") if refined is None else threshold,
+        inlier_threshold_deg=threshold,
     )
 
 
-def _evm_pass(nodes, active, edges, relative, options):
-    """One EVM on the graph (nodes, edges[active]): local rotations, eigenvalues, local edges."""
-    local = _local_edges(nodes, edges[active])
-    local_rotations, eigenvalues = eigenvector_method(
-        nodes.size, local, relative[active], tolerance=options.eigen_tolerance
-    )
-    return local_rotations, eigenvalues, local
+def _checked_relative_rotations(relative_rotations: np.ndarray, num_edges: int) -> np.ndarray:
+    """The relative rotations as float64 (m, 3, 3); ValueError unless each is a finite rotation."""
+    relative = np.asarray(relative_rotations, dtype=np.float64)
+    if relative.shape != (num_edges, 3, 3):
+        raise ValueError(f"relative_rotations.shape={relative.shape} but expected ({num_edges}, 3, 3)")
+    if not np.all(np.isfinite(relative)):
+        raise ValueError("relative_rotations holds non-finite values")
+    orthogonality = np.abs(relative @ np.swapaxes(relative, 1, 2) - np.eye(3)).max(axis=(1, 2))
+    bad = np.flatnonzero((orthogonality > 1e-6) | (np.linalg.det(relative) < 0))
+    if bad.size:
+        raise ValueError(f"relative_rotations[{bad[0]}] is not a rotation matrix")
+    return relative
 
 
-def _seed_passes(nodes, active, edges, relative, options, budget):
-    """The seed's loop (MEAN_STD, FRACTION, THRESHOLD): flagged edges go for good, and the
-    largest connected component of what is left is the next graph G_R^{k+1}."""
+def _refine(
+    num_nodes: int, nodes: np.ndarray, active: np.ndarray, local_rotations: np.ndarray,
+    edges: np.ndarray, relative: np.ndarray, options: RotationOptions, budget: int,
+) -> tuple[np.ndarray, np.ndarray, RefineResult | None, float]:
+    """The IRLS refinement on every edge of the kept nodes, then the final inlier test.
+
+    Returns the refined local rotations, the inlier edges (indices into ``edges``), the
+    refinement's result and the final robust threshold (degrees); with the refinement off,
+    the passes' rotations and inliers, None and NaN.
+    """
+    if not options.refine.enabled:
+        return local_rotations, active, None, float("nan")
     m = edges.shape[0]
-    history: list[RotationIteration] = []
-    stop = RotationStop.MAX_ITERATIONS
-    previous_mean = None
-    for iteration in range(options.max_iterations):
-        local_rotations, eigenvalues, local = _evm_pass(nodes, active, edges, relative, options)
-        errors = _chordal_errors(local_rotations, local, relative[active])
-        mean = float(errors.mean())
-        flagged = _flag_outliers(errors, options)
-        history.append(RotationIteration(
-            num_nodes=int(nodes.size), num_edges=int(active.size),
-            mean_error_deg=float(angle_deg_from_chordal(np.array(mean))),
-            num_flagged=int(flagged.sum()),
-        ))
-        logger.debug("rotations: pass %d, %d nodes, %d edges, %d flagged", iteration + 1,
-                     nodes.size, active.size, flagged.sum())
-        settled = previous_mean is not None and abs(previous_mean - mean) <= (
-            options.settle_relative_tolerance * previous_mean
-        )
-        if not flagged.any() or settled:
-            stop = RotationStop.CONVERGED
-            break
-        if iteration + 1 == options.max_iterations:
-            break
-        if m - active.size + int(flagged.sum()) > budget:
-            stop = RotationStop.MAX_REMOVED
-            break
-        remaining = active[~flagged]
-        if remaining.size == 0:
-            stop = RotationStop.MAX_REMOVED
-            break
-        component = nodes[largest_connected_component(nodes.size, _local_edges(nodes, edges[remaining]))]
-        previous_mean = mean
-        nodes = component
-        active = remaining[induced_edge_mask(edges[remaining], nodes)]
-    return nodes, active, local_rotations, eigenvalues, history, stop
+    # Every edge of the kept nodes takes part: the robust loss, not the EVM's cut, decides
+    # how much an edge counts, and an edge the passes removed may fit the refined rotations.
+    component = np.flatnonzero(induced_edge_mask(edges, nodes, num_nodes))
+    reference = np.isin(component, active)
+    refined = refine_rotations(local_rotations, _local_edges(nodes, edges[component]),
+                               relative[component], options.refine, reference=reference)
+    keep, threshold = final_inliers(refined.residuals_deg, reference,
+                                    nodes.size, _local_edges(nodes, edges[component]),
+                                    options, budget - (m - component.size))
+    return refined.rotations, component[keep], refined, threshold
 
 
-def _robust_passes(nodes, active, edges, relative, options, budget):
-    """The ROBUST loop: every edge of the component is re-read at each pass (an outlier of an
-    earlier pass that fits again comes back), the threshold follows the noise of the current
-    inliers, a pass removes at most max_pass_removed_fraction of them, and the spanning tree
-    of least residuals is never cut, so the node set stays the whole component."""
-    m = edges.shape[0]
-    component = active
-    local_all = _local_edges(nodes, edges[component])
-    inlier = np.ones(component.size, dtype=bool)
-    history: list[RotationIteration] = []
-    stop = RotationStop.MAX_ITERATIONS
-    for iteration in range(options.max_iterations):
-        local_rotations, eigenvalues, _ = _evm_pass(nodes, component[inlier], edges, relative,
-                                                    options)
-        errors = angle_deg_from_chordal(_chordal_errors(local_rotations, local_all,
-                                                        relative[component]))
-        keep, threshold = _robust_update(errors, inlier, nodes.size, local_all, options)
-        removed, readmitted = int(np.sum(inlier & ~keep)), int(np.sum(~inlier & keep))
-        history.append(RotationIteration(
-            num_nodes=int(nodes.size), num_edges=int(inlier.sum()),
-            mean_error_deg=float(errors[inlier].mean()), num_flagged=removed,
-            threshold_deg=threshold, num_readmitted=readmitted,
-        ))
-        logger.debug("rotations: pass %d, %d edges, threshold %.2f deg, %d out, %d back",
-                     iteration + 1, inlier.sum(), threshold, removed, readmitted)
-        if removed == 0 and readmitted == 0:
-            stop = RotationStop.CONVERGED
-            break
-        if iteration + 1 == options.max_iterations:
-            break
-        if m - int(keep.sum()) > budget:
-            stop = RotationStop.MAX_REMOVED
-            break
-        inlier = keep
-    return nodes, component[inlier], local_rotations, eigenvalues, history, stop
+def _in_world_frame(
+    num_nodes: int, nodes: np.ndarray, local_rotations: np.ndarray, edges: np.ndarray,
+    relative: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The rotations (n, 3, 3) in the first kept camera's frame, NaN outside ``nodes``, and
+    the consistency error (degrees) of every edge between kept nodes (NaN elsewhere)."""
+    rotations = np.full((num_nodes, 3, 3), np.nan)
+    # Fix the gauge (the EVM leaves a global rotation free, and an arbitrary one, since the
+    # leading eigenspace is degenerate): the world frame is the first kept camera's frame.
+    rotations[nodes] = local_rotations @ local_rotations[0].T
+    consistency = np.full(edges.shape[0], np.nan)
+    inside = induced_edge_mask(edges, nodes, num_nodes)
+    predicted = rotations[edges[inside, 1]] @ np.swapaxes(rotations[edges[inside, 0]], 1, 2)
+    consistency[inside] = rotation_angles_deg(predicted, relative[inside])
+    return rotations, consistency
 
 
-def _robust_update(errors_deg, inlier, num_nodes, local_edges, options):
-    """The ROBUST rule's next inlier mask over the component's edges, and its threshold."""
-    threshold = robust_threshold_deg(errors_deg[inlier], options.num_mad,
-                                     options.min_outlier_error_deg)
-    keep = errors_deg <= threshold
-    # Least residuals first: the tree keeps the most trusted path to every camera.
-    keep[minimum_spanning_forest_edges(num_nodes, local_edges, errors_deg)] = True
-    leaving = np.flatnonzero(inlier & ~keep)
-    cap = int(np.floor(options.max_pass_removed_fraction * inlier.sum()))
-    if leaving.size > cap:
-        # The worst `cap` go; the others stay for the next pass to judge on better rotations.
-        keep[leaving[np.argsort(errors_deg[leaving])[: leaving.size - cap]]] = True
-    return keep, threshold
-
-
-def _final_inliers(residuals_deg, reference, num_nodes, local_edges, options, budget):
-    """Inlier mask after the refinement: residual within the robust threshold of the EVM's
-    inliers (``reference``), or on the least-residual spanning tree; within the removal
-    budget (the smallest residuals of the rest are kept when it binds)."""
-    threshold = robust_threshold_deg(residuals_deg[reference], options.num_mad,
-                                     options.min_outlier_error_deg)
-    keep = residuals_deg <= threshold
-    keep[minimum_spanning_forest_edges(num_nodes, local_edges, residuals_deg)] = True
-    leaving = np.flatnonzero(~keep)
-    if leaving.size > max(budget, 0):
-        keep[leaving[np.argsort(residuals_deg[leaving])[: leaving.size - max(budget, 0)]]] = True
-    return keep, threshold
+def _log_outcome(stop: RotationStop, history: list[RotationIteration],
+                 refined: RefineResult | None, options: RotationOptions, nodes: np.ndarray,
+                 num_nodes: int, inliers: np.ndarray, num_edges: int, seconds: float) -> None:
+    """Warn when a budget stopped the passes or the refinement; the summary line."""
+    if stop is not RotationStop.CONVERGED and options.max_iterations > 1:
+        logger.warning("rotations: stopped with status %s after %d passes", stop.name, len(history))
+    if refined is not None and refined.status is not Status.SOLVED:
+        logger.warning("rotations: refinement ended with status %s after %d iterations",
+                       refined.status.name, refined.iterations)
+    logger.info("rotations: %d of %d nodes, %d of %d edges kept ... done in %.2f s",
+                nodes.size, num_nodes, inliers.size, num_edges, seconds)
