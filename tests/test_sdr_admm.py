@@ -3,7 +3,8 @@ import numpy as np
 import pytest
 
 from colmap_sdr import AdmmOptions, LocationProblem, LowRankOptions, Status
-from colmap_sdr.locations.admm import _EdgeOperators, solve_sdr_admm
+from colmap_sdr.locations.admm import solve_sdr_admm
+from colmap_sdr.locations.admm_operators import EdgeOperators
 from colmap_sdr.locations.lowrank import solve_sdr_lowrank
 from colmap_sdr.locations.synthetic import erdos_renyi_edges, noisy_directions, random_rigid_graph
 
@@ -31,7 +32,7 @@ def test_matrix_free_eigensolver_follows_the_dense_iterates():
 def test_lemma_c1_inverse_matches_the_dense_operator():
     # (B~ B~* + I)^-1 applied through the n x n signless Laplacian equals the explicit m x m inverse.
     problem = _problem(n=9, seed=3)
-    ops = _EdgeOperators(problem)
+    ops = EdgeOperators(problem)
     n, d, m = problem.num_nodes, problem.dim, problem.num_edges
     rows = []
     for i, j in problem.edges:

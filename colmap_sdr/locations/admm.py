@@ -1,7 +1,8 @@
 """The alternating direction augmented Lagrangian method (ADM) for the SDR (2.6).
 
 Algorithm 1 of the seed with the simplifications of Appendix C, organised so that no dense
-dn x dn or m x m matrix is needed on large problems:
+dn x dn or m x m matrix is needed on large problems (the edge operators are in
+:mod:`.admm_operators`):
 
 * T^k is kept as a signed factor, T^k = W diag(s) W^T: the update (C.18d) T = -mu V_- D_- V_-^T
   only involves the negative eigenpairs of F, and T* is observed to be of low rank.
@@ -46,91 +47,12 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from ..core.graph import degrees
 from ..core.status import Status
+from .admm_operators import EdgeOperators
 from .ls import centroid_basis, solve_ls
 from .problem import AdmmOptions, LocationProblem, SdrSolution
 
 logger = logging.getLogger(__name__)
-
-
-class _EdgeOperators:
-    """The operators B~, B~* and (B~ B~* + I)^-1 of Appendix C on one graph, and L - B~*(z)."""
-
-    def __init__(self, problem: LocationProblem) -> None:
-        self.n, self.d, self.m = problem.num_nodes, problem.dim, problem.num_edges
-        self.edges = problem.edges
-        self.i, self.j = problem.edges[:, 0], problem.edges[:, 1]
-        n, d, m = self.n, self.d, self.m
-        # (2d + 1) I_m + d M^T M; Woodbury turns its inverse into one n x n solve (Lemma C.1).
-        self.c = 2.0 * d + 1.0
-        adjacency = sp.coo_matrix((np.ones(m), (self.i, self.j)), shape=(n, n))
-        signless = sp.diags(degrees(n, problem.edges).astype(float)) + adjacency + adjacency.T
-        kernel = (sp.identity(n) * (self.c / d) + signless).tocsc()
-        self._solve_kernel = spla.factorized(kernel)
-        # L - B~*(z) keeps the sparsity of L (both are edge-block Laplacians), so it is formed as
-        # L.data - P z with a fixed (nnz, m) map P instead of a new sparse matrix per iteration.
-        lap = problem.laplacian()
-        pattern = (lap + sp.kron(_laplacian_pattern(n, problem.edges), sp.identity(d))).tocsr()
-        pattern.sum_duplicates()
-        pattern.sort_indices()
-        rows = np.repeat(np.arange(n * d), np.diff(pattern.indptr))
-        keys = rows * (n * d) + pattern.indices
-        a = np.arange(d)
-        ii, jj = (self.i[:, None] * d + a).ravel(), (self.j[:, None] * d + a).ravel()
-        edge = np.repeat(np.arange(m), d)
-        r = np.concatenate([ii, jj, ii, jj])
-        c = np.concatenate([ii, jj, jj, ii])
-        sign = np.concatenate([np.ones(2 * d * m), -np.ones(2 * d * m)])
-        position = np.searchsorted(keys, r * (n * d) + c)
-        self._bstar_map = sp.csr_matrix(
-            (sign, (position, np.tile(edge, 4))), shape=(keys.size, m)
-        )
-        self._lap_data = np.asarray(lap.tocsr()[rows, pattern.indices]).ravel()
-        self._indices, self._indptr = pattern.indices, pattern.indptr
-        self._rows = rows
-
-    def node_sums(self, z: np.ndarray) -> np.ndarray:
-        """M z: the sum of edge values at every node."""
-        return np.bincount(self.i, z, self.n) + np.bincount(self.j, z, self.n)
-
-    def bbstar(self, z: np.ndarray) -> np.ndarray:
-        """B~ B~*(z) = (d M^T M + 2d I) z, from (C.21)."""
-        s = self.node_sums(z)
-        return self.d * (s[self.i] + s[self.j]) + 2.0 * self.d * z
-
-    def solve_bbstar_plus_identity(self, v: np.ndarray) -> np.ndarray:
-        """(B~ B~* + I)^-1 v by Lemma C.1 in Woodbury form."""
-        y = self._solve_kernel(self.node_sums(v))
-        return (v - (y[self.i] + y[self.j])) / self.c
-
-    def b_of_factor(self, w: np.ndarray, signs: np.ndarray | None = None) -> np.ndarray:
-        """B~(W diag(s) W^T) = [sum_c s_c ||W_i^c - W_j^c||^2]_l for every edge (2.5)."""
-        w3 = w.reshape(self.n, self.d, -1)
-        diff = w3[self.i] - w3[self.j]
-        if signs is None:
-            return np.einsum("mdr,mdr->m", diff, diff)
-        return np.einsum("mdr,mdr,r->m", diff, diff, signs)
-
-    def slack(self, z: np.ndarray) -> sp.csr_matrix:
-        """L - B~*(z), B~*(z) = sum_l z_l C^l = (z-weighted graph Laplacian) Kronecker I_d."""
-        data = self._lap_data - self._bstar_map @ z
-        dim = self.n * self.d
-        return sp.csr_matrix((data, self._indices, self._indptr), shape=(dim, dim))
-
-    def dense_slack(self, z: np.ndarray) -> np.ndarray:
-        """L - B~*(z) as a dense array."""
-        dim = self.n * self.d
-        out = np.zeros((dim, dim))
-        out[self._rows, self._indices] = self._lap_data - self._bstar_map @ z
-        return out
-
-
-def _laplacian_pattern(n: int, edges: np.ndarray) -> sp.csr_matrix:
-    """The graph Laplacian with unit weights (its pattern is that of every B~*(z))."""
-    adjacency = sp.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
-    adjacency = adjacency + adjacency.T
-    return (sp.diags(np.asarray(adjacency.sum(axis=1)).ravel()) - adjacency).tocsr()
 
 
 def _signed_distance_sq(a: np.ndarray, sa: np.ndarray, b: np.ndarray, sb: np.ndarray) -> float:
@@ -238,7 +160,7 @@ class _NegativeEigenpairs:
         return vals[negative], vecs[:, negative]
 
 
-def _initial_factor(problem: LocationProblem, ops: _EdgeOperators, warm_start: bool) -> np.ndarray:
+def _initial_factor(problem: LocationProblem, ops: EdgeOperators, warm_start: bool) -> np.ndarray:
     """T^0 = s^2 t t^T from the LS solution, scaled so the median constraint value is 1."""
     if not warm_start:
         return np.zeros((problem.num_nodes * problem.dim, 0))
@@ -248,7 +170,7 @@ def _initial_factor(problem: LocationProblem, ops: _EdgeOperators, warm_start: b
     return w / np.sqrt(median) if median > 0 else w
 
 
-def _residuals(ops: _EdgeOperators, projections: np.ndarray, lap_norm: float, w_hat: np.ndarray,
+def _residuals(ops: EdgeOperators, projections: np.ndarray, lap_norm: float, w_hat: np.ndarray,
                nu_hat: np.ndarray, b_t_hat: np.ndarray, w: np.ndarray, signs: np.ndarray,
                nu: np.ndarray, z: np.ndarray, mu: float) -> tuple[float, float, float, float, float]:
     """Relative primal and dual infeasibility, primal and dual objective and relative gap of
@@ -337,25 +259,14 @@ def solve_sdr_admm(
     """
     options = options or AdmmOptions()
     n, d, m = problem.num_nodes, problem.dim, problem.num_edges
-    ops = _EdgeOperators(problem)
-    lap = problem.laplacian()
-    lap_norm = float(sp.linalg.norm(lap))
+    ops = EdgeOperators(problem)
+    lap_norm = float(sp.linalg.norm(problem.laplacian()))
     translations = centroid_basis(n, d)
     eig = _NegativeEigenpairs(n * d, translations, options)
     projections = problem.projections()
-    rho = options.step_size
-
-    w = _initial_factor(problem, ops, options.warm_start_ls)
-    signs = np.ones(w.shape[1])
-    trace0 = float(np.sum(w * w)) if w.shape[1] else float(n)
-    mu = options.initial_penalty_scale * trace0 / max(lap_norm, 1e-12)
-    b_t = ops.b_of_factor(w) if w.shape[1] else np.zeros(m)
-    # R^0 = L (PSD, the dual slack of z = 0) and nu^0 = the slack of the scaled T^0.
-    nu = np.maximum(b_t - 1.0, 0.0)
-    eta = np.zeros(m)
-    b_r_minus_b_l = np.zeros(m)
+    w, signs, b_t, nu, mu = _start(problem, ops, options, lap_norm)
+    eta, b_r_minus_b_l, z = np.zeros(m), np.zeros(m), np.zeros(m)
     status = Status.MAX_ITERATIONS
-    z = np.zeros(m)
     w_hat = w
     pinf = dinf = gap = np.inf
     pobj = dobj = np.nan
@@ -371,37 +282,13 @@ def solve_sdr_admm(
             logger.warning("ADM eigendecomposition failed at iteration %d: %s", iteration, exc)
             status = Status.NUMERICAL_ERROR
             break
-        # (C.18d) T_hat = -mu V_- D_- V_-^T, kept as its factor; project off translations (C.19).
-        vecs = vecs - translations @ (translations.T @ vecs)
-        w_hat = vecs * np.sqrt(-mu * vals)[None, :]
-        # (C.18c), (C.18e)
-        shifted = z - nu / mu
-        eta = np.maximum(shifted, 0.0)
-        nu_hat = -mu * np.minimum(shifted, 0.0)
-        b_t_hat = ops.b_of_factor(w_hat) if w_hat.shape[1] else np.zeros(m)
-        # B~(R^{k+1}) - B~(L) with R^{k+1} = F^{k+1} + T_hat^{k+1}/mu (C.18b), without forming R.
-        b_r_minus_b_l = -ops.bbstar(z) + (b_t_hat - b_t) / mu
-
+        w_hat = _t_hat_factor(vals, vecs, mu, translations)
+        eta, nu_hat, b_t_hat, b_r_minus_b_l = _multiplier_step(ops, z, nu, mu, w_hat, b_t)
         pinf, dinf, pobj, dobj, gap = _residuals(ops, projections, lap_norm, w_hat, nu_hat,
                                                  b_t_hat, w, signs, nu, z, mu)
-        # The step of Wen et al.: X^{k+1} = (1 - rho) X^k + rho X_hat^{k+1}.
-        if rho == 1.0:
-            w, signs, b_t, nu = w_hat, np.ones(w_hat.shape[1]), b_t_hat, nu_hat
-        else:
-            w, signs = _combine(w_hat, w, signs, rho)
-            b_t = rho * b_t_hat + (1.0 - rho) * b_t
-            nu = rho * nu_hat + (1.0 - rho) * nu
-        if callback is not None:
-            callback(
-                iteration,
-                {"primal": pinf, "dual": dinf, "gap": gap, "objective": pobj,
-                 "dual_objective": dobj, "mu": mu, "rank": float(w_hat.shape[1])},
-            )
-        if logger.isEnabledFor(logging.DEBUG) and iteration % 50 == 0:
-            logger.debug(
-                "ADM %5d: pinf %.2e dinf %.2e gap %.2e obj %.6e mu %.2e rank %d",
-                iteration, pinf, dinf, gap, pobj, mu, w_hat.shape[1],
-            )
+        w, signs, b_t, nu = _relaxed_step(options.step_size, w_hat, b_t_hat, nu_hat, w, signs,
+                                          b_t, nu)
+        _report(callback, iteration, pinf, dinf, gap, pobj, dobj, mu, w_hat.shape[1])
         if max(pinf, dinf, gap) < options.tolerance:
             status = Status.SOLVED
             break
@@ -416,3 +303,70 @@ def solve_sdr_admm(
         primal_infeasibility=pinf,
         dual_infeasibility=dinf,
     )
+
+
+def _start(
+    problem: LocationProblem, ops: EdgeOperators, options: AdmmOptions, lap_norm: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
+    """The first iterate: the factor of T^0 with its signs, B~(T^0), nu^0 and the penalty mu."""
+    w = _initial_factor(problem, ops, options.warm_start_ls)
+    signs = np.ones(w.shape[1])
+    trace0 = float(np.sum(w * w)) if w.shape[1] else float(problem.num_nodes)
+    mu = options.initial_penalty_scale * trace0 / max(lap_norm, 1e-12)
+    b_t = ops.b_of_factor(w) if w.shape[1] else np.zeros(problem.num_edges)
+    # R^0 = L (PSD, the dual slack of z = 0) and nu^0 = the slack of the scaled T^0.
+    nu = np.maximum(b_t - 1.0, 0.0)
+    return w, signs, b_t, nu, mu
+
+
+def _t_hat_factor(vals: np.ndarray, vecs: np.ndarray, mu: float,
+                  translations: np.ndarray) -> np.ndarray:
+    """(C.18d) T_hat = -mu V_- D_- V_-^T from the negative eigenpairs of F, kept as its factor;
+    the eigenvectors are projected off the translations (C.19) so round-off cannot break it."""
+    vecs = vecs - translations @ (translations.T @ vecs)
+    return vecs * np.sqrt(-mu * vals)[None, :]
+
+
+def _multiplier_step(
+    ops: EdgeOperators, z: np.ndarray, nu: np.ndarray, mu: float, w_hat: np.ndarray,
+    b_t: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(C.18c) and (C.18e): eta and nu_hat; then B~(T_hat) and B~(R^{k+1}) - B~(L)."""
+    shifted = z - nu / mu
+    eta = np.maximum(shifted, 0.0)
+    nu_hat = -mu * np.minimum(shifted, 0.0)
+    b_t_hat = ops.b_of_factor(w_hat) if w_hat.shape[1] else np.zeros(ops.m)
+    # B~(R^{k+1}) - B~(L) with R^{k+1} = F^{k+1} + T_hat^{k+1}/mu (C.18b), without forming R.
+    b_r_minus_b_l = -ops.bbstar(z) + (b_t_hat - b_t) / mu
+    return eta, nu_hat, b_t_hat, b_r_minus_b_l
+
+
+def _relaxed_step(
+    rho: float, w_hat: np.ndarray, b_t_hat: np.ndarray, nu_hat: np.ndarray, w: np.ndarray,
+    signs: np.ndarray, b_t: np.ndarray, nu: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The step of Wen et al.: X^{k+1} = (1 - rho) X^k + rho X_hat^{k+1}, as the signed factor
+    of T with B~(T), and nu."""
+    if rho == 1.0:
+        return w_hat, np.ones(w_hat.shape[1]), b_t_hat, nu_hat
+    w, signs = _combine(w_hat, w, signs, rho)
+    b_t = rho * b_t_hat + (1.0 - rho) * b_t
+    nu = rho * nu_hat + (1.0 - rho) * nu
+    return w, signs, b_t, nu
+
+
+def _report(callback: Callable[[int, dict[str, float]], None] | None, iteration: int,
+            pinf: float, dinf: float, gap: float, pobj: float, dobj: float, mu: float,
+            rank: int) -> None:
+    """The caller's callback with this iteration's measures, and a debug line every 50."""
+    if callback is not None:
+        callback(
+            iteration,
+            {"primal": pinf, "dual": dinf, "gap": gap, "objective": pobj,
+             "dual_objective": dobj, "mu": mu, "rank": float(rank)},
+        )
+    if logger.isEnabledFor(logging.DEBUG) and iteration % 50 == 0:
+        logger.debug(
+            "ADM %5d: pinf %.2e dinf %.2e gap %.2e obj %.6e mu %.2e rank %d",
+            iteration, pinf, dinf, gap, pobj, mu, rank,
+        )
