@@ -40,7 +40,7 @@ import scipy.sparse as sp
 from ..core.graph import signed_incidence
 from ..core.status import Status
 from .certificate import gap_bound, laplacian_scale
-from .dual_slack import check_dual_slack, laplacian_inverse
+from .dual_slack import SlackCheck, check_dual_slack, laplacian_inverse
 from .ls import centroid_basis, solve_ls
 from .preconditioning import (
     PRECONDITION_MAX_DIM,
@@ -260,52 +260,35 @@ def solve_sdr_lowrank(problem: LocationProblem, options: LowRankOptions | None =
     """
     options = options or LowRankOptions()
     rng = np.random.default_rng(options.random_seed)
-    n, d, m = problem.num_nodes, problem.dim, problem.num_edges
+    m = problem.num_edges
     objective = _Objective(problem)
     lap = problem.laplacian()
     tau = options.certificate_tolerance * laplacian_scale(problem)  # lambda_min(S) >= -tau: PSD
 
     y = _start(problem, objective, options.initial_rank, rng)
     start_cost = float(np.sum(objective.parts(objective.differences(y))[0]))
-    rho = options.initial_penalty_scale * max(start_cost, 1e-3) / m
-    rho_start = rho
+    rho = rho_start = options.initial_penalty_scale * max(start_cost, 1e-3) / m
     z = np.zeros(m)
-    precondition = (options.precondition and n * d <= PRECONDITION_MAX_DIM and (
-        options.precondition_min_condition <= 0
-        or laplacian_condition(problem, lap) >= options.precondition_min_condition))
-    preconditioner = Preconditioner(problem, lap) if precondition else None
+    preconditioner = _preconditioner(problem, lap, options)
     watch = _StallWatch(options.stall_iterations)
     lobpcg_precond = functools.cache(lambda: laplacian_inverse(problem, lap))
 
     status = Status.MAX_ITERATIONS
     certified = False
     min_eig = lower_bound = float("nan")
-    violation_before = np.inf
+    violation_before = merit = np.inf
     iteration = 0
     cost = np.nan
-    merit = np.inf
     for iteration in range(1, options.max_outer_iterations + 1):
         r = y.shape[1]
         # Inexact inner solves while the multipliers are far off: the gradient need fall only
         # in proportion to the last update's merit max(violation, gap).
         drop = min(options.inner_tolerance_of_merit * merit, _MAX_GRADIENT_DROP)
         y = inner_solve(objective, preconditioner, y, z, rho, options.max_inner_iterations, drop)
-        costs, norms, _ = objective.parts(objective.differences(y))
-        cost = float(np.sum(costs))
-        z = np.maximum(z - rho * (norms - 1.0), 0.0)
-        violation = float(np.max(np.maximum(1.0 - norms, 0.0)))
-        slackness = float(np.max(z * np.abs(norms - 1.0))) / max(cost, 1e-12)
-        gap = abs(cost - float(np.sum(z))) / (1.0 + cost)
-        logger.debug(
-            "low-rank %3d: rank %d cost %.8e violation %.2e slackness %.2e gap %.2e rho %.2e",
-            iteration, r, cost, violation, slackness, gap, rho,
-        )
+        cost, norms, z, violation, gap = _multiplier_update(objective, y, z, rho, iteration)
         feasible = violation < options.feasibility_tolerance
         if feasible:
-            polished = _polish_multipliers(objective, lap, y, z, norms)
-            polished_gap = abs(cost - float(np.sum(polished))) / (1.0 + cost)
-            if polished_gap < gap:
-                z, gap = polished, polished_gap
+            z, gap = _polished(objective, lap, y, z, norms, cost, gap)
         converged = feasible and gap < options.gap_tolerance
         merit = max(violation, gap)
         watch.update(merit)
@@ -317,30 +300,16 @@ def solve_sdr_lowrank(problem: LocationProblem, options: LowRankOptions | None =
             check = check_dual_slack(problem, z, y, rng, options.escape_directions, tau,
                                       lobpcg_precond)
             min_eig, lower_bound = check.min_eig, check.lower_bound
-            if check.psd:
-                if converged:
-                    certified = True
-                    status = Status.SOLVED
-                    break
-                # No negative curvature: keep refining the multipliers.
-            elif check.escapes.shape[1] == 0:
-                # Not proven PSD, yet no direction to escape along: the factorisation was
-                # inconclusive and LOBPCG found no negative curvature.
-                if converged:
-                    logger.warning("low-rank SDR: the certificate test was inconclusive")
-                    status = Status.NUMERICAL_ERROR
-                    break
-            elif r >= options.max_rank:
-                logger.warning("low-rank SDR: rank limit %d reached without a certificate", r)
+            stop = _stop_after_check(check, converged, r, options.max_rank)
+            if stop is not None:
+                status, certified = stop, stop is Status.SOLVED
                 break
-            else:
+            if not check.psd and check.escapes.shape[1]:
                 # Escape the spurious stationary point along the negative curvature directions.
-                escape = check.escapes[:, : options.max_rank - r]
-                y = np.concatenate([y, 1e-2 * np.sqrt(cost / max(m, 1)) * escape], axis=1)
+                y = _widened(y, check.escapes[:, : options.max_rank - r], cost, m)
                 # The multipliers are already good: restart the penalty low, where L-BFGS is
                 # fast.
-                rho, violation_before = rho_start, np.inf
-                merit = np.inf
+                rho, violation_before, merit = rho_start, np.inf, np.inf
                 watch.reset()
                 continue
         if watch.halted:
@@ -355,3 +324,70 @@ def solve_sdr_lowrank(problem: LocationProblem, options: LowRankOptions | None =
 
     return _solution(problem, objective, y, z, status, iteration, cost, certified, min_eig,
                      lower_bound)
+
+
+def _preconditioner(problem: LocationProblem, lap: sp.csr_matrix,
+                    options: LowRankOptions) -> Preconditioner | None:
+    """The inner solves' preconditioner: on problems small enough to factor, when asked for
+    and the Laplacian is ill-conditioned enough to need it (None otherwise)."""
+    precondition = (options.precondition
+                    and problem.num_nodes * problem.dim <= PRECONDITION_MAX_DIM and (
+        options.precondition_min_condition <= 0
+        or laplacian_condition(problem, lap) >= options.precondition_min_condition))
+    return Preconditioner(problem, lap) if precondition else None
+
+
+def _multiplier_update(
+    objective: _Objective, y: np.ndarray, z: np.ndarray, rho: float, iteration: int
+) -> tuple[float, np.ndarray, np.ndarray, float, float]:
+    """The multiplier update after an inner solve and the measures of the new point.
+
+    Returns the cost, the constraint values ||Y_i - Y_j||^2, the new multipliers z, the
+    largest violation of (2.6b) and the relative gap between cost and dual bound sum(z).
+    """
+    costs, norms, _ = objective.parts(objective.differences(y))
+    cost = float(np.sum(costs))
+    z = np.maximum(z - rho * (norms - 1.0), 0.0)
+    violation = float(np.max(np.maximum(1.0 - norms, 0.0)))
+    slackness = float(np.max(z * np.abs(norms - 1.0))) / max(cost, 1e-12)
+    gap = abs(cost - float(np.sum(z))) / (1.0 + cost)
+    logger.debug(
+        "low-rank %3d: rank %d cost %.8e violation %.2e slackness %.2e gap %.2e rho %.2e",
+        iteration, y.shape[1], cost, violation, slackness, gap, rho,
+    )
+    return cost, norms, z, violation, gap
+
+
+def _polished(objective: _Objective, lap: sp.csr_matrix, y: np.ndarray, z: np.ndarray,
+              norms: np.ndarray, cost: float, gap: float) -> tuple[np.ndarray, float]:
+    """The multipliers refitted by :func:`_polish_multipliers` with their gap, where they
+    close the gap further; else ``z`` and ``gap`` as they were."""
+    polished = _polish_multipliers(objective, lap, y, z, norms)
+    polished_gap = abs(cost - float(np.sum(polished))) / (1.0 + cost)
+    if polished_gap < gap:
+        return polished, polished_gap
+    return z, gap
+
+
+def _widened(y: np.ndarray, escapes: np.ndarray, cost: float, num_edges: int) -> np.ndarray:
+    """Y with the escape directions appended as new columns, small beside the edges' cost."""
+    return np.concatenate([y, 1e-2 * np.sqrt(cost / max(num_edges, 1)) * escapes], axis=1)
+
+
+def _stop_after_check(check: SlackCheck, converged: bool, rank: int, max_rank: int) -> Status | None:
+    """The status to stop with after a dual-slack check (SOLVED: certified), or None to go on:
+    refining the multipliers (no negative curvature, or the check found no direction before
+    convergence) or escaping along ``check.escapes``."""
+    if check.psd:
+        return Status.SOLVED if converged else None
+    if check.escapes.shape[1] == 0:
+        # Not proven PSD, yet no direction to escape along: the factorisation was
+        # inconclusive and LOBPCG found no negative curvature.
+        if converged:
+            logger.warning("low-rank SDR: the certificate test was inconclusive")
+            return Status.NUMERICAL_ERROR
+        return None
+    if rank >= max_rank:
+        logger.warning("low-rank SDR: rank limit %d reached without a certificate", rank)
+        return Status.MAX_ITERATIONS
+    return None
