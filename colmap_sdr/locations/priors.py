@@ -265,75 +265,30 @@ def locate_with_priors(
     directions = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
     directions = directions / np.linalg.norm(directions, axis=1, keepdims=True)
     k = priors.num_priors
-    nowhere = np.full((num_nodes, 3), np.nan)
-
-    def failed(message: str) -> PriorLocationResult:
-        logger.warning("locations with priors: %s", message)
-        return PriorLocationResult(nowhere, np.eye(3), Status.NUMERICAL_ERROR,
-                                   np.full(k, np.nan), np.zeros(k, dtype=bool), 0, message)
-
     if k == 0:
-        return failed("no position prior")
+        return _failed(num_nodes, k, "no position prior")
     if rotation is None and edges.size:
-        return failed("no rotation between the lines' frame and the priors' was given")
-    rotation = np.eye(3) if rotation is None else np.asarray(rotation, dtype=np.float64)
-    inliers = (np.ones(k, dtype=bool) if start_inliers is None
-               else np.asarray(start_inliers, dtype=bool))
+        return _failed(num_nodes, k, "no rotation between the lines' frame and the priors' was "
+                                     "given")
+    state = _first_state(edges, k, rotation, start, start_inliers)
     base_weights = prior_weights(priors, options)
     sigma = math.radians(options.line_stddev_deg)
-    omega_prior = inliers.astype(float) if inliers.mean() >= 0.5 else np.ones(k)
-    omega_line = np.ones(edges.shape[0])
     active = np.ones(k, dtype=bool)
-    if start is not None:
-        start = np.asarray(start, dtype=np.float64)
-        baselines = np.linalg.norm(start[edges[:, 0]] - start[edges[:, 1]], axis=1)
-    else:
-        baselines = np.ones(edges.shape[0])
-    t = None
     rejected = np.zeros(k, dtype=bool)
-    total = 0
     # Two passes: every prior (robust weights), then, once the outlier test has rejected
     # some, the kept ones alone, with the frame rotation and the baselines solved again, so
     # that nothing of the rejected priors is left in the estimate.
     for rejecting in (True, False):
-        settled = False
-        for iterations in range(1, options.max_iterations + 1):
-            total += 1
-            rotated = directions @ rotation.T
-            floor = max(np.median(baselines) * 1e-2, 1e-9) if baselines.size else 1.0
-            line_weights = omega_line / (sigma ** 2 * np.maximum(baselines, floor) ** 2)
-            weights = (omega_prior * active)[:, None, None] * base_weights
-            matrix, rhs = _system(num_nodes, edges, rotated, line_weights, priors, weights)
-            solved = _solve(matrix, rhs)
-            if solved is None:
-                return failed("the lines and the priors leave the centres undetermined "
-                              f"({int(np.count_nonzero(active))} prior(s) in use)")
-            new_t = solved.reshape(num_nodes, 3)
-            change = (np.inf if t is None else np.abs(new_t - t).max()
-                      / max(np.abs(new_t).max(), 1e-300))
-            t = new_t
-            if edges.size:
-                baselines = np.linalg.norm(t[edges[:, 0]] - t[edges[:, 1]], axis=1)
-                if iterations <= ROTATION_REFINEMENTS:
-                    rotation = _refine_rotation(edges, directions, t, omega_line, rotation)
-            residual = t[priors.nodes] - priors.positions
-            mahalanobis = np.einsum("ka,kab,kb->k", residual, base_weights, residual)
-            if options.robust:
-                omega_prior = _cauchy(mahalanobis, PRIOR_CAUCHY_SCALE)
-                if edges.size:
-                    angles = _line_angles(edges, rotated, t) / sigma
-                    omega_line = _cauchy(angles ** 2, LINE_CAUCHY_SCALE)
-            if change < STOP_CHANGE and iterations > 1:
-                settled = True
-                break
-        residual = t[priors.nodes] - priors.positions
+        settled = _irls(state, num_nodes, edges, directions, priors, base_weights, active, sigma,
+                        options)
+        if settled is None:
+            return _failed(num_nodes, k, "the lines and the priors leave the centres "
+                           f"undetermined ({int(np.count_nonzero(active))} prior(s) in use)")
+        residual = state.t[priors.nodes] - priors.positions
         distance = np.linalg.norm(residual, axis=1)
         if not rejecting:
             break
-        mahalanobis = np.einsum("ka,kab,kb->k", residual, base_weights, residual)
-        rejected = mahalanobis > options.max_prior_chi2
-        if options.max_prior_error_m:
-            rejected |= distance > options.max_prior_error_m
+        rejected = _rejected(residual, distance, base_weights, options)
         if not np.any(rejected):
             break
         active = ~rejected
@@ -341,5 +296,102 @@ def locate_with_priors(
     logger.info("locations with priors: %d of %d prior(s) rejected, median residual %.3g m, "
                 "after %d iteration(s): %s", int(np.count_nonzero(rejected)), k,
                 float(np.median(distance[~rejected])) if np.any(~rejected) else math.nan,
-                total, status.value)
-    return PriorLocationResult(t, rotation, status, distance, rejected, total)
+                state.total, status.value)
+    return PriorLocationResult(state.t, state.rotation, status, distance, rejected, state.total)
+
+
+def _failed(num_nodes: int, num_priors: int, message: str) -> PriorLocationResult:
+    """The NUMERICAL_ERROR result, centres NaN, with the reason logged."""
+    logger.warning("locations with priors: %s", message)
+    return PriorLocationResult(np.full((num_nodes, 3), np.nan), np.eye(3), Status.NUMERICAL_ERROR,
+                               np.full(num_priors, np.nan), np.zeros(num_priors, dtype=bool), 0,
+                               message)
+
+
+@dataclass
+class _IrlsState:
+    """What the IRLS carries from one solve to the next: the frame rotation, the robust
+    weights of the priors and of the lines, the baselines the line weights read, the centres
+    (None before the first solve) and the number of solves."""
+
+    rotation: np.ndarray
+    omega_prior: np.ndarray
+    omega_line: np.ndarray
+    baselines: np.ndarray
+    t: np.ndarray | None = None
+    total: int = 0
+
+
+def _first_state(edges: np.ndarray, num_priors: int, rotation: np.ndarray | None,
+                 start: np.ndarray | None, start_inliers: np.ndarray | None) -> _IrlsState:
+    """The IRLS's start: the given rotation, the start's baselines (unit ones without a start)
+    and prior weights 0 for the start's outliers, unless most are (then 1 for all)."""
+    rotation = np.eye(3) if rotation is None else np.asarray(rotation, dtype=np.float64)
+    inliers = (np.ones(num_priors, dtype=bool) if start_inliers is None
+               else np.asarray(start_inliers, dtype=bool))
+    omega_prior = inliers.astype(float) if inliers.mean() >= 0.5 else np.ones(num_priors)
+    if start is not None:
+        start = np.asarray(start, dtype=np.float64)
+        baselines = np.linalg.norm(start[edges[:, 0]] - start[edges[:, 1]], axis=1)
+    else:
+        baselines = np.ones(edges.shape[0])
+    return _IrlsState(rotation, omega_prior, np.ones(edges.shape[0]), baselines)
+
+
+def _irls(state: _IrlsState, num_nodes: int, edges: np.ndarray, directions: np.ndarray,
+          priors: PositionPriors, base_weights: np.ndarray, active: np.ndarray, sigma: float,
+          options: PriorLocationOptions) -> bool | None:
+    """One pass of the IRLS on the ``active`` priors, updating ``state``: True when the centres
+    settled, False after max_iterations solves, None when A was singular."""
+    for iterations in range(1, options.max_iterations + 1):
+        state.total += 1
+        rotated = directions @ state.rotation.T
+        baselines = state.baselines
+        floor = max(np.median(baselines) * 1e-2, 1e-9) if baselines.size else 1.0
+        line_weights = state.omega_line / (sigma ** 2 * np.maximum(baselines, floor) ** 2)
+        weights = (state.omega_prior * active)[:, None, None] * base_weights
+        matrix, rhs = _system(num_nodes, edges, rotated, line_weights, priors, weights)
+        solved = _solve(matrix, rhs)
+        if solved is None:
+            return None
+        new_t = solved.reshape(num_nodes, 3)
+        change = (np.inf if state.t is None else np.abs(new_t - state.t).max()
+                  / max(np.abs(new_t).max(), 1e-300))
+        state.t = new_t
+        _reweight(state, edges, directions, rotated, priors, base_weights, sigma, iterations,
+                  options)
+        if change < STOP_CHANGE and iterations > 1:
+            return True
+    return False
+
+
+def _reweight(state: _IrlsState, edges: np.ndarray, directions: np.ndarray, rotated: np.ndarray,
+              priors: PositionPriors, base_weights: np.ndarray, sigma: float, iterations: int,
+              options: PriorLocationOptions) -> None:
+    """After a solve: the new baselines, the frame rotation refined (in a pass's first
+    ROTATION_REFINEMENTS solves) and, when robust, the Cauchy weights of the residuals."""
+    t = state.t
+    if edges.size:
+        state.baselines = np.linalg.norm(t[edges[:, 0]] - t[edges[:, 1]], axis=1)
+        if iterations <= ROTATION_REFINEMENTS:
+            state.rotation = _refine_rotation(edges, directions, t, state.omega_line,
+                                              state.rotation)
+    if options.robust:
+        residual = t[priors.nodes] - priors.positions
+        mahalanobis = np.einsum("ka,kab,kb->k", residual, base_weights, residual)
+        state.omega_prior = _cauchy(mahalanobis, PRIOR_CAUCHY_SCALE)
+        if edges.size:
+            # The lines as this solve read them, before the rotation's refinement.
+            angles = _line_angles(edges, rotated, t) / sigma
+            state.omega_line = _cauchy(angles ** 2, LINE_CAUCHY_SCALE)
+
+
+def _rejected(residual: np.ndarray, distance: np.ndarray, base_weights: np.ndarray,
+              options: PriorLocationOptions) -> np.ndarray:
+    """The priors the outlier test rejects: squared Mahalanobis residual above
+    max_prior_chi2, or (when set) farther than max_prior_error_m."""
+    mahalanobis = np.einsum("ka,kab,kb->k", residual, base_weights, residual)
+    rejected = mahalanobis > options.max_prior_chi2
+    if options.max_prior_error_m:
+        rejected |= distance > options.max_prior_error_m
+    return rejected
