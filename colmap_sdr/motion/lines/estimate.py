@@ -258,43 +258,14 @@ def estimate_lines(
     chunks = _edge_chunks(counts, options.chunk_samples) or [np.arange(0)]
     parts = [_lines_of_edges(view_graph, rotations, selected[chunk], options) for chunk in chunks]
     fields = {key: np.concatenate([part[key] for part in parts]) for key in parts[0]}
-    m = selected.shape[0]
-    directions = fields["directions"]
-    degenerate = (
-        (counts < options.min_samples)
-        | (counts < 2)
-        | ~(fields["median_parallax_deg"] >= options.min_parallax_deg)
-        | (fields["inlier_fraction"] < options.min_inlier_fraction)
-        | (fields["plane_spread_deg"] < options.min_plane_spread_deg)
-        | ~np.all(np.isfinite(directions), axis=1)
-    )
-    fitted = counts >= 2
-    if np.any(fields["failed"]):
-        status = Status.NUMERICAL_ERROR
-    elif not np.all(fields["converged"]):
-        status = Status.MAX_ITERATIONS
-    else:
-        status = Status.SOLVED
+    degenerate = _degenerate(counts, fields, options)
+    status = _fit_status(fields)
     seconds = time.perf_counter() - start
-    if status is not Status.SOLVED:
-        logger.warning(
-            "lines: %s on %d of %d edges (solver %s)",
-            status.value,
-            int(np.count_nonzero(~fields["converged"])),
-            int(fitted.sum()),
-            options.solver.value,
-        )
-    logger.info(
-        "lines (%s): %d edges, %d degenerate ... done in %.2f s",
-        options.solver.value,
-        m,
-        int(degenerate.sum()),
-        seconds,
-    )
+    _log_outcome(status, fields, counts, degenerate, options, seconds)
     return LineResult(
         edge_indices=selected,
         edges=view_graph.edges[selected],
-        directions=directions,
+        directions=fields["directions"],
         residuals=fields["residuals"],
         objectives=fields["objectives"],
         degenerate=degenerate,
@@ -306,4 +277,46 @@ def estimate_lines(
         solver=options.solver,
         status=status,
         seconds=seconds,
+    )
+
+
+def _degenerate(counts: np.ndarray, fields: dict[str, np.ndarray], options: LineOptions) -> np.ndarray:
+    """The edges whose line the location stage should not read: too few samples, too little
+    parallax, no clear plane or too narrow a fan in it, or no direction at all."""
+    return (
+        (counts < options.min_samples)
+        | (counts < 2)
+        | ~(fields["median_parallax_deg"] >= options.min_parallax_deg)
+        | (fields["inlier_fraction"] < options.min_inlier_fraction)
+        | (fields["plane_spread_deg"] < options.min_plane_spread_deg)
+        | ~np.all(np.isfinite(fields["directions"]), axis=1)
+    )
+
+
+def _fit_status(fields: dict[str, np.ndarray]) -> Status:
+    """NUMERICAL_ERROR if a fit failed, MAX_ITERATIONS if one hit its cap, else SOLVED."""
+    if np.any(fields["failed"]):
+        return Status.NUMERICAL_ERROR
+    if not np.all(fields["converged"]):
+        return Status.MAX_ITERATIONS
+    return Status.SOLVED
+
+
+def _log_outcome(status: Status, fields: dict[str, np.ndarray], counts: np.ndarray,
+                 degenerate: np.ndarray, options: LineOptions, seconds: float) -> None:
+    """Warn about the fits that did not converge; the summary line."""
+    if status is not Status.SOLVED:
+        logger.warning(
+            "lines: %s on %d of %d edges (solver %s)",
+            status.value,
+            int(np.count_nonzero(~fields["converged"])),
+            int(np.count_nonzero(counts >= 2)),
+            options.solver.value,
+        )
+    logger.info(
+        "lines (%s): %d edges, %d degenerate ... done in %.2f s",
+        options.solver.value,
+        counts.shape[0],
+        int(degenerate.sum()),
+        seconds,
     )
