@@ -62,12 +62,50 @@ def stitch_patches(
         )
     nodes = np.unique(np.concatenate(patches))
     dim = local_coordinates[0].shape[1]
-    n_loc = nodes.size
-    col_c = n_loc * dim  # c^i columns follow the t_k columns
-    col_t = col_c + num_patches  # then t^i for i >= 1
-    num_terms = sum(p.size for p in patches)
-    col_u = col_t + (num_patches - 1) * dim  # then one epigraph variable per residual
-    nvar = col_u + num_terms
+    columns = _Columns.of(nodes.size, num_patches, sum(p.size for p in patches), dim)
+    a_mat, b, q, cones = _program(patches, local_coordinates, signs, nodes, dim, columns)
+    sol = solve_linear_conic(q, a_mat, b, cones, tolerance)
+    status = conic_status(sol)
+    x = np.asarray(sol.x)
+    translations = np.zeros((num_patches, dim))
+    translations[1:] = x[columns.t:columns.u].reshape(num_patches - 1, dim)
+    return StitchResult(
+        locations=x[:columns.c].reshape(nodes.size, dim),
+        nodes=nodes,
+        scales=x[columns.c:columns.t].copy(),
+        translations=translations,
+        objective=float(np.sum(x[columns.u:])),
+        status=status,
+        iterations=int(sol.iterations),
+    )
+
+
+@dataclass(frozen=True)
+class _Columns:
+    """Where the variables of (3.3) sit in x: the t_k (N d) from 0, the c^i (P) from ``c``, the
+    t^i for i >= 1 ((P - 1) d) from ``t``, one epigraph variable per residual from ``u``;
+    ``total`` columns in all."""
+
+    c: int
+    t: int
+    u: int
+    total: int
+
+    @classmethod
+    def of(cls, num_nodes: int, num_patches: int, num_terms: int, dim: int) -> _Columns:
+        """The layout for N = ``num_nodes``, P = ``num_patches`` and ``num_terms`` residuals."""
+        col_c = num_nodes * dim  # c^i columns follow the t_k columns
+        col_t = col_c + num_patches  # then t^i for i >= 1
+        col_u = col_t + (num_patches - 1) * dim  # then one epigraph variable per residual
+        return cls(col_c, col_t, col_u, col_u + num_terms)
+
+
+def _program(
+    patches: list[np.ndarray], local_coordinates: list[np.ndarray], signs: np.ndarray,
+    nodes: np.ndarray, dim: int, columns: _Columns,
+) -> tuple[sp.csc_matrix, np.ndarray, np.ndarray, list]:
+    """A, b, q and the cones of (3.3) in Clarabel's form: min q^T x, s = b - A x in the cones."""
+    num_patches = len(patches)
     rows: list[np.ndarray] = []
     cols: list[np.ndarray] = []
     vals: list[np.ndarray] = []
@@ -79,44 +117,31 @@ def stitch_patches(
         cone_base = (term + np.arange(size)) * (dim + 1)  # first row of each cone
         # Cone rows s = b - A x with s = (u_ik, t_k - c^i z^i that_k - t^i), b = 0.
         rows.append(cone_base)
-        cols.append(col_u + term + np.arange(size))
+        cols.append(columns.u + term + np.arange(size))
         vals.append(-np.ones(size))
         r = (cone_base[:, None] + 1 + offsets[None, :]).ravel()
         rows.append(r)
         cols.append((k[:, None] * dim + offsets[None, :]).ravel())
         vals.append(-np.ones(size * dim))
         rows.append(r)
-        cols.append(np.full(size * dim, col_c + i))
+        cols.append(np.full(size * dim, columns.c + i))
         vals.append((signs[i] * coords).ravel())
         if i > 0:
             rows.append(r)
-            cols.append(np.tile(col_t + (i - 1) * dim + offsets, size))
+            cols.append(np.tile(columns.t + (i - 1) * dim + offsets, size))
             vals.append(np.ones(size * dim))
         term += size
-    soc_rows = num_terms * (dim + 1)
+    soc_rows = term * (dim + 1)
     # (3.3b) c^i >= 1 as s = c^i - 1 >= 0, i.e. A = -e_c, b = -1.
     rows.append(soc_rows + np.arange(num_patches))
-    cols.append(col_c + np.arange(num_patches))
+    cols.append(columns.c + np.arange(num_patches))
     vals.append(-np.ones(num_patches))
     a_mat = sp.csc_matrix(
         (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-        shape=(soc_rows + num_patches, nvar),
+        shape=(soc_rows + num_patches, columns.total),
     )
     b = np.concatenate([np.zeros(soc_rows), -np.ones(num_patches)])
-    q = np.zeros(nvar)
-    q[col_u:] = 1.0  # (3.3a)
-    cones = [clarabel.SecondOrderConeT(dim + 1)] * num_terms + [clarabel.NonnegativeConeT(num_patches)]
-    sol = solve_linear_conic(q, a_mat, b, cones, tolerance)
-    status = conic_status(sol)
-    x = np.asarray(sol.x)
-    translations = np.zeros((num_patches, dim))
-    translations[1:] = x[col_t:col_u].reshape(num_patches - 1, dim)
-    return StitchResult(
-        locations=x[:col_c].reshape(n_loc, dim),
-        nodes=nodes,
-        scales=x[col_c:col_t].copy(),
-        translations=translations,
-        objective=float(np.sum(x[col_u:])),
-        status=status,
-        iterations=int(sol.iterations),
-    )
+    q = np.zeros(columns.total)
+    q[columns.u:] = 1.0  # (3.3a)
+    cones = [clarabel.SecondOrderConeT(dim + 1)] * term + [clarabel.NonnegativeConeT(num_patches)]
+    return a_mat, b, q, cones
