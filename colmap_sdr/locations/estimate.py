@@ -20,7 +20,7 @@ from .admm import solve_sdr_admm
 from .clarabel import solve_sdr_clarabel
 from .lowrank import solve_sdr_lowrank
 from .ls import solve_ls
-from .problem import LocationOptions, LocationProblem, LocationResult
+from .problem import LocationOptions, LocationProblem, LocationResult, SdrSolution
 
 logger = logging.getLogger(__name__)
 
@@ -64,25 +64,8 @@ def estimate_locations(
     problem = LocationProblem(edges=edges, directions=directions, num_nodes=num_nodes)
     start = time.perf_counter()
     if options.method == "ls":
-        locations, cost = solve_ls(problem)
-        seconds = time.perf_counter() - start
-        return LocationResult(
-            locations=locations,
-            status=Status.SOLVED,
-            method="ls",
-            solver="eigen",
-            iterations=1,
-            seconds=seconds,
-            objective=cost,
-            eigenvalues=np.array([1.0]),
-            spectral_gap=float("nan"),  # no T* to be tight or not
-        )
-    if options.solver == "clarabel":
-        solution = solve_sdr_clarabel(problem, tolerance=options.clarabel_tolerance)
-    elif options.solver == "lowrank":
-        solution = solve_sdr_lowrank(problem, options.lowrank)
-    else:
-        solution = solve_sdr_admm(problem, options.admm)
+        return _ls_result(problem, start)
+    solution = _solve_sdr(problem, options)
     locations, eigenvalues = round_solution(solution.factor, problem.num_nodes, problem.dim)
     top = eigenvalues[: options.num_eigenvalues]
     gap = spectral_gap(eigenvalues)  # all of them: num_eigenvalues = 1 must not read as rank 1
@@ -115,6 +98,33 @@ def estimate_locations(
         certified=getattr(solution, "certified", None),
         optimality_gap_bound=getattr(solution, "optimality_gap_bound", float("nan")),
     )
+
+
+def _ls_result(problem: LocationProblem, start: float) -> LocationResult:
+    """The LS method (2.2) on ``problem`` as a location result; ``start`` is the clock's
+    reading when the stage began."""
+    locations, cost = solve_ls(problem)
+    seconds = time.perf_counter() - start
+    return LocationResult(
+        locations=locations,
+        status=Status.SOLVED,
+        method="ls",
+        solver="eigen",
+        iterations=1,
+        seconds=seconds,
+        objective=cost,
+        eigenvalues=np.array([1.0]),
+        spectral_gap=float("nan"),  # no T* to be tight or not
+    )
+
+
+def _solve_sdr(problem: LocationProblem, options: LocationOptions) -> SdrSolution:
+    """The SDR (2.6) by ``options.solver``."""
+    if options.solver == "clarabel":
+        return solve_sdr_clarabel(problem, tolerance=options.clarabel_tolerance)
+    if options.solver == "lowrank":
+        return solve_sdr_lowrank(problem, options.lowrank)
+    return solve_sdr_admm(problem, options.admm)
 
 
 def spectral_gap(eigenvalues: np.ndarray) -> float:
