@@ -20,12 +20,12 @@ from colmap_sdr import (
 )
 from colmap_sdr.core.status import Status
 from colmap_sdr.core.so3 import aligned_rotation_errors_deg
+from colmap_sdr.locations.line_fit import orient_by_lines
 from colmap_sdr.motion.rotations import OutlierRule
 from colmap_sdr.pipeline import stages
 from colmap_sdr.pipeline.mapper import (
     line_stage,
     location_stage,
-    orient_by_lines,
     refinement_stage,
     rigidity_stage,
     rotation_stage,

@@ -128,7 +128,7 @@ def test_centres_that_fit_their_lines_poorly_are_repositioned():
     from colmap_sdr.core.status import Status
     from colmap_sdr.pipeline.conditioning import assess_location
     from colmap_sdr.pipeline.results import LocatedModel
-    from colmap_sdr.pipeline.stages import line_residuals_deg
+    from colmap_sdr.locations.line_fit import line_residuals_deg
 
     rng = np.random.default_rng(1)
     centres = rng.standard_normal((30, 3))
@@ -198,7 +198,7 @@ def test_the_fallback_positions_cameras_from_the_points(weakly_attached):
 
 
 def test_parallel_lines_skip_the_sdr():
-    from colmap_sdr.pipeline.stages import line_alignment
+    from colmap_sdr.locations.line_fit import line_alignment
 
     rng = np.random.default_rng(1)
     road = np.c_[np.ones(30), 0.01 * rng.standard_normal((30, 2))] * rng.choice([-1, 1], (30, 1))
