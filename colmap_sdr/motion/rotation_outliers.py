@@ -31,8 +31,7 @@ from .rotation_refine import robust_threshold_deg
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["OutlierRule", "RotationIteration", "RotationStop", "final_inliers", "outlier_passes",
-           "robust_passes", "seed_passes"]
+__all__ = ["OutlierRule", "RotationIteration", "RotationStop", "final_inliers", "outlier_passes"]
 
 
 class OutlierRule(enum.Enum):
@@ -88,7 +87,10 @@ def _flag_outliers(errors: np.ndarray, options) -> np.ndarray:
     return flagged & (errors > chordal_from_angle_deg(options.min_outlier_error_deg))
 
 
-def outlier_passes(nodes, active, edges, relative, options, budget):
+def outlier_passes(
+    nodes: np.ndarray, active: np.ndarray, edges: np.ndarray, relative: np.ndarray, options,
+    budget: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[RotationIteration], RotationStop]:
     """The EVM passes of ``options.outlier_rule`` on the graph (nodes, edges[active]).
 
     Parameters
@@ -111,7 +113,7 @@ def outlier_passes(nodes, active, edges, relative, options, budget):
         (one per node, in an arbitrary gauge), the last pass's eigenvalues, the
         :class:`RotationIteration` history and the :class:`RotationStop`.
     """
-    passes = robust_passes if options.outlier_rule is OutlierRule.ROBUST else seed_passes
+    passes = _robust_passes if options.outlier_rule is OutlierRule.ROBUST else _seed_passes
     return passes(nodes, active, edges, relative, options, budget)
 
 
@@ -124,7 +126,7 @@ def _evm_pass(nodes, active, edges, relative, options):
     return local_rotations, eigenvalues, local
 
 
-def seed_passes(nodes, active, edges, relative, options, budget):
+def _seed_passes(nodes, active, edges, relative, options, budget):
     """The seed's loop (MEAN_STD, FRACTION, THRESHOLD): flagged edges go for good, and the
     largest connected component of what is left is the next graph G_R^{k+1}."""
     m = edges.shape[0]
@@ -165,7 +167,7 @@ def seed_passes(nodes, active, edges, relative, options, budget):
     return nodes, active, local_rotations, eigenvalues, history, stop
 
 
-def robust_passes(nodes, active, edges, relative, options, budget):
+def _robust_passes(nodes, active, edges, relative, options, budget):
     """The ROBUST loop: every edge of the component is re-read at each pass (an outlier of an
     earlier pass that fits again comes back), the threshold follows the noise of the current
     inliers, a pass removes at most max_pass_removed_fraction of them, and the spanning tree
@@ -217,10 +219,35 @@ def _robust_update(errors_deg, inlier, num_nodes, local_edges, options):
     return keep, threshold
 
 
-def final_inliers(residuals_deg, reference, num_nodes, local_edges, options, budget):
+def final_inliers(
+    residuals_deg: np.ndarray, reference: np.ndarray, num_nodes: int, local_edges: np.ndarray,
+    options, budget: int,
+) -> tuple[np.ndarray, float]:
     """Inlier mask after the refinement: residual within the robust threshold of the EVM's
     inliers (``reference``), or on the least-residual spanning tree; within the removal
-    budget (the smallest residuals of the rest are kept when it binds)."""
+    budget (the smallest residuals of the rest are kept when it binds).
+
+    Parameters
+    ----------
+    residuals_deg : ndarray, shape (m_c,)
+        Residual angle of every edge of the component after the refinement.
+    reference : ndarray of bool, shape (m_c,)
+        The EVM passes' inliers, whose residuals set the threshold.
+    num_nodes : int
+        Nodes of the component.
+    local_edges : ndarray of int, shape (m_c, 2)
+        The component's edges, numbered 0 .. num_nodes - 1.
+    options : RotationOptions
+        ``num_mad`` and ``min_outlier_error_deg`` set the threshold.
+    budget : int
+        At most this many of the component's edges may be left out.
+
+    Returns
+    -------
+    keep : ndarray of bool, shape (m_c,)
+    threshold : float
+        The robust threshold (degrees).
+    """
     threshold = robust_threshold_deg(residuals_deg[reference], options.num_mad,
                                      options.min_outlier_error_deg)
     keep = residuals_deg <= threshold
