@@ -53,7 +53,6 @@ from colmap_sdr.evaluation.datasets import (  # noqa: E402
 )
 from colmap_sdr.motion.evm import eigenvector_method  # noqa: E402
 from colmap_sdr.motion.rotations import (  # noqa: E402
-    OutlierRule,
     RotationOptions,
     RotationRefineOptions,
 )
@@ -72,7 +71,7 @@ SCENES = {
 NO_REFINE = RotationRefineOptions(enabled=False)
 METHODS = {
     "one EVM pass": RotationOptions(max_iterations=1, refine=NO_REFINE),
-    "old rule (MEAN_STD, no refinement)": RotationOptions(outlier_rule=OutlierRule.MEAN_STD,
+    "old rule (MEAN_STD, no refinement)": RotationOptions(outlier_rule="mean_std",
                                                           refine=NO_REFINE),
     "ROBUST passes, no refinement": RotationOptions(refine=NO_REFINE),
     "new default (ROBUST + IRLS)": RotationOptions(),

@@ -9,7 +9,6 @@ import pytest
 
 from colmap_sdr.motion.lines import (
     LineOptions,
-    LineSolver,
     estimate_lines,
     pca_planes,
     s_reaper_clarabel,
@@ -128,7 +127,7 @@ def test_exact_correspondences_give_exact_oriented_lines(rng, solver):
     graph = _view_graph(rotations, centres, points, rng)
     result = estimate_lines(graph, rotations, LineOptions(solver=solver))
     assert result.status is Status.SOLVED
-    assert result.solver is LineSolver(solver)
+    assert result.solver == solver
     errors = _signed_angle_errors_deg(result, centres)
     assert errors.max() < 1e-3
     assert not result.degenerate.any()

@@ -21,7 +21,6 @@ from colmap_sdr import (
 from colmap_sdr.core.status import Status
 from colmap_sdr.core.so3 import aligned_rotation_errors_deg
 from colmap_sdr.locations.line_fit import orient_by_lines
-from colmap_sdr.motion.rotations import OutlierRule
 from colmap_sdr.pipeline import stages
 from colmap_sdr.pipeline.mapper import (
     line_stage,
@@ -134,7 +133,7 @@ def test_rotation_outlier_pairs_are_removed_and_never_feed_tracks(tmp_path):
             geometry.cam2_from_cam1 = pycolmap.Rigid3d(twist * pose.rotation, pose.translation)
             db.update_two_view_geometry(a, b, geometry)
     options = MapperOptions(rotations=RotationOptions(
-        outlier_rule=OutlierRule.THRESHOLD, max_consistency_error_deg=5.0
+        outlier_rule="threshold", max_consistency_error_deg=5.0
     ))
     result = run_mapper(database, tmp_path, options)
     assert result.report.rotation_outlier_edges >= len(corrupted)
@@ -234,8 +233,8 @@ def test_options_from_dict():
         "locations": {"solver": "admm", "admm": {"max_iterations": 50}},
     })
     assert options.refinement.ba_refinements == 2
-    assert options.rotations.outlier_rule is OutlierRule.FRACTION
-    assert options.lines.solver.value == "pca"
+    assert options.rotations.outlier_rule == "fraction"
+    assert options.lines.solver == "pca"
     assert options.locations.admm.max_iterations == 50
     assert options.refine_settings().triangulator_options().min_angle == 2.0
     assert MapperOptions.from_dict({}) == MapperOptions()

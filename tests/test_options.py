@@ -11,7 +11,7 @@ from typing import Literal
 
 import pytest
 
-from colmap_sdr import LineSolver, OutlierRule, ReconstructOptions
+from colmap_sdr import OutlierRule, ReconstructOptions
 from colmap_sdr.core.options import Options, check_choice, check_number, from_dict
 
 
@@ -19,7 +19,7 @@ from colmap_sdr.core.options import Options, check_choice, check_number, from_di
 class Inner(Options):
     count: int = 1
     rate_hz: float = 2.0
-    rule: OutlierRule = OutlierRule.MEAN_STD
+    rule: OutlierRule = "mean_std"
 
 
 @dataclass(kw_only=True)
@@ -35,12 +35,12 @@ class Outer(Options):
         check_number(self, "limit", low=1, integer=True, optional=True)
 
 
-def test_nested_values_enums_and_literals_are_read():
+def test_nested_values_and_literals_are_read():
     options = Outer.from_dict(
         {"mode": "exact", "limit": 3, "inner": {"rate_hz": 5, "rule": "fraction"}, "overrides": {"x": 1}}
     )
     assert options.mode == "exact" and options.limit == 3
-    assert options.inner.rule is OutlierRule.FRACTION
+    assert options.inner.rule == "fraction"
     # an integer where a float is expected is widened, as TOML writers expect
     assert options.inner.rate_hz == 5.0 and isinstance(options.inner.rate_hz, float)
     assert options.overrides == {"x": 1}
@@ -130,7 +130,7 @@ def test_every_options_tree_is_plain_data():
     assert ReconstructOptions.from_dict(values) == options
     assert dataclasses.asdict(options)
     assert pickle.loads(pickle.dumps(options)) == options
-    assert values["mapper"]["lines"]["solver"] == LineSolver.IRLS.value
+    assert values["mapper"]["lines"]["solver"] == "irls"
 
 
 def test_bundle_adjustment_solver_switch_reaches_ceres():

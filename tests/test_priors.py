@@ -9,7 +9,7 @@ import pytest
 
 from colmap_sdr.core.status import Status
 from colmap_sdr.locations.ls import solve_ls
-from colmap_sdr.locations.priors import PositionPriors, PriorLocationOptions, locate_with_priors
+from colmap_sdr.locations.with_priors import PositionPriors, PriorLocationOptions, locate_with_priors
 from colmap_sdr.locations.problem import LocationProblem
 
 

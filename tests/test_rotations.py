@@ -9,7 +9,6 @@ from scipy.spatial.transform import Rotation
 from colmap_sdr.core.status import Status
 from colmap_sdr.motion import evm
 from colmap_sdr.motion.rotations import (
-    OutlierRule,
     RotationOptions,
     RotationRefineOptions,
     RotationStop,
@@ -103,9 +102,9 @@ def test_noisy_measurements_within_noise(rng):
     [
         RotationOptions(),
         RotationOptions(refine=NO_REFINE),
-        RotationOptions(outlier_rule=OutlierRule.MEAN_STD, refine=NO_REFINE),
-        RotationOptions(outlier_rule=OutlierRule.FRACTION, outlier_fraction=0.1, refine=NO_REFINE),
-        RotationOptions(outlier_rule=OutlierRule.THRESHOLD, max_consistency_error_deg=15.0,
+        RotationOptions(outlier_rule="mean_std", refine=NO_REFINE),
+        RotationOptions(outlier_rule="fraction", outlier_fraction=0.1, refine=NO_REFINE),
+        RotationOptions(outlier_rule="threshold", max_consistency_error_deg=15.0,
                         refine=NO_REFINE),
     ],
     ids=["default", "robust_rule", "mean_std", "fraction", "threshold"],
@@ -218,7 +217,7 @@ def test_bad_input_raises(edges, relative, message):
         {"outlier_fraction": 1.0},
         {"max_iterations": 0},
         {"max_removed_fraction": 1.0},
-        {"outlier_rule": "mean_std"},
+        {"outlier_rule": "median"},
         {"min_outlier_error_deg": -1.0},
         {"num_mad": 0.0},
         {"max_pass_removed_fraction": 0.0},

@@ -7,6 +7,8 @@ them is replaced by uniformly random rotations.
 
 from __future__ import annotations
 
+import typing
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -23,7 +25,6 @@ from colmap_sdr.motion.rotation_refine import (
     robust_threshold_deg,
 )
 from colmap_sdr.motion.rotations import (
-    OutlierRule,
     RotationOptions,
     RotationStop,
     aligned_rotation_errors_deg,
@@ -32,7 +33,7 @@ from colmap_sdr.motion.rotations import (
 
 NO_REFINE = RotationRefineOptions(enabled=False)
 # The seed's rule as it was the default before issue 12.
-OLD_RULE = RotationOptions(outlier_rule=OutlierRule.MEAN_STD, refine=NO_REFINE)
+OLD_RULE = RotationOptions(outlier_rule="mean_std", refine=NO_REFINE)
 
 
 def sparse_graph(rng: np.random.Generator, n: int, chords_per_node: int) -> np.ndarray:
@@ -147,7 +148,7 @@ def test_refinement_lowers_the_error_of_a_single_evm_pass():
     assert after.mean() < 0.6
 
 
-@pytest.mark.parametrize("loss", list(RobustLoss), ids=lambda loss: loss.value)
+@pytest.mark.parametrize("loss", typing.get_args(RobustLoss))
 def test_refine_rotations_converges_to_exact_rotations(loss):
     rng = np.random.default_rng(7)
     truth, edges, relative, _ = noisy_problem(7, 30, 0.0, 0.0)
@@ -257,10 +258,10 @@ def test_spanning_tree_keeps_two_clusters_together():
     [
         (RotationOptions, {"num_mad": -1.0}),
         (RotationOptions, {"max_pass_removed_fraction": 0.0}),
-        (RotationOptions, {"outlier_rule": "robust"}),
+        (RotationOptions, {"outlier_rule": "ROBUST"}),
         (RotationOptions, {"refine": {"enabled": False}}),
         (RotationRefineOptions, {"enabled": 1}),
-        (RotationRefineOptions, {"loss": "geman_mcclure"}),
+        (RotationRefineOptions, {"loss": "cauchy"}),
         (RotationRefineOptions, {"loss_scale_deg": 0.0}),
         (RotationRefineOptions, {"noise_scale_multiple": float("nan")}),
         (RotationRefineOptions, {"max_iterations": 0}),
@@ -277,6 +278,6 @@ def test_options_from_a_toml_table():
         {"outlier_rule": "robust", "refine": {"loss": "l_half", "loss_scale_deg": 3.0}}
     )
     assert isinstance(options, Options)
-    assert options.outlier_rule is OutlierRule.ROBUST
-    assert options.refine.loss is RobustLoss.L_HALF and options.refine.loss_scale_deg == 3.0
+    assert options.outlier_rule == "robust"
+    assert options.refine.loss == "l_half" and options.refine.loss_scale_deg == 3.0
     assert RotationOptions.from_dict(options.to_dict()) == options

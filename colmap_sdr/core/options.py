@@ -4,7 +4,7 @@ Each stage has an ``@dataclass(kw_only=True)`` options class deriving from :clas
 ``__post_init__`` checks the values with the helpers below, so every message reads
 ``"<name>=<value> but expected <what>"``. :meth:`Options.from_dict` reads a nested dict (a parsed
 TOML table): an unknown key is named with its full dotted path, a value of the wrong type is
-refused before the dataclass sees it, and enum fields take their value strings. Runtime objects
+refused before the dataclass sees it, and a fixed choice is a ``Literal`` of strings. Runtime objects
 (clients, callbacks) are never options fields: they are keyword arguments of the function that
 uses them, so options stay plain data that TOML, ``dataclasses.asdict`` and pickling handle.
 The same checks serve a solver's keyword arguments, passed as a mapping (``{"delta": delta}``).
@@ -13,7 +13,6 @@ The same checks serve a solver's keyword arguments, passed as a mapping (``{"del
 from __future__ import annotations
 
 import dataclasses
-import enum
 import math
 import os
 import types
@@ -22,7 +21,6 @@ from collections.abc import Iterable, Mapping
 from typing import Any, Literal, TypeVar, Union
 
 T = TypeVar("T", bound="Options")
-E = TypeVar("E", bound=enum.Enum)
 
 
 class Options:
@@ -51,12 +49,12 @@ class Options:
     def from_dict(cls: type[T], values: Mapping[str, Any]) -> T:
         """Options from a nested dict (a parsed TOML file); unknown keys raise ValueError.
 
-        Tables are named like the fields; enum fields take their value strings.
+        Tables are named like the fields.
         """
         return from_dict(cls, values)
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain types only: nested dicts, enums as their values."""
+        """Plain types only: nested dicts, lists, strings and numbers."""
         return _plain(dataclasses.asdict(self))  # type: ignore[call-overload]
 
 
@@ -140,8 +138,6 @@ def _plain(value: Any) -> Any:
         return {k: _plain(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
         return [_plain(v) for v in value]
-    if isinstance(value, enum.Enum):
-        return value.value
     return value
 
 
@@ -218,13 +214,6 @@ def _fit(hint: Any, value: Any, key: str) -> Any:
         if isinstance(value, hint):
             return value
         return from_dict(hint, value, f"{key}.")  # type: ignore[arg-type]
-    if isinstance(hint, type) and issubclass(hint, enum.Enum):
-        if isinstance(value, hint):
-            return value
-        try:
-            return hint(value)
-        except ValueError:
-            raise _Mismatch from None
     if hint is bool:
         if isinstance(value, bool):
             return value
@@ -258,8 +247,6 @@ def _describe(hint: Any) -> str:
         return " or ".join(_describe(a) for a in typing.get_args(hint))
     if origin is Literal:
         return "one of " + ", ".join(repr(a) for a in typing.get_args(hint))
-    if isinstance(hint, type) and issubclass(hint, enum.Enum):
-        return "one of " + ", ".join(repr(m.value) for m in hint)
     if hint is type(None):
         return "none"
     if dataclasses.is_dataclass(hint):
@@ -338,25 +325,6 @@ def check_bool(options: object, *names: str) -> None:
         value = _value(options, name)
         if not isinstance(value, bool):
             raise ValueError(f"{name}={value!r} but expected true or false")
-
-
-def check_enum(options: object, name: str, kind: type[E], *, values: bool = True) -> E:
-    """The field ``name`` as a member of the enum ``kind``; raise ValueError when it is none.
-
-    With ``values`` the member's value string is accepted too (``"irls"`` for
-    ``LineSolver.IRLS``), as :func:`from_dict` accepts it; without, only members are.
-    """
-    value = _value(options, name)
-    if isinstance(value, kind):
-        return value
-    if values and not isinstance(value, bool):
-        try:
-            return kind(value)
-        except ValueError:
-            pass
-    expected = (f"one of {', '.join(repr(m.value) for m in kind)}" if values
-                else f"a member of {kind.__name__} ({', '.join(m.name for m in kind)})")
-    raise ValueError(f"{name}={value!r} but expected {expected}")
 
 
 def _value(options: object, name: str) -> Any:

@@ -20,6 +20,7 @@ from __future__ import annotations
 import enum
 import logging
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
@@ -34,16 +35,14 @@ logger = logging.getLogger(__name__)
 __all__ = ["OutlierRule", "RotationIteration", "RotationStop", "final_inliers", "outlier_passes"]
 
 
-class OutlierRule(enum.Enum):
-    """How an iteration of section 4.1 flags outlier edges from their consistency errors."""
-
-    MEAN_STD = "mean_std"  # error > mean + num_std * std ("significantly larger than the mean")
-    FRACTION = "fraction"  # the outlier_fraction of edges with the largest errors
-    THRESHOLD = "threshold"  # error above max_consistency_error_deg
-    # error > max(min_outlier_error_deg, median + num_mad * 1.4826 MAD), re-read on every edge
-    # at each pass, at most max_pass_removed_fraction of the inliers removed per pass, the
-    # minimum-residual spanning tree always kept (issue 12; the default)
-    ROBUST = "robust"
+# How an iteration of section 4.1 flags outlier edges from their consistency errors:
+# "mean_std": error > mean + num_std * std ("significantly larger than the mean");
+# "fraction": the outlier_fraction of edges with the largest errors;
+# "threshold": error above max_consistency_error_deg;
+# "robust" (the default): error > max(min_outlier_error_deg, median + num_mad * 1.4826 MAD),
+# re-read on every edge at each pass, at most max_pass_removed_fraction of the inliers removed
+# per pass, the minimum-residual spanning tree always kept.
+OutlierRule = Literal["mean_std", "fraction", "threshold", "robust"]
 
 
 class RotationStop(enum.Enum):
@@ -75,9 +74,9 @@ class RotationIteration:
 
 def _flag_outliers(errors: np.ndarray, options) -> np.ndarray:
     """Boolean mask of the edges this iteration removes (section 4.1, three rules)."""
-    if options.outlier_rule is OutlierRule.MEAN_STD:
+    if options.outlier_rule == "mean_std":
         flagged = errors > errors.mean() + options.num_std * errors.std()
-    elif options.outlier_rule is OutlierRule.FRACTION:
+    elif options.outlier_rule == "fraction":
         count = int(np.floor(options.outlier_fraction * errors.size))
         flagged = np.zeros(errors.size, dtype=bool)
         if count:
@@ -113,7 +112,7 @@ def outlier_passes(
         (one per node, in an arbitrary gauge), the last pass's eigenvalues, the
         :class:`RotationIteration` history and the :class:`RotationStop`.
     """
-    passes = _robust_passes if options.outlier_rule is OutlierRule.ROBUST else _seed_passes
+    passes = _robust_passes if options.outlier_rule == "robust" else _seed_passes
     return passes(nodes, active, edges, relative, options, budget)
 
 

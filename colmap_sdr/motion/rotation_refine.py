@@ -18,16 +18,16 @@ final inlier classification, so both read the same rule.
 
 from __future__ import annotations
 
-import enum
 import logging
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy.spatial.transform import Rotation
 
-from ..core.options import Options, check_bool, check_enum, check_number, check_positive
+from ..core.options import Options, check_bool, check_number, check_positive
 from ..core.status import Status
 
 logger = logging.getLogger(__name__)
@@ -37,16 +37,12 @@ logger = logging.getLogger(__name__)
 _MAD_TO_SIGMA = 1.4826
 
 
-class RobustLoss(enum.Enum):
-    """Loss of the residual angle whose IRLS weights the refinement uses."""
-
-    # rho(t) = t^2 / (t^2 + s^2): weight (s^2 / (t^2 + s^2))^2, redescending (an edge far
-    # beyond the scale s has almost no say), the default of Chatterjee & Govindu and GLOMAP.
-    GEMAN_MCCLURE = "geman_mcclure"
-    # rho(t) = |t|^(1/2): weight (s / max(t, s_min))^(3/2), heavier tails than L1.
-    L_HALF = "l_half"
-    # rho(t) = t^2: plain least squares (no robustness; for comparison only).
-    SQUARED = "squared"
+# Loss of the residual angle whose IRLS weights the refinement uses:
+# "geman_mcclure": rho(t) = t^2 / (t^2 + s^2), weight (s^2 / (t^2 + s^2))^2, redescending (an
+# edge far beyond the scale s has almost no say), the default of Chatterjee & Govindu and GLOMAP;
+# "l_half": rho(t) = |t|^(1/2), weight (s / max(t, s_min))^(3/2), heavier tails than L1;
+# "squared": rho(t) = t^2, plain least squares (no robustness; for comparison only).
+RobustLoss = Literal["geman_mcclure", "l_half", "squared"]
 
 
 @dataclass(kw_only=True)
@@ -55,7 +51,7 @@ class RotationRefineOptions(Options):
 
     # Run the refinement (False returns the EVM's rotations and inlier edges as they are).
     enabled: bool = True
-    loss: RobustLoss = RobustLoss.GEMAN_MCCLURE
+    loss: RobustLoss = "geman_mcclure"
     # Scale s of the loss (residuals well below it weigh about 1), fixed; None ties it to the
     # noise: noise_scale_multiple times the noise level read off the starting residuals of
     # the EVM's inlier edges (below). A fixed scale near the noise level down-weights the
@@ -82,7 +78,6 @@ class RotationRefineOptions(Options):
 
     def __post_init__(self) -> None:
         check_bool(self, "enabled")
-        check_enum(self, "loss", RobustLoss, values=False)
         check_number(self, "loss_scale_deg", low=0, low_open=True, optional=True)
         check_positive(self, "noise_scale_multiple", "min_loss_scale_deg", "min_residual_deg",
                        "step_tolerance_deg")
@@ -175,9 +170,9 @@ def loss_scale_deg(residuals_deg: np.ndarray, options: RotationRefineOptions) ->
 
 def _weights(angles_deg: np.ndarray, options: RotationRefineOptions, scale: float) -> np.ndarray:
     """IRLS weight rho'(t) / t of each residual angle, normalised to 1 at t = 0 (GM)."""
-    if options.loss is RobustLoss.GEMAN_MCCLURE:
+    if options.loss == "geman_mcclure":
         return (scale**2 / (angles_deg**2 + scale**2)) ** 2
-    if options.loss is RobustLoss.L_HALF:
+    if options.loss == "l_half":
         return (scale / np.maximum(angles_deg, options.min_residual_deg)) ** 1.5
     return np.ones_like(angles_deg)
 

@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..core.graph import induced_edge_mask, largest_connected_component, validate_edges
-from ..core.options import Options, check_enum, check_number, check_positive
+from ..core.options import Options, check_number, check_positive
 from ..core.so3 import aligned_rotation_errors_deg, project_to_so3, rotation_angles_deg
 from ..core.status import Status
 from .evm import _local_edges, eigenvector_method
@@ -70,7 +70,7 @@ class RotationOptions(Options):
     """Options of the iterative EVM of seed section 4.1 and of its robust refinement."""
 
     # Rule that flags outlier edges at each iteration.
-    outlier_rule: OutlierRule = OutlierRule.ROBUST
+    outlier_rule: OutlierRule = "robust"
     # k of the ROBUST rule and of the final inlier test after the refinement: residual angles
     # above median + k * 1.4826 MAD (and above min_outlier_error_deg) are outliers.
     num_mad: float = 3.0
@@ -101,7 +101,6 @@ class RotationOptions(Options):
 
     def __post_init__(self) -> None:
         # A member, not its value string: from_dict converts TOML strings by the type hint.
-        check_enum(self, "outlier_rule", OutlierRule, values=False)
         check_positive(self, "num_std", "num_mad", "max_consistency_error_deg", "eigen_tolerance")
         check_number(self, "max_pass_removed_fraction", low=0, high=1, low_open=True)
         check_number(self, "outlier_fraction", low=0, high=1, low_open=True, high_open=True)

@@ -15,7 +15,7 @@ from ..colmap.settings import RefinementOptions, RefineSettings
 from ..core.options import Options, check_bool, check_number, check_random_seed
 from ..locations import LocationOptions
 from ..locations.distributed import DistributedOptions
-from ..locations.priors import PriorLocationOptions
+from ..locations.with_priors import PriorLocationOptions
 from ..motion.lines import LineOptions
 from ..motion.rotations import RotationOptions
 

@@ -1,6 +1,6 @@
 """Position priors in the mapper: the database's priors on each located model's
 cameras, its centres solved again with them in their metric frame
-(:func:`colmap_sdr.locations.priors.locate_with_priors`), and what they did, for the report.
+(:func:`colmap_sdr.locations.with_priors.locate_with_priors`), and what they did, for the report.
 
 A model with three or more priors is made metric: the lines-only centres are aligned to the
 priors (a robust similarity, :func:`colmap_sdr.colmap.pose_priors.align_to_priors`), which gives the
@@ -21,7 +21,7 @@ import numpy as np
 from ..colmap.pose_priors import ImagePriors, align_to_priors
 from ..core.status import Status
 from ..core.view_graph import ViewGraph
-from ..locations.priors import PositionPriors, PriorLocationOptions, locate_with_priors
+from ..locations.with_priors import PositionPriors, PriorLocationOptions, locate_with_priors
 from .conditioning import conditioned
 from .options import MapperOptions
 from .results import LineStage, LocatedModel, LocationStage, ModelPriors

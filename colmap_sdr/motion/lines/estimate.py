@@ -7,11 +7,11 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass
-from enum import Enum
+from typing import Literal
 
 import numpy as np
 
-from ...core.options import Options, check_enum, check_number, check_positive
+from ...core.options import Options, check_number, check_positive
 from ...core.status import Status
 from ...core.view_graph import ViewGraph
 from .reaper import PlaneFit, pca_planes, s_reaper_clarabel, s_reaper_irls
@@ -21,21 +21,18 @@ from .segments import segment_ids, segment_median, segment_scatter, segment_sum
 logger = logging.getLogger(__name__)
 
 
-class LineSolver(str, Enum):
-    """How the 2D subspace of each edge's samples is fitted."""
-
-    IRLS = "irls"  # S-REAPER (4.4) by batched IRLS
-    CLARABEL = "clarabel"  # S-REAPER (4.4) by an interior-point conic solver
-    PCA = "pca"  # least-squares subspace, not robust
+# How the 2D subspace of each edge's samples is fitted: "irls", S-REAPER (4.4) by batched IRLS;
+# "clarabel", S-REAPER (4.4) by an interior-point conic solver; "pca", the least-squares
+# subspace, not robust.
+LineSolver = Literal["irls", "clarabel", "pca"]
 
 
 @dataclass(kw_only=True)
 class LineOptions(Options):
     """Options of the pairwise line stage (seed section 4.2, Table 1 steps 6 and 7)."""
 
-    solver: LineSolver = LineSolver.IRLS
-    """Subspace estimator: "irls" (S-REAPER, fast), "clarabel" (S-REAPER, exact) or "pca"; the
-    value string is accepted too."""
+    solver: LineSolver = "irls"
+    """Subspace estimator: "irls" (S-REAPER, fast), "clarabel" (S-REAPER, exact) or "pca"."""
     min_samples: int = 8
     """Edges with fewer inlier correspondences are flagged degenerate."""
     max_samples: int = 500
@@ -70,7 +67,6 @@ class LineOptions(Options):
     """Correspondences taken through the whole stage together (about 300 bytes each)."""
 
     def __post_init__(self) -> None:
-        self.solver = check_enum(self, "solver", LineSolver)  # a member or its value string
         check_number(self, "min_samples", low=2, integer=True)
         check_number(self, "max_samples", low=0, integer=True)
         if 0 < self.max_samples < self.min_samples:
@@ -117,7 +113,7 @@ class LineResult:
 
 
 def _fit_planes(samples: np.ndarray, offsets: np.ndarray, options: LineOptions) -> PlaneFit:
-    if options.solver is LineSolver.IRLS:
+    if options.solver == "irls":
         return s_reaper_irls(
             samples,
             offsets,
@@ -126,7 +122,7 @@ def _fit_planes(samples: np.ndarray, offsets: np.ndarray, options: LineOptions) 
             max_iterations=options.irls_max_iterations,
             batch_samples=options.irls_batch_samples,
         )
-    if options.solver is LineSolver.CLARABEL:
+    if options.solver == "clarabel":
         return s_reaper_clarabel(samples, offsets, tolerance=options.clarabel_tolerance)
     return pca_planes(samples, offsets)
 
@@ -311,11 +307,11 @@ def _log_outcome(status: Status, fields: dict[str, np.ndarray], counts: np.ndarr
             status.value,
             int(np.count_nonzero(~fields["converged"])),
             int(np.count_nonzero(counts >= 2)),
-            options.solver.value,
+            options.solver,
         )
     logger.info(
         "lines (%s): %d edges, %d degenerate ... done in %.2f s",
-        options.solver.value,
+        options.solver,
         counts.shape[0],
         int(degenerate.sum()),
         seconds,
