@@ -1,5 +1,5 @@
 """The package's shape: cheap lazy imports, a numerical core without pycolmap, layers without
-cycles, modules of a readable size (issue 10; docs/architecture.md)."""
+cycles, modules and functions of a readable size (docs/architecture.md)."""
 
 from __future__ import annotations
 
@@ -29,7 +29,8 @@ ALLOWED = {
     "__init__": set(),
 }
 HEAVY = ("pycolmap", "cv2", "dask", "distributed", "matplotlib", "tqdm", "threadpoolctl")
-MAX_MODULE_LINES = 450  # "no module over about 400 lines"
+MAX_MODULE_LINES = 400
+MAX_FUNCTION_LINES = 80  # the whole def, its docstring included
 
 
 def _modules_loaded_after(code: str) -> set[str]:
@@ -193,4 +194,14 @@ def test_modules_stay_readable():
         for p in _package_modules()
         if (n := len(p.read_text().splitlines())) > MAX_MODULE_LINES
     }
+    assert not long, long
+
+
+def test_functions_stay_readable():
+    long = {}
+    for path in _package_modules():
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                if (n := node.end_lineno - node.lineno + 1) > MAX_FUNCTION_LINES:
+                    long[f"{_module_name(path)}.{node.name}"] = n
     assert not long, long
