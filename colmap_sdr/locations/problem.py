@@ -116,10 +116,8 @@ class AdmmOptions(Options):
     # measured on small instances (1 and 100 converged far slower).
     initial_penalty_scale: float = 10.0
     # Rebalance mu every penalty_update_every iterations from the primal and dual sides of the
-    # duality gap (admm.py). Measured with step 1.6 (scripts/bench_admm.py, sigma = 0.01,
-    # p = 0.05): SOLVED in 627 / 1,372 / 2,105 iterations at n = 12 / 50 / 100 against
-    # > 2,500 / 1,534 / 2,250 with a fixed mu and step 1. A window of 10 oscillated (n = 12: mu
-    # between 3.6 and 1.5e4, no convergence in 3,000); 100 was no better than 50.
+    # duality gap (admm.py): with outliers it converges where a fixed mu does not; a window
+    # of 10 oscillates (BENCHMARKS.md, "Measurements behind the defaults").
     adapt_penalty: bool = True
     penalty_update_every: int = 50  # iterations between penalty updates
     penalty_balance_ratio: float = 5.0  # rescale mu when one side exceeds the other by this
@@ -131,8 +129,7 @@ class AdmmOptions(Options):
     eig_tolerance: float = 1e-9  # LOBPCG residual tolerance of the partial decomposition
     eig_max_iterations: int = 200  # LOBPCG iterations per partial decomposition
     # rho of the primal update X += rho mu (A*(y) + S - W); Wen et al. allow (0, (1 + sqrt 5)/2).
-    # 1.6 measured 20-40 % fewer iterations than 1 with the adaptive penalty (n = 12 to 100, p =
-    # 0.05: 627 / 1372 / 2105 against 1110 / 1519 / > 3000).
+    # 1.6 takes 20-40 % fewer iterations than 1 with the adaptive penalty (BENCHMARKS.md, "Measurements behind the defaults").
     step_size: float = 1.6
     warm_start_ls: bool = True  # start from the LS solution (rank 1, feasible) instead of T = 0
 
@@ -161,8 +158,8 @@ class LowRankOptions(Options):
     max_inner_iterations: int = 500  # L-BFGS iterations per multiplier update
     # Unpreconditioned inner solves stop once the gradient fell to this multiple of the last
     # update's max(violation, gap) (at most 1e-2) of its start value; 0: to 1e-12 every time.
-    # Measured (issue 25) at n = 1000 (random graph, sigma = 0.05): 2796 evaluations against
-    # 4519, the same certified optimum.
+    # Inner solves far below the outer loop's accuracy are wasted: at n = 1000 the same
+    # certified optimum took 2796 evaluations against 4519.
     inner_tolerance_of_merit: float = 1.0
     feasibility_tolerance: float = 1e-7  # max violation of ||Y_i - Y_j||^2 >= 1 accepted
     gap_tolerance: float = 1e-5  # relative gap between the primal cost and the dual bound sum(z)
@@ -174,9 +171,8 @@ class LowRankOptions(Options):
     # preconditioning.Preconditioner); only up to dn = preconditioning.PRECONDITION_MAX_DIM,
     # and only when L is ill-conditioned: preconditioning.laplacian_condition at least
     # precondition_min_condition (0: always). On well-mixed graphs the preconditioner's dense
-    # triangular solves cost more than they save. Measured (issue 25): a random graph of n = 200
-    # (average degree 50) 52, solved in 2.8 s against 4.4 s preconditioned; the barely rigid
-    # street of tests/test_locations.py (n = 100) 1.5e6, which needs it.
+    # triangular solves cost more than they save; a barely rigid street (condition ~1e6)
+    # needs them (BENCHMARKS.md, "Measurements behind the defaults").
     precondition: bool = True
     precondition_min_condition: float = 1e4
     # The solver stops (status MAX_ITERATIONS, with its proven optimality_gap_bound) when

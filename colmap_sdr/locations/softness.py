@@ -16,7 +16,7 @@ and scale) removed, truncated to the soft end of the spectrum where it is domina
 squared line noise it is the variance of the LS centre of node i. Only its ratio to the median
 over the nodes is used, so the scale of L and of the noise drop out.
 
-Measured on a 1000-frame synthetic street collection (issue 13): the 150 nodes above 10x the
+Measured on a 1000-frame synthetic street collection: the 150 nodes above 10x the
 median held every one of the 65 SDR centres more than 20 m off (the median error of the others
 6.3 m), and the 40 lowest modes give the measure within 1 % for the median node.
 """

@@ -1,9 +1,9 @@
-"""The outlier-removing passes of the iterative eigenvector method (seed section 4.1, issue 12).
+"""The outlier-removing passes of the iterative eigenvector method (seed section 4.1).
 
-The seed's rules (MEAN_STD, FRACTION, THRESHOLD) remove edges for good and keep the largest
+The seed's rules ("mean_std", "fraction", "threshold") remove edges for good and keep the largest
 component of what is left; on a graph whose relative rotations are all a few degrees off (dino)
-MEAN_STD keeps cutting the tail of the noise and the graph falls apart. The default rule,
-ROBUST, re-reads every edge of the component at each pass against a threshold tied to a robust
+"mean_std" keeps cutting the tail of the noise and the graph falls apart. The default rule,
+"robust", re-reads every edge of the component at each pass against a threshold tied to a robust
 noise estimate (median + k MAD of the residual angles, never below a floor), lets a pass remove
 at most a fraction of the inliers (the worst first) and re-admit edges that fit again, and never
 removes an edge of the minimum-residual spanning tree, so the graph stays connected; it stops
@@ -48,7 +48,7 @@ OutlierRule = Literal["mean_std", "fraction", "threshold", "robust"]
 class RotationStop(enum.Enum):
     """Why the outlier-removal iterations of section 4.1 stopped (beside the result's Status)."""
 
-    # no edge flagged (ROBUST: the inlier set unchanged by a pass), or the consistency errors
+    # no edge flagged ("robust": the inlier set unchanged by a pass), or the consistency errors
     # settled (the seed's rules): SOLVED
     CONVERGED = "converged"
     MAX_ITERATIONS = "max_iterations"  # max_iterations EVM passes without settling
@@ -68,8 +68,8 @@ class RotationIteration:
     num_edges: int  # edges of G_R^k
     mean_error_deg: float  # mean consistency error of those edges against this pass's rotations
     num_flagged: int  # edges this pass flagged as outliers (removed unless the loop stopped)
-    threshold_deg: float = float("nan")  # ROBUST rule: this pass's outlier threshold
-    num_readmitted: int = 0  # ROBUST rule: outliers of earlier passes that fit again
+    threshold_deg: float = float("nan")  # "robust" rule: this pass's outlier threshold
+    num_readmitted: int = 0  # "robust" rule: outliers of earlier passes that fit again
 
 
 def _flag_outliers(errors: np.ndarray, options) -> np.ndarray:
@@ -126,7 +126,7 @@ def _evm_pass(nodes, active, edges, relative, options):
 
 
 def _seed_passes(nodes, active, edges, relative, options, budget):
-    """The seed's loop (MEAN_STD, FRACTION, THRESHOLD): flagged edges go for good, and the
+    """The seed's loop ("mean_std", "fraction", "threshold"): flagged edges go for good, and the
     largest connected component of what is left is the next graph G_R^{k+1}."""
     m = edges.shape[0]
     history: list[RotationIteration] = []
@@ -167,7 +167,7 @@ def _seed_passes(nodes, active, edges, relative, options, budget):
 
 
 def _robust_passes(nodes, active, edges, relative, options, budget):
-    """The ROBUST loop: every edge of the component is re-read at each pass (an outlier of an
+    """The "robust" loop: every edge of the component is re-read at each pass (an outlier of an
     earlier pass that fits again comes back), the threshold follows the noise of the current
     inliers, a pass removes at most max_pass_removed_fraction of them, and the spanning tree
     of least residuals is never cut, so the node set stays the whole component."""
@@ -204,7 +204,7 @@ def _robust_passes(nodes, active, edges, relative, options, budget):
 
 
 def _robust_update(errors_deg, inlier, num_nodes, local_edges, options):
-    """The ROBUST rule's next inlier mask over the component's edges, and its threshold."""
+    """The "robust" rule's next inlier mask over the component's edges, and its threshold."""
     threshold = robust_threshold_deg(errors_deg[inlier], options.num_mad,
                                      options.min_outlier_error_deg)
     keep = errors_deg <= threshold

@@ -15,8 +15,8 @@ rotations ``X = [R_1; ...; R_n]`` and the block degree matrix ``D`` when the mea
 exact, so the three leading eigenvectors of ``D^-1/2 H D^-1/2`` span ``D^1/2 X`` up to a global
 3x3 orthogonal factor (the gauge). Each 3x3 block, projected onto SO(3), gives a rotation.
 
-Outliers (issue 12). The passes and their rules live in :mod:`.rotation_outliers`: by default
-the ROBUST rule re-reads every edge of the component at each pass against a robust noise
+Outliers. The passes and their rules live in :mod:`.rotation_outliers`: by default
+the "robust" rule re-reads every edge of the component at each pass against a robust noise
 threshold and keeps the graph connected. The IRLS refinement of
 :mod:`colmap_sdr.motion.rotation_refine` (Geman-McClure by default) then polishes the rotations
 on all edges of the component, and the edges whose final residual exceeds the same robust
@@ -71,26 +71,26 @@ class RotationOptions(Options):
 
     # Rule that flags outlier edges at each iteration.
     outlier_rule: OutlierRule = "robust"
-    # k of the ROBUST rule and of the final inlier test after the refinement: residual angles
+    # k of the "robust" rule and of the final inlier test after the refinement: residual angles
     # above median + k * 1.4826 MAD (and above min_outlier_error_deg) are outliers.
     num_mad: float = 3.0
-    # ROBUST rule: one pass removes at most this fraction of the current inlier edges (the
+    # "robust" rule: one pass removes at most this fraction of the current inlier edges (the
     # largest residuals first), so one pass on a badly started EVM cannot shred the graph.
     max_pass_removed_fraction: float = 0.1
-    # k of the MEAN_STD rule: edges with error > mean + k * std are outliers.
+    # k of the "mean_std" rule: edges with error > mean + k * std are outliers.
     num_std: float = 2.0
-    # Fraction of the current edges removed per iteration by the FRACTION rule.
+    # Fraction of the current edges removed per iteration by the "fraction" rule.
     outlier_fraction: float = 0.1
-    # THRESHOLD rule: edges whose rotation disagrees by more than this angle are outliers.
+    # "threshold" rule: edges whose rotation disagrees by more than this angle are outliers.
     max_consistency_error_deg: float = 5.0
-    # Edges that agree within this angle are never flagged: without a floor the MEAN_STD and
-    # FRACTION rules keep cutting the tail of a clean error distribution (the ROBUST rule's
+    # Edges that agree within this angle are never flagged: without a floor the "mean_std" and
+    # "fraction" rules keep cutting the tail of a clean error distribution (the "robust" rule's
     # threshold and the final inlier test never go below it either).
     min_outlier_error_deg: float = 2.0
     # Maximum number of EVM passes (1 gives the single-pass EVM of the seed's reference [3]).
     max_iterations: int = 20
     # The seed's rules: stop when the mean consistency error changes by less than this
-    # fraction between passes (the ROBUST rule stops when its inlier set no longer changes).
+    # fraction between passes (the "robust" rule stops when its inlier set no longer changes).
     settle_relative_tolerance: float = 0.01
     # Never remove more than this fraction of the input edges in total.
     max_removed_fraction: float = 0.5

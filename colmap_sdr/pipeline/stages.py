@@ -44,7 +44,7 @@ def rotation_stage(view_graph: ViewGraph, options: MapperOptions) -> RotationSta
     """Robust rotations (section 4.1, then IRLS) on each connected part with enough images.
 
     :func:`estimate_rotations` with ``options.rotations``: by default the iterative EVM with
-    the ROBUST outlier rule (which keeps each part connected) and the Geman-McClure IRLS
+    the "robust" outlier rule (which keeps each part connected) and the Geman-McClure IRLS
     refinement; ``inlier_edges`` are the edges whose final residual is within the robust
     threshold, which the lines stage reads. The EVM needs a connected graph; parts the view
     graph falls into are separate models (each with its own gauge), as COLMAP's mappers

@@ -5,7 +5,7 @@ The SDR reads only the projectors d d^T, so every patch's solution has a sign of
 seed recovers the signs from the overlaps (3.2) and synchronises them over the patch graph
 (EVM). One wrong registration (a small or nearly degenerate overlap, a patch whose solve
 stopped far from its optimum) then flips the whole part of the patch graph beyond it: measured
-on a 2000-frame synthetic street (issue 13), 9 of 32 patches ended opposite to the rest and
+on a 2000-frame synthetic street, 9 of 32 patches ended opposite to the rest and
 more than a tenth of the model's lines pointed backwards. Lines signed by cheirality (the
 mapper's, along c_i - c_j) fix each patch's sign by its own lines' majority, with nothing
 propagated.

@@ -3,7 +3,7 @@
 A patch whose SDR (2.6) stops at its work limit is usually one where the relaxation is not
 tight: its optimum has rank above one and costs less than the true configuration, and the
 centres read from it can be wrong by pieces (a street segment reflected about a weak joint,
-which unsigned lines cannot see). Measured on a 1000-frame synthetic street (issue 25): one
+which unsigned lines cannot see). Measured on a 1000-frame synthetic street: one
 patch of 90 cameras ended MAX_ITERATIONS with a relative gap bound of 1, its lines' median
 error 0.1 deg; the true centres cost 4.94 in (2.6), its optimum 0.18 (leading eigenvalues
 6.5e4, 5.7e3, 177); its centres disagreed with 30 % of their cheirality-signed lines and stayed

@@ -37,10 +37,8 @@ class LineOptions(Options):
     """Edges with fewer inlier correspondences are flagged degenerate."""
     max_samples: int = 500
     """At most this many correspondences per edge, evenly spaced through its inliers (0: all).
-    The fit's cost grows with the samples; hundreds fix a plane well. Measured (issue 25),
-    median line error against the truth with all / 500: Herz-Jesus-P25 0.0662 / 0.0665 deg,
-    fountain-P11 0.0452 / 0.0466, kitti/clip_1 0.283 / 0.284; pycolmap's synthetic 60-frame
-    set (2500 matches per pair) 0.0027 / 0.0066 deg, its stage 8.8 / 2.1 s."""
+    The fit's cost grows with the samples; hundreds fix a plane well (BENCHMARKS.md,
+    "Measurements behind the defaults")."""
     min_parallax_deg: float = 1.0
     """Edges whose median angle between the two world rays of a correspondence is below this are
     flagged degenerate: nearly pure rotation, so the epipolar planes are noise."""

@@ -1,4 +1,4 @@
-"""How consistent the pairwise lines are with each other, before any location is solved (issue 25).
+"""How consistent the pairwise lines are with each other, before any location is solved.
 
 The three camera centres of a triangle (i, j, k) of the line graph span a plane that holds the
 three baselines, so noise-free lines Gamma_ij, Gamma_jk, Gamma_ik are coplanar: det[g_ij, g_jk,
