@@ -193,7 +193,7 @@ class LowRankOptions(Options):
 
 @dataclass(kw_only=True)
 class LocationOptions(Options):
-    """Options of :func:`estimate_locations`."""
+    """Options of :func:`~.estimate.estimate_locations`."""
 
     method: Literal["sdr", "ls"] = "sdr"  # (2.6) or the LS baseline (2.2)
     # SDR solver: "lowrank" (certified Burer-Monteiro, the fastest measured), "admm"

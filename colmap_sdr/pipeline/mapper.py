@@ -68,7 +68,6 @@ from .stages import (
     locate_model,
     locate_rigid_model,
     location_stage,
-    orient_by_lines,
     rigidity_stage,
     rotation_stage,
     select_rigid_models,
@@ -80,9 +79,8 @@ if TYPE_CHECKING:
 __all__ = [
     "LineStage", "LocatedModel", "LocationStage", "MapperReport", "MapperResult", "ModelReport",
     "RefinedModel", "RefinementStage", "RigidityStage", "RotationStage", "global_mapping",
-    "line_stage", "locate_model", "locate_rigid_model", "location_stage", "orient_by_lines",
-    "refinement_stage", "rigidity_stage", "rotation_stage", "run_checked_mapper", "run_mapper",
-    "select_rigid_models",
+    "line_stage", "locate_model", "locate_rigid_model", "location_stage", "refinement_stage",
+    "rigidity_stage", "rotation_stage", "run_checked_mapper", "run_mapper", "select_rigid_models",
     "view_graph_stage",
 ]
 
@@ -234,7 +232,7 @@ def global_mapping(
         Model ``k`` is written to ``output_path/k/`` in COLMAP's binary format (created if
         missing).
     options : MapperOptions or dict, optional
-        A dict holds MapperOptions fields (nested tables as dicts), as for :func:`map_database`.
+        A dict holds MapperOptions fields (nested tables as dicts), as for :func:`~colmap_sdr.pipeline.reconstruct.map_database`.
 
     Returns
     -------

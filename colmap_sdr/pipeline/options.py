@@ -143,7 +143,7 @@ class MapperOptions(Options):
 
 @dataclass(kw_only=True)
 class ReconstructOptions(Options):
-    """Every stage of :func:`reconstruct`; a TOML config file has one table per field."""
+    """Every stage of :func:`~colmap_sdr.pipeline.reconstruct.reconstruct`; a TOML config file has one table per field."""
 
     # Image reading and feature extraction.
     extraction: ExtractionOptions = field(default_factory=ExtractionOptions)

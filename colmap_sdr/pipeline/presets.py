@@ -1,6 +1,6 @@
 """Named option presets and TOML configuration files for ``colmap-sdr reconstruct`` and ``mapper``.
 
-A preset is a nested dict of overrides of :class:`~colmap_sdr.reconstruct.ReconstructOptions`
+A preset is a nested dict of overrides of :class:`~colmap_sdr.pipeline.options.ReconstructOptions`
 (hloc's ``confs`` pattern); ``configs/<name>.toml`` holds the same overrides as a file a user
 can copy and edit. A configuration is applied on top of a preset, and command-line flags on top
 of both.

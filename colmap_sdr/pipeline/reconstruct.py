@@ -205,7 +205,7 @@ def map_database(
 ) -> dict[int, pycolmap.Reconstruction]:
     """``colmap global_mapper`` on a database COLMAP made: models in ``output_path/<k>/``.
 
-    Like :func:`colmap_sdr.mapper.global_mapping`, plus the checks a user-supplied database
+    Like :func:`colmap_sdr.pipeline.mapper.global_mapping`, plus the checks a user-supplied database
     needs (:func:`check_database`), a refusal to write into a non-empty folder without
     ``overwrite``, ``points.ply`` per model, the report and pycolmap's log in ``output_path``.
     The database is never modified.

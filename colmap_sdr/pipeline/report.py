@@ -80,7 +80,7 @@ def build_report(
     Parameters
     ----------
     mapper_result : MapperResult
-        What :func:`colmap_sdr.mapper.run_mapper` returned.
+        What :func:`colmap_sdr.pipeline.mapper.run_mapper` returned.
     inputs : mapping
         Paths and settings of the run (image folder, database, output folder, options).
     database : mapping, optional

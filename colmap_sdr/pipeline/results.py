@@ -133,7 +133,8 @@ class LocatedModel:
     # (:func:`.stages.firm_cameras`), for resection.
     loose: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     # 90th percentile of the angles (degrees) between the model's lines and its centres'
-    # baselines (:func:`.stages.line_residuals_deg`): how well the located centres fit the lines.
+    # baselines (:func:`colmap_sdr.locations.line_fit.line_residuals_deg`): how well the
+    # located centres fit the lines.
     line_residual_p90_deg: float = float("nan")
     # The rotation from the rotations' frame to the centres' (identity, or the priors' frame
     # when position priors made the centres metric: :mod:`.prior_stage`), and those priors.

@@ -16,7 +16,7 @@ MIN_OVERLAP = 2
 
 @dataclass(kw_only=True)
 class DistributedOptions(Options):
-    """Options of :func:`estimate_locations_distributed`."""
+    """Options of :func:`~.estimate.estimate_locations_distributed`."""
 
     max_patch_size: int = 150  # N_max of section 3.1: the most nodes in one patch SDR
     # Parts of at most this fraction of max_patch_size stop being bisected and are extended by

@@ -67,7 +67,7 @@ def rigid_patches(
     num_nodes : int
     edges : array_like, shape (m, 2)
     parts : list of ndarray
-        Node sets from :func:`partition_graph`.
+        Node sets from :func:`~.partition.partition_graph`.
     dim : int
     min_patch_size : int
     disconnected : {"extend", "largest"}

@@ -46,7 +46,7 @@ def stitch_patches(
         Sorted node ids of every patch.
     local_coordinates : list of ndarray, shape (|P_i|, d)
     signs : ndarray, shape (P,)
-        z^i from :func:`synchronize_signs`.
+        z^i from :func:`~.signs.synchronize_signs`.
     tolerance : float
         Clarabel's gap and feasibility tolerances.
 
