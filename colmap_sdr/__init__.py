@@ -9,9 +9,16 @@ pycolmap. See ``docs/architecture.md`` for the layout.
 from __future__ import annotations
 
 import importlib
+
+# Python's zlib before pycolmap, whichever of the package's modules imports pycolmap first:
+# pycolmap's extension exports the zlib functions of its own build (deflate, inflate, ...), and
+# in a process that loads it before the system's libz, Pillow's PNG encoder (matplotlib's
+# savefig, the report's cameras.png) binds to them and corrupts the heap ("corrupted size vs.
+# prev_size", SIGABRT; pycolmap 4.2.1, Pillow 13.0.0). tests/test_layout.py checks it.
+import zlib  # noqa: F401
 from typing import TYPE_CHECKING, Any
 
-__version__ = "0.1.0"
+from .version import __version__
 
 # Public name -> module that defines it, in the order of the seed's Table 1.
 _PUBLIC = {

@@ -23,10 +23,11 @@ ALLOWED = {
     "locations": {"core", "motion"},
     "colmap": {"core", "errors"},
     "evaluation": {"core", "motion"},
-    "pipeline": {"core", "motion", "locations", "colmap", "evaluation", "errors"},
-    "cli": {"core", "motion", "locations", "colmap", "evaluation", "pipeline", "errors"},
+    "pipeline": {"core", "motion", "locations", "colmap", "evaluation", "errors", "version"},
+    "cli": {"core", "motion", "locations", "colmap", "evaluation", "pipeline", "errors", "version"},
     "errors": set(),
-    "__init__": set(),
+    "version": set(),
+    "__init__": {"version"},
 }
 HEAVY = ("pycolmap", "cv2", "dask", "distributed", "matplotlib", "tqdm", "threadpoolctl")
 MAX_MODULE_LINES = 400
@@ -205,3 +206,25 @@ def test_functions_stay_readable():
                 if (n := node.end_lineno - node.lineno + 1) > MAX_FUNCTION_LINES:
                     long[f"{_module_name(path)}.{node.name}"] = n
     assert not long, long
+
+
+def test_the_version_is_the_one_pyproject_names():
+    import re
+
+    text = (PACKAGE.parent / "pyproject.toml").read_text()
+    assert re.search(r'^version = "([^"]+)"', text, re.M).group(1) == colmap_sdr.__version__
+
+
+def test_a_png_written_after_pycolmap_loaded_does_not_crash(tmp_path):
+    # pycolmap's extension exports its own zlib; imported first, Pillow's PNG encoder binds to
+    # it and the process aborts (colmap_sdr/__init__.py loads Python's zlib first).
+    code = (
+        "from colmap_sdr.colmap import feature_options\n"
+        "import numpy as np\n"
+        "from colmap_sdr.evaluation.plots import plot_top_view\n"
+        f"plot_top_view({str(tmp_path / 'top.png')!r}, np.random.default_rng(0).normal(size=(5, 3)),"
+        " title='t')\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert (tmp_path / "top.png").stat().st_size > 0

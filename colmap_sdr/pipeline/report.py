@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from ..colmap.output import PYCOLMAP_VERSION
+from ..version import __version__
 from ..colmap.model_refinement import model_statistics
 from ..evaluation.plots import plot_top_view
 from ..evaluation.poses import CameraPoses
@@ -94,8 +95,6 @@ def build_report(
     -------
     dict
     """
-    from .. import __version__
-
     models = []
     for index, reconstruction in mapper_result.reconstructions.items():
         counts = model_statistics(reconstruction)
