@@ -1,12 +1,12 @@
 """Every located model to a refined reconstruction in one call: the mapper's stage 6 as the
 refinement's child process runs it (:mod:`colmap_sdr.colmap.child`).
 
-The call gets a :class:`RefinementJob` (arrays and :class:`~.settings.RefineSettings` only, so the
-child imports pycolmap and numpy, not the numerical stages) and returns a
-:class:`RefinementOutcome` of :class:`RefinedModel` objects. Models go largest first; each then registers by resection every image
-with verified pairs that no larger model holds (``register_left_out``). A smaller model keeps only
-its images no larger model registered, and is merged (dropped) when fewer than
-``min_num_images`` remain.
+The call gets a :class:`RefinementJob` (arrays and :class:`~.settings.RefineSettings` only, so
+the child imports pycolmap and numpy, not the numerical stages) and returns a
+:class:`RefinementOutcome` of :class:`RefinedModel` objects. Models go largest first; each then
+registers by resection every image with verified pairs that no larger model holds
+(``register_left_out``). A smaller model keeps only its images no larger model registered, and is
+merged (dropped) when fewer than ``min_num_images`` remain.
 """
 
 from __future__ import annotations
