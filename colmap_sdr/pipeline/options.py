@@ -110,8 +110,10 @@ class MapperOptions(Options):
     # "none" keeps the SDR's.
     location_fallback: Literal["points", "none"] = "points"
     # Threads for pycolmap's triangulation and bundle adjustment (-1: all cores). Ceres adds
-    # up a multi-threaded bundle adjustment's costs in any order, so two runs agree to round-off
-    # (~1e-14); 1 gives bit-identical models.
+    # up a multi-threaded bundle adjustment's costs in any order, so two runs agree to round-off;
+    # 1 gives bit-identical models unless their centres are solved from the points, whose
+    # global positioning pycolmap runs on every core (docs/reliability.md, "Same input, same
+    # output").
     num_threads: int = -1
     # Seed of every randomized pycolmap step: the RANSAC of reconstruct's two-view verification
     # (reconstruct passes it to build_database, which then also numbers the images in name
