@@ -137,3 +137,21 @@ def test_noisy_lines_skip_the_sdr_only_with_the_points_fallback(tmp_path, fallba
         assert "noisy" in result.report.models[0].location_problems[0]
     else:
         assert solved and not result.report.models[0].repositioned
+
+
+def test_a_model_from_the_points_agrees_between_two_runs_to_round_off(tmp_path):
+    # Global positioning runs on every core whatever num_threads says (pycolmap does not
+    # expose its thread count), so such a model is not bit-identical between runs, but on a
+    # clean small set its centres agree far below any error (docs/reliability.md).
+    database = tmp_path / "database.db"
+    truth = synthesize(database, point2d_stddev_px=0.5)
+    ids = sorted(truth.images)
+    keep = {(a, b) for a, b in zip(ids, ids[1:])} | {(a, b) for a, b in zip(ids[:5], ids[2:5])}
+    delete_pairs(database, [p for p in itertools.combinations(ids, 2) if p not in keep])
+    runs = [run_mapper(database, tmp_path, mapper_options(extract_colors=False, num_threads=1))
+            for _ in range(2)]
+    assert runs[0].report.models[0].repositioned
+    centres = [np.array([model.image(i).projection_center() for i in ids])
+               for model in (run.reconstructions[0] for run in runs)]
+    extent = np.linalg.norm(centres[0] - centres[0].mean(axis=0), axis=1).max()
+    assert np.abs(centres[0] - centres[1]).max() < 1e-9 * extent
