@@ -145,3 +145,75 @@ def test_bundle_adjustment_solver_switch_reaches_ceres():
     assert ba.ceres.auto_select_solver_type
     with pytest.raises(ValueError, match="ba_max_direct_sparse_images"):
         mapper_options(ba_max_direct_sparse_images=0)
+
+
+# --- integers pycolmap takes as a C int, and tables given as values (issue 27) -------------
+
+def _integer_fields(cls, prefix=""):
+    """Dotted paths of the integer fields (int or int | None) in the options tree of ``cls``."""
+    import typing
+
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        hint = hints[f.name]
+        if dataclasses.is_dataclass(hint):
+            yield from _integer_fields(hint, f"{prefix}{f.name}.")
+        elif hint is int or int in typing.get_args(hint):
+            yield f"{prefix}{f.name}"
+
+
+def _nested(path: str, value) -> dict:
+    head, _, rest = path.partition(".")
+    return {head: _nested(rest, value) if rest else value}
+
+
+@pytest.mark.parametrize("path", sorted(_integer_fields(ReconstructOptions)))
+def test_every_integer_option_is_bounded_by_a_c_int(path):
+    # 2**31 is the first integer pycolmap's C int fields refuse (mid-run, in pybind11).
+    with pytest.raises(ValueError, match=rf"^{path}=2147483648 but expected an integer"):
+        ReconstructOptions.from_dict(_nested(path, 2**31))
+
+
+@pytest.mark.parametrize("path", ["mapper.refinement.ba_max_num_iterations",
+                                  "extraction.max_num_features", "matching.sequential_overlap"])
+def test_a_huge_integer_in_a_configuration_is_refused_with_its_key(tmp_path, path):
+    from colmap_sdr.pipeline.presets import build_options
+
+    table, _, key = path.rpartition(".")
+    config = tmp_path / "huge.toml"
+    config.write_text(f"[{table}]\n{key} = 9999999999999999\n")
+    with pytest.raises(ValueError, match=rf"{path}=9999999999999999 but expected an integer "
+                                         r".*2147483647"):
+        build_options(config=config)
+
+
+def test_integer_ranges_are_written_as_integers():
+    from colmap_sdr.core.options import check_random_seed
+
+    with pytest.raises(ValueError, match=r"random_seed=2147483648 but expected an integer in "
+                                         r"\[-1, 2147483647\]"):
+        check_random_seed(2**31)
+
+
+@pytest.mark.parametrize(
+    ("text", "key"),
+    [("mapper = 5\n", "mapper"), ("[mapper]\nrefinement = 3\n", "mapper.refinement"),
+     ("extraction = \"fast\"\n", "extraction")],
+)
+def test_a_value_where_a_table_belongs_is_refused_with_its_key(tmp_path, text, key):
+    # Merged with a preset or flags that set the same table, the value used to be replaced by
+    # their table, and the file's intent dropped without a word.
+    from colmap_sdr.pipeline.presets import build_mapper_options, build_options
+
+    config = tmp_path / "scalar.toml"
+    config.write_text(text)
+    message = rf"\[{key}\] must be a table, got "
+    with pytest.raises(ValueError, match=message):
+        build_options("small", config, {"mapper": {"refinement": {"ba_refinements": 2},
+                                                   "random_seed": 1},
+                                        "extraction": {"num_threads": 1}})
+    with pytest.raises(ValueError, match=message):
+        build_options("default", config)
+    if key.startswith("mapper"):
+        with pytest.raises(ValueError, match=message):
+            build_mapper_options("large", config, {"random_seed": 1})

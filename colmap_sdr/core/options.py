@@ -4,7 +4,9 @@ Each stage has an ``@dataclass(kw_only=True)`` options class deriving from :clas
 ``__post_init__`` checks the values with the helpers below, so every message reads
 ``"<name>=<value> but expected <what>"``. :meth:`Options.from_dict` reads a nested dict (a parsed
 TOML table): an unknown key is named with its full dotted path, a value of the wrong type is
-refused before the dataclass sees it, and a fixed choice is a ``Literal`` of strings. Runtime objects
+refused before the dataclass sees it, and a fixed choice is a ``Literal`` of strings. Every integer
+field is bounded by a C int, the type pycolmap's fields have (:data:`C_INT_MIN`, :data:`C_INT_MAX`),
+so that a value pybind11 would refuse mid-run is refused when the options are built. Runtime objects
 (clients, callbacks) are never options fields: they are keyword arguments of the function that
 uses them, so options stay plain data that TOML, ``dataclasses.asdict`` and pickling handle.
 The same checks serve a solver's keyword arguments, passed as a mapping (``{"delta": delta}``).
@@ -22,6 +24,11 @@ from typing import Any, Literal, TypeVar, Union
 
 T = TypeVar("T", bound="Options")
 
+# The range of a C int: pycolmap's integer options (iterations, features, overlaps, threads,
+# seeds) are C ints, and pybind11 refuses anything outside it only when the value is set.
+C_INT_MIN = -(2**31)
+C_INT_MAX = 2**31 - 1
+
 
 class Options:
     """Base of every options dataclass: construction from nested dicts and back.
@@ -30,7 +37,9 @@ class Options:
     options of the declared class (``MapperOptions(locations={...})`` fails at construction with
     a TypeError naming the field, not mid-run: a dict is what :meth:`from_dict` is for), and
     that each fixed-choice field, annotated ``Literal[...]``, holds one of its choices (the
-    annotation is the one list of them).
+    annotation is the one list of them), and that every integer field fits a C int (before
+    the subclass's own checks, whose comparisons between fields would otherwise name the
+    wrong one).
     """
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
@@ -40,6 +49,7 @@ class Options:
         def __post_init__(self: Options) -> None:
             _check_nested(self)
             _check_choices(self)
+            _check_integers(self)
             if own is not None:
                 own(self)
 
@@ -78,8 +88,19 @@ def _check_choices(options: Options) -> None:
             check_choice(options, name, choices)
 
 
+def _check_integers(options: Options) -> None:
+    for name in _integer_fields(type(options)):
+        value = getattr(options, name)
+        if isinstance(value, int) and not isinstance(value, bool) \
+                and not C_INT_MIN <= value <= C_INT_MAX:
+            raise ValueError(
+                f"{name}={value!r} but expected an integer in [{C_INT_MIN}, {C_INT_MAX}], "
+                "the range of the C int pycolmap takes")
+
+
 _NESTED: dict[type, dict[str, type]] = {}
 _CHOICES: dict[type, dict[str, tuple[tuple[Any, ...], bool]]] = {}
+_INTEGERS: dict[type, tuple[str, ...]] = {}
 
 
 def choices(hint: Any) -> tuple[Any, ...]:
@@ -97,6 +118,18 @@ def _choice_fields(cls: type) -> dict[str, tuple[tuple[Any, ...], bool]]:
             f.name: (choices(hints[f.name]), type(None) in typing.get_args(hints[f.name]))
             for f in dataclasses.fields(cls) if choices(hints.get(f.name))}
     return _CHOICES[cls]
+
+
+def _integer_fields(cls: type) -> tuple[str, ...]:
+    """The fields of ``cls`` annotated ``int`` or ``int | None`` (cached per class)."""
+    if cls not in _INTEGERS:
+        hints = typing.get_type_hints(cls) if dataclasses.is_dataclass(cls) else {}
+        _INTEGERS[cls] = tuple(
+            f.name for f in dataclasses.fields(cls)
+            if hints.get(f.name) is int or (
+                typing.get_origin(hints.get(f.name)) in (Union, types.UnionType)
+                and int in typing.get_args(hints[f.name])))
+    return _INTEGERS[cls]
 
 
 def _nested_fields(cls: type) -> dict[str, type]:
@@ -117,7 +150,10 @@ def coerce_options(value: Any, cls: type[T], name: str = "options") -> T:
         return value
     if isinstance(value, Mapping):
         return from_dict(cls, value)
-    raise TypeError(f"{name}={value!r} but expected {cls.__name__}, a dict of its fields, or None")
+    # Another options class is named by its class: its repr runs to hundreds of characters.
+    given = f"{name} is a {type(value).__name__}" if isinstance(value, Options) \
+        else f"{name}={value!r}"
+    raise TypeError(f"{given} but expected {cls.__name__}, a dict of its fields, or None")
 
 
 def check_random_seed(random_seed: int) -> None:
@@ -159,8 +195,7 @@ def from_dict(cls: type[T], values: Mapping[str, Any], prefix: str = "") -> T:
         ``values`` is not a table, holds a key that is no field (named with its dotted path),
         a value of the wrong type, or one that the dataclass's own checks refuse.
     """
-    if not isinstance(values, Mapping):
-        raise ValueError(f"[{prefix.rstrip('.') or 'options'}] must be a table, got {values!r}")
+    _require_table(values, prefix)
     hints = typing.get_type_hints(cls)
     fields = {f.name for f in dataclasses.fields(cls) if f.init}  # type: ignore[arg-type]
     unknown = sorted(set(values) - fields)
@@ -177,6 +212,32 @@ def from_dict(cls: type[T], values: Mapping[str, Any], prefix: str = "") -> T:
         return cls(**kwargs)
     except TypeError as exc:
         raise ValueError(f"options [{prefix.rstrip('.') or cls.__name__}]: {exc}") from None
+    except ValueError as exc:
+        # The dataclass's checks name a field ("name=value but ..."); inside a table the
+        # message names it by its dotted path, as a configuration file spells it.
+        text = str(exc)
+        if prefix and text.partition("=")[0] in fields:
+            raise ValueError(f"{prefix}{text}") from None
+        raise
+
+
+def _require_table(values: Any, prefix: str) -> None:
+    if not isinstance(values, Mapping):
+        raise ValueError(f"[{prefix.rstrip('.') or 'options'}] must be a table, got {values!r}")
+
+
+def check_tables(cls: type, values: Mapping[str, Any], prefix: str = "") -> None:
+    """Raise ValueError naming the first key of ``values`` that holds a value where ``cls`` has
+    a table (a nested options field), at any depth; other keys are left to :func:`from_dict`.
+
+    Run on each layer before layers are merged: merging replaces a table by a value, and a
+    later layer's table would then replace the value, so the mistake would go unseen.
+    """
+    nested = _nested_fields(cls)
+    for key, value in values.items():
+        if key in nested:
+            _require_table(value, f"{prefix}{key}.")
+            check_tables(nested[key], value, f"{prefix}{key}.")
 
 
 class _Mismatch(Exception):
@@ -281,7 +342,8 @@ def check_number(
     low, high : float, optional
         Bounds, closed unless ``low_open`` / ``high_open``.
     integer : bool
-        The value must be an integer (not a bool).
+        The value must be an integer (not a bool). An options field must also fit a C int,
+        which :class:`Options` checks for every integer field.
     optional : bool
         None is accepted.
     """
@@ -292,7 +354,8 @@ def check_number(
         ok = isinstance(value, (int, float)) and not isinstance(value, bool)
         if ok and integer:
             ok = float(value).is_integer() if isinstance(value, float) else True
-        ok = ok and math.isfinite(value)
+        # An int is finite; math.isfinite overflows on one beyond a float (TOML allows them).
+        ok = ok and (isinstance(value, int) or math.isfinite(value))
         if ok and low is not None:
             ok = value > low if low_open else value >= low
         if ok and high is not None:
@@ -305,8 +368,8 @@ def check_positive(options: object, *names: str, integer: bool = False) -> None:
     """Raise ValueError naming the first field of ``options`` that is not a positive number."""
     for name in names:
         value = _value(options, name)
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
-                or value <= 0 or (integer and float(value) != int(value)):
+        if isinstance(value, bool) or not isinstance(value, (int, float)) \
+                or not (isinstance(value, int) or math.isfinite(value)) or value <= 0 or (integer and isinstance(value, float) and not value.is_integer()):
             kind = "a positive integer" if integer else "a positive number"
             raise ValueError(f"{name}={value!r} but expected {kind}")
 
@@ -331,14 +394,22 @@ def _value(options: object, name: str) -> Any:
     return options[name] if isinstance(options, Mapping) else getattr(options, name)
 
 
+def _bound_text(bound: float) -> str:
+    """A bound as written: an integer in full (2147483647, not 2.14748e+09)."""
+    if float(bound).is_integer() and abs(bound) < 2**53:
+        return str(int(bound))
+    return f"{bound:g}"
+
+
 def _range_text(low, high, low_open, high_open, integer, optional) -> str:
     kind = "an integer" if integer else "a number"
+    lo, hi = (None if b is None else _bound_text(b) for b in (low, high))
     if low is not None and high is not None:
-        text = f"{kind} in {'(' if low_open else '['}{low:g}, {high:g}{')' if high_open else ']'}"
+        text = f"{kind} in {'(' if low_open else '['}{lo}, {hi}{')' if high_open else ']'}"
     elif low is not None:
-        text = f"{kind} {'>' if low_open else '>='} {low:g}"
+        text = f"{kind} {'>' if low_open else '>='} {lo}"
     elif high is not None:
-        text = f"{kind} {'<' if high_open else '<='} {high:g}"
+        text = f"{kind} {'<' if high_open else '<='} {hi}"
     else:
         text = f"a finite {'integer' if integer else 'number'}"
     return f"None or {text}" if optional else text

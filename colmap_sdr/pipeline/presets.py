@@ -20,7 +20,7 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover - Python 3.10
     import tomli as tomllib
 
-from ..core.options import from_dict
+from ..core.options import check_tables, from_dict
 from .options import MapperOptions, ReconstructOptions
 
 PRESETS: dict[str, dict[str, Any]] = {
@@ -80,14 +80,19 @@ def load_config(path: str | Path) -> dict[str, Any]:
 
 def _merged(preset: str, config: str | Path | None,
             overrides: Mapping[str, Any] | None) -> dict[str, Any]:
-    """The preset, then the configuration file, then the overrides, as one nested dict."""
+    """The preset, then the configuration file, then the overrides, as one nested dict.
+
+    Each layer is checked for a value where a table belongs (``mapper = 5``) before it is
+    merged: the merge would replace the table by it, or a later layer's table would replace it,
+    and either way a key the user wrote would be dropped without a word.
+    """
     if preset not in PRESETS:
         raise ValueError(f"preset={preset!r} but expected one of {', '.join(PRESETS)}")
     values = PRESETS[preset]
-    if config is not None:
-        values = merge_options(values, load_config(config))
-    if overrides:
-        values = merge_options(values, overrides)
+    for layer in (load_config(config) if config is not None else None, overrides):
+        if layer:
+            check_tables(ReconstructOptions, layer)
+            values = merge_options(values, layer)
     return values
 
 
