@@ -347,3 +347,91 @@ def test_strecha_rotations_match_ground_truth(scene):
     truth = np.array([truth_poses[name][0] for name in graph.image_names])
     assert result.kept_nodes.size == graph.num_nodes
     assert aligned_rotation_errors_deg(result.rotations, truth).max() < 0.5
+
+
+# --- records pycolmap would trip over: refused at entry, naming the record (issue 27) -------
+
+def _damage(path: Path, sql: str) -> None:
+    """Run ``sql`` on the database at ``path`` with SQLite's foreign-key checks off (their
+    default), as a script or a hand edit leaves a database."""
+    import sqlite3
+    from contextlib import closing
+
+    with closing(sqlite3.connect(path)) as connection:
+        connection.executescript(sql)
+        connection.commit()
+
+
+def _focal_zero_sql(path: Path) -> str:
+    with pycolmap.Database.open(path) as database:
+        camera = database.read_all_cameras()[0]
+    params = np.asarray(camera.params, dtype=np.float64).copy()
+    params[camera.focal_length_idxs()] = 0.0
+    return f"UPDATE cameras SET params = x'{params.tobytes().hex()}' WHERE camera_id = {camera.camera_id};"
+
+
+DAMAGES = {
+    "camera missing": (lambda path: "UPDATE images SET camera_id = 99 WHERE image_id = 2;",
+                       r"image camera000001_frame000001.png \(image_id 2\) has camera_id 99, "
+                       r"which the cameras table does not hold"),
+    "image deleted": (lambda path: "DELETE FROM images WHERE image_id = 5;",
+                      r"the verified pair of image_ids 1 and 5 refers to image_id 5, which the "
+                      r"images table does not hold"),
+    "focal length 0": (_focal_zero_sql,
+                       r"camera 1 \(SIMPLE_RADIAL\) has the focal length f = 0"),
+}
+
+
+@pytest.fixture(params=sorted(DAMAGES))
+def damaged_database(request, tmp_path) -> tuple[Path, str]:
+    path = tmp_path / "damaged.db"
+    synthesize_database(path, relative_pose=True, num_frames=6)
+    sql, message = DAMAGES[request.param]
+    _damage(path, sql(path))
+    (tmp_path / "images").mkdir()
+    return path, message
+
+
+@pytest.mark.parametrize("entry", ["read_view_graph", "global_mapping", "map_database"])
+def test_a_database_record_pycolmap_trips_over_is_named_before_any_work(damaged_database, tmp_path,
+                                                                     entry):
+    from colmap_sdr import global_mapping, map_database
+
+    path, message = damaged_database
+    before = digest(path)
+    calls = {
+        "read_view_graph": lambda: read_view_graph(path),
+        "global_mapping": lambda: global_mapping(path, tmp_path / "images", tmp_path / "out"),
+        "map_database": lambda: map_database(path, tmp_path / "images", tmp_path / "out"),
+    }
+    with pytest.raises(ValueError, match=message):
+        calls[entry]()
+    assert not (tmp_path / "out").exists()
+    assert digest(path) == before
+
+
+def test_a_file_that_is_no_sqlite_database_is_named_by_read_view_graph(tmp_path):
+    text = tmp_path / "notes.db"
+    text.write_text("not a database")
+    with pytest.raises(ValueError, match="notes.db is not an SQLite database"):
+        read_view_graph(text)
+
+
+def test_pair_ids_are_decoded_as_pycolmap_does():
+    from colmap_sdr.colmap.database import _image_pairs
+
+    pairs = [(1, 2), (3, 5), (7, 2_000_000_000), (1, 2_147_483_646)]
+    ids = np.array([pycolmap.image_pair_to_pair_id(a, b) for a, b in pairs], dtype=np.int64)
+    np.testing.assert_array_equal(_image_pairs(ids), [pycolmap.pair_id_to_image_pair(int(p))
+                                                      for p in ids])
+
+
+def test_min_num_images_above_the_databases_images_names_the_option(tmp_path):
+    from colmap_sdr import map_database
+
+    path = tmp_path / "database.db"
+    synthesize_database(path, relative_pose=True, num_frames=6)
+    (tmp_path / "images").mkdir()
+    with pytest.raises(ValueError, match=r"min_num_images=100 but .*database.db holds 6 images"):
+        map_database(path, tmp_path / "images", tmp_path / "out", {"min_num_images": 100})
+    assert not (tmp_path / "out").exists()

@@ -205,12 +205,15 @@ def test_a_hinged_group_joins_the_main_model_by_resection(tmp_path):
 
 def test_too_few_images_or_pairs(tmp_path):
     database = tmp_path / "database.db"
-    truth = synthesize(database, num_frames=4)
+    truth = synthesize(database, num_frames=5)
     ids = sorted(truth.images)
-    before = digest(database)
-    with pytest.raises(ReconstructionError, match="only 4 of 4 images have verified pairs"):
+    # More images asked for than the database holds: the option is to blame, not the matcher.
+    with pytest.raises(ValueError, match="min_num_images=6 but .*database.db holds 5 images"):
+        run_mapper(database, tmp_path, MapperOptions(min_num_images=6))
+    delete_pairs(database, [(ids[0], k) for k in ids[1:]])
+    with pytest.raises(ReconstructionError, match="only 4 of 5 images have verified pairs"):
         run_mapper(database, tmp_path, MapperOptions(min_num_images=5))
-    delete_pairs(database, itertools.combinations(ids, 2))
+    delete_pairs(database, itertools.combinations(ids[1:], 2))
     before = digest(database)
     with pytest.raises(ReconstructionError, match="no verified image pair"):
         global_mapping(database, tmp_path, tmp_path / "sparse")

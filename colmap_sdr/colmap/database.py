@@ -17,14 +17,15 @@ import contextlib
 import logging
 import sqlite3
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pycolmap
 
-from ..core.options import Options, check_bool, check_number
+from ..core.options import Options, check_bool, check_number, coerce_options
 from ..core.view_graph import ViewGraph
 from ..errors import ReconstructionError
 from .scratch import copy_database, scratch_directory
@@ -70,14 +71,16 @@ def _normalised_keypoints(database: pycolmap.Database, image, camera) -> np.ndar
     return np.asarray(camera.cam_from_img(np.ascontiguousarray(keypoints[:, :2])), dtype=np.float64)
 
 
-def read_view_graph(database_path: str | Path, options: ViewGraphOptions | None = None) -> ViewGraph:
+def read_view_graph(database_path: str | Path,
+                    options: ViewGraphOptions | Mapping[str, Any] | None = None) -> ViewGraph:
     """Read the verified view graph of a COLMAP database.
 
     Parameters
     ----------
     database_path : str or Path
         A COLMAP database (from pycolmap, the COLMAP GUI or CLI). It is not modified.
-    options : ViewGraphOptions, optional
+    options : ViewGraphOptions or dict, optional
+        A dict holds ViewGraphOptions fields.
 
     Returns
     -------
@@ -89,13 +92,14 @@ def read_view_graph(database_path: str | Path, options: ViewGraphOptions | None 
     ------
     FileNotFoundError
         The database does not exist.
+    ValueError
+        Not a COLMAP database pycolmap reads, or a record it cannot use (:func:`check_database`).
     ReconstructionError
         No verified pair survives the options.
     """
-    options = options or ViewGraphOptions()
+    options = coerce_options(options, ViewGraphOptions)
     path = Path(database_path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no COLMAP database at {path}")
+    check_database(path)
     start = time.perf_counter()
     with scratch_directory("colmap_sdr_db_") as folder:
         copy = copy_database(path, Path(folder))
@@ -256,19 +260,73 @@ def _version_text(number: int) -> str:
     return f"{number // 1_000_000}.{number // 10_000 % 100}.{number // 100 % 100}"
 
 
-def check_database(database_path: str | Path) -> None:
+def check_database(database_path: str | Path, *, min_num_images: int | None = None) -> None:
     """Check that ``database_path`` is a COLMAP database pycolmap can read, without writing it.
+
+    Beyond the schema, its records must be ones pycolmap can use: every image's camera is in
+    the database, every verified pair joins two of its images, and every camera has finite
+    parameters, as many as its model takes, and a positive focal length. The mapper would
+    otherwise fail on them mid-run (a KeyError, a division by zero).
+
+    Parameters
+    ----------
+    database_path : str or Path
+    min_num_images : int, optional
+        The least number of images the run needs (the mapper's ``min_num_images``).
 
     Raises
     ------
     FileNotFoundError
         No file there.
     ValueError
-        Not an SQLite file, not a COLMAP database, or written by a newer COLMAP than pycolmap's.
+        Not an SQLite file, not a COLMAP database, written by a newer COLMAP than pycolmap's,
+        a record pycolmap cannot use, or fewer images than ``min_num_images``.
     ReconstructionError
         Another process holds a lock on it (a COLMAP still writing it).
     """
     path = Path(database_path)
+    with _read_only(path) as connection:
+        rows = connection.execute("SELECT name FROM sqlite_master WHERE type='table'")
+        tables = {row[0] for row in rows}
+        columns = {
+            table: {row[1] for row in connection.execute(f"PRAGMA table_info({table})")}
+            for table in _REQUIRED_COLUMNS if table in tables
+        }
+        # The header's copy of user_version lags behind changes still in the -wal file.
+        theirs = connection.execute("PRAGMA user_version").fetchone()[0]
+        ours = _version_number(pycolmap.COLMAP_version.split()[-1])
+        if theirs > ours:
+            raise ValueError(
+                f"{path} was written by COLMAP {_version_text(theirs)}, newer than the COLMAP "
+                f"{_version_text(ours)} of this pycolmap; upgrade pycolmap or rebuild the database"
+            )
+        missing = [name for name in _REQUIRED_TABLES if name not in tables]
+        if missing:
+            raise ValueError(
+                f"{path} is no COLMAP database pycolmap reads: it lacks the table(s) "
+                f"{', '.join(missing)}"
+            )
+        for table, needed in _REQUIRED_COLUMNS.items():
+            lacking = [c for c in needed if c not in columns[table]]
+            if lacking:
+                raise ValueError(
+                    f"{path} is no COLMAP database pycolmap reads: its table {table} lacks the "
+                    f"column(s) {', '.join(lacking)}"
+                )
+        problem = _record_problem(connection)
+        num_images = connection.execute("SELECT COUNT(*) FROM images").fetchone()[0]
+    if problem:
+        raise ValueError(f"{path} holds a record pycolmap cannot use: {problem}; fix or remove "
+                         "the record, or build the database again")
+    if min_num_images is not None and num_images < min_num_images:
+        raise ValueError(f"min_num_images={min_num_images} but {path} holds {num_images} images; "
+                         "lower min_num_images or add images")
+
+
+@contextlib.contextmanager
+def _read_only(path: Path) -> Iterator[sqlite3.Connection]:
+    """A read-only SQLite connection to the database at ``path``, which it never writes;
+    SQLite's errors become one sentence naming the file."""
     if not path.is_file():
         raise FileNotFoundError(f"no COLMAP database at {path}")
     with path.open("rb") as file:
@@ -283,14 +341,7 @@ def check_database(database_path: str | Path) -> None:
     uri = f"file:{path.resolve()}?" + ("immutable=1" if wal_mode and not sidecars else "mode=ro")
     try:
         with contextlib.closing(sqlite3.connect(uri, uri=True, timeout=1.0)) as connection:
-            rows = connection.execute("SELECT name FROM sqlite_master WHERE type='table'")
-            tables = {row[0] for row in rows}
-            columns = {
-                table: {row[1] for row in connection.execute(f"PRAGMA table_info({table})")}
-                for table in _REQUIRED_COLUMNS if table in tables
-            }
-            # The header's copy of user_version lags behind changes still in the -wal file.
-            theirs = connection.execute("PRAGMA user_version").fetchone()[0]
+            yield connection
     except sqlite3.OperationalError as exc:
         if "locked" in str(exc) or "busy" in str(exc):
             raise ReconstructionError(
@@ -300,22 +351,76 @@ def check_database(database_path: str | Path) -> None:
         raise ValueError(f"{path} cannot be read as an SQLite database ({exc})") from exc
     except sqlite3.DatabaseError as exc:
         raise ValueError(f"{path} is not a readable SQLite database ({exc})") from exc
-    ours = _version_number(pycolmap.COLMAP_version.split()[-1])
-    if theirs > ours:
-        raise ValueError(
-            f"{path} was written by COLMAP {_version_text(theirs)}, newer than the COLMAP "
-            f"{_version_text(ours)} of this pycolmap; upgrade pycolmap or rebuild the database"
-        )
-    missing = [name for name in _REQUIRED_TABLES if name not in tables]
-    if missing:
-        raise ValueError(
-            f"{path} is no COLMAP database pycolmap reads: it lacks the table(s) "
-            f"{', '.join(missing)}"
-        )
-    for table, needed in _REQUIRED_COLUMNS.items():
-        lacking = [c for c in needed if c not in columns[table]]
-        if lacking:
-            raise ValueError(
-                f"{path} is no COLMAP database pycolmap reads: its table {table} lacks the "
-                f"column(s) {', '.join(lacking)}"
-            )
+
+
+# pycolmap's pair_id of the images id1 < id2 is id1 * kMaxNumImages + id2.
+_MAX_NUM_IMAGES = 2**31 - 1
+
+
+def _image_pairs(pair_ids: np.ndarray) -> np.ndarray:
+    """The (k, 2) image ids of pycolmap pair ids, as ``pycolmap.pair_id_to_image_pair``."""
+    pair_ids = np.asarray(pair_ids, dtype=np.int64).reshape(-1)
+    return np.stack([pair_ids // _MAX_NUM_IMAGES, pair_ids % _MAX_NUM_IMAGES], axis=1)
+
+
+
+def _record_problem(connection: sqlite3.Connection) -> str:
+    """The first record of the database pycolmap cannot use, in words, or "" if none."""
+    camera_ids = set()
+    for camera_id, model, width, height, params in connection.execute(
+            "SELECT camera_id, model, width, height, params FROM cameras ORDER BY camera_id"):
+        camera_ids.add(camera_id)
+        problem = _camera_problem(camera_id, model, width, height, params)
+        if problem:
+            return problem
+    image_ids = []
+    for image_id, name, camera_id in connection.execute(
+            "SELECT image_id, name, camera_id FROM images ORDER BY image_id"):
+        if camera_id not in camera_ids:
+            return (f"image {name} (image_id {image_id}) has camera_id {camera_id}, which the "
+                    "cameras table does not hold")
+        image_ids.append(image_id)
+    # Only the verified pairs: the mapper reads no other table by pair (the matches of an image
+    # deleted with its verified pairs were measured harmless).
+    rows = connection.execute("SELECT pair_id FROM two_view_geometries ORDER BY pair_id")
+    pairs = _image_pairs(np.fromiter((row[0] for row in rows), dtype=np.int64))
+    unknown = ~np.isin(pairs, np.asarray(image_ids, dtype=np.int64))
+    if unknown.any():
+        row = int(np.flatnonzero(unknown.any(axis=1))[0])
+        first, second = (int(i) for i in pairs[row])
+        missing = first if unknown[row, 0] else second
+        return (f"the verified pair of image_ids {first} and {second} refers to image_id "
+                f"{missing}, which the images table does not hold "
+                f"({int(unknown.any(axis=1).sum())} such pair(s))")
+    return ""
+
+
+def _camera_problem(camera_id: int, model: int, width: int, height: int,
+                    blob: bytes | None) -> str:
+    """What makes a camera record unusable by pycolmap, in words, or "" if nothing."""
+    models = {int(m.value): m for name, m in pycolmap.CameraModelId.__members__.items()
+              if name != "INVALID"}
+    if model not in models:
+        return f"camera {camera_id} has the model id {model}, which pycolmap does not know"
+    name = models[model].name
+    if not (isinstance(width, int) and isinstance(height, int) and width > 0 and height > 0):
+        return f"camera {camera_id} ({name}) is {width} x {height} px"
+    blob = blob or b""
+    expected = pycolmap.Camera.create_from_model_id(camera_id, models[model], 1.0, width, height)
+    count = len(expected.params)
+    labels = [label.strip() for label in expected.params_info.split(",")]
+    if len(labels) != count:
+        labels = [f"params[{k}]" for k in range(count)]
+    if len(blob) != 8 * count:
+        return (f"camera {camera_id} ({name}) has {len(blob) / 8:g} parameters but its model "
+                f"takes {count} ({', '.join(labels)})")
+    params = np.frombuffer(blob, dtype=np.float64)
+    bad = np.flatnonzero(~np.isfinite(params))
+    if bad.size:
+        return (f"camera {camera_id} ({name}) has the parameter {labels[bad[0]]} = "
+                f"{params[bad[0]]}, which is not finite")
+    for index in expected.focal_length_idxs():
+        if not params[index] > 0:
+            return (f"camera {camera_id} ({name}) has the focal length {labels[index]} = "
+                    f"{params[index]:g}, which must be positive")
+    return ""

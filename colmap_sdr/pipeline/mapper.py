@@ -39,11 +39,11 @@ import numpy as np
 from ..colmap import refinement_job
 from ..colmap.calibration import FocalCalibration, calibrated_database
 from ..colmap.child import Child, started_child
-from ..colmap.database import read_view_graph
+from ..colmap.database import check_database, read_view_graph
 from ..colmap.output import active_log_base, write_models
 from ..colmap.pose_priors import no_priors, read_position_priors
 from ..colmap.refinement_job import RefinedModel
-from ..core.options import coerce_options
+from ..core.options import check_path, coerce_options
 from ..core.timing import StageTimer
 from ..core.view_graph import ViewGraph
 from ..errors import ReconstructionError
@@ -107,10 +107,14 @@ def view_graph_stage(database_path: Path, options: MapperOptions) -> ViewGraph:
 # the whole mapper
 
 
-def _check_inputs(database_path: str | Path, image_path: str | Path) -> tuple[Path, Path]:
+def _check_inputs(database_path: str | Path, image_path: str | Path,
+                  options: MapperOptions) -> tuple[Path, Path]:
+    """The database (:func:`check_database`, its records included) and the image folder, as
+    paths; raises before any work."""
+    check_path(database_path, "database_path")
+    check_path(image_path, "image_path")
     database_path, image_path = Path(database_path), Path(image_path)
-    if not database_path.is_file():
-        raise FileNotFoundError(f"no COLMAP database at {database_path}")
+    check_database(database_path, min_num_images=options.min_num_images)
     if not image_path.is_dir():
         raise FileNotFoundError(f"image folder {image_path} does not exist")
     return database_path, image_path
@@ -147,11 +151,17 @@ def run_mapper(
     ------
     FileNotFoundError
         The database or the image folder does not exist.
+    TypeError
+        A path that is no path, or options of another class.
+    ValueError
+        Not a COLMAP database pycolmap reads, a record it cannot use, fewer images than
+        ``min_num_images``, or a bad option.
     ReconstructionError
-        No verified pair, too few images, or no rigid component of ``min_num_images`` cameras.
+        No verified pair, too few images with pairs, or no rigid component of
+        ``min_num_images`` cameras.
     """
     options = coerce_options(options, MapperOptions)
-    database_path, image_path = _check_inputs(database_path, image_path)
+    database_path, image_path = _check_inputs(database_path, image_path, options)
     # A cluster the run cannot reach (no address, no dask) is refused before any work, even
     # though only models above max_patch_size would use it.
     check_executor(options.distributed, client if options.distributed.executor == "dask" else None)
@@ -241,9 +251,10 @@ def global_mapping(
 
     Raises
     ------
-    FileNotFoundError, ReconstructionError
-        As :func:`run_mapper`.
+    FileNotFoundError, TypeError, ValueError, ReconstructionError
+        As :func:`run_mapper`; ``output_path`` is checked first, before any work.
     """
+    check_path(output_path, "output_path")
     result = run_mapper(database_path, image_path, options)
     write_models(result.reconstructions, output_path)
     return result.reconstructions
