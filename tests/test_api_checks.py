@@ -94,3 +94,121 @@ def test_config_files_that_are_not_toml_name_the_file(tmp_path):
     typo.write_text("[mapper.refinement]\nba_refinements = \"five\"\n")
     with pytest.raises(ValueError, match="mapper.refinement.ba_refinements='five' but expected an integer"):
         build_options(config=typo)
+
+
+# --- every public entry point takes options as the README says, and checks its arguments ----
+# (issue 27)
+
+def _lines(n: int = 6):
+    import numpy as np
+
+    t = np.random.default_rng(0).normal(size=(n, 3))
+    edges = np.array([(i, j) for i in range(n) for j in range(i + 1, n)])
+    return edges, t[edges[:, 0]] - t[edges[:, 1]]
+
+
+def _options_entries():
+    """Each public function taking options: (name, call(options), options class)."""
+    import numpy as np
+
+    from colmap_sdr import (
+        DistributedOptions,
+        RotationOptions,
+        estimate_locations,
+        estimate_locations_distributed,
+        estimate_rotations,
+    )
+    from colmap_sdr.motion.rotation_refine import RotationRefineOptions, refine_rotations
+
+    edges, directions = _lines()
+    rotations = np.repeat(np.eye(3)[None], len(edges), axis=0)
+    return {
+        "estimate_locations": (lambda o: estimate_locations(edges, directions, 6, o),
+                               {"method": "ls"}, LocationOptions),
+        "estimate_locations_distributed": (
+            lambda o: estimate_locations_distributed(edges, directions, 6, o),
+            {"executor": "serial", "show_progress": False}, DistributedOptions),
+        "estimate_rotations": (lambda o: estimate_rotations(6, edges, rotations, o),
+                               {"max_iterations": 3}, RotationOptions),
+        "refine_rotations": (lambda o: refine_rotations(np.repeat(np.eye(3)[None], 6, axis=0),
+                                                        edges, rotations, o),
+                             {"max_iterations": 3}, RotationRefineOptions),
+    }
+
+
+@pytest.mark.parametrize("entry", sorted(_options_entries()))
+def test_options_may_be_a_dict_and_a_wrong_class_is_named(entry):
+    call, values, cls = _options_entries()[entry]
+    call(values)  # a dict of the fields, as the README says
+    with pytest.raises(TypeError, match=rf"^options is a MapperOptions but expected "
+                                        rf"{cls.__name__}, a dict of its fields, or None$"):
+        call(MapperOptions())
+    with pytest.raises(ValueError, match="unknown option no_such_field"):
+        call({"no_such_field": 1})
+
+
+def test_read_view_graph_takes_a_dict_of_options(database):
+    from colmap_sdr import read_view_graph
+
+    assert read_view_graph(database, {"min_num_inliers": 10}).num_nodes == 6
+    with pytest.raises(TypeError, match="options is a MapperOptions but expected ViewGraphOptions"):
+        read_view_graph(database, MapperOptions())
+
+
+def test_global_mapping_checks_its_arguments_before_mapping(database, tmp_path, monkeypatch):
+    from colmap_sdr import global_mapping
+    from colmap_sdr.pipeline import mapper
+
+    def no_run(*args, **kwargs):
+        raise AssertionError("the mapper ran")
+
+    monkeypatch.setattr(mapper, "run_checked_mapper", no_run)
+    images = tmp_path / "images"
+    with pytest.raises(TypeError, match="^output_path=None but expected a path"):
+        global_mapping(database, images, None)
+    with pytest.raises(TypeError, match="^image_path=3 but expected a path"):
+        global_mapping(database, 3, tmp_path / "out")
+    with pytest.raises(TypeError, match="^options is a LocationOptions but expected MapperOptions"):
+        global_mapping(database, images, tmp_path / "out", LocationOptions())
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("overwrite", ["no", 1, None])
+def test_overwrite_must_be_a_bool(database, tmp_path, overwrite):
+    from colmap_sdr import reconstruct
+
+    images = tmp_path / "images"
+    with pytest.raises(ValueError, match=rf"^overwrite={overwrite!r} but expected true or false$"):
+        map_database(database, images, tmp_path / "out", overwrite=overwrite)
+    with pytest.raises(ValueError, match=rf"^overwrite={overwrite!r} but expected true or false$"):
+        reconstruct(images, tmp_path / "out", overwrite=overwrite)
+    assert not (tmp_path / "out").exists()
+
+
+def _bad_lines():
+    edges, directions = _lines()
+    return [
+        ({"edges": None}, r"^edges=None but expected an \(m, 2\) array of node indices$"),
+        ({"edges": [["a", "b"]], "directions": directions[:1], "num_nodes": None},
+         r"^edges must hold integer node indices, got dtype <U1$"),
+        ({"edges": [[0, 1], [1]], "directions": directions[:2]},
+         r"^edges=\[\[0, 1\], \[1\]\] but expected an \(m, 2\) array of node indices$"),
+        ({"directions": None}, r"^directions=None but expected an \(m, d\) array of numbers$"),
+        ({"directions": [["a", "b", "c"]] * len(edges)},
+         r"^directions must hold numbers, got dtype <U1$"),
+        ({"num_nodes": [6]}, r"^num_nodes=\[6\] but expected a positive integer$"),
+        ({"num_nodes": "6"}, r"^num_nodes='6' but expected a positive integer$"),
+    ]
+
+
+@pytest.mark.parametrize("distributed", [False, True], ids=["sdr", "distributed"])
+@pytest.mark.parametrize(("change", "message"), _bad_lines())
+def test_location_arguments_are_named(change, message, distributed):
+    from colmap_sdr import estimate_locations, estimate_locations_distributed
+
+    edges, directions = _lines()
+    arguments = {"edges": edges, "directions": directions, "num_nodes": 6, **change}
+    solve = estimate_locations_distributed if distributed else estimate_locations
+    with pytest.raises(ValueError, match=message):
+        solve(**arguments)
+

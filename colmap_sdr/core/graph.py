@@ -6,6 +6,9 @@ user's array is one live here, once, so every stage words its errors the same wa
 
 from __future__ import annotations
 
+import numbers
+import reprlib
+
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse import csgraph
@@ -29,10 +32,17 @@ def validate_edges(edges: np.ndarray, num_nodes: int | None = None) -> tuple[np.
     Raises
     ------
     ValueError
-        Wrong shape, non-integer or negative indices, indices not below ``num_nodes``,
-        self-loops, or the same pair listed twice.
+        Not an array (None, ragged rows), wrong shape, non-integer or negative indices, indices
+        not below ``num_nodes``, a ``num_nodes`` that is no positive integer, self-loops, or the
+        same pair listed twice.
     """
-    arr = np.asarray(edges)
+    try:
+        arr = np.asarray(edges)
+    except ValueError:  # rows of different lengths
+        arr = np.empty((), dtype=object)
+    if arr.dtype == object:
+        raise ValueError(f"edges={reprlib.repr(edges)} but expected an (m, 2) array of node "
+                         "indices")
     if arr.ndim != 2 or arr.shape[1] != 2:
         raise ValueError(f"edges.shape={arr.shape} but expected (m, 2)")
     if arr.shape[0] == 0:
@@ -49,7 +59,8 @@ def validate_edges(edges: np.ndarray, num_nodes: int | None = None) -> tuple[np.
     if num_nodes is None:
         num_nodes = inferred
     else:
-        if int(num_nodes) != num_nodes or num_nodes < 1:
+        if isinstance(num_nodes, bool) or not isinstance(num_nodes, (numbers.Integral, float)) \
+                or not float(num_nodes).is_integer() or num_nodes < 1:
             raise ValueError(f"num_nodes={num_nodes!r} but expected a positive integer")
         num_nodes = int(num_nodes)
         if inferred > num_nodes:

@@ -40,13 +40,15 @@ from __future__ import annotations
 
 import logging
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
+from typing import Any
 
 import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from ..core.options import coerce_options
 from ..core.status import Status
 from .admm_operators import EdgeOperators
 from .ls import centroid_basis, solve_ls
@@ -226,7 +228,7 @@ class _PenaltyBalance:
 
 def solve_sdr_admm(
     problem: LocationProblem,
-    options: AdmmOptions | None = None,
+    options: AdmmOptions | Mapping[str, Any] | None = None,
     *,
     callback: Callable[[int, dict[str, float]], None] | None = None,
 ) -> SdrSolution:
@@ -235,7 +237,8 @@ def solve_sdr_admm(
     Parameters
     ----------
     problem : LocationProblem
-    options : AdmmOptions, optional
+    options : AdmmOptions or dict, optional
+        A dict holds AdmmOptions fields.
     callback : callable, optional
         Called after every iteration with the iteration number and a dict of the relative
         primal/dual infeasibilities, gap, primal and dual objective, penalty and rank.
@@ -257,7 +260,7 @@ def solve_sdr_admm(
     >>> solve_sdr_admm(problem).status.name
     'SOLVED'
     """
-    options = options or AdmmOptions()
+    options = coerce_options(options, AdmmOptions)
     n, d, m = problem.num_nodes, problem.dim, problem.num_edges
     ops = EdgeOperators(problem)
     lap_norm = float(sp.linalg.norm(problem.laplacian()))

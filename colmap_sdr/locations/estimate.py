@@ -12,15 +12,24 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 
+from ..core.options import coerce_options
 from ..core.status import Status
 from .admm import solve_sdr_admm
 from .clarabel import solve_sdr_clarabel
 from .lowrank import solve_sdr_lowrank
 from .ls import solve_ls
-from .problem import LocationOptions, LocationProblem, LocationResult, SdrSolution
+from .problem import (
+    LocationOptions,
+    LocationProblem,
+    LocationResult,
+    SdrSolution,
+    location_arguments,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -29,7 +38,7 @@ def estimate_locations(
     edges: np.ndarray,
     directions: np.ndarray,
     num_nodes: int | None = None,
-    options: LocationOptions | None = None,
+    options: LocationOptions | Mapping[str, Any] | None = None,
 ) -> LocationResult:
     """Estimate locations from pairwise lines by the SDR (2.6) or the LS method (2.2).
 
@@ -38,15 +47,25 @@ def estimate_locations(
     edges : array_like, shape (m, 2)
         Node index pairs of a connected graph (orientation irrelevant).
     directions : array_like, shape (m, d)
-        Vectors along ``t_i - t_j`` for every edge; normalised here, sign ignored.
+        Vectors along ``t_i - t_j`` for every edge (integers or floats); normalised here, sign
+        ignored.
     num_nodes : int, optional
         Number of nodes; defaults to ``edges.max() + 1``.
-    options : LocationOptions, optional
+    options : LocationOptions or dict, optional
+        A dict holds LocationOptions fields (nested tables as dicts).
 
     Returns
     -------
     LocationResult
         ``locations`` is centred and defined up to a global scale and sign.
+
+    Raises
+    ------
+    TypeError
+        ``options`` of another class.
+    ValueError
+        An argument :func:`~colmap_sdr.locations.problem.location_arguments` or
+        :class:`~colmap_sdr.locations.problem.LocationProblem` refuses (named), or a bad option.
 
     Examples
     --------
@@ -58,9 +77,8 @@ def estimate_locations(
     >>> result.status.name, round(result.spectral_gap, 3)
     ('SOLVED', 1.0)
     """
-    options = options or LocationOptions()
-    if num_nodes is None:
-        num_nodes = int(np.max(np.asarray(edges))) + 1 if np.size(edges) else 0
+    options = coerce_options(options, LocationOptions)
+    edges, directions, num_nodes = location_arguments(edges, directions, num_nodes)
     problem = LocationProblem(edges=edges, directions=directions, num_nodes=num_nodes)
     start = time.perf_counter()
     if options.method == "ls":

@@ -32,12 +32,15 @@ from __future__ import annotations
 
 import functools
 import logging
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
 
 from ..core.graph import signed_incidence
+from ..core.options import coerce_options
 from ..core.status import Status
 from .certificate import gap_bound, laplacian_scale
 from .dual_slack import SlackCheck, check_dual_slack, laplacian_inverse
@@ -245,20 +248,21 @@ def _solution(problem: LocationProblem, objective: _Objective, y: np.ndarray, z:
     )
 
 
-def solve_sdr_lowrank(problem: LocationProblem, options: LowRankOptions | None = None) -> LowRankSolution:
+def solve_sdr_lowrank(problem: LocationProblem, options: LowRankOptions | Mapping[str, Any] | None = None) -> LowRankSolution:
     """Solve the SDR (2.6) by a certified Burer-Monteiro factorisation.
 
     Parameters
     ----------
     problem : LocationProblem
-    options : LowRankOptions, optional
+    options : LowRankOptions or dict, optional
+        A dict holds LowRankOptions fields.
 
     Returns
     -------
     LowRankSolution
         ``factor`` Y with T* = Y Y^T; ``certified`` tells whether the dual certificate held.
     """
-    options = options or LowRankOptions()
+    options = coerce_options(options, LowRankOptions)
     rng = np.random.default_rng(options.random_seed)
     m = problem.num_edges
     objective = _Objective(problem)

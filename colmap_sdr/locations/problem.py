@@ -9,9 +9,10 @@ the options of every solver and the result types; the solvers live beside it and
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import reprlib
 import typing
-from typing import Literal
+from dataclasses import dataclass, field
+from typing import Any, Literal
 
 import numpy as np
 import scipy.sparse as sp
@@ -23,6 +24,46 @@ from ..core.status import Status
 # The SDR's solvers (LocationOptions.solver).
 SdrSolver = Literal["lowrank", "admm", "clarabel"]
 SDR_SOLVERS: tuple[str, ...] = typing.get_args(SdrSolver)
+
+
+def location_arguments(
+    edges: Any, directions: Any, num_nodes: Any = None
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """The arguments of a location solve, checked before any work with errors naming them.
+
+    Parameters
+    ----------
+    edges : array_like, shape (m, 2)
+        Checked by :func:`colmap_sdr.core.graph.validate_edges`.
+    directions : array_like, shape (m, d)
+        Integers or floats; returned as float64 (the solvers' arithmetic).
+    num_nodes : int, optional
+        Defaults to ``edges.max() + 1``.
+
+    Returns
+    -------
+    edges : ndarray of int64, shape (m, 2)
+    directions : ndarray of float64
+        As given otherwise: :class:`LocationProblem` checks the shape and normalises.
+    num_nodes : int
+
+    Raises
+    ------
+    ValueError
+        ``edges`` or ``num_nodes`` as :func:`validate_edges` refuses them, or ``directions``
+        that is not an array of numbers (None, ragged rows, strings).
+    """
+    edges, num_nodes = validate_edges(edges, num_nodes)
+    try:
+        values = np.asarray(directions)
+    except ValueError:  # rows of different lengths
+        values = np.empty((), dtype=object)
+    if values.dtype == object:
+        raise ValueError(f"directions={reprlib.repr(directions)} but expected an (m, d) array "
+                         "of numbers")
+    if not (np.issubdtype(values.dtype, np.integer) or np.issubdtype(values.dtype, np.floating)):
+        raise ValueError(f"directions must hold numbers, got dtype {values.dtype}")
+    return edges, values.astype(np.float64), num_nodes
 
 
 @dataclass(frozen=True)

@@ -19,15 +19,16 @@ final inlier classification, so both read the same rule.
 from __future__ import annotations
 
 import logging
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy.spatial.transform import Rotation
 
-from ..core.options import Options, check_bool, check_number, check_positive
+from ..core.options import Options, check_bool, check_number, check_positive, coerce_options
 from ..core.status import Status
 
 logger = logging.getLogger(__name__)
@@ -251,7 +252,7 @@ def refine_rotations(
     rotations: np.ndarray,
     edges: np.ndarray,
     relative_rotations: np.ndarray,
-    options: RotationRefineOptions | None = None,
+    options: RotationRefineOptions | Mapping[str, Any] | None = None,
     *,
     reference: np.ndarray | None = None,
 ) -> RefineResult:
@@ -269,7 +270,8 @@ def refine_rotations(
         Edges of a connected graph on the nodes 0 .. n - 1.
     relative_rotations : ndarray, shape (m, 3, 3)
         COLMAP's ``cam2_from_cam1`` rotation ``R_j R_i^T`` of each edge.
-    options : RotationRefineOptions, optional
+    options : RotationRefineOptions or dict, optional
+        A dict holds RotationRefineOptions fields.
     reference : ndarray of bool, shape (m,), optional
         Edges believed clean (the EVM's inliers), whose starting residuals set the loss scale
         when ``options.loss_scale_deg`` is None; default all edges.
@@ -278,7 +280,7 @@ def refine_rotations(
     -------
     RefineResult
     """
-    options = options or RotationRefineOptions()
+    options = coerce_options(options, RotationRefineOptions)
     current = np.array(rotations, dtype=np.float64)
     n = current.shape[0]
     edges = np.asarray(edges, dtype=np.int64)

@@ -27,12 +27,14 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 from ..core.graph import induced_edge_mask, largest_connected_component, validate_edges
-from ..core.options import Options, check_number, check_positive
+from ..core.options import Options, check_number, check_positive, coerce_options
 from ..core.so3 import aligned_rotation_errors_deg, project_to_so3, rotation_angles_deg
 from ..core.status import Status
 from .evm import _local_edges, eigenvector_method
@@ -143,7 +145,7 @@ def estimate_rotations(
     num_nodes: int,
     edges: np.ndarray,
     relative_rotations: np.ndarray,
-    options: RotationOptions | None = None,
+    options: RotationOptions | Mapping[str, Any] | None = None,
 ) -> RotationResult:
     """Camera rotations by the iterative, outlier-removing eigenvector method (seed section 4.1).
 
@@ -161,7 +163,8 @@ def estimate_rotations(
         Edge (i, j) says image i is COLMAP's camera 1 of the pair.
     relative_rotations : array_like, shape (m, 3, 3)
         COLMAP's ``cam2_from_cam1`` rotation of each edge, ``R_j R_i^T``.
-    options : RotationOptions, optional
+    options : RotationOptions or dict, optional
+        A dict holds RotationOptions fields.
 
     Returns
     -------
@@ -186,7 +189,7 @@ def estimate_rotations(
     >>> bool(result.consistency_errors_deg.max() < 1e-6)
     True
     """
-    options = options or RotationOptions()
+    options = coerce_options(options, RotationOptions)
     start_time = time.perf_counter()
     edges, num_nodes = validate_edges(edges, num_nodes)
     m = edges.shape[0]

@@ -44,7 +44,7 @@ from ..colmap.output import (
     write_manifest,
 )
 from ..colmap.provenance import record_path
-from ..core.options import check_path, coerce_options
+from ..core.options import check_bool, check_path, coerce_options
 from ..locations.distributed.executors import check_executor
 from .mapper import run_checked_mapper
 from .options import MapperOptions, ReconstructOptions
@@ -144,7 +144,7 @@ def reconstruct(
     FileNotFoundError
         No image folder.
     ValueError
-        A non-empty output folder without ``overwrite``.
+        A non-empty output folder without ``overwrite``, or ``overwrite`` not True or False.
     ReconstructionError
         Too few usable images, no verified pair, or no rigid component of enough cameras.
 
@@ -166,6 +166,7 @@ def run_reconstruct(
     """:func:`reconstruct`, returning the report it wrote beside the models."""
     check_path(image_path, "image_path")
     check_path(output_path, "output_path")
+    check_bool({"overwrite": overwrite}, "overwrite")
     options = coerce_options(options, ReconstructOptions)
     # A Dask cluster the run cannot reach is refused before any image is read.
     check_executor(options.mapper.distributed, None)
@@ -215,7 +216,9 @@ def map_database(
     FileNotFoundError
         No database or image folder.
     ValueError
-        Not a COLMAP database pycolmap reads, or a non-empty output folder without ``overwrite``.
+        Not a COLMAP database pycolmap reads, a record it cannot use, fewer images than
+        ``min_num_images``, a non-empty output folder without ``overwrite``, or ``overwrite``
+        not True or False.
     ReconstructionError
         The database is locked, or the mapper cannot go on.
     """
@@ -236,9 +239,10 @@ def run_map_database(
     for value, name in ((database_path, "database_path"), (image_path, "image_path"),
                         (output_path, "output_path")):
         check_path(value, name)
+    check_bool({"overwrite": overwrite}, "overwrite")
     options = coerce_options(options, MapperOptions)
     database_path, image_path = Path(database_path), Path(image_path)
-    check_database(database_path)
+    check_database(database_path, min_num_images=options.min_num_images)
     if not image_path.is_dir():
         raise FileNotFoundError(f"no image folder at {image_path}")
     check_executor(options.distributed, None)

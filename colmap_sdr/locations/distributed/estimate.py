@@ -18,14 +18,16 @@ This package takes numpy arrays only and never imports pycolmap.
 from __future__ import annotations
 
 import logging
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from ...core.options import coerce_options
 from ...core.status import Status
 from ...core.timing import StageTimer
-from ..problem import LocationProblem, LocationResult
+from ..problem import LocationProblem, LocationResult, location_arguments
 from .executors import PatchSolver, check_executor, solve_patches
 from .options import DistributedOptions
 from .partition import partition_graph
@@ -114,7 +116,7 @@ def estimate_locations_distributed(
     edges: np.ndarray,
     directions: np.ndarray,
     num_nodes: int | None = None,
-    options: DistributedOptions | None = None,
+    options: DistributedOptions | Mapping[str, Any] | None = None,
     *,
     client: Any | None = None,
     patch_solver: PatchSolver | None = None,
@@ -126,11 +128,13 @@ def estimate_locations_distributed(
     edges : array_like, shape (m, 2)
         Node pairs of a connected (ideally parallel rigid) graph.
     directions : array_like, shape (m, d)
-        Vectors along ``t_i - t_j`` per edge; normalised here. The patch SDRs ignore their
-        sign; the patches' signs use it when the lines are signed (``options.patch_signs``).
+        Vectors along ``t_i - t_j`` per edge (integers or floats); normalised here. The patch
+        SDRs ignore their sign; the patches' signs use it when the lines are signed
+        (``options.patch_signs``).
     num_nodes : int, optional
         Defaults to ``edges.max() + 1``.
-    options : DistributedOptions, optional
+    options : DistributedOptions or dict, optional
+        A dict holds DistributedOptions fields (``local`` as a nested dict).
     client : dask.distributed.Client, optional
         Runs the patch SDRs when ``options.executor`` is "dask"; takes precedence over
         ``options.scheduler_address``.
@@ -148,6 +152,14 @@ def estimate_locations_distributed(
         a patch graph that stays disconnected is stitched on its own: its nodes are one entry
         of ``components``, their rows in a frame of their own (the status is then PARTIAL).
 
+    Raises
+    ------
+    TypeError
+        ``options`` of another class.
+    ValueError
+        An argument :func:`~colmap_sdr.locations.problem.location_arguments` or
+        :class:`~colmap_sdr.locations.problem.LocationProblem` refuses (named), or a bad option.
+
     Examples
     --------
     >>> import numpy as np
@@ -161,10 +173,9 @@ def estimate_locations_distributed(
     >>> bool(nrmse(result.locations, t) < 1e-4)
     True
     """
-    options = options or DistributedOptions()
+    options = coerce_options(options, DistributedOptions)
+    edges, directions, num_nodes = location_arguments(edges, directions, num_nodes)
     check_executor(options, client)  # before the partition: a missing scheduler fails at once
-    if num_nodes is None:
-        num_nodes = int(np.max(np.asarray(edges))) + 1 if np.size(edges) else 0
     problem = LocationProblem(edges=edges, directions=directions, num_nodes=num_nodes)
     edges, directions, n = problem.edges, problem.directions, problem.num_nodes
     rng = np.random.default_rng(options.random_seed)

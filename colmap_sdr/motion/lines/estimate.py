@@ -6,12 +6,13 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
-from ...core.options import Options, check_number, check_positive
+from ...core.options import Options, check_number, check_positive, coerce_options
 from ...core.status import Status
 from ...core.view_graph import ViewGraph
 from .reaper import PlaneFit, pca_planes, s_reaper_clarabel, s_reaper_irls
@@ -208,7 +209,7 @@ def _lines_of_edges(
 def estimate_lines(
     view_graph: ViewGraph,
     rotations: np.ndarray,
-    options: LineOptions | None = None,
+    options: LineOptions | Mapping[str, Any] | None = None,
     *,
     edge_indices: np.ndarray | None = None,
 ) -> LineResult:
@@ -221,7 +222,8 @@ def estimate_lines(
     rotations : ndarray, shape (n, 3, 3)
         COLMAP ``cam_from_world`` rotation estimates of every node (e.g. from the robust rotation
         stage); rows of nodes without a selected edge are not read and may be NaN.
-    options : LineOptions, optional
+    options : LineOptions or dict, optional
+        A dict holds LineOptions fields.
         Solver and degeneracy thresholds.
     edge_indices : ndarray of int, optional
         Rows of ``view_graph.edges`` to estimate, e.g. the inlier edges of the rotation stage
@@ -239,7 +241,7 @@ def estimate_lines(
     ...                         edge_indices=rotation_result.inlier_edges)  # doctest: +SKIP
     >>> lines = result.line_projectors[~result.degenerate]  # doctest: +SKIP
     """
-    options = options if options is not None else LineOptions()
+    options = coerce_options(options, LineOptions)
     start = time.perf_counter()
     selected = check_edge_indices(edge_indices, view_graph.num_edges)
     rotations = check_rotations(
