@@ -26,11 +26,19 @@ def _demo(args: argparse.Namespace) -> int:
     import numpy as np
 
     from .core.metrics import nrmse
+    from .core.options import check_number
     from .locations import LocationOptions, estimate_locations
     from .locations.synthetic import noisy_directions, random_rigid_graph
 
     if args.num_images < 4:
         raise ValueError(f"--num_images={args.num_images} but at least 4 are needed")
+    # The noise model's flags before any work: noisy_directions checks them only once the
+    # graph is drawn.
+    flags = {f"--{name}": getattr(args, name)
+             for name in ("noise_sigma", "outlier_probability", "average_degree")}
+    check_number(flags, "--noise_sigma", low=0.0)
+    check_number(flags, "--outlier_probability", low=0.0, high=1.0)
+    check_number(flags, "--average_degree", low=0.0, low_open=True, optional=True)
     rng = np.random.default_rng(args.random_seed)
     n = args.num_images
     average_degree = min(n / 4, 40) if args.average_degree is None else args.average_degree

@@ -223,3 +223,55 @@ def test_a_read_only_output_is_one_sentence(mapper_project, read_only_folder, wh
     result = run(*mapper_args(mapper_project, output))
     assert result.returncode == 2
     one_sentence(result.stderr, "read-only file system")
+
+
+@pytest.mark.parametrize(
+    ("sql", "message"),
+    [("UPDATE images SET camera_id = 99 WHERE image_id = 2", "has camera_id 99, which the cameras table does not hold"),
+     ("DELETE FROM images WHERE image_id = 5", "refers to image_id 5, which the images table does not hold"),
+     ("UPDATE cameras SET params = zeroblob(32) WHERE camera_id = 1", "has the focal length f = 0")],
+    ids=["camera missing", "image deleted", "focal length 0"],
+)
+def test_a_database_record_pycolmap_trips_over_is_one_sentence(mapper_project, tmp_path, sql, message):
+    import sqlite3
+    from contextlib import closing
+
+    database = mapper_project
+    with closing(sqlite3.connect(database)) as connection:
+        connection.execute(sql)
+        connection.commit()
+    result = run(*mapper_args(database, tmp_path / "out"))
+    assert result.returncode == 2, result.stderr
+    one_sentence(result.stderr, message)
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [("mapper = 5\n", "[mapper] must be a table, got 5"),
+     ("[mapper.refinement]\nba_max_num_iterations = 9999999999999999\n",
+      "mapper.refinement.ba_max_num_iterations=9999999999999999 but expected an integer")],
+    ids=["scalar for a table", "integer too large"],
+)
+def test_a_bad_configuration_is_one_sentence_before_any_work(mapper_project, tmp_path, text, message):
+    config = tmp_path / "bad.toml"
+    config.write_text(text)
+    # --random_seed sets a key of [mapper] as well: the file's value must not be dropped for it.
+    result = run(*mapper_args(mapper_project, tmp_path / "out", "--config", config,
+                              "--random_seed", "1"))
+    assert result.returncode == 2, result.stderr
+    one_sentence(result.stderr, message)
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize(
+    ("flag", "value", "message"),
+    [("--outlier_probability", "2", "--outlier_probability=2.0 but expected a number in [0, 1]"),
+     ("--noise_sigma", "-1", "--noise_sigma=-1.0 but expected a number >= 0"),
+     ("--average_degree", "nan", "--average_degree=nan but expected None or a number > 0")],
+)
+def test_demo_flags_out_of_range_are_one_sentence(flag, value, message):
+    result = run("demo", "--num_images", "8", flag, value)
+    assert result.returncode == 2, result.stderr
+    one_sentence(result.stderr, message)
+    assert "Synthetic problem" not in result.stdout

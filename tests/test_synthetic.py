@@ -117,3 +117,15 @@ def test_random_rigid_graph_gives_up_on_impossible_requests(rng):
     # A minimum degree above the Erdos-Renyi degree can never be met.
     with pytest.raises(RuntimeError, match="no parallel rigid graph"):
         random_rigid_graph(30, 3.0, 20, rng, max_tries=5)
+
+
+@pytest.mark.parametrize(("sigma", "p", "message"), [
+    (0.1, 2.0, r"outlier_probability=2.0 but expected a number in \[0, 1\]"),
+    (0.1, -0.5, r"outlier_probability=-0.5 but expected a number in \[0, 1\]"),
+    (-1.0, 0.0, r"sigma=-1.0 but expected a number >= 0"),
+    (float("nan"), 0.0, r"sigma=nan but expected a number >= 0"),
+])
+def test_the_noise_model_refuses_values_outside_its_range(many_edges, rng, sigma, p, message):
+    locations, edges = many_edges
+    with pytest.raises(ValueError, match=message):
+        noisy_directions(locations, edges, sigma, p, rng)

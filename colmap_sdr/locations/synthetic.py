@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..core.graph import degrees, require_connected
+from ..core.options import check_number
 from ..motion.rigidity import is_parallel_rigid
 
 
@@ -67,7 +68,15 @@ def noisy_directions(
     With probability ``p`` an edge's direction is uniform on the sphere; otherwise it is the
     true unit direction plus ``sigma`` times a standard normal vector. Every direction is then
     normalised.
+
+    Raises
+    ------
+    ValueError
+        ``sigma`` is negative or not finite, or ``outlier_probability`` is outside [0, 1].
     """
+    values = {"sigma": sigma, "outlier_probability": outlier_probability}
+    check_number(values, "sigma", low=0.0)
+    check_number(values, "outlier_probability", low=0.0, high=1.0)
     diff = locations[edges[:, 0]] - locations[edges[:, 1]]
     clean = diff / np.linalg.norm(diff, axis=1, keepdims=True)
     noisy = clean + sigma * rng.standard_normal(clean.shape)
