@@ -120,9 +120,19 @@ def _options_entries():
     )
     from colmap_sdr.motion.rotation_refine import RotationRefineOptions, refine_rotations
 
+    from colmap_sdr import LocationProblem, LowRankOptions
+    from colmap_sdr.locations.admm import solve_sdr_admm
+    from colmap_sdr.locations.lowrank import solve_sdr_lowrank
+    from colmap_sdr.locations.problem import AdmmOptions
+
     edges, directions = _lines()
     rotations = np.repeat(np.eye(3)[None], len(edges), axis=0)
+    problem = LocationProblem(edges=edges, directions=directions, num_nodes=6)
     return {
+        "solve_sdr_lowrank": (lambda o: solve_sdr_lowrank(problem, o), {"max_rank": 10},
+                              LowRankOptions),
+        "solve_sdr_admm": (lambda o: solve_sdr_admm(problem, o), {"max_iterations": 20},
+                           AdmmOptions),
         "estimate_locations": (lambda o: estimate_locations(edges, directions, 6, o),
                                {"method": "ls"}, LocationOptions),
         "estimate_locations_distributed": (
@@ -147,12 +157,20 @@ def test_options_may_be_a_dict_and_a_wrong_class_is_named(entry):
         call({"no_such_field": 1})
 
 
-def test_read_view_graph_takes_a_dict_of_options(database):
-    from colmap_sdr import read_view_graph
+def test_the_database_stages_take_a_dict_of_options(database, tmp_path):
+    from colmap_sdr import estimate_lines, estimate_rotations, global_mapping, read_view_graph
 
-    assert read_view_graph(database, {"min_num_inliers": 10}).num_nodes == 6
+    graph = read_view_graph(database, {"min_num_inliers": 10})
+    assert graph.num_nodes == 6
     with pytest.raises(TypeError, match="options is a MapperOptions but expected ViewGraphOptions"):
         read_view_graph(database, MapperOptions())
+    rotations = estimate_rotations(graph.num_nodes, graph.edges, graph.relative_rotations)
+    assert estimate_lines(graph, rotations.rotations, {"solver": "pca"}).edges.shape[0] > 0
+    with pytest.raises(TypeError, match="options is a MapperOptions but expected LineOptions"):
+        estimate_lines(graph, rotations.rotations, MapperOptions())
+    models = global_mapping(database, tmp_path / "images", tmp_path / "out",
+                            {"locations": {"method": "ls"}, "refinement": {"ba_refinements": 1}})
+    assert models[0].num_reg_images() == 6
 
 
 def test_global_mapping_checks_its_arguments_before_mapping(database, tmp_path, monkeypatch):

@@ -362,12 +362,26 @@ def _damage(path: Path, sql: str) -> None:
         connection.commit()
 
 
-def _focal_zero_sql(path: Path) -> str:
+def _params_sql(path: Path, change) -> str:
+    """SQL that replaces the first camera's parameters by ``change(params, camera)``."""
     with pycolmap.Database.open(path) as database:
         camera = database.read_all_cameras()[0]
-    params = np.asarray(camera.params, dtype=np.float64).copy()
-    params[camera.focal_length_idxs()] = 0.0
+    params = change(np.asarray(camera.params, dtype=np.float64).copy(), camera)
     return f"UPDATE cameras SET params = x'{params.tobytes().hex()}' WHERE camera_id = {camera.camera_id};"
+
+
+def _focal_zero_sql(path: Path) -> str:
+    def zero(params, camera):
+        params[camera.focal_length_idxs()] = 0.0
+        return params
+    return _params_sql(path, zero)
+
+
+def _distortion_nan_sql(path: Path) -> str:
+    def nan(params, camera):
+        params[camera.extra_params_idxs()] = np.nan
+        return params
+    return _params_sql(path, nan)
 
 
 DAMAGES = {
@@ -378,7 +392,14 @@ DAMAGES = {
                       r"the verified pair of image_ids 1 and 5 refers to image_id 5, which the "
                       r"images table does not hold"),
     "focal length 0": (_focal_zero_sql,
-                       r"camera 1 \(SIMPLE_RADIAL\) has the focal length f = 0"),
+                       r"camera 1 \(SIMPLE_RADIAL\) has the focal length f = 0, which must be "
+                       r"positive"),
+    "distortion NaN": (_distortion_nan_sql,
+                       r"camera 1 \(SIMPLE_RADIAL\) has the parameter k = nan, which is not "
+                       r"finite"),
+    "parameter missing": (lambda path: _params_sql(path, lambda params, camera: params[:3]),
+                          r"camera 1 \(SIMPLE_RADIAL\) has 3 parameters but its model takes 4 "
+                          r"\(f, cx, cy, k\)"),
 }
 
 
