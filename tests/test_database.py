@@ -439,12 +439,25 @@ def test_a_file_that_is_no_sqlite_database_is_named_by_read_view_graph(tmp_path)
 
 
 def test_pair_ids_are_decoded_as_pycolmap_does():
-    from colmap_sdr.colmap.database import _image_pairs
+    from colmap_sdr.colmap.records import image_pairs
 
     pairs = [(1, 2), (3, 5), (7, 2_000_000_000), (1, 2_147_483_646)]
     ids = np.array([pycolmap.image_pair_to_pair_id(a, b) for a, b in pairs], dtype=np.int64)
-    np.testing.assert_array_equal(_image_pairs(ids), [pycolmap.pair_id_to_image_pair(int(p))
+    np.testing.assert_array_equal(image_pairs(ids), [pycolmap.pair_id_to_image_pair(int(p))
                                                       for p in ids])
+
+
+def test_camera_records_the_mapper_cannot_use_are_named():
+    from colmap_sdr.colmap.records import camera_problem
+
+    params = np.array([1000.0, 512.0, 384.0, 0.0]).tobytes()
+    assert camera_problem(1, 2, 1024, 768, params) == ""
+    assert camera_problem(1, 2, 1024.0, 768, params) == ""  # a size SQLite holds as a float
+    assert camera_problem(3, 99, 1024, 768, params) == (
+        "camera 3 has the model id 99, which pycolmap does not know")
+    assert camera_problem(1, 2, 0, 768, params) == "camera 1 (SIMPLE_RADIAL) is 0 x 768 px"
+    assert camera_problem(1, 1, 1024, 768, np.array([900.0, -5, 512, 384]).tobytes()) == (
+        "camera 1 (PINHOLE) has the focal length fy = -5, which must be positive")
 
 
 def test_min_num_images_above_the_databases_images_names_the_option(tmp_path):

@@ -28,6 +28,7 @@ import pycolmap
 from ..core.options import Options, check_bool, check_number, coerce_options
 from ..core.view_graph import ViewGraph
 from ..errors import ReconstructionError
+from .records import record_problem
 from .scratch import copy_database, scratch_directory
 # essential_from_fundamental and pose_from_essential are public here as before the split.
 from .two_view import (
@@ -80,7 +81,6 @@ def read_view_graph(database_path: str | Path,
     database_path : str or Path
         A COLMAP database (from pycolmap, the COLMAP GUI or CLI). It is not modified.
     options : ViewGraphOptions or dict, optional
-        A dict holds ViewGraphOptions fields.
 
     Returns
     -------
@@ -313,7 +313,7 @@ def check_database(database_path: str | Path, *, min_num_images: int | None = No
                     f"{path} is no COLMAP database pycolmap reads: its table {table} lacks the "
                     f"column(s) {', '.join(lacking)}"
                 )
-        problem = _record_problem(connection)
+        problem = record_problem(connection)
         num_images = connection.execute("SELECT COUNT(*) FROM images").fetchone()[0]
     if problem:
         raise ValueError(f"{path} holds a record pycolmap cannot use: {problem}; fix or remove "
@@ -351,76 +351,3 @@ def _read_only(path: Path) -> Iterator[sqlite3.Connection]:
         raise ValueError(f"{path} cannot be read as an SQLite database ({exc})") from exc
     except sqlite3.DatabaseError as exc:
         raise ValueError(f"{path} is not a readable SQLite database ({exc})") from exc
-
-
-# pycolmap's pair_id of the images id1 < id2 is id1 * kMaxNumImages + id2.
-_MAX_NUM_IMAGES = 2**31 - 1
-
-
-def _image_pairs(pair_ids: np.ndarray) -> np.ndarray:
-    """The (k, 2) image ids of pycolmap pair ids, as ``pycolmap.pair_id_to_image_pair``."""
-    pair_ids = np.asarray(pair_ids, dtype=np.int64).reshape(-1)
-    return np.stack([pair_ids // _MAX_NUM_IMAGES, pair_ids % _MAX_NUM_IMAGES], axis=1)
-
-
-
-def _record_problem(connection: sqlite3.Connection) -> str:
-    """The first record of the database pycolmap cannot use, in words, or "" if none."""
-    camera_ids = set()
-    for camera_id, model, width, height, params in connection.execute(
-            "SELECT camera_id, model, width, height, params FROM cameras ORDER BY camera_id"):
-        camera_ids.add(camera_id)
-        problem = _camera_problem(camera_id, model, width, height, params)
-        if problem:
-            return problem
-    image_ids = []
-    for image_id, name, camera_id in connection.execute(
-            "SELECT image_id, name, camera_id FROM images ORDER BY image_id"):
-        if camera_id not in camera_ids:
-            return (f"image {name} (image_id {image_id}) has camera_id {camera_id}, which the "
-                    "cameras table does not hold")
-        image_ids.append(image_id)
-    # Only the verified pairs: the mapper reads no other table by pair (the matches of an image
-    # deleted with its verified pairs were measured harmless).
-    rows = connection.execute("SELECT pair_id FROM two_view_geometries ORDER BY pair_id")
-    pairs = _image_pairs(np.fromiter((row[0] for row in rows), dtype=np.int64))
-    unknown = ~np.isin(pairs, np.asarray(image_ids, dtype=np.int64))
-    if unknown.any():
-        row = int(np.flatnonzero(unknown.any(axis=1))[0])
-        first, second = (int(i) for i in pairs[row])
-        missing = first if unknown[row, 0] else second
-        return (f"the verified pair of image_ids {first} and {second} refers to image_id "
-                f"{missing}, which the images table does not hold "
-                f"({int(unknown.any(axis=1).sum())} such pair(s))")
-    return ""
-
-
-def _camera_problem(camera_id: int, model: int, width: int, height: int,
-                    blob: bytes | None) -> str:
-    """What makes a camera record unusable by pycolmap, in words, or "" if nothing."""
-    models = {int(m.value): m for name, m in pycolmap.CameraModelId.__members__.items()
-              if name != "INVALID"}
-    if model not in models:
-        return f"camera {camera_id} has the model id {model}, which pycolmap does not know"
-    name = models[model].name
-    if not (isinstance(width, int) and isinstance(height, int) and width > 0 and height > 0):
-        return f"camera {camera_id} ({name}) is {width} x {height} px"
-    blob = blob or b""
-    expected = pycolmap.Camera.create_from_model_id(camera_id, models[model], 1.0, width, height)
-    count = len(expected.params)
-    labels = [label.strip() for label in expected.params_info.split(",")]
-    if len(labels) != count:
-        labels = [f"params[{k}]" for k in range(count)]
-    if len(blob) != 8 * count:
-        return (f"camera {camera_id} ({name}) has {len(blob) / 8:g} parameters but its model "
-                f"takes {count} ({', '.join(labels)})")
-    params = np.frombuffer(blob, dtype=np.float64)
-    bad = np.flatnonzero(~np.isfinite(params))
-    if bad.size:
-        return (f"camera {camera_id} ({name}) has the parameter {labels[bad[0]]} = "
-                f"{params[bad[0]]}, which is not finite")
-    for index in expected.focal_length_idxs():
-        if not params[index] > 0:
-            return (f"camera {camera_id} ({name}) has the focal length {labels[index]} = "
-                    f"{params[index]:g}, which must be positive")
-    return ""

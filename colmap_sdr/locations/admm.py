@@ -238,7 +238,6 @@ def solve_sdr_admm(
     ----------
     problem : LocationProblem
     options : AdmmOptions or dict, optional
-        A dict holds AdmmOptions fields.
     callback : callable, optional
         Called after every iteration with the iteration number and a dict of the relative
         primal/dual infeasibilities, gap, primal and dual objective, penalty and rank.

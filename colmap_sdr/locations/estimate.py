@@ -47,12 +47,10 @@ def estimate_locations(
     edges : array_like, shape (m, 2)
         Node index pairs of a connected graph (orientation irrelevant).
     directions : array_like, shape (m, d)
-        Vectors along ``t_i - t_j`` for every edge (integers or floats); normalised here, sign
-        ignored.
+        Vectors along ``t_i - t_j`` for every edge; normalised here, sign ignored.
     num_nodes : int, optional
         Number of nodes; defaults to ``edges.max() + 1``.
     options : LocationOptions or dict, optional
-        A dict holds LocationOptions fields (nested tables as dicts).
 
     Returns
     -------
@@ -61,11 +59,8 @@ def estimate_locations(
 
     Raises
     ------
-    TypeError
-        ``options`` of another class.
-    ValueError
-        An argument :func:`~colmap_sdr.locations.problem.location_arguments` or
-        :class:`~colmap_sdr.locations.problem.LocationProblem` refuses (named), or a bad option.
+    TypeError, ValueError
+        An argument or option refused, named (:func:`.problem.location_arguments`).
 
     Examples
     --------

@@ -255,7 +255,6 @@ def solve_sdr_lowrank(problem: LocationProblem, options: LowRankOptions | Mappin
     ----------
     problem : LocationProblem
     options : LowRankOptions or dict, optional
-        A dict holds LowRankOptions fields.
 
     Returns
     -------

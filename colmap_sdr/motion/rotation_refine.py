@@ -271,7 +271,6 @@ def refine_rotations(
     relative_rotations : ndarray, shape (m, 3, 3)
         COLMAP's ``cam2_from_cam1`` rotation ``R_j R_i^T`` of each edge.
     options : RotationRefineOptions or dict, optional
-        A dict holds RotationRefineOptions fields.
     reference : ndarray of bool, shape (m,), optional
         Edges believed clean (the EVM's inliers), whose starting residuals set the loss scale
         when ``options.loss_scale_deg`` is None; default all edges.

@@ -164,7 +164,6 @@ def estimate_rotations(
     relative_rotations : array_like, shape (m, 3, 3)
         COLMAP's ``cam2_from_cam1`` rotation of each edge, ``R_j R_i^T``.
     options : RotationOptions or dict, optional
-        A dict holds RotationOptions fields.
 
     Returns
     -------

@@ -128,13 +128,11 @@ def estimate_locations_distributed(
     edges : array_like, shape (m, 2)
         Node pairs of a connected (ideally parallel rigid) graph.
     directions : array_like, shape (m, d)
-        Vectors along ``t_i - t_j`` per edge (integers or floats); normalised here. The patch
-        SDRs ignore their sign; the patches' signs use it when the lines are signed
-        (``options.patch_signs``).
+        Vectors along ``t_i - t_j`` per edge; normalised here. The patch SDRs ignore their
+        sign; the patches' signs use it when the lines are signed (``options.patch_signs``).
     num_nodes : int, optional
         Defaults to ``edges.max() + 1``.
     options : DistributedOptions or dict, optional
-        A dict holds DistributedOptions fields (``local`` as a nested dict).
     client : dask.distributed.Client, optional
         Runs the patch SDRs when ``options.executor`` is "dask"; takes precedence over
         ``options.scheduler_address``.
@@ -151,14 +149,6 @@ def estimate_locations_distributed(
         main component did not solve. With ``options.separate_components``, each component of
         a patch graph that stays disconnected is stitched on its own: its nodes are one entry
         of ``components``, their rows in a frame of their own (the status is then PARTIAL).
-
-    Raises
-    ------
-    TypeError
-        ``options`` of another class.
-    ValueError
-        An argument :func:`~colmap_sdr.locations.problem.location_arguments` or
-        :class:`~colmap_sdr.locations.problem.LocationProblem` refuses (named), or a bad option.
 
     Examples
     --------

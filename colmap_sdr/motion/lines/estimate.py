@@ -223,7 +223,6 @@ def estimate_lines(
         COLMAP ``cam_from_world`` rotation estimates of every node (e.g. from the robust rotation
         stage); rows of nodes without a selected edge are not read and may be NaN.
     options : LineOptions or dict, optional
-        A dict holds LineOptions fields.
         Solver and degeneracy thresholds.
     edge_indices : ndarray of int, optional
         Rows of ``view_graph.edges`` to estimate, e.g. the inlier edges of the rotation stage
