@@ -18,14 +18,16 @@ This package takes numpy arrays only and never imports pycolmap.
 from __future__ import annotations
 
 import logging
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from ...core.options import coerce_options
 from ...core.status import Status
 from ...core.timing import StageTimer
-from ..problem import LocationProblem, LocationResult
+from ..problem import LocationProblem, LocationResult, location_arguments
 from .executors import PatchSolver, check_executor, solve_patches
 from .options import DistributedOptions
 from .partition import partition_graph
@@ -114,7 +116,7 @@ def estimate_locations_distributed(
     edges: np.ndarray,
     directions: np.ndarray,
     num_nodes: int | None = None,
-    options: DistributedOptions | None = None,
+    options: DistributedOptions | Mapping[str, Any] | None = None,
     *,
     client: Any | None = None,
     patch_solver: PatchSolver | None = None,
@@ -130,7 +132,7 @@ def estimate_locations_distributed(
         sign; the patches' signs use it when the lines are signed (``options.patch_signs``).
     num_nodes : int, optional
         Defaults to ``edges.max() + 1``.
-    options : DistributedOptions, optional
+    options : DistributedOptions or dict, optional
     client : dask.distributed.Client, optional
         Runs the patch SDRs when ``options.executor`` is "dask"; takes precedence over
         ``options.scheduler_address``.
@@ -161,10 +163,9 @@ def estimate_locations_distributed(
     >>> bool(nrmse(result.locations, t) < 1e-4)
     True
     """
-    options = options or DistributedOptions()
+    options = coerce_options(options, DistributedOptions)
+    edges, directions, num_nodes = location_arguments(edges, directions, num_nodes)
     check_executor(options, client)  # before the partition: a missing scheduler fails at once
-    if num_nodes is None:
-        num_nodes = int(np.max(np.asarray(edges))) + 1 if np.size(edges) else 0
     problem = LocationProblem(edges=edges, directions=directions, num_nodes=num_nodes)
     edges, directions, n = problem.edges, problem.directions, problem.num_nodes
     rng = np.random.default_rng(options.random_seed)
