@@ -6,6 +6,7 @@ A thin layer that builds options and calls the library; it alone configures logg
 from __future__ import annotations
 
 import argparse
+import errno
 import logging
 import os
 import signal
@@ -292,6 +293,11 @@ def _crash_log(exc: BaseException) -> Path:
 
 def _os_error_text(exc: OSError) -> str:
     """One sentence for a file-system error: what could not be done to which path."""
+    if exc.errno == errno.ENOSPC:
+        # A copy names its source first and its destination, where the space ran out, second.
+        where = exc.filename2 or exc.filename
+        return (f"no space left on {where or 'the disk'}; free some space and run the same "
+                "command again")
     what = exc.strerror or type(exc).__name__
     return f"{exc.filename}: {what.lower()}" if exc.filename else str(exc)
 

@@ -4,8 +4,13 @@ are ready. Every case runs the command line in a subprocess, as a user would."""
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import json
+import os
+import re
 import shutil
+import sqlite3
 import subprocess
 import sys
 from pathlib import Path
@@ -17,9 +22,9 @@ from helpers import digest, synthesize_database
 from colmap_sdr.colmap.output import MANIFEST_NAME
 
 
-def colmap_sdr(*args: str | Path) -> subprocess.CompletedProcess:
+def colmap_sdr(*args: str | Path, log_level: str = "WARNING") -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "colmap_sdr.cli", "--log_level", "WARNING", *map(str, args)],
+        [sys.executable, "-m", "colmap_sdr.cli", "--log_level", log_level, *map(str, args)],
         capture_output=True, text=True, timeout=300,
     )
 
@@ -67,7 +72,6 @@ def test_mapper_overwrite_keeps_the_users_digit_folders(mapper_project, tmp_path
     (output / "2024").mkdir(parents=True)
     (output / "2024" / "photos.txt").write_text("holiday")
     (output / "3").mkdir()
-    (output / "3" / "cameras.bin").write_bytes(b"a model of the user's own")
     (output / "3" / "notes.txt").write_text("keep me")
     users = state(output)
     assert mapper(database, output, "--overwrite").returncode == 0
@@ -156,3 +160,207 @@ def test_copies_left_by_a_killed_run_are_swept_from_the_output_folder(mapper_pro
     assert mapper(database, output).returncode == 0  # the leftovers alone do not fill the folder
     assert not (output / ".colmap-sdr-tmp").exists()
     assert (output / "0" / "images.bin").is_file()
+
+
+# --- only what the run owns is replaced ----------------------------------------------------------
+
+
+def another_model(folder: Path, source: Path) -> None:
+    """A COLMAP model of the user's own in ``folder`` (model files and a project.ini)."""
+    shutil.copytree(source, folder)
+    (folder / "project.ini").write_text("[General]\ndatabase_path=elsewhere.db\n")
+
+
+def test_mapper_overwrite_refuses_a_users_model_where_it_writes_models(mapper_run, tmp_path):
+    database, earlier, _ = mapper_run
+    output = tmp_path / "out"
+    output.mkdir()
+    another_model(output / "0", earlier / "0")
+    before = state(output)
+    run = mapper(database, output, "--overwrite")
+    one_sentence(run, str(output / "0" / "cameras.bin"), "not from an earlier colmap-sdr run")
+    assert state(output) == before
+
+
+def test_reconstruct_overwrite_refuses_a_users_model_in_sparse(images, earlier_run):
+    output = earlier_run
+    # Another model where a second model of the run would go.
+    another_model(output / "sparse" / "1", output / "sparse" / "0")
+    before = state(output)
+    run = colmap_sdr("reconstruct", images, "--output_path", output, "--overwrite")
+    one_sentence(run, str(output / "sparse" / "1" / "cameras.bin"),
+                 "not from an earlier colmap-sdr run")
+    assert state(output) == before
+
+
+@pytest.mark.parametrize("name", ["report.txt", "report.json", "cameras.png", "pycolmap.log"])
+def test_overwrite_refuses_a_users_file_named_like_a_report(mapper_project, tmp_path, name):
+    output = tmp_path / "out"
+    output.mkdir()
+    (output / name).write_text("the user's own")
+    run = mapper(mapper_project, output, "--overwrite")
+    one_sentence(run, str(output / name), "not from an earlier colmap-sdr run")
+    assert (output / name).read_text() == "the user's own"
+    assert sorted(p.name for p in output.iterdir()) == [name]
+
+
+@pytest.mark.parametrize("schema", ["current", "old"])
+def test_a_refused_run_leaves_a_users_database_as_it_was(images, cli_run, tmp_path, schema):
+    # The user's own database in OUT, without the record of how it was built: refused, and
+    # neither migrated (tables added, user_version changed) nor its header rewritten.
+    output = tmp_path / "out"
+    output.mkdir()
+    database = output / "database.db"
+    shutil.copyfile(cli_run / "database.db", database)
+    if schema == "old":
+        with contextlib.closing(sqlite3.connect(database)) as connection:
+            for table in ("rigs", "rig_sensors", "frames", "frame_data", "pose_priors"):
+                connection.execute(f"DROP TABLE {table}")
+            connection.execute("PRAGMA user_version = 0")
+            connection.commit()
+    before = digest(database)
+    run = colmap_sdr("reconstruct", images, "--output_path", output, "--overwrite")
+    one_sentence(run, "no record of the settings that built it")
+    assert digest(database) == before
+    assert not [p.name for p in output.iterdir() if p.name.startswith("database.db-")]
+
+
+@pytest.mark.parametrize("where", ["the image folder", "inside it"])
+def test_an_output_folder_in_the_image_folder_is_refused(images, tmp_path, where):
+    folder = tmp_path / "images"
+    shutil.copytree(images, folder)
+    output = folder if where == "the image folder" else folder / "out"
+    before = state(folder)
+    run = colmap_sdr("reconstruct", folder, "--output_path", output, "--overwrite")
+    one_sentence(run, str(folder), "choose an output folder outside it")
+    assert state(folder) == before and not (folder / "out").exists()
+
+
+@contextlib.contextmanager
+def read_only(folder: Path):
+    """``folder`` on a read-only bind mount of itself (needs the rights to mount)."""
+    if subprocess.run(["mount", "--bind", folder, folder], capture_output=True).returncode:
+        pytest.skip("cannot bind-mount here (not root?)")
+    try:
+        remount = subprocess.run(["mount", "-o", "remount,bind,ro", folder], capture_output=True)
+        if remount.returncode:
+            pytest.skip("cannot remount read-only here")
+        yield folder
+    finally:
+        subprocess.run(["umount", folder], capture_output=True)
+
+
+def results(folder: Path) -> dict[str, str]:
+    """The models and report of a run in ``folder`` with their hashes."""
+    return {k: v for k, v in state(folder).items()
+            if k.startswith(("sparse", "report", "cameras.png", "0/"))}
+
+
+def test_an_overwrite_that_fails_to_replace_a_model_keeps_every_earlier_result(images, earlier_run):
+    output = earlier_run
+    before = results(output)
+    assert {"report.json", "report.txt", "cameras.png", "sparse/0/images.bin"} <= before.keys()
+    with read_only(output / "sparse" / "0"):
+        # (ERROR: the focal calibration's warning would come before the sentence.)
+        run = colmap_sdr("reconstruct", images, "--output_path", output, "--overwrite",
+                         log_level="ERROR")
+    one_sentence(run, str(output / "sparse" / "0"), "read-only file system")
+    assert results(output) == before
+
+
+def test_an_overwrite_that_fails_writing_its_report_keeps_every_earlier_result(
+        mapper_run, tmp_path, monkeypatch, capsys):
+    # The plot cannot be written (a full disk, as Python reports it: no file name): the new
+    # models and report were already written, the earlier ones must still be there.
+    from colmap_sdr import cli
+    from colmap_sdr.pipeline import report
+
+    database, earlier, _ = mapper_run
+    output = tmp_path / "out"
+    shutil.copytree(earlier, output)
+    before = results(output)
+
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(report, "plot_top_view", full)
+    code = cli.main(["--log_level", "WARNING", "mapper", "--database_path", str(database),
+                     "--image_path", str(database.parent.parent / "images"),
+                     "--output_path", str(output), "--overwrite"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1, err
+    assert f"no space left on {output}" in err, err
+    assert results(output) == before
+
+
+# --- a full disk ---------------------------------------------------------------------------------
+
+
+def no_space_below(monkeypatch, folder: Path) -> None:
+    """Make ``os.statvfs`` report no free block on the file system of ``folder``."""
+    real = os.statvfs
+    inside = os.path.realpath(folder)
+
+    def statvfs(path):
+        result = real(path)
+        if os.path.realpath(path).startswith(inside):
+            values = list(result)
+            values[3:6] = [0, 0, result.f_favail]  # f_bfree, f_bavail
+            return os.statvfs_result(values)
+        return result
+
+    monkeypatch.setattr(os, "statvfs", statvfs)
+
+
+def test_a_child_that_dies_on_a_full_disk_says_so(tmp_path, monkeypatch):
+    from colmap_sdr.colmap.child import run_in_child
+    from colmap_sdr.errors import ReconstructionError
+
+    no_space_below(monkeypatch, tmp_path)
+    with pytest.raises(ReconstructionError, match=f"no space left on {re.escape(str(tmp_path))}"):
+        run_in_child(os.abort, what="aborting", log_base=tmp_path / ".pycolmap.log.")
+
+
+def test_models_written_on_a_full_disk_are_not_taken_for_results(mapper_run, tmp_path,
+                                                                  monkeypatch, capsys):
+    # pycolmap's model writer does not report a failed write: a model cut short on a full disk
+    # would pass for a result.
+    from colmap_sdr import cli
+
+    database, earlier, _ = mapper_run
+    output = tmp_path / "out"
+    shutil.copytree(earlier, output)
+    before = results(output)
+    no_space_below(monkeypatch, output)
+    code = cli.main(["--log_level", "WARNING", "mapper", "--database_path", str(database),
+                     "--image_path", str(database.parent.parent / "images"),
+                     "--output_path", str(output), "--overwrite"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1, err
+    assert f"no space left on {output}" in err, err
+    assert results(output) == before
+
+
+def test_a_full_disk_during_extraction_is_one_sentence(images, tmp_path):
+    small = tmp_path / "small"
+    small.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=600k", "tmpfs", small],
+                      capture_output=True).returncode:
+        pytest.skip("cannot mount a small file system here (not root?)")
+    try:
+        run = colmap_sdr("reconstruct", images, "--output_path", small / "out")
+    finally:
+        subprocess.run(["umount", small], capture_output=True)
+    one_sentence(run, f"no space left on {small / 'out'}")
+
+
+@pytest.mark.parametrize("command", ["mapper", "reconstruct"])
+def test_a_dangling_symlink_as_the_output_path_is_named(mapper_project, images, tmp_path, command):
+    link = tmp_path / "out"
+    link.symlink_to(tmp_path / "nowhere")
+    if command == "mapper":
+        run = mapper(mapper_project, link)
+    else:
+        run = colmap_sdr("reconstruct", images, "--output_path", link)
+    one_sentence(run, f"{link} is a dangling symbolic link to {tmp_path / 'nowhere'}")
+    assert link.is_symlink() and not (tmp_path / "nowhere").exists()

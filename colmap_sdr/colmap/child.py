@@ -43,6 +43,7 @@ from typing import Any
 import pycolmap
 
 from ..errors import ReconstructionError
+from .output import full_disk
 from .scratch import current_scratch_folder, scratch_directory, scratch_folder_at
 
 logger = logging.getLogger(__name__)
@@ -256,7 +257,8 @@ class Child:
         Raises
         ------
         ReconstructionError
-            The child died without a result (a crash in C++, killed by the system).
+            The child died without a result (a crash in C++, killed by the system); on a full
+            disk the sentence says "no space left on <path>".
         KeyboardInterrupt
             Passed on once the child is stopped, as is any exception raised while waiting (the
             CLI's SIGTERM exception).
@@ -279,6 +281,15 @@ class Child:
         if not done or not result.is_file():
             returncode = self._process.wait()
             self.stop(kill=True)
+            # On a full disk the log cannot say why (glog's last line is cut short): the disks
+            # the child wrote to are looked at before anything frees space on them.
+            log_folder = Path(self._log_base).parent if self._log_base else None
+            full = full_disk([log_folder, current_scratch_folder(), self._folder])
+            if full is not None:
+                raise ReconstructionError(
+                    f"no space left on {full}: pycolmap stopped during {what} "
+                    f"({_cause(returncode)}); free some space and run the same command again"
+                )
             where = "its log above" if self._log_base is None \
                 else "pycolmap.log in the output folder"
             raise ReconstructionError(

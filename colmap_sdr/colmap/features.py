@@ -26,7 +26,7 @@ from .feature_options import ExtractionOptions, MatchingOptions
 from .numbering import number_in_name_order
 from .images import IMAGE_SUFFIXES, ImageListing, check_image_count, image_size_px, list_images
 from .output import active_log_base
-from .provenance import apply_changes, plan_changes, write_record
+from .provenance import apply_changes, plan_changes, read_only_connection, write_record
 from .vocab_tree import check_vocab_tree
 
 logger = logging.getLogger(__name__)
@@ -265,17 +265,16 @@ def database_image_names(database_path: Path, *, extracted_only: bool = True) ->
     """Image name -> camera id of the images in an existing database (empty when none).
 
     ``extracted_only``: only images with keypoints and descriptors (one without was interrupted
-    mid-extraction and is extracted again).
+    mid-extraction and is extracted again). The database is read without being changed: it is
+    read before its record is checked (:func:`.provenance.read_only_connection`).
     """
     if not database_path.exists():
         return {}
-    with pycolmap.Database.open(database_path) as database:
-        return {
-            image.name: image.camera_id
-            for image in database.read_all_images()
-            if not extracted_only or (database.exists_keypoints(image.image_id)
-                                      and database.exists_descriptors(image.image_id))
-        }
+    extracted = (" WHERE EXISTS (SELECT 1 FROM keypoints k WHERE k.image_id = i.image_id)"
+                 " AND EXISTS (SELECT 1 FROM descriptors d WHERE d.image_id = i.image_id)")
+    with read_only_connection(database_path) as connection:
+        return dict(connection.execute(
+            "SELECT i.name, i.camera_id FROM images i" + (extracted if extracted_only else "")))
 
 
 def _extract(image_path, database_path: Path, names: list[str], options: ExtractionOptions,

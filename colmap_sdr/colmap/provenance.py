@@ -25,7 +25,9 @@ import contextlib
 import hashlib
 import json
 import logging
+import os
 import sqlite3
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -48,6 +50,37 @@ EXTRACTION_FIELDS = ("model_name", "single_camera", "camera_params", "max_image_
                      "max_num_features")
 MATCHING_FIELDS = ("matcher", "vocab_tree_path", "sequential_overlap", "vocabtree_num_images",
                    "guided_matching", "min_num_inliers", "max_error_px")
+
+
+@contextlib.contextmanager
+def read_only_connection(database_path: Path) -> Iterator[sqlite3.Connection]:
+    """An SQLite connection that cannot change ``database_path`` in any way.
+
+    Until its record is checked, a database in the output folder may be the user's:
+    ``pycolmap.Database.open`` would add the tables of a newer schema, change its
+    ``user_version`` and rewrite its header. A write-ahead-log database without its -wal/-shm
+    files is open nowhere, and even a read-only connection would create them: it is read as
+    immutable. Otherwise a read-only connection creates nothing and sees what a writer
+    committed.
+
+    Raises
+    ------
+    ValueError
+        A query failed: not an SQLite file, or not a COLMAP database.
+    """
+    path = Path(database_path)
+    with path.open("rb") as file:
+        header = file.read(100)
+    wal_mode = len(header) == 100 and header[18] == 2
+    sidecars = any(os.path.lexists(path.with_name(path.name + s)) for s in ("-wal", "-shm"))
+    mode = "immutable=1" if wal_mode and not sidecars else "mode=ro"
+    connection = sqlite3.connect(f"{path.resolve().as_uri()}?{mode}", uri=True)
+    try:
+        yield connection
+    except sqlite3.DatabaseError as exc:
+        raise ValueError(f"{path} cannot be read as a COLMAP database ({exc})") from exc
+    finally:
+        connection.close()
 
 
 def record_path(database_path: Path) -> Path:
@@ -132,7 +165,7 @@ def plan_changes(
     }
     if not database_path.exists():
         return Changes(), record
-    with contextlib.closing(sqlite3.connect(database_path)) as connection:
+    with read_only_connection(database_path) as connection:
         held = [n for n, in connection.execute("SELECT name FROM images")]
     if not held:
         return Changes(), record
@@ -223,4 +256,5 @@ def _delete_images(connection: sqlite3.Connection, names: tuple[str, ...]) -> No
     connection.execute("DROP TABLE gone")
 
 
-__all__ = ["Changes", "apply_changes", "plan_changes", "record_path", "write_record"]
+__all__ = ["Changes", "apply_changes", "plan_changes", "read_only_connection", "record_path",
+           "write_record"]

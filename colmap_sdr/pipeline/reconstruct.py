@@ -36,12 +36,11 @@ from ..colmap.output import (
     LOG_NAME,
     check_output,
     export_models,
-    model_files,
+    full_disk_named,
     output_lock,
     prepare_output,
     pycolmap_log_to,
-    replace_previous_outputs,
-    write_manifest,
+    staged_results,
 )
 from ..colmap.provenance import record_path
 from ..core.options import check_path, coerce_options
@@ -85,29 +84,30 @@ def _map_and_report(
     """
     result = run_checked_mapper(database_path, image_path, options)
     export_start = time.perf_counter()
-    # Only now, with the new results in hand, do the old ones go: a failed run keeps them.
-    replace_previous_outputs(folder, model_folders=model_folders)
     models_path = folder / model_folders if model_folders else folder
-    export_models(result.reconstructions, models_path)
-    timings = {**(timings_s or {}), "mapper": result.report.timings_s["total"],
-               "export": time.perf_counter() - export_start}
-    database = None
-    if summary is not None:
-        database = {k: v for k, v in dataclasses.asdict(summary).items()
-                    if k not in ("path", "extraction_s", "matching_s")}
-    report = build_report(
-        result,
-        inputs={"image_path": image_path, "output_path": folder, "database_path": database_path,
-                "options": dataclasses.asdict(recorded_options)},
-        database=database,
-        skipped_files=list(listing.skipped) if listing else None,
-        timings_s={**timings, "total": time.perf_counter() - start},
-    )
-    written = write_report(folder, report, result.reconstructions)
-    write_manifest(
-        folder,
-        [*model_files(models_path, result.reconstructions), *written.values(), folder / LOG_NAME],
-    )
+    # Every new file is written aside first; the earlier results are replaced only once all
+    # are, so a run that fails keeps them.
+    with staged_results(folder, model_folders=model_folders) as staged:
+        export_models(result.reconstructions, staged.models_path)
+        timings = {**(timings_s or {}), "mapper": result.report.timings_s["total"],
+                   "export": time.perf_counter() - export_start}
+        database = None
+        if summary is not None:
+            database = {k: v for k, v in dataclasses.asdict(summary).items()
+                        if k not in ("path", "extraction_s", "matching_s")}
+        report = build_report(
+            result,
+            inputs={"image_path": image_path, "output_path": folder,
+                    "database_path": database_path,
+                    "options": dataclasses.asdict(recorded_options)},
+            database=database,
+            skipped_files=list(listing.skipped) if listing else None,
+            timings_s={**timings, "total": time.perf_counter() - start},
+        )
+        written = write_report(staged.staging, report, result.reconstructions)
+        staged.commit(also_owned=[folder / LOG_NAME])
+        written = {kind: staged.final_path(path) for kind, path in written.items()}
+    logger.info("report written to %s", written["json"])
     logger.info("%d model(s) written to %s ... done in %.1f s",
                 len(result.reconstructions), models_path, time.perf_counter() - start)
     return RunOutput(reconstructions=result.reconstructions, report=report, files=written)
@@ -132,7 +132,8 @@ def reconstruct(
     options : ReconstructOptions or dict, optional
         A dict is read by :meth:`ReconstructOptions.from_dict`.
     overwrite : bool
-        Replace the results of an earlier run in ``output_path``, reusing its database.
+        Replace the results of an earlier run in ``output_path`` (only the files its manifest
+        lists, once the new ones are all written), reusing its database.
 
     Returns
     -------
@@ -144,7 +145,11 @@ def reconstruct(
     FileNotFoundError
         No image folder.
     ValueError
-        A non-empty output folder without ``overwrite``.
+        A non-empty output folder without ``overwrite``, a file no earlier run wrote where the
+        results go, or an output folder that is or lies inside the image folder.
+    OSError
+        A file could not be written; ``errno.ENOSPC`` (its path the file or folder) on a full
+        disk.
     ReconstructionError
         Too few usable images, no verified pair, or no rigid component of enough cameras.
 
@@ -174,7 +179,8 @@ def run_reconstruct(
     if not image_path.is_dir():
         raise FileNotFoundError(f"no image folder at {image_path}")
     # Every check that needs no pycolmap work comes before anything is written.
-    database_path = check_output(output_path, overwrite=overwrite) / DATABASE_NAME
+    database_path = check_output(output_path, overwrite=overwrite,
+                                 image_path=image_path) / DATABASE_NAME
     listing = list_images(image_path, known=frozenset(database_image_names(database_path)))
     check_image_count(len(listing.names), image_path, options.mapper.min_num_images)
     # A failed run leaves its database (with its record and SQLite's side files) and the log;
@@ -182,7 +188,8 @@ def run_reconstruct(
     run_files = (DATABASE_NAME, record_path(database_path).name, LOG_NAME,
                  *(DATABASE_NAME + side for side in ("-journal", "-wal", "-shm")))
     folder = prepare_output(output_path, overwrite=overwrite, inputs={"image folder": image_path})
-    with output_lock(folder, run_files), scratch_folder_in(folder), pycolmap_log_to(folder / LOG_NAME):
+    with full_disk_named(folder), output_lock(folder, run_files), scratch_folder_in(folder), \
+            pycolmap_log_to(folder / LOG_NAME):
         summary = build_database(
             image_path, database_path, options.extraction, options.matching,
             min_num_images=options.mapper.min_num_images, image_names=listing.names,
@@ -215,7 +222,10 @@ def map_database(
     FileNotFoundError
         No database or image folder.
     ValueError
-        Not a COLMAP database pycolmap reads, or a non-empty output folder without ``overwrite``.
+        Not a COLMAP database pycolmap reads, a non-empty output folder without ``overwrite``,
+        or a file no earlier run wrote where the results go.
+    OSError
+        As :func:`reconstruct`.
     ReconstructionError
         The database is locked, or the mapper cannot go on.
     """
@@ -246,7 +256,8 @@ def run_map_database(
         output_path, overwrite=overwrite, model_folders="",
         inputs={"database": database_path, "image folder": image_path},
     )
-    with output_lock(folder), scratch_folder_in(folder), pycolmap_log_to(folder / LOG_NAME):
+    with full_disk_named(folder), output_lock(folder), scratch_folder_in(folder), \
+            pycolmap_log_to(folder / LOG_NAME):
         return _map_and_report(
             database_path, image_path, folder, "", options, recorded_options=options,
             start=start,

@@ -207,5 +207,4 @@ def write_report(
                 folder / "cameras.png", poses.centres,
                 title=f"model {min(reconstructions)}: {len(poses)} cameras, top view",
             )
-    logger.info("report written to %s", written["json"])
     return written
