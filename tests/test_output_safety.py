@@ -1,6 +1,8 @@
 """--overwrite never loses a user's data (issue 11, "Data loss"): colmap-sdr removes only the
 files its own earlier run wrote (its manifest), never an input, and only once the new results
-are ready. Every case runs the command line in a subprocess, as a user would."""
+are ready; a file of the user's where results go is refused, a database in the output folder is
+not touched before its record is checked, a full disk is named. Most cases run the command line
+in a subprocess, as a user would; those that simulate a failure run it in this process."""
 
 from __future__ import annotations
 
@@ -364,3 +366,116 @@ def test_a_dangling_symlink_as_the_output_path_is_named(mapper_project, images, 
         run = colmap_sdr("reconstruct", images, "--output_path", link)
     one_sentence(run, f"{link} is a dangling symbolic link to {tmp_path / 'nowhere'}")
     assert link.is_symlink() and not (tmp_path / "nowhere").exists()
+
+
+# --- moving the results in: all or none ----------------------------------------------------------
+
+
+def earlier_results(folder: Path) -> dict[str, str]:
+    """A folder as an earlier run left it: a report, model 0 and model 1, and its manifest."""
+    from colmap_sdr.colmap.output import write_manifest
+
+    files = {"report.json": "{}", "report.txt": "old", "0/cameras.bin": "old 0",
+             "0/images.bin": "old 0", "1/cameras.bin": "old 1"}
+    for name, text in files.items():
+        (folder / name).parent.mkdir(parents=True, exist_ok=True)
+        (folder / name).write_text(text)
+    (folder / "1" / "mine.txt").write_text("the user's")
+    write_manifest(folder, [folder / name for name in files])
+    return state(folder)
+
+
+def stage_new_results(staged) -> None:
+    for name in ("report.json", "report.txt", "0/cameras.bin", "0/images.bin", "2/cameras.bin"):
+        path = staged.staging / name
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(f"new {name}")
+
+
+def test_a_move_that_fails_puts_every_earlier_result_back(tmp_path, monkeypatch):
+    from colmap_sdr.colmap import output
+
+    folder = tmp_path / "out"
+    folder.mkdir()
+    before = earlier_results(folder)
+    real = output._move
+    calls = []
+
+    def fails_the_third(source, target):
+        calls.append(target)
+        if len(calls) == 3:
+            raise PermissionError(errno.EACCES, "Permission denied", str(target))
+        real(source, target)
+
+    monkeypatch.setattr(output, "_move", fails_the_third)
+    with output.staged_results(folder, model_folders="") as staged:
+        stage_new_results(staged)
+        with pytest.raises(PermissionError):
+            staged.commit()
+    assert len(calls) == 3 and state(folder) == before
+    assert sorted(p.name for p in folder.iterdir()) == sorted(
+        [MANIFEST_NAME, "0", "1", "report.json", "report.txt"])
+
+
+def test_results_moved_across_file_systems_arrive_whole(tmp_path, monkeypatch):
+    from colmap_sdr.colmap import output
+
+    folder = tmp_path / "out"
+    folder.mkdir()
+    earlier_results(folder)
+    real = os.replace
+
+    def across(source, target):
+        if str(source).startswith(str(staging)):
+            raise OSError(errno.EXDEV, "Invalid cross-device link", str(source), None, str(target))
+        real(source, target)
+
+    monkeypatch.setattr(os, "replace", across)
+    with output.staged_results(folder, model_folders="") as staged:
+        staging = staged.staging
+        stage_new_results(staged)
+        staged.commit()
+    after = {k: (folder / k).read_text() for k in state(folder) if k != MANIFEST_NAME}
+    assert after == {"report.json": "new report.json", "report.txt": "new report.txt",
+                     "0/cameras.bin": "new 0/cameras.bin", "0/images.bin": "new 0/images.bin",
+                     "2/cameras.bin": "new 2/cameras.bin", "1/mine.txt": "the user's"}
+    assert json.loads((folder / MANIFEST_NAME).read_text())["files"] == [
+        "0/cameras.bin", "0/images.bin", "2/cameras.bin", "report.json", "report.txt"]
+
+
+def test_a_run_killed_while_moving_its_results_in_leaves_nothing_unowned(tmp_path):
+    # SIGKILL half-way through the moves: the next commit takes every file either side of them
+    # as its own (the manifest lists both), and leaves no hidden file behind.
+    from colmap_sdr.colmap import output
+
+    folder = tmp_path / "out"
+    folder.mkdir()
+    earlier_results(folder)
+    script = f"""
+import os
+from pathlib import Path
+from colmap_sdr.colmap import output
+real, calls = output._move, []
+def killed(source, target):
+    calls.append(target)
+    if len(calls) == 3:
+        os.kill(os.getpid(), 9)
+    real(source, target)
+output._move = killed
+with output.staged_results(Path({str(folder)!r}), model_folders="") as staged:
+    for name in ("report.json", "report.txt", "0/cameras.bin", "0/images.bin", "2/cameras.bin"):
+        path = staged.staging / name
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text("half")
+    staged.commit()
+"""
+    killed = subprocess.run([sys.executable, "-c", script], capture_output=True, timeout=120)
+    assert killed.returncode == -9, killed.stderr
+    assert output.files_in_the_way(folder, model_folders="") == []
+    with output.staged_results(folder, model_folders="") as staged:
+        stage_new_results(staged)
+        staged.commit()
+    after = {k: (folder / k).read_text() for k in state(folder) if k != MANIFEST_NAME}
+    assert after == {"report.json": "new report.json", "report.txt": "new report.txt",
+                     "0/cameras.bin": "new 0/cameras.bin", "0/images.bin": "new 0/images.bin",
+                     "2/cameras.bin": "new 2/cameras.bin", "1/mine.txt": "the user's"}
