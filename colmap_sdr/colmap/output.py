@@ -362,11 +362,13 @@ def _refuse_files_in_the_way(folder: Path, model_folders: str) -> None:
     """Raise ValueError naming the first of :func:`files_in_the_way`, if any."""
     blocking = files_in_the_way(folder, model_folders=model_folders)
     if blocking:
-        others = f" (and {len(blocking) - 1} more files there)" if len(blocking) > 1 else ""
+        what, be, lie, it = (
+            (f"{blocking[0]} and {len(blocking) - 1} more files", "are", "lie", "them")
+            if len(blocking) > 1 else (str(blocking[0]), "is", "lies", "it"))
         raise ValueError(
-            f"{blocking[0]}{others} is where colmap-sdr writes its results but is not from an "
-            "earlier colmap-sdr run, so --overwrite does not replace it; move it away or choose "
-            "another output folder"
+            f"{what} {be} not from an earlier colmap-sdr run but {lie} where this run writes its "
+            f"results, and --overwrite replaces only an earlier run's files; move {it} away or "
+            "choose another output folder"
         )
 
 
