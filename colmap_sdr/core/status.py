@@ -18,3 +18,6 @@ class Status(enum.Enum):
     MAX_ITERATIONS = "max_iterations"
     PARTIAL = "partial"  # a result for only part of the input; the result lists what is missing
     NUMERICAL_ERROR = "numerical_error"  # the solver broke down; the result is not reliable
+    # The input does not fix a unique answer (locations from the lines of a graph that is not
+    # parallel rigid): the result is one of many optima, and says why.
+    UNDETERMINED = "undetermined"

@@ -10,12 +10,14 @@ seed's [3, 9], kept as a baseline.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 
 import numpy as np
 
 from ..core.status import Status
+from ..motion.rigidity import is_parallel_rigid
 from .admm import solve_sdr_admm
 from .clarabel import solve_sdr_clarabel
 from .lowrank import solve_sdr_lowrank
@@ -46,7 +48,11 @@ def estimate_locations(
     Returns
     -------
     LocationResult
-        ``locations`` is centred and defined up to a global scale and sign.
+        ``locations`` is centred and defined up to a global scale and sign. The graph is tested
+        for parallel rigidity first (``parallel_rigid``): on a graph that is not, the lines fix
+        each rigid piece only up to its own translation and scale, so the optimum (certified
+        or not) is one of many and a solve that met its criteria ends ``UNDETERMINED``, with
+        ``message`` saying why.
 
     Examples
     --------
@@ -63,8 +69,9 @@ def estimate_locations(
         num_nodes = int(np.max(np.asarray(edges))) + 1 if np.size(edges) else 0
     problem = LocationProblem(edges=edges, directions=directions, num_nodes=num_nodes)
     start = time.perf_counter()
+    rigid = is_parallel_rigid(problem.num_nodes, problem.edges, problem.dim)
     if options.method == "ls":
-        return _ls_result(problem, start)
+        return _undetermined_unless(rigid, _ls_result(problem, start))
     solution = _solve_sdr(problem, options)
     locations, eigenvalues = round_solution(solution.factor, problem.num_nodes, problem.dim)
     top = eigenvalues[: options.num_eigenvalues]
@@ -82,7 +89,7 @@ def estimate_locations(
     )
     if solution.status is not Status.SOLVED:
         logger.warning("SDR solver stopped with status %s", solution.status.name)
-    return LocationResult(
+    return _undetermined_unless(rigid, LocationResult(
         locations=locations,
         status=solution.status,
         method="sdr",
@@ -97,7 +104,21 @@ def estimate_locations(
         dual_objective=solution.dual_objective,
         certified=getattr(solution, "certified", None),
         optimality_gap_bound=getattr(solution, "optimality_gap_bound", float("nan")),
-    )
+    ))
+
+
+def _undetermined_unless(rigid: bool, result: LocationResult) -> LocationResult:
+    """``result`` with its rigidity verdict: on a graph that is not parallel rigid a solve that
+    met its criteria is UNDETERMINED (an unfinished or broken one keeps its own status)."""
+    if rigid:
+        return dataclasses.replace(result, parallel_rigid=True)
+    message = (f"the graph of {result.locations.shape[0]} nodes is not parallel rigid: its "
+               "lines do not fix the locations (each rigid piece can be moved and scaled on "
+               "its own), so these are one of many optimal solutions; add edges or solve "
+               "each maximal rigid component (motion.rigidity.maximal_rigid_components)")
+    logger.warning("locations: %s", message)
+    status = Status.UNDETERMINED if result.status is Status.SOLVED else result.status
+    return dataclasses.replace(result, status=status, parallel_rigid=False, message=message)
 
 
 def _ls_result(problem: LocationProblem, start: float) -> LocationResult:

@@ -47,13 +47,19 @@ class LocationProblem:
         bad = np.flatnonzero(~np.all(np.isfinite(directions), axis=1))
         if bad.size:
             raise ValueError(f"directions[{bad[0]}] is not finite ({bad.size} such row(s))")
-        norms = np.linalg.norm(directions, axis=1)
-        tiny = np.flatnonzero(norms < 1e-12)
-        if tiny.size:
-            raise ValueError(f"directions[{tiny[0]}] has zero length ({tiny.size} such row(s))")
+        # Only the line of a direction enters, never its length: each row is scaled first by
+        # the power of two of its largest entry, so that squaring it neither overflows (1e200)
+        # nor underflows (1e-200); a power of two scales exactly, so ordinary rows normalise
+        # to the same bits as without it.
+        largest = np.max(np.abs(directions), axis=1)
+        zero = np.flatnonzero(largest == 0)
+        if zero.size:
+            raise ValueError(f"directions[{zero[0]}] has zero length ({zero.size} such row(s))")
+        directions = np.ldexp(directions, -np.frexp(largest)[1][:, None])
         require_connected(num_nodes, edges)
         object.__setattr__(self, "edges", edges)
-        object.__setattr__(self, "directions", directions / norms[:, None])
+        object.__setattr__(self, "directions",
+                           directions / np.linalg.norm(directions, axis=1)[:, None])
         object.__setattr__(self, "num_nodes", num_nodes)
 
     @property
@@ -244,3 +250,8 @@ class LocationResult:
     # Low-rank solver only (NaN otherwise): a proven bound on Tr(L T') - p*, T' the returned T*
     # scaled to be feasible (absolute, units of ``objective``; locations.certificate).
     optimality_gap_bound: float = float("nan")
+    # Whether the graph is parallel rigid (motion.rigidity.is_parallel_rigid), i.e. whether its
+    # lines fix the locations up to one translation, scale and sign; None when not tested.
+    # A graph that is not has status UNDETERMINED: every rigid piece can be moved on its own.
+    parallel_rigid: bool | None = None
+    message: str = ""  # why the result is not a unique answer ("" when it is)
