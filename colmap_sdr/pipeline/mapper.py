@@ -39,7 +39,7 @@ import numpy as np
 from ..colmap import refinement_job
 from ..colmap.calibration import FocalCalibration, calibrated_database
 from ..colmap.child import Child, started_child
-from ..colmap.database import read_view_graph
+from ..colmap.database import check_cameras, read_view_graph
 from ..colmap.output import active_log_base, write_models
 from ..colmap.pose_priors import no_priors, read_position_priors
 from ..colmap.refinement_job import RefinedModel
@@ -113,6 +113,7 @@ def _check_inputs(database_path: str | Path, image_path: str | Path) -> tuple[Pa
         raise FileNotFoundError(f"no COLMAP database at {database_path}")
     if not image_path.is_dir():
         raise FileNotFoundError(f"image folder {image_path} does not exist")
+    check_cameras(database_path)
     return database_path, image_path
 
 
