@@ -107,3 +107,102 @@ def test_the_python_api_names_the_camera_too(mapper_project, tmp_path):
     _set_focal(mapper_project, np.nan)
     with pytest.raises(ValueError, match="camera 1 .*focal length nan"):
         run_mapper(mapper_project, tmp_path)
+
+
+# ------------------------------------------------------------------------------------------
+# images that repeat another image are left out as copies, and the rest is mapped right
+
+
+@pytest.fixture(scope="module")
+def copies_run(tmp_path_factory):
+    """The six rendered views of ``scene_images`` with views 3 and 4 replaced: 3 by a byte
+    copy of view 0, 4 by view 1 with +-2 grey levels of noise (a re-encoded copy)."""
+    import pycolmap
+
+    from colmap_sdr.colmap.demo_scene import synthesize_scene
+    from colmap_sdr.pipeline.reconstruct import run_reconstruct
+
+    images = tmp_path_factory.mktemp("copies") / "images"
+    truth = synthesize_scene(images, num_images=6, random_seed=5)
+    names = sorted(p.name for p in images.iterdir())
+    (images / names[3]).write_bytes((images / names[0]).read_bytes())
+    pixels = pycolmap.Bitmap.read(images / names[1], as_rgb=True).to_array().astype(int)
+    noise = np.random.default_rng(0).integers(-2, 3, pixels.shape)
+    pycolmap.Bitmap.from_array(np.clip(pixels + noise, 0, 255).astype(np.uint8)).write(
+        images / names[4])
+    output = run_reconstruct(images, images.parent / "out")
+    return names, truth, output
+
+
+def test_copies_of_an_image_are_named_and_left_out(copies_run):
+    names, _, output = copies_run
+    mapper = output.report["mapper"]
+    assert mapper["duplicate_images"] == [{"image_name": names[3], "duplicate_of": names[0]},
+                                          {"image_name": names[4], "duplicate_of": names[1]}]
+    reasons = {e["image_name"]: e["reason"] for e in mapper["left_out_images"]}
+    assert reasons[names[3]].startswith(f"a copy of {names[0]}")
+    assert reasons[names[4]].startswith(f"a copy of {names[1]}")
+    assert {e["image_name"] for e in mapper["posed_images"]} == {names[k] for k in (0, 1, 2, 5)}
+    text = output.files["text"].read_text()
+    assert "warning: 2 image(s) repeat another image and were left out as copies" in text
+
+
+def test_the_views_that_are_not_copies_are_posed_right(copies_run):
+    from helpers import errors
+
+    _, truth, output = copies_run
+    model = output.reconstructions[0]
+    assert model.num_reg_images() == 4
+    rotation, centre = errors(model, truth)
+    assert rotation.size == 4 and rotation.max() < 1.0 and np.median(centre) < 0.05
+    assert output.report["mapper"]["models"][0]["verdict"] == "good"
+
+
+# ------------------------------------------------------------------------------------------
+# point colours from an image folder without (all) the images are counted and warned about
+
+
+def test_an_image_folder_without_the_images_is_warned_about(mapper_run):
+    import json
+
+    _, output, result = mapper_run
+    model = json.loads((output / "report.json").read_text())["mapper"]["models"][0]
+    assert model["num_color_images"] == 0
+    assert "point colours: 8 of the model's 8 images are not in" in result.stderr
+    assert ("warning: model 0: only 0 of its 8 images were found in the image folder for the "
+            "point colours; points seen only in the others are black (all of them)"
+            in (output / "report.txt").read_text())
+
+
+def test_a_folder_with_some_of_the_images_is_counted(mapper_project, tmp_path):
+    import pycolmap
+
+    from colmap_sdr.pipeline.mapper import run_mapper
+
+    with pycolmap.Database.open(mapper_project) as db:
+        names = sorted(image.name for image in db.read_all_images())
+        camera = db.read_all_cameras()[0]
+    images = tmp_path / "some"
+    images.mkdir()
+    grey = np.full((camera.height, camera.width, 3), 200, dtype=np.uint8)
+    for name in names[:3]:
+        pycolmap.Bitmap.from_array(grey).write(images / name)
+    result = run_mapper(mapper_project, images)
+    assert result.report.models[0].num_color_images == 3
+    assert any("only 3 of its 8 images were found" in w for w in result.report.warnings)
+    points = result.reconstructions[0].points3D.values()
+    assert any(np.any(p.color > 0) for p in points)
+
+
+def test_a_folder_of_copies_of_one_image_is_one_sentence(scene_images, tmp_path):
+    from test_cli_reliability import one_sentence, run
+
+    images = tmp_path / "images"
+    images.mkdir()
+    first = sorted(scene_images.iterdir())[0]
+    for k in range(3):
+        (images / f"copy{k}.png").write_bytes(first.read_bytes())
+    result = run("reconstruct", images, "--output_path", tmp_path / "out")
+    assert result.returncode == 2, result.stderr
+    one_sentence(result.stderr.splitlines()[-1], "once the 2 image(s) that copy another are left out")
+    assert "copy1.png is a copy of copy0.png" in result.stderr

@@ -27,6 +27,8 @@ import pycolmap
 from ..core.options import Options, check_bool, check_number
 from ..core.view_graph import ViewGraph
 from ..errors import ReconstructionError
+from .cameras import check_cameras
+from .duplicates import find_duplicates
 from .scratch import copy_database, scratch_directory
 # essential_from_fundamental and pose_from_essential are public here as before the split.
 from .two_view import (
@@ -38,8 +40,8 @@ from .two_view import (
 )
 
 __all__ = [
-    "ViewGraphOptions", "check_cameras", "check_database", "essential_from_fundamental",
-    "pose_from_essential", "read_view_graph",
+    "ViewGraphOptions", "check_database", "essential_from_fundamental", "pose_from_essential",
+    "read_view_graph",
 ]
 
 logger = logging.getLogger(__name__)
@@ -63,11 +65,13 @@ class ViewGraphOptions(Options):
         check_bool(self, "use_stored_relative_pose", "include_planar_and_panoramic")
 
 
-def _normalised_keypoints(database: pycolmap.Database, image, camera) -> np.ndarray:
+def _keypoints(database: pycolmap.Database, image, camera) -> tuple[np.ndarray, np.ndarray]:
+    """An image's keypoints in pixels and normalised through its camera, each (k, 2)."""
     keypoints = np.asarray(database.read_keypoints(image.image_id), dtype=np.float64)
     if keypoints.shape[0] == 0:
-        return np.zeros((0, 2))
-    return np.asarray(camera.cam_from_img(np.ascontiguousarray(keypoints[:, :2])), dtype=np.float64)
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    pixels = np.ascontiguousarray(keypoints[:, :2])
+    return pixels, np.asarray(camera.cam_from_img(pixels), dtype=np.float64)
 
 
 def read_view_graph(database_path: str | Path, options: ViewGraphOptions | None = None) -> ViewGraph:
@@ -84,6 +88,8 @@ def read_view_graph(database_path: str | Path, options: ViewGraphOptions | None 
     ViewGraph
         One node per image (sorted by ``image_id``), one edge per verified pair kept, with the
         relative pose ``cam2_from_cam1`` (unit translation) and the normalised inlier points.
+        An image that repeats another's picture (:mod:`.duplicates`) keeps no edge and is
+        marked in ``duplicate_of``.
 
     Raises
     ------
@@ -106,9 +112,11 @@ def read_view_graph(database_path: str | Path, options: ViewGraphOptions | None 
         graph.num_nodes, graph.num_edges, graph.points1.shape[0], time.perf_counter() - start,
     )
     if graph.num_edges == 0:
+        copies = int(np.count_nonzero(graph.duplicate_of >= 0))
         raise ReconstructionError(
-            f"no verified image pair of {path} has {options.min_num_inliers} inliers; "
-            "check the matcher settings or lower min_num_inliers"
+            f"no verified image pair of {path} has {options.min_num_inliers} inliers"
+            + (f" once the {copies} image(s) that copy another are left out" if copies else "")
+            + "; check the matcher settings or lower min_num_inliers"
         )
     return graph
 
@@ -130,20 +138,31 @@ def _read(database: pycolmap.Database, options: ViewGraphOptions) -> ViewGraph:
     cameras = {camera.camera_id: camera for camera in database.read_all_cameras()}
     images = sorted(database.read_all_images(), key=lambda image: image.image_id)
     node_of = {image.image_id: k for k, image in enumerate(images)}
-    points_cache: dict[int, np.ndarray] = {}
+    keypoints_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    def keypoints_of(node: int) -> tuple[np.ndarray, np.ndarray]:
+        if node not in keypoints_cache:
+            image = images[node]
+            keypoints_cache[node] = _keypoints(database, image, cameras[image.camera_id])
+        return keypoints_cache[node]
 
     def points_of(node: int) -> np.ndarray:
-        if node not in points_cache:
-            image = images[node]
-            points_cache[node] = _normalised_keypoints(database, image, cameras[image.camera_id])
-        return points_cache[node]
+        return keypoints_of(node)[1]
 
     calibrations = np.array([cameras[im.camera_id].calibration_matrix() for im in images])
     calibrations = calibrations.reshape(len(images), 3, 3)
     pair_ids, geometries = database.read_two_view_geometries()
+    duplicate_of = find_duplicates(pair_ids, geometries, node_of,
+                                   lambda node: keypoints_of(node)[0],
+                                   [image.name for image in images], options.min_num_inliers)
     records = []
-    skipped = {"config": 0, "inliers": 0, "no_pose": 0}
+    skipped = {"config": 0, "inliers": 0, "no_pose": 0, "copy": 0}
     for pair_id, geometry in zip(pair_ids, geometries):
+        nodes = [node_of.get(i) for i in pycolmap.pair_id_to_image_pair(pair_id)]
+        # A copy's pairs repeat its original's: none of them is read.
+        if any(node is not None and duplicate_of[node] >= 0 for node in nodes):
+            skipped["copy"] += 1
+            continue
         record = _pair_record(pair_id, geometry, node_of, images, points_of, calibrations, options)
         if isinstance(record, str):
             skipped[record] += 1
@@ -152,9 +171,10 @@ def _read(database: pycolmap.Database, options: ViewGraphOptions) -> ViewGraph:
     if any(skipped.values()):
         logger.info(
             "read_view_graph: dropped %d pairs by configuration, %d with too few inliers, "
-            "%d without a recoverable pose", skipped["config"], skipped["inliers"], skipped["no_pose"],
+            "%d without a recoverable pose, %d of images that repeat another",
+            skipped["config"], skipped["inliers"], skipped["no_pose"], skipped["copy"],
         )
-    return _view_graph(images, calibrations, records)
+    return _view_graph(images, calibrations, records, duplicate_of)
 
 
 def _pair_record(pair_id: int, geometry: pycolmap.TwoViewGeometry, node_of: dict[int, int],
@@ -211,7 +231,7 @@ def _pair_record(pair_id: int, geometry: pycolmap.TwoViewGeometry, node_of: dict
 
 
 def _view_graph(images: list[pycolmap.Image], calibrations: np.ndarray,
-                records: list[tuple]) -> ViewGraph:
+                records: list[tuple], duplicate_of: np.ndarray) -> ViewGraph:
     """The view graph of the pairs' records (:func:`_pair_record`), edges in node order."""
     records.sort(key=lambda r: (r[0], r[1]))
     counts = np.array([r[4].shape[0] for r in records], dtype=np.int64)
@@ -230,6 +250,7 @@ def _view_graph(images: list[pycolmap.Image], calibrations: np.ndarray,
         points_offsets=offsets,
         points1=np.concatenate([r[4] for r in records]) if m else np.zeros((0, 2)),
         points2=np.concatenate([r[5] for r in records]) if m else np.zeros((0, 2)),
+        duplicate_of=duplicate_of,
     )
 
 
@@ -320,62 +341,3 @@ def check_database(database_path: str | Path) -> None:
                 f"column(s) {', '.join(lacking)}"
             )
     check_cameras(path)
-
-
-def check_cameras(database_path: str | Path) -> None:
-    """Refuse a camera of the database's images whose parameters cannot map a pixel to a ray:
-    a non-finite parameter, a focal length that is not positive, or no image size.
-
-    Read without writing the database (an SQLite read-only connection). Such a camera would
-    otherwise turn every keypoint of its images into NaN, and its images would be left out as
-    if they had no verified pair.
-
-    Raises
-    ------
-    ValueError
-        One sentence naming the camera, its bad parameter and the images that use it.
-    """
-    path = Path(database_path)
-    with path.open("rb") as file:
-        wal_mode = file.read(100)[18:19] == b"\x02"
-    sidecars = any(path.with_name(path.name + s).exists() for s in ("-wal", "-shm"))
-    # As check_database: a write-ahead-log database without its side files is read as
-    # immutable, since a read-only connection would create them.
-    uri = f"file:{path.resolve()}?" + ("immutable=1" if wal_mode and not sidecars else "mode=ro")
-    with contextlib.closing(sqlite3.connect(uri, uri=True, timeout=10.0)) as connection:
-        cameras = connection.execute(
-            "SELECT camera_id, model, width, height, params FROM cameras").fetchall()
-        users: dict[int, list[str]] = {}
-        for name, camera_id in connection.execute(
-                "SELECT name, camera_id FROM images ORDER BY name"):
-            users.setdefault(int(camera_id), []).append(str(name))
-    for camera_id, model, width, height, blob in cameras:
-        if int(camera_id) not in users:
-            continue
-        problem = _camera_problem(int(model), int(width), int(height), blob)
-        if problem:
-            names = users[int(camera_id)]
-            shown = ", ".join(names[:3]) + (", ..." if len(names) > 3 else "")
-            raise ValueError(
-                f"camera {camera_id} of {path} (used by {len(names)} image"
-                f"{'s' if len(names) > 1 else ''}: {shown}) has {problem}; fix its parameters "
-                "in the database (a focal length must be finite and positive)")
-
-
-def _camera_problem(model: int, width: int, height: int, blob: bytes | None) -> str:
-    """What makes a camera row unusable ("" when nothing does)."""
-    params = np.frombuffer(blob or b"", dtype=np.float64)
-    try:
-        focal = pycolmap.Camera(model=pycolmap.CameraModelId(model), width=max(width, 1),
-                                height=max(height, 1), params=params).focal_length_idxs()
-    except (ValueError, TypeError, RuntimeError):
-        focal = []  # an unknown model or a wrong number of parameters: not this check's concern
-    for index in focal:
-        if not np.isfinite(params[index]) or params[index] <= 0:
-            return f"the focal length {params[index]:g}"
-    bad = np.flatnonzero(~np.isfinite(params))
-    if bad.size:
-        return f"the non-finite parameter {params[bad[0]]:g} (parameter {bad[0]})"
-    if width <= 0 or height <= 0:
-        return f"the image size {width} x {height}"
-    return ""

@@ -364,18 +364,6 @@ def _finish(mapper: pycolmap.IncrementalMapper, reconstruction: pycolmap.Reconst
     reconstruction.tear_down()
 
 
-def extract_colors(
-    reconstruction: pycolmap.Reconstruction, image_path: Path, *, timer: Timer = untimed
-) -> bool:
-    """Colour the points from the image folder; False (nothing done) when the folder holds none
-    of the model's images (pycolmap would warn once per missing one)."""
-    if not any((image_path / image.name).is_file() for image in reconstruction.images.values()):
-        return False
-    with timer("colors"):
-        reconstruction.extract_colors_for_all_images(str(image_path))
-    return True
-
-
 @dataclass(frozen=True)
 class ModelStatistics:
     """The counts a report gives of one reconstruction."""

@@ -21,7 +21,6 @@ import pycolmap
 from ..core.timing import StageTimer
 from .positioning import pose_graph
 from .model_refinement import (
-    extract_colors,
     load_database_cache,
     posed_reconstruction,
     triangulate_and_refine,
@@ -29,7 +28,7 @@ from .model_refinement import (
 from .settings import RefineSettings
 
 __all__ = ["ModelToRefine", "RefinedModel", "RefinementJob", "RefinementOutcome",
-           "refine_models"]
+           "extract_colors", "refine_models"]
 
 logger = logging.getLogger(__name__)
 
@@ -87,6 +86,9 @@ class RefinedModel:
     # and nodes registered by resection, both as the refined model holds them.
     located_nodes: np.ndarray
     resected_nodes: np.ndarray
+    # Registered images found in the image folder for the point colours; None when colours
+    # were not asked for (extract_colors off).
+    num_color_images: int | None = None
 
 
 @dataclass(frozen=True)
@@ -125,6 +127,24 @@ def _pose_priors(cache: pycolmap.DatabaseCache, image_ids: np.ndarray,
         prior.coordinate_system = pycolmap.PosePriorCoordinateSystem.CARTESIAN
         priors.append(prior)
     return priors
+
+
+def extract_colors(reconstruction: pycolmap.Reconstruction, image_path: Path, *,
+                   timer: StageTimer) -> int:
+    """Colour the points from the image folder; returns how many of the model's registered
+    images were found there (0: nothing done, pycolmap would warn once per missing one). A
+    point seen only in images that are missing stays black."""
+    posed = [image.name for image in reconstruction.images.values() if image.has_pose]
+    missing = [name for name in posed if not (image_path / name).is_file()]
+    found = len(posed) - len(missing)
+    if missing:
+        logger.warning("point colours: %d of the model's %d images are not in %s (%s%s); the "
+                       "points seen only in those are black", len(missing), len(posed),
+                       image_path, ", ".join(missing[:3]), ", ..." if len(missing) > 3 else "")
+    if found:
+        with timer("colors"):
+            reconstruction.extract_colors_for_all_images(str(image_path))
+    return found
 
 
 def refine_models(job: RefinementJob) -> RefinementOutcome:
@@ -185,15 +205,15 @@ def refine_models(job: RefinementJob) -> RefinementOutcome:
                 nodes.size, reconstruction.num_reg_images(),
             )
             continue
-        if settings.extract_colors:
-            extract_colors(reconstruction, job.image_path, timer=timer)
+        num_color_images = (extract_colors(reconstruction, job.image_path, timer=timer)
+                            if settings.extract_colors else None)
         held = np.array(sorted(node_of[i] for i in reconstruction.reg_image_ids()), dtype=np.int64)
         registered[held] = True
         resected_nodes = np.array(sorted(node_of[i] for i in resected), dtype=np.int64)
         refined.append(RefinedModel(
             reconstruction=reconstruction, model_index=index,
             located_nodes=np.setdiff1d(np.intersect1d(held, nodes), resected_nodes),
-            resected_nodes=resected_nodes,
+            resected_nodes=resected_nodes, num_color_images=num_color_images,
         ))
     return RefinementOutcome(models=tuple(refined), registered=np.flatnonzero(registered),
                              merged=np.array(merged, dtype=np.int64), seconds=timer.seconds)

@@ -22,6 +22,10 @@ class ViewGraph:
     Inlier correspondences of edge ``e`` are rows ``points_offsets[e]:points_offsets[e + 1]`` of
     ``points1`` (in image ``i``) and ``points2`` (in image ``j``), as normalised camera-plane
     coordinates (undistorted, ``K^-1`` applied), so ``[x, y, 1]`` is the viewing ray.
+
+    ``duplicate_of[k]`` is the node whose picture node ``k`` repeats (a copy of the same file,
+    or the same view again: their matches sit at the same pixels), -1 for every other node; a
+    copy has no edge, since it adds no baseline and would be posed twice.
     """
 
     image_ids: np.ndarray  # (n,) int64, COLMAP image_id of each node
@@ -35,10 +39,13 @@ class ViewGraph:
     points_offsets: np.ndarray  # (m + 1,) int64, CSR offsets into points1 / points2
     points1: np.ndarray  # (K, 2) float64, normalised points in image i of each edge
     points2: np.ndarray  # (K, 2) float64, normalised points in image j of each edge
+    duplicate_of: np.ndarray | None = None  # (n,) int64, the node a copy repeats, else -1
 
     def __post_init__(self) -> None:
         n = self.image_ids.shape[0]
         m = self.edges.shape[0]
+        if self.duplicate_of is None:
+            object.__setattr__(self, "duplicate_of", np.full(n, -1, dtype=np.int64))
         expected = {
             "image_ids": (self.image_ids, (n,)),
             "camera_ids": (self.camera_ids, (n,)),
@@ -48,6 +55,7 @@ class ViewGraph:
             "relative_translations": (self.relative_translations, (m, 3)),
             "num_inliers": (self.num_inliers, (m,)),
             "points_offsets": (self.points_offsets, (m + 1,)),
+            "duplicate_of": (self.duplicate_of, (n,)),
         }
         for name, (value, shape) in expected.items():
             if value.shape != shape:

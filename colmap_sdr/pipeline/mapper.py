@@ -39,7 +39,8 @@ import numpy as np
 from ..colmap import refinement_job
 from ..colmap.calibration import FocalCalibration, calibrated_database
 from ..colmap.child import Child, started_child
-from ..colmap.database import check_cameras, read_view_graph
+from ..colmap.cameras import check_cameras
+from ..colmap.database import read_view_graph
 from ..colmap.output import active_log_base, write_models
 from ..colmap.pose_priors import no_priors, read_position_priors
 from ..colmap.refinement_job import RefinedModel
@@ -96,9 +97,12 @@ def view_graph_stage(database_path: Path, options: MapperOptions) -> ViewGraph:
     view_graph = read_view_graph(database_path, options.view_graph)
     num_with_pairs = int(np.unique(view_graph.edges).size)
     if num_with_pairs < options.min_num_images:
+        copies = int(np.count_nonzero(view_graph.duplicate_of >= 0))
         raise ReconstructionError(
             f"only {num_with_pairs} of {view_graph.num_nodes} images have verified pairs but "
-            f"{options.min_num_images} are needed; check the matcher settings"
+            f"{options.min_num_images} are needed"
+            + (f" ({copies} left out as copies of another image)" if copies else "")
+            + "; check the matcher settings"
         )
     return view_graph
 

@@ -63,6 +63,7 @@ def _model_report(index: int, model: RefinedModel, located: LocatedModel,
         certified=certified,
         num_lines=int(induced_edge_mask(lines.edges, nodes).sum()),
         num_patches=num_patches,
+        num_color_images=model.num_color_images,
         verdict="suspect" if problems else "good",
         problems=problems,
         collinearity=located.conditioning.collinearity,
@@ -94,7 +95,11 @@ def _first_dropping_stage(
         in_model[nodes] = True
     reasons = {}
     for node in np.flatnonzero(~in_model):
-        if not has_pair[node]:
+        original = int(view_graph.duplicate_of[node])
+        if original >= 0:
+            reasons[node] = (f"a copy of {view_graph.image_names[original]}: their matches "
+                             "sit at the same pixels (no baseline)")
+        elif not has_pair[node]:
             reasons[node] = "no verified image pair with enough inlier matches"
         elif not rotations.in_large_part[node]:
             reasons[node] = (
@@ -140,8 +145,10 @@ def mapper_report(
         **locations.left_out,
     }
     if refined.resection_tried:
+        # Resection is offered only the images with a verified pair.
+        paired = set(view_graph.edges.ravel().tolist())
         reasons = {k: f"{why}; resection did not register it either (too few matches to a "
-                      "model's points)" if not why.startswith("no verified") else why
+                      "model's points)" if k in paired else why
                    for k, why in reasons.items()}
     reasons.update(refined.left_out)
     # A node resection (or a larger model) registered is not left out, whatever dropped it.
@@ -189,7 +196,36 @@ def mapper_report(
         posed_images=[{"image_name": view_graph.image_names[node], "model": index,
                        "posed_by": how} for node, index, how in posed],
         focal_calibration=dict(focal_calibration or {}),
+        duplicate_images=duplicate_images(view_graph),
+        warnings=report_warnings(duplicate_images(view_graph), models),
     )
+
+
+def duplicate_images(view_graph: ViewGraph) -> list[dict[str, str]]:
+    """``{"image_name", "duplicate_of"}`` of every image the view graph found a copy of another
+    (:mod:`colmap_sdr.colmap.duplicates`)."""
+    names = view_graph.image_names
+    return [{"image_name": names[node], "duplicate_of": names[original]}
+            for node, original in enumerate(view_graph.duplicate_of.tolist()) if original >= 0]
+
+
+def report_warnings(copies: list[dict[str, str]], models: list[ModelReport]) -> list[str]:
+    """What the user should know although the models are written: images left out as copies of
+    others, and models whose point colours miss some or all of their images (each logged as a
+    warning where it was found)."""
+    warnings = []
+    if copies:
+        named = [f"{c['image_name']} (of {c['duplicate_of']})" for c in copies[:5]]
+        warnings.append(f"{len(copies)} image(s) repeat another image and were left out as "
+                        f"copies: {', '.join(named)}{', ...' if len(copies) > 5 else ''}")
+    for model in models:
+        found = model.num_color_images
+        if found is not None and found < model.num_reg_images:
+            warnings.append(
+                f"model {model.index}: only {found} of its {model.num_reg_images} images were "
+                "found in the image folder for the point colours; points seen only in the "
+                f"others are black{' (all of them)' if found == 0 else ''}")
+    return warnings
 
 
 def prior_report(model: RefinedModel, located: LocatedModel, view_graph: ViewGraph,

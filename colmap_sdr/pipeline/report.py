@@ -163,6 +163,7 @@ def report_text(report: Mapping[str, Any]) -> str:
         )
         if prior_text(model):
             lines.append(prior_text(model))
+    lines += [f"warning: {warning}" for warning in mapper.get("warnings", [])]
     if mapper["left_out_images"]:
         lines.append(f"left out {len(mapper['left_out_images'])} images:")
         lines += [f"  {e['image_name']}: {e['reason']}" for e in mapper["left_out_images"]]

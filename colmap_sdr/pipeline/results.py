@@ -193,6 +193,8 @@ class ModelReport:
     num_lines: int  # pairwise lines inside the component
     # Patches of the distributed SDR (section 3); 0 when one SDR located the whole model.
     num_patches: int = 0
+    # Registered images found in the image folder for the point colours (None: colours off).
+    num_color_images: int | None = None
     # "good", or "suspect" when any of ``problems`` holds: no 3D points, a location solve that
     # did not end SOLVED (iteration limit, PARTIAL, numerical error), or an SDR whose optimality
     # certificate failed. A suspect model is written, but not reported like a good one.
@@ -239,6 +241,11 @@ class MapperReport:
     # (colmap.calibration.FocalCalibration.to_dict: status, per camera focal_before_px and
     # focal_after_px, pairs upgraded and rejected); empty when not asked for.
     focal_calibration: dict[str, Any] = dataclasses.field(default_factory=dict)
+    # {"image_name", "duplicate_of"} of every image that repeats another's picture
+    # (colmap.duplicates), left out of every model.
+    duplicate_images: list[dict[str, str]] = dataclasses.field(default_factory=list)
+    # Sentences for the user beside the verdicts: copies left out, colours from too few images.
+    warnings: list[str] = dataclasses.field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain types only (json.dump-able)."""
