@@ -206,3 +206,18 @@ def test_a_folder_of_copies_of_one_image_is_one_sentence(scene_images, tmp_path)
     assert result.returncode == 2, result.stderr
     one_sentence(result.stderr.splitlines()[-1], "once the 2 image(s) that copy another are left out")
     assert "copy1.png is a copy of copy0.png" in result.stderr
+
+
+def test_a_non_finite_distortion_parameter_is_named(mapper_project):
+    import pycolmap
+
+    from colmap_sdr.colmap.cameras import check_cameras
+
+    with pycolmap.Database.open(mapper_project) as db:
+        camera = db.read_all_cameras()[0]
+        params = np.array(camera.params)
+        params[camera.extra_params_idxs()[0]] = np.nan
+        camera.params = params
+        db.update_camera(camera)
+    with pytest.raises(ValueError, match=r"camera 1 .*used by 8 images.*non-finite parameter"):
+        check_cameras(mapper_project)

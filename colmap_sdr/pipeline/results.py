@@ -196,8 +196,8 @@ class ModelReport:
     # Registered images found in the image folder for the point colours (None: colours off).
     num_color_images: int | None = None
     # "good", or "suspect" when any of ``problems`` holds: no 3D points, a location solve that
-    # did not end SOLVED (iteration limit, PARTIAL, numerical error), or an SDR whose optimality
-    # certificate failed. A suspect model is written, but not reported like a good one.
+    # did not end SOLVED (iteration limit, PARTIAL, numerical error, UNDETERMINED: lines that
+    # do not fix the centres), or an SDR whose optimality certificate failed. A suspect model is written, but not reported like a good one.
     verdict: str = "good"
     problems: list[str] = dataclasses.field(default_factory=list)
     # Second over first singular value of the centred SDR centres (0: on a line).
