@@ -28,6 +28,7 @@ import pycolmap
 from ..core.options import Options, check_bool, check_number, coerce_options
 from ..core.view_graph import ViewGraph
 from ..errors import ReconstructionError
+from .duplicates import find_duplicates
 from .records import record_problem
 from .scratch import copy_database, scratch_directory
 # essential_from_fundamental and pose_from_essential are public here as before the split.
@@ -65,11 +66,13 @@ class ViewGraphOptions(Options):
         check_bool(self, "use_stored_relative_pose", "include_planar_and_panoramic")
 
 
-def _normalised_keypoints(database: pycolmap.Database, image, camera) -> np.ndarray:
+def _keypoints(database: pycolmap.Database, image, camera) -> tuple[np.ndarray, np.ndarray]:
+    """An image's keypoints in pixels and normalised through its camera, each (k, 2)."""
     keypoints = np.asarray(database.read_keypoints(image.image_id), dtype=np.float64)
     if keypoints.shape[0] == 0:
-        return np.zeros((0, 2))
-    return np.asarray(camera.cam_from_img(np.ascontiguousarray(keypoints[:, :2])), dtype=np.float64)
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    pixels = np.ascontiguousarray(keypoints[:, :2])
+    return pixels, np.asarray(camera.cam_from_img(pixels), dtype=np.float64)
 
 
 def read_view_graph(database_path: str | Path,
@@ -87,6 +90,8 @@ def read_view_graph(database_path: str | Path,
     ViewGraph
         One node per image (sorted by ``image_id``), one edge per verified pair kept, with the
         relative pose ``cam2_from_cam1`` (unit translation) and the normalised inlier points.
+        An image that repeats another's picture (:mod:`.duplicates`) keeps no edge and is
+        marked in ``duplicate_of``.
 
     Raises
     ------
@@ -110,9 +115,11 @@ def read_view_graph(database_path: str | Path,
         graph.num_nodes, graph.num_edges, graph.points1.shape[0], time.perf_counter() - start,
     )
     if graph.num_edges == 0:
+        copies = int(np.count_nonzero(graph.duplicate_of >= 0))
         raise ReconstructionError(
-            f"no verified image pair of {path} has {options.min_num_inliers} inliers; "
-            "check the matcher settings or lower min_num_inliers"
+            f"no verified image pair of {path} has {options.min_num_inliers} inliers"
+            + (f" once the {copies} image(s) that copy another are left out" if copies else "")
+            + "; check the matcher settings or lower min_num_inliers"
         )
     return graph
 
@@ -134,20 +141,31 @@ def _read(database: pycolmap.Database, options: ViewGraphOptions) -> ViewGraph:
     cameras = {camera.camera_id: camera for camera in database.read_all_cameras()}
     images = sorted(database.read_all_images(), key=lambda image: image.image_id)
     node_of = {image.image_id: k for k, image in enumerate(images)}
-    points_cache: dict[int, np.ndarray] = {}
+    keypoints_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    def keypoints_of(node: int) -> tuple[np.ndarray, np.ndarray]:
+        if node not in keypoints_cache:
+            image = images[node]
+            keypoints_cache[node] = _keypoints(database, image, cameras[image.camera_id])
+        return keypoints_cache[node]
 
     def points_of(node: int) -> np.ndarray:
-        if node not in points_cache:
-            image = images[node]
-            points_cache[node] = _normalised_keypoints(database, image, cameras[image.camera_id])
-        return points_cache[node]
+        return keypoints_of(node)[1]
 
     calibrations = np.array([cameras[im.camera_id].calibration_matrix() for im in images])
     calibrations = calibrations.reshape(len(images), 3, 3)
     pair_ids, geometries = database.read_two_view_geometries()
+    duplicate_of = find_duplicates(pair_ids, geometries, node_of,
+                                   lambda node: keypoints_of(node)[0],
+                                   [image.name for image in images], options.min_num_inliers)
     records = []
-    skipped = {"config": 0, "inliers": 0, "no_pose": 0}
+    skipped = {"config": 0, "inliers": 0, "no_pose": 0, "copy": 0}
     for pair_id, geometry in zip(pair_ids, geometries):
+        nodes = [node_of.get(i) for i in pycolmap.pair_id_to_image_pair(pair_id)]
+        # A copy's pairs repeat its original's: none of them is read.
+        if any(node is not None and duplicate_of[node] >= 0 for node in nodes):
+            skipped["copy"] += 1
+            continue
         record = _pair_record(pair_id, geometry, node_of, images, points_of, calibrations, options)
         if isinstance(record, str):
             skipped[record] += 1
@@ -156,9 +174,10 @@ def _read(database: pycolmap.Database, options: ViewGraphOptions) -> ViewGraph:
     if any(skipped.values()):
         logger.info(
             "read_view_graph: dropped %d pairs by configuration, %d with too few inliers, "
-            "%d without a recoverable pose", skipped["config"], skipped["inliers"], skipped["no_pose"],
+            "%d without a recoverable pose, %d of images that repeat another",
+            skipped["config"], skipped["inliers"], skipped["no_pose"], skipped["copy"],
         )
-    return _view_graph(images, calibrations, records)
+    return _view_graph(images, calibrations, records, duplicate_of)
 
 
 def _pair_record(pair_id: int, geometry: pycolmap.TwoViewGeometry, node_of: dict[int, int],
@@ -215,7 +234,7 @@ def _pair_record(pair_id: int, geometry: pycolmap.TwoViewGeometry, node_of: dict
 
 
 def _view_graph(images: list[pycolmap.Image], calibrations: np.ndarray,
-                records: list[tuple]) -> ViewGraph:
+                records: list[tuple], duplicate_of: np.ndarray) -> ViewGraph:
     """The view graph of the pairs' records (:func:`_pair_record`), edges in node order."""
     records.sort(key=lambda r: (r[0], r[1]))
     counts = np.array([r[4].shape[0] for r in records], dtype=np.int64)
@@ -234,6 +253,7 @@ def _view_graph(images: list[pycolmap.Image], calibrations: np.ndarray,
         points_offsets=offsets,
         points1=np.concatenate([r[4] for r in records]) if m else np.zeros((0, 2)),
         points2=np.concatenate([r[5] for r in records]) if m else np.zeros((0, 2)),
+        duplicate_of=duplicate_of,
     )
 
 

@@ -31,16 +31,23 @@ def record_problem(connection: sqlite3.Connection) -> str:
     """The first record of the database at ``connection`` the mapper cannot use, in words, or
     "" if none: a camera :func:`camera_problem` refuses, an image whose camera is not in the
     database, or a verified pair of an image that is not."""
+    images = connection.execute(
+        "SELECT image_id, name, camera_id FROM images ORDER BY image_id").fetchall()
+    users: dict[int, list[str]] = {}
+    for _, name, camera_id in images:
+        users.setdefault(camera_id, []).append(name)
     camera_ids = set()
     for camera_id, model, width, height, params in connection.execute(
             "SELECT camera_id, model, width, height, params FROM cameras ORDER BY camera_id"):
         camera_ids.add(camera_id)
         problem = camera_problem(camera_id, model, width, height, params)
         if problem:
-            return problem
+            names = users.get(camera_id, [])
+            shown = ", ".join(names[:3]) + (", ..." if len(names) > 3 else "")
+            return (f"{problem} (used by {len(names)} image{'s' if len(names) != 1 else ''}"
+                    f"{': ' + shown if names else ''})")
     image_ids = []
-    for image_id, name, camera_id in connection.execute(
-            "SELECT image_id, name, camera_id FROM images ORDER BY image_id"):
+    for image_id, name, camera_id in images:
         if camera_id not in camera_ids:
             return (f"image {name} (image_id {image_id}) has camera_id {camera_id}, which the "
                     "cameras table does not hold")
@@ -85,12 +92,12 @@ def camera_problem(camera_id: int, model: int, width: int, height: int,
         return (f"camera {camera_id} ({name}) has {len(blob) / 8:g} parameters but its model "
                 f"takes {count} ({', '.join(labels)})")
     params = np.frombuffer(blob, dtype=np.float64)
+    for index in expected.focal_length_idxs():
+        if not (np.isfinite(params[index]) and params[index] > 0):
+            return (f"camera {camera_id} ({name}) has the focal length {labels[index]} = "
+                    f"{params[index]:g}, which must be a positive number")
     bad = np.flatnonzero(~np.isfinite(params))
     if bad.size:
         return (f"camera {camera_id} ({name}) has the parameter {labels[bad[0]]} = "
                 f"{params[bad[0]]}, which is not finite")
-    for index in expected.focal_length_idxs():
-        if not params[index] > 0:
-            return (f"camera {camera_id} ({name}) has the focal length {labels[index]} = "
-                    f"{params[index]:g}, which must be positive")
     return ""

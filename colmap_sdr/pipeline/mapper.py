@@ -96,9 +96,12 @@ def view_graph_stage(database_path: Path, options: MapperOptions) -> ViewGraph:
     view_graph = read_view_graph(database_path, options.view_graph)
     num_with_pairs = int(np.unique(view_graph.edges).size)
     if num_with_pairs < options.min_num_images:
+        copies = int(np.count_nonzero(view_graph.duplicate_of >= 0))
         raise ReconstructionError(
             f"only {num_with_pairs} of {view_graph.num_nodes} images have verified pairs but "
-            f"{options.min_num_images} are needed; check the matcher settings"
+            f"{options.min_num_images} are needed"
+            + (f" ({copies} left out as copies of another image)" if copies else "")
+            + "; check the matcher settings"
         )
     return view_graph
 
