@@ -21,7 +21,7 @@ import pycolmap
 import pytest
 from helpers import digest, synthesize_database
 
-from colmap_sdr.colmap.output import MANIFEST_NAME
+from colmap_sdr.colmap.manifest import MANIFEST_NAME
 
 
 def colmap_sdr(*args: str | Path, log_level: str = "WARNING") -> subprocess.CompletedProcess:
@@ -373,7 +373,7 @@ def test_a_dangling_symlink_as_the_output_path_is_named(mapper_project, images, 
 
 def earlier_results(folder: Path) -> dict[str, str]:
     """A folder as an earlier run left it: a report, model 0 and model 1, and its manifest."""
-    from colmap_sdr.colmap.output import write_manifest
+    from colmap_sdr.colmap.manifest import write_manifest
 
     files = {"report.json": "{}", "report.txt": "old", "0/cameras.bin": "old 0",
              "0/images.bin": "old 0", "1/cameras.bin": "old 1"}
@@ -393,12 +393,12 @@ def stage_new_results(staged) -> None:
 
 
 def test_a_move_that_fails_puts_every_earlier_result_back(tmp_path, monkeypatch):
-    from colmap_sdr.colmap import output
+    from colmap_sdr.colmap import staging
 
     folder = tmp_path / "out"
     folder.mkdir()
     before = earlier_results(folder)
-    real = output._move
+    real = staging._move
     calls = []
 
     def fails_the_third(source, target):
@@ -407,8 +407,8 @@ def test_a_move_that_fails_puts_every_earlier_result_back(tmp_path, monkeypatch)
             raise PermissionError(errno.EACCES, "Permission denied", str(target))
         real(source, target)
 
-    monkeypatch.setattr(output, "_move", fails_the_third)
-    with output.staged_results(folder, model_folders="") as staged:
+    monkeypatch.setattr(staging, "_move", fails_the_third)
+    with staging.staged_results(folder, model_folders="") as staged:
         stage_new_results(staged)
         with pytest.raises(PermissionError):
             staged.commit()
@@ -418,7 +418,7 @@ def test_a_move_that_fails_puts_every_earlier_result_back(tmp_path, monkeypatch)
 
 
 def test_results_moved_across_file_systems_arrive_whole(tmp_path, monkeypatch):
-    from colmap_sdr.colmap import output
+    from colmap_sdr.colmap import staging
 
     folder = tmp_path / "out"
     folder.mkdir()
@@ -431,7 +431,7 @@ def test_results_moved_across_file_systems_arrive_whole(tmp_path, monkeypatch):
         real(source, target)
 
     monkeypatch.setattr(os, "replace", across)
-    with output.staged_results(folder, model_folders="") as staged:
+    with staging.staged_results(folder, model_folders="") as staged:
         staging = staged.staging
         stage_new_results(staged)
         staged.commit()
@@ -446,7 +446,7 @@ def test_results_moved_across_file_systems_arrive_whole(tmp_path, monkeypatch):
 def test_a_run_killed_while_moving_its_results_in_leaves_nothing_unowned(tmp_path):
     # SIGKILL half-way through the moves: the next commit takes every file either side of them
     # as its own (the manifest lists both), and leaves no hidden file behind.
-    from colmap_sdr.colmap import output
+    from colmap_sdr.colmap import manifest, staging
 
     folder = tmp_path / "out"
     folder.mkdir()
@@ -454,15 +454,15 @@ def test_a_run_killed_while_moving_its_results_in_leaves_nothing_unowned(tmp_pat
     script = f"""
 import os
 from pathlib import Path
-from colmap_sdr.colmap import output
-real, calls = output._move, []
+from colmap_sdr.colmap import staging
+real, calls = staging._move, []
 def killed(source, target):
     calls.append(target)
     if len(calls) == 3:
         os.kill(os.getpid(), 9)
     real(source, target)
-output._move = killed
-with output.staged_results(Path({str(folder)!r}), model_folders="") as staged:
+staging._move = killed
+with staging.staged_results(Path({str(folder)!r}), model_folders="") as staged:
     for name in ("report.json", "report.txt", "0/cameras.bin", "0/images.bin", "2/cameras.bin"):
         path = staged.staging / name
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -471,8 +471,8 @@ with output.staged_results(Path({str(folder)!r}), model_folders="") as staged:
 """
     killed = subprocess.run([sys.executable, "-c", script], capture_output=True, timeout=120)
     assert killed.returncode == -9, killed.stderr
-    assert output.files_in_the_way(folder, model_folders="") == []
-    with output.staged_results(folder, model_folders="") as staged:
+    assert manifest.files_in_the_way(folder, model_folders="") == []
+    with staging.staged_results(folder, model_folders="") as staged:
         stage_new_results(staged)
         staged.commit()
     after = {k: (folder / k).read_text() for k in state(folder) if k != MANIFEST_NAME}

@@ -15,7 +15,7 @@ import pycolmap
 import pytest
 
 from colmap_sdr.colmap.features import ExtractionOptions, MatchingOptions, build_database
-from colmap_sdr.colmap.output import UNFINISHED_NAME
+from colmap_sdr.colmap.manifest import UNFINISHED_NAME
 from colmap_sdr.colmap.provenance import record_path
 from colmap_sdr.errors import ReconstructionError
 

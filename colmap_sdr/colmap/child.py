@@ -43,7 +43,7 @@ from typing import Any
 import pycolmap
 
 from ..errors import ReconstructionError
-from .output import full_disk
+from .disk_space import full_disk
 from .scratch import current_scratch_folder, scratch_directory, scratch_folder_at
 
 logger = logging.getLogger(__name__)

@@ -85,6 +85,11 @@ def estimate_locations(
     rigid = is_parallel_rigid(problem.num_nodes, problem.edges, problem.dim)
     if options.method == "ls":
         return _undetermined_unless(rigid, _ls_result(problem, start))
+    return _undetermined_unless(rigid, _sdr_result(problem, options, start))
+
+
+def _sdr_result(problem: LocationProblem, options: LocationOptions, start: float) -> LocationResult:
+    """The SDR (2.6) solved by ``options.solver``, rounded to locations, and logged."""
     solution = _solve_sdr(problem, options)
     locations, eigenvalues = round_solution(solution.factor, problem.num_nodes, problem.dim)
     top = eigenvalues[: options.num_eigenvalues]
@@ -102,7 +107,7 @@ def estimate_locations(
     )
     if solution.status is not Status.SOLVED:
         logger.warning("SDR solver stopped with status %s", solution.status.name)
-    return _undetermined_unless(rigid, LocationResult(
+    return LocationResult(
         locations=locations,
         status=solution.status,
         method="sdr",
@@ -117,7 +122,7 @@ def estimate_locations(
         dual_objective=solution.dual_objective,
         certified=getattr(solution, "certified", None),
         optimality_gap_bound=getattr(solution, "optimality_gap_bound", float("nan")),
-    ))
+    )
 
 
 def _undetermined_unless(rigid: bool, result: LocationResult) -> LocationResult:

@@ -31,17 +31,17 @@ from ..colmap.features import (
     database_image_names,
     list_images,
 )
+from ..colmap.disk_space import full_disk_named
+from ..colmap.manifest import LOG_NAME
 from ..colmap.output import (
     DATABASE_NAME,
-    LOG_NAME,
     check_output,
     export_models,
-    full_disk_named,
     output_lock,
     prepare_output,
     pycolmap_log_to,
-    staged_results,
 )
+from ..colmap.staging import staged_results
 from ..colmap.provenance import record_path
 from ..core.options import check_bool, check_path, coerce_options
 from ..locations.distributed.executors import check_executor

@@ -1,0 +1,163 @@
+"""What a run owns in its output folder: the names of its files, the manifest listing what it
+wrote, and the files in the way of its results (another model, a user's report), which a run
+refuses instead of replacing."""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterable
+from pathlib import Path
+
+LOG_NAME = "pycolmap.log"
+
+# Files of a run's report besides the models.
+REPORT_ENTRIES = ("report.json", "report.txt", "cameras.png", LOG_NAME)
+
+# Written when a run starts in a folder without earlier results, removed when it succeeds: a run
+# that fails leaves only the files listed there (its database, pycolmap's log), and the same
+# command is then accepted without --overwrite and resumes.
+UNFINISHED_NAME = ".colmap-sdr-unfinished.json"
+
+
+def _unfinished_files(folder: Path) -> tuple[str, ...]:
+    """The names an unfinished run left in ``folder`` (with the marker itself), or ()."""
+    try:
+        names = json.loads((folder / UNFINISHED_NAME).read_text())["files"]
+    except (OSError, ValueError, KeyError, TypeError, UnicodeDecodeError):
+        return ()
+    if not isinstance(names, list):
+        return ()
+    return (UNFINISHED_NAME, *(n for n in names if isinstance(n, str) and "/" not in n))
+
+
+
+def _model_folder_holding(path: Path, root: Path, *, nested: bool) -> Path | None:
+    """The models' folder that holds ``path`` (or is it), or None: all of ``root`` when models
+    live in a folder of their own (``sparse/``), else the digit-named model folder of ``root``."""
+    path, root = path.resolve(), root.resolve()
+    if nested:
+        return root if path == root or root in path.parents else None
+    for parent in (path, *path.parents):
+        if parent.parent == root and parent.name.isdigit():
+            return parent
+    return None
+
+
+# Files COLMAP's writer and our PLY export put in a model folder; nothing else is ever removed
+# from one.
+MODEL_FILES = frozenset(
+    {"cameras.bin", "images.bin", "points3D.bin", "rigs.bin", "frames.bin", "points.ply"}
+)
+# Where these go, another COLMAP model's files (binary or text) would mix two models in one
+# folder: a model folder holding any of them that no earlier run wrote is in the way.
+COLMAP_MODEL_FILES = MODEL_FILES | {"cameras.txt", "images.txt", "points3D.txt", "rigs.txt",
+                                    "frames.txt"}
+# The list of files a run wrote, kept in the output folder: the next --overwrite removes exactly
+# these (and the folders they leave empty), never a file the user put there.
+MANIFEST_NAME = ".colmap-sdr-outputs.json"
+
+
+def previous_outputs(folder: Path, *, model_folders: str = "sparse") -> list[Path]:
+    """The files an earlier run of colmap-sdr wrote in ``folder``.
+
+    Read from the folder's manifest; a folder written before manifests existed is recognised by
+    content: its ``report.json`` names colmap-sdr and the number of models, and only the model
+    files of those model folders and the report entries count.
+    """
+    manifest = folder / MANIFEST_NAME
+    if manifest.is_file():
+        try:
+            names = json.loads(manifest.read_text())["files"]
+        except (ValueError, KeyError, TypeError, UnicodeDecodeError):
+            raise ValueError(
+                f"{manifest} is damaged, so colmap-sdr cannot tell its own files from yours; "
+                "remove the old results by hand or choose another output folder"
+            ) from None
+        # A hand-edited manifest may not point outside the folder ("..", absolute paths); a
+        # symbolic link in it (OUT/sparse on another disk) is followed, as writing followed it.
+        return [folder / name for name in names
+                if isinstance(name, str) and _lexically_inside(name)]
+    try:
+        report = json.loads((folder / "report.json").read_text())
+        num_models = int(report["mapper"]["num_models"]) if "colmap_sdr_version" in report else 0
+    except (OSError, ValueError, KeyError, TypeError):
+        return []
+    root = (folder / model_folders) if model_folders else folder
+    files = [folder / name for name in REPORT_ENTRIES]
+    files += [root / str(k) / name for k in range(num_models) for name in sorted(MODEL_FILES)]
+    return [f for f in files if f.is_file()]
+
+
+def _lexically_inside(name: str) -> bool:
+    parts = Path(name).parts
+    return bool(parts) and not Path(name).is_absolute() and ".." not in parts
+
+
+def _relative_name(path: Path, folder: Path) -> str:
+    """``path`` relative to ``folder``, lexically (a symbolic link inside is not resolved)."""
+    return Path(os.path.relpath(os.path.abspath(path), os.path.abspath(folder))).as_posix()
+
+
+def owned_files(folder: Path, *, model_folders: str = "sparse") -> set[str]:
+    """The names (relative to ``folder``) of the files earlier runs of colmap-sdr left there:
+    those its manifest lists (:func:`previous_outputs`) and those an unfinished run left."""
+    listed = previous_outputs(folder, model_folders=model_folders)
+    names = {_relative_name(p, folder) for p in listed}
+    return names | set(_unfinished_files(folder))
+
+
+def files_in_the_way(folder: Path, *, model_folders: str = "sparse") -> list[Path]:
+    """Files where a run writes its results that no earlier run of colmap-sdr wrote.
+
+    A run writes the report entries (:data:`REPORT_ENTRIES`) into ``folder`` and its models into
+    digit-named folders of the models' folder, as many as it finds. Any such report entry, and
+    any COLMAP model file (:data:`COLMAP_MODEL_FILES`) in such a model folder, that
+    :func:`owned_files` does not list is the user's.
+
+    Returns
+    -------
+    list of Path
+        Sorted; empty when nothing is in the way (or the folder does not exist).
+    """
+    if not folder.is_dir():
+        return []
+    candidates = [folder / name for name in REPORT_ENTRIES]
+    root = (folder / model_folders) if model_folders else folder
+    if root.is_dir():
+        for entry in sorted(root.iterdir()):
+            if entry.name.isdigit() and entry.is_dir():
+                candidates += sorted(p for p in entry.iterdir() if p.name in COLMAP_MODEL_FILES)
+    owned = owned_files(folder, model_folders=model_folders)
+    return [p for p in candidates
+            if os.path.lexists(p) and _relative_name(p, folder) not in owned]
+
+
+def _refuse_files_in_the_way(folder: Path, model_folders: str) -> None:
+    """Raise ValueError naming the first of :func:`files_in_the_way`, if any."""
+    blocking = files_in_the_way(folder, model_folders=model_folders)
+    if blocking:
+        what, be, lie, it = (
+            (f"{blocking[0]} and {len(blocking) - 1} more files", "are", "lie", "them")
+            if len(blocking) > 1 else (str(blocking[0]), "is", "lies", "it"))
+        raise ValueError(
+            f"{what} {be} not from an earlier colmap-sdr run but {lie} where this run writes its "
+            f"results, and --overwrite replaces only an earlier run's files; move {it} away or "
+            "choose another output folder"
+        )
+
+
+def write_manifest(folder: Path, files: Iterable[Path], *, finished: bool = True) -> Path:
+    """Record the files this run wrote in ``folder`` (paths relative to it).
+
+    ``finished``: the run is complete (its folder needs ``overwrite`` again); False while it
+    moves its results in.
+    """
+    # Lexical paths, not resolved ones: a file written through a symbolic link in the folder is
+    # listed by its path in the folder.
+    names = sorted({_relative_name(f, folder) for f in files})
+    path = folder / MANIFEST_NAME
+    path.write_text(json.dumps({"files": names}, indent=1) + "\n")
+    if finished:
+        (folder / UNFINISHED_NAME).unlink(missing_ok=True)
+    return path
