@@ -152,8 +152,8 @@ def run_mapper(
     """
     options = coerce_options(options, MapperOptions)
     database_path, image_path = _check_inputs(database_path, image_path)
-    # A cluster the run cannot reach (no address, no dask) is refused before any work, even
-    # though only models above max_patch_size would use it.
+    # A cluster the run cannot use (no address, no dask, no scheduler answering there) is
+    # refused before any work, even though only models above max_patch_size would use it.
     check_executor(options.distributed, client if options.distributed.executor == "dask" else None)
     return run_checked_mapper(database_path, image_path, options, client=client)
 

@@ -9,6 +9,7 @@ when patches are solved, so importing the package stays light and dask stays opt
 
 from __future__ import annotations
 
+import asyncio
 import collections
 import concurrent.futures as cf
 import contextlib
@@ -151,10 +152,15 @@ def _dask_client_class() -> type:
 def check_executor(options: DistributedOptions, client: Any | None) -> None:
     """Raise when ``options.executor`` cannot run with what was given.
 
+    With ``executor='dask'`` and no client, the scheduler at ``options.scheduler_address`` is
+    asked who it is (:func:`check_scheduler`): a run that would only reach it after hours of
+    extraction and matching hears at once that it is not there.
+
     Raises
     ------
     ValueError
-        ``executor='dask'`` with neither a client nor a scheduler address.
+        ``executor='dask'`` with neither a client nor a scheduler address, or with an address
+        where no Dask scheduler answers.
     ImportError
         ``executor='dask'`` without a client and dask is not installed.
     """
@@ -166,6 +172,66 @@ def check_executor(options: DistributedOptions, client: Any | None) -> None:
         if not options.scheduler_address:
             raise ValueError("executor='dask' needs options.scheduler_address or a client argument")
         _dask_client_class()
+        check_scheduler(options.scheduler_address)
+
+
+# Long enough for a scheduler across a network, short beside the 30 s of Dask's own default,
+# which a user would otherwise wait for after the extraction and matching.
+SCHEDULER_TIMEOUT_S = 5.0
+
+
+async def _identity(address: str, timeout: float) -> Any:
+    """What the server at ``address`` says it is (the "identity" call every Dask server
+    answers), within ``timeout`` seconds."""
+    from distributed.comm import connect
+
+    async def ask() -> Any:
+        comm = await connect(address, timeout=timeout)
+        try:
+            await comm.write({"op": "identity", "reply": True})
+            return await comm.read()
+        finally:
+            comm.abort()
+
+    return await asyncio.wait_for(ask(), timeout)
+
+
+def check_scheduler(address: str, timeout: float | None = None) -> None:
+    """Raise unless a Dask scheduler answers at ``address`` within ``timeout`` seconds.
+
+    Parameters
+    ----------
+    address : str
+        E.g. ``"tcp://host:8786"``.
+    timeout : float, optional
+        Default :data:`SCHEDULER_TIMEOUT_S`.
+
+    Raises
+    ------
+    ValueError
+        ``address`` is no Dask address, nothing answers there in time, or what answers is not
+        a Dask scheduler.
+    """
+    timeout = SCHEDULER_TIMEOUT_S if timeout is None else timeout
+    where = f"no Dask scheduler at {address!r} (--scheduler, distributed.scheduler_address)"
+    # asyncio.run needs a thread without a running event loop, which a notebook's is not.
+    with cf.ThreadPoolExecutor(1, thread_name_prefix="colmap_sdr_scheduler") as pool:
+        try:
+            identity = pool.submit(asyncio.run, _identity(address, timeout)).result()
+        except ValueError as exc:  # raised by Dask's address parser, before any connection
+            raise ValueError(f"{where}: {exc}; an address looks like tcp://host:8786") from None
+        except (OSError, asyncio.TimeoutError) as exc:
+            raise ValueError(f"{where}: no answer within {timeout:g} s ({exc or 'timed out'})"
+                             ) from None
+        except Exception as exc:  # noqa: BLE001 - any other server's bytes, read as Dask's
+            raise ValueError(f"{where}: what answers there speaks another protocol "
+                             f"({type(exc).__name__})") from None
+    if not isinstance(identity, dict) or identity.get("type") != "Scheduler":
+        kind = identity.get("type") if isinstance(identity, dict) else type(identity).__name__
+        raise ValueError(f"{where}: what answers there is a {kind}, not a scheduler")
+    if not identity.get("workers"):
+        logger.warning("the Dask scheduler at %s has no workers yet: patch SDRs sent to it wait "
+                       "until one joins", address)
 
 
 def _pool_context() -> multiprocessing.context.BaseContext:

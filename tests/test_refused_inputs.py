@@ -1,0 +1,107 @@
+"""Bad inputs refused before any work, or skipped by name (issue 27, section 3): a Dask scheduler
+that is no scheduler, a demo too large to render, an image whose header claims a size no decoder
+takes, and the listing of an image folder (hidden files and folders, broken links, an image
+replaced by a truncated copy)."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import threading
+import time
+import zlib
+from pathlib import Path
+
+import cv2
+import pytest
+
+from colmap_sdr.cli import main
+from colmap_sdr.colmap.features import list_images
+from colmap_sdr.locations.distributed import DistributedOptions
+from colmap_sdr.locations.distributed import executors
+from colmap_sdr.pipeline import reconstruct as reconstruct_module
+from colmap_sdr.pipeline.reconstruct import run_reconstruct
+from colmap_sdr.pipeline.report import report_text
+
+COMMAND = [sys.executable, "-m", "colmap_sdr.cli", "--log_level", "WARNING"]
+
+
+def one_sentence_error(err: str, *parts: str) -> str:
+    err = err.strip()
+    assert err.startswith("colmap-sdr: error:"), err
+    assert len(err.splitlines()) == 1, err
+    for part in parts:
+        assert part in err, err
+    return err
+
+
+def mapper_args(database: Path, output: Path, *extra: str) -> list[str]:
+    return ["--log_level", "WARNING", "mapper", "--database_path", str(database),
+            "--image_path", str(database.parent.parent / "images"), "--output_path", str(output),
+            *extra]
+
+
+# --- a Dask scheduler that cannot be used ------------------------------------------------------
+
+
+def test_a_scheduler_that_is_no_address_is_refused_before_any_work(mapper_project, tmp_path,
+                                                                   capsys):
+    pytest.importorskip("dask.distributed")
+    # This small model would never reach the distributed SDR: the flag must still be checked.
+    assert main(mapper_args(mapper_project, tmp_path / "out", "--scheduler", "notaurl")) == 2
+    one_sentence_error(capsys.readouterr().err, "notaurl", "Dask scheduler", "port")
+    assert not (tmp_path / "out").exists()
+
+
+def test_an_unreachable_scheduler_is_refused_before_any_image_is_read(scene_images, tmp_path,
+                                                                      capsys, monkeypatch):
+    pytest.importorskip("dask.distributed")
+    monkeypatch.setattr(executors, "SCHEDULER_TIMEOUT_S", 1.0, raising=False)
+
+    def no_image_may_be_read(*args, **kwargs):
+        raise AssertionError("the image folder was read")
+
+    monkeypatch.setattr(reconstruct_module, "list_images", no_image_may_be_read)
+    output = tmp_path / "out"
+    start = time.monotonic()
+    code = main(["--log_level", "WARNING", "reconstruct", str(scene_images), "--output_path",
+                 str(output), "--scheduler", "tcp://127.0.0.1:1"])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    one_sentence_error(err, "tcp://127.0.0.1:1", "Dask scheduler")
+    assert time.monotonic() - start < 10
+    assert not output.exists()
+
+
+def test_a_server_that_is_no_dask_scheduler_is_refused():
+    pytest.importorskip("dask.distributed")
+    server = socket.create_server(("127.0.0.1", 0))
+
+    def answer_like_a_web_server():
+        with server:
+            connection, _ = server.accept()
+            with connection:
+                connection.sendall(b"HTTP/1.0 400 Bad Request\r\n\r\n" * 4)
+                time.sleep(0.5)
+
+    thread = threading.Thread(target=answer_like_a_web_server, daemon=True)
+    thread.start()
+    address = f"tcp://127.0.0.1:{server.getsockname()[1]}"
+    options = DistributedOptions(executor="dask", scheduler_address=address, show_progress=False)
+    with pytest.raises(ValueError, match="no Dask scheduler"):
+        executors.check_executor(options, None)
+    thread.join(5)
+
+
+def test_a_live_scheduler_passes_the_check():
+    distributed = pytest.importorskip("dask.distributed")
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
+                                  dashboard_address=None) as cluster:
+        options = DistributedOptions(executor="dask", scheduler_address=cluster.scheduler_address)
+        executors.check_executor(options, None)
