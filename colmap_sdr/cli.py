@@ -115,39 +115,60 @@ def _mapper_flag_overrides(args: argparse.Namespace) -> dict:
 
 def _reconstruct(args: argparse.Namespace) -> int:
     """Images to a COLMAP model: features, matches, the SDR mapper, PLY and report."""
-    import tempfile
-
     from .pipeline.presets import build_options
-    from .colmap.demo_scene import synthesize_scene
     from .pipeline.reconstruct import run_reconstruct
 
     overrides = _reconstruct_overrides(args)
-    truth = None
     if args.demo:
-        if args.image_path is not None:
-            raise ValueError("--demo renders its own images; leave out IMAGE_DIR")
-        root = Path(tempfile.mkdtemp(prefix="colmap_sdr_demo_"))
-        image_path = root / "images"
-        output_path = Path(args.output_path) if args.output_path else root / "out"
-        truth = synthesize_scene(image_path, num_images=args.demo_num_images)
-        print(f"Demo: {args.demo_num_images} synthetic images rendered into {image_path}")
-        # The synthetic images share one camera.
-        overrides.setdefault("extraction", {}).setdefault("single_camera", True)
-    else:
-        if args.image_path is None or args.output_path is None:
-            raise ValueError("reconstruct needs IMAGE_DIR and --output_path (or --demo)")
-        image_path, output_path = Path(args.image_path), Path(args.output_path)
+        return _reconstruct_demo(args, overrides)
+    if args.image_path is None or args.output_path is None:
+        raise ValueError("reconstruct needs IMAGE_DIR and --output_path (or --demo)")
+    image_path, output_path = Path(args.image_path), Path(args.output_path)
     options = build_options(args.preset, args.config, overrides)
     output = run_reconstruct(image_path, output_path, options, overwrite=args.overwrite)
     _print_summary(output, output_path / "sparse")
-    if truth is not None:
-        from .evaluation.evaluate import evaluate_reconstruction
-        from .evaluation.plots import plot_evaluation
+    return 0
 
-        evaluation = evaluate_reconstruction(output.reconstructions[0], truth)
-        print("Against the synthetic truth (similarity-aligned, scene units):")
-        print(evaluation.summary())
-        print(f"plot: {plot_evaluation(evaluation, output_path / 'cameras_vs_truth.png')}")
+
+def _reconstruct_demo(args: argparse.Namespace, overrides: dict) -> int:
+    """``reconstruct --demo``: render the synthetic scene into a temporary folder, reconstruct
+    it and print its errors against the truth.
+
+    Every check that needs no rendering comes first. A run that fails removes the temporary
+    folder, unless the output written into it says why (its ``pycolmap.log``).
+    """
+    import shutil
+    import tempfile
+
+    from .colmap.demo_scene import check_num_images, synthesize_scene
+    from .pipeline.presets import build_options
+    from .pipeline.reconstruct import run_reconstruct
+
+    if args.image_path is not None:
+        raise ValueError("--demo renders its own images; leave out IMAGE_DIR")
+    num_images = check_num_images(args.demo_num_images, "--demo_num_images")
+    # The synthetic images share one camera.
+    overrides.setdefault("extraction", {}).setdefault("single_camera", True)
+    options = build_options(args.preset, args.config, overrides)
+    root = Path(tempfile.mkdtemp(prefix="colmap_sdr_demo_"))
+    image_path = root / "images"
+    output_path = Path(args.output_path) if args.output_path else root / "out"
+    try:
+        truth = synthesize_scene(image_path, num_images=num_images)
+        print(f"Demo: {num_images} synthetic images rendered into {image_path}")
+        output = run_reconstruct(image_path, output_path, options, overwrite=args.overwrite)
+    except BaseException:
+        if not (output_path.is_relative_to(root) and output_path.exists()):
+            shutil.rmtree(root, ignore_errors=True)
+        raise
+    _print_summary(output, output_path / "sparse")
+    from .evaluation.evaluate import evaluate_reconstruction
+    from .evaluation.plots import plot_evaluation
+
+    evaluation = evaluate_reconstruction(output.reconstructions[0], truth)
+    print("Against the synthetic truth (similarity-aligned, scene units):")
+    print(evaluation.summary())
+    print(f"plot: {plot_evaluation(evaluation, output_path / 'cameras_vs_truth.png')}")
     return 0
 
 
@@ -202,6 +223,7 @@ def _add_options_flags(parser: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .colmap.demo_scene import MAX_NUM_IMAGES as MAX_DEMO_IMAGES
     from .colmap.feature_options import MATCHERS
     from .locations.problem import SDR_SOLVERS
 
@@ -257,7 +279,8 @@ def build_parser() -> argparse.ArgumentParser:
     recon.add_argument("--demo", action="store_true",
                        help="reconstruct a synthetic scene rendered by pycolmap and print "
                        "its errors")
-    recon.add_argument("--demo_num_images", type=int, default=10)
+    recon.add_argument("--demo_num_images", type=int, default=10,
+                       help=f"cameras of the demo scene, 3 to {MAX_DEMO_IMAGES} (default 10)")
     recon.set_defaults(func=_reconstruct)
     mapper = sub.add_parser(
         "mapper", help="the drop-in for `colmap global_mapper` on a database COLMAP made"

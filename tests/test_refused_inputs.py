@@ -105,3 +105,61 @@ def test_a_live_scheduler_passes_the_check():
                                   dashboard_address=None) as cluster:
         options = DistributedOptions(executor="dask", scheduler_address=cluster.scheduler_address)
         executors.check_executor(options, None)
+
+
+# --- the demo scene ----------------------------------------------------------------------------
+
+
+def demo_environment(tmp_path: Path) -> tuple[Path, dict[str, str]]:
+    """A temporary folder of its own for the demo's scene, and the environment that selects it."""
+    temporary = tmp_path / "tmp"
+    temporary.mkdir()
+    return temporary, {**os.environ, "TMPDIR": str(temporary)}
+
+
+def test_a_demo_too_large_is_refused_at_once_and_leaves_no_folder(tmp_path):
+    temporary, environment = demo_environment(tmp_path)
+    # Unbounded, 1e9 images took all memory for 24 minutes; the refusal takes the imports.
+    run = subprocess.run([*COMMAND, "reconstruct", "--demo", "--demo_num_images", "1000000000"],
+                         capture_output=True, text=True, timeout=60, env=environment)
+    assert run.returncode == 2, run.stderr
+    one_sentence_error(run.stderr, "--demo_num_images", "1000000000")
+    assert list(temporary.iterdir()) == []
+
+
+def test_a_refused_demo_leaves_no_temporary_folder(tmp_path, monkeypatch, capsys):
+    import tempfile
+
+    temporary, _ = demo_environment(tmp_path)
+    monkeypatch.setattr(tempfile, "tempdir", str(temporary))
+    assert main(["reconstruct", "--demo", "--demo_num_images", "2"]) == 2
+    one_sentence_error(capsys.readouterr().err, "--demo_num_images")
+    # Refused after the scene was rendered (a config that does not parse): the folder goes too.
+    config = tmp_path / "bad.toml"
+    config.write_text("[extraction\n")
+    assert main(["--log_level", "WARNING", "reconstruct", "--demo", "--demo_num_images", "4",
+                 "--config", str(config)]) == 2
+    one_sentence_error(capsys.readouterr().err, "bad.toml")
+    assert list(temporary.iterdir()) == []
+
+
+def test_sigterm_stops_the_demo_synthesis(tmp_path):
+    temporary, environment = demo_environment(tmp_path)
+    process = subprocess.Popen(
+        [*COMMAND, "reconstruct", "--demo", "--demo_num_images", "1000", "--output_path",
+         str(tmp_path / "out")], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        env=environment)
+    try:
+        deadline = time.monotonic() + 120
+        while not list(temporary.glob("colmap_sdr_demo_*/images/*.png")):
+            assert process.poll() is None and time.monotonic() < deadline
+            time.sleep(0.05)
+        process.send_signal(signal.SIGTERM)
+        start = time.monotonic()
+        _, err = process.communicate(timeout=120)
+    finally:
+        process.kill()
+    assert process.returncode == 143, err
+    assert err.strip().startswith("colmap-sdr: terminated (SIGTERM)"), err
+    assert time.monotonic() - start < 5
+    assert list(temporary.iterdir()) == []
