@@ -163,3 +163,124 @@ def test_sigterm_stops_the_demo_synthesis(tmp_path):
     assert err.strip().startswith("colmap-sdr: terminated (SIGTERM)"), err
     assert time.monotonic() - start < 5
     assert list(temporary.iterdir()) == []
+
+
+# --- what the image listing skips, and why -----------------------------------------------------
+
+
+def png_header(width: int, height: int) -> bytes:
+    """A PNG whose header claims ``width`` x ``height`` grey pixels over a few rows of data."""
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return (struct.pack(">I", len(data)) + kind + data
+                + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF))
+
+    rows = zlib.compress(b"\x00" * (width + 1) * 4)
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, 0,
+                                                                0, 0, 0))
+            + chunk(b"IDAT", rows) + chunk(b"IEND", b""))
+
+
+def jpeg_claiming(width: int, height: int, image: Path) -> bytes:
+    """``image`` as a JPEG whose frame header claims ``width`` x ``height``."""
+    data = bytearray(cv2.imencode(".jpg", cv2.imread(str(image)))[1].tobytes())
+    frame = data.find(b"\xff\xc0")
+    data[frame + 5:frame + 9] = struct.pack(">HH", height, width)
+    return bytes(data)
+
+
+@pytest.fixture
+def image_copies(scene_images, tmp_path) -> Path:
+    folder = tmp_path / "images"
+    shutil.copytree(scene_images, folder)
+    return folder
+
+
+def test_an_image_whose_header_claims_a_huge_size_is_skipped_by_name(image_copies):
+    names = sorted(p.name for p in image_copies.iterdir())
+    (image_copies / "huge.png").write_bytes(png_header(60000, 60000))
+    # OpenCV decodes this one at 1/8 scale without complaint; pycolmap would then allocate
+    # 60000 x 60000 pixels.
+    (image_copies / "huge.jpg").write_bytes(jpeg_claiming(60000, 60000, image_copies / names[0]))
+    listing = list_images(image_copies)
+    assert list(listing.names) == names
+    skipped = dict(listing.skipped)
+    assert sorted(skipped) == ["huge.jpg", "huge.png"]
+    for reason in skipped.values():
+        assert "60000 x 60000" in reason
+
+
+def test_hidden_files_and_folders_and_broken_links_are_skipped_by_name(image_copies, tmp_path):
+    names = sorted(p.name for p in image_copies.iterdir())
+    image = image_copies / names[0]
+    shutil.copy(image, image_copies / ".hidden.png")
+    (image_copies / ".thumbnails").mkdir()
+    shutil.copy(image, image_copies / ".thumbnails" / "small.png")
+    (image_copies / "dangling.png").symlink_to(tmp_path / "nothing.png")
+    os.mkfifo(image_copies / "pipe.png")  # would block a reader for ever
+    (tmp_path / "elsewhere").mkdir()
+    (image_copies / "linked").symlink_to(tmp_path / "elsewhere", target_is_directory=True)
+    (image_copies / "sub").mkdir()
+    shutil.copy(image, image_copies / "sub" / "copy.png")
+    (image_copies / "sub" / "notes.txt").write_text("not an image")
+    listing = list_images(image_copies)
+    assert list(listing.names) == [*names, "sub/copy.png"]
+    skipped = dict(listing.skipped)
+    assert sorted(skipped) == [".hidden.png", ".thumbnails/", "dangling.png", "linked/",
+                               "pipe.png", "sub/notes.txt"]
+    assert "hidden" in skipped[".hidden.png"] and "hidden" in skipped[".thumbnails/"]
+    assert "broken symbolic link" in skipped["dangling.png"]
+    assert "not a regular file" in skipped["pipe.png"]
+    assert "symbolic link to a folder" in skipped["linked/"]
+
+
+def test_a_subfolder_that_cannot_be_read_is_named(image_copies, monkeypatch):
+    (image_copies / "locked").mkdir()
+    scandir = os.scandir
+
+    def permission_denied_in_locked(path):
+        if Path(path).name == "locked":
+            raise PermissionError(13, "Permission denied", str(path))
+        return scandir(path)
+
+    # The tests may run as root, whom file modes do not stop.
+    monkeypatch.setattr(os, "scandir", permission_denied_in_locked)
+    listing = list_images(image_copies)
+    assert len(listing.names) == 6
+    assert dict(listing.skipped) == {"locked/": "folder cannot be read (permission denied)"}
+
+
+def test_an_image_replaced_by_a_truncated_copy_is_skipped_by_name(api_run, image_copies,
+                                                                 tmp_path):
+    first_output, _ = api_run
+    output = tmp_path / "out"
+    shutil.copytree(first_output, output)
+    names = sorted(p.name for p in image_copies.iterdir())
+    data = (image_copies / names[0]).read_bytes()
+    (image_copies / names[0]).write_bytes(data[: len(data) // 3])
+    result = run_reconstruct(image_copies, output, overwrite=True)
+    report = json.loads((output / "report.json").read_text())
+    assert [entry["file"] for entry in report["skipped_files"]] == [names[0]]
+    assert "cannot be decoded" in report["skipped_files"][0]["reason"]
+    assert f"{names[0]}: cannot be decoded" in report_text(report)
+    # The summary names the first 20; report.json holds every one.
+    report["skipped_files"] = [{"file": f"junk{i}.txt", "reason": "not an image file"}
+                               for i in range(25)]
+    text = report_text(report)
+    assert "skipped 25 files:" in text and "junk19.txt" in text and "junk20.txt" not in text
+    assert "... and 5 more (report.json lists every one)" in text
+    assert result.report["database"]["num_images"] == len(names) - 1
+    assert result.reconstructions[0].num_reg_images() == len(names) - 1
+    assert result.reconstructions[0].find_image_with_name(names[0]) is None
+
+
+def test_unreadable_files_are_counted_and_named_in_the_summary(image_copies, tmp_path, capsys):
+    (image_copies / "notes.txt").write_text("not an image")
+    (image_copies / ".DS_Store").write_bytes(b"\0\0\0\1Bud1")
+    assert main(["--log_level", "WARNING", "reconstruct", str(image_copies), "--output_path",
+                 str(tmp_path / "out")]) == 0
+    out = capsys.readouterr().out
+    assert "2 files skipped" in out
+    assert "notes.txt: not an image file" in out and ".DS_Store: hidden file" in out
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert {e["file"] for e in report["skipped_files"]} == {"notes.txt", ".DS_Store"}
+

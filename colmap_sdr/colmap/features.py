@@ -13,6 +13,7 @@ threads number them as they finish; pair directions and the mapper's node order 
 from __future__ import annotations
 
 import logging
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,7 +27,7 @@ from .feature_options import ExtractionOptions, MatchingOptions
 from .numbering import number_in_name_order
 from .images import IMAGE_SUFFIXES, ImageListing, check_image_count, image_size_px, list_images
 from .output import active_log_base
-from .provenance import apply_changes, plan_changes, write_record
+from .provenance import apply_changes, plan_changes, unchanged_images, write_record
 from .vocab_tree import check_vocab_tree
 
 logger = logging.getLogger(__name__)
@@ -84,7 +85,9 @@ def build_database(
     min_num_images : int
         The least number of images the mapper needs (at least 3).
     image_names : tuple of str, optional
-        Images to use, relative to ``image_path``; default every readable image there.
+        Images to use, relative to ``image_path``; default every readable image there. Images
+        the database holds that are in the folder but not among them (files that no longer
+        decode, say) are deleted from the database.
     random_seed : int
         Seed of the verification's RANSAC; new images are then numbered in name order, so two
         runs write the same database. -1: unseeded, ids in the order extraction finished.
@@ -96,8 +99,8 @@ def build_database(
     Raises
     ------
     ReconstructionError
-        Fewer images than the mapper needs, the database holds images not among
-        ``image_names`` or holds images but no record of how it was built, pycolmap stopped
+        Fewer images than the mapper needs, the database holds images that are not in the
+        folder or holds images but no record of how it was built, pycolmap stopped
         (a crash in C++), or no pair passed the verification.
     ValueError
         A vocabulary tree this pycolmap cannot read.
@@ -134,21 +137,25 @@ def _checked_images(image_path: str | Path, database_path: Path,
                     image_names: tuple[str, ...] | None, existing: dict[str, int],
                     min_num_images: int, matching: MatchingOptions) -> tuple[tuple[str, ...], int]:
     """The images to use (``image_names``, default every readable image in the folder; those
-    with features in the database, ``existing``, are not decoded again) and the least number the
-    mapper needs, once the images, the database and the vocabulary tree are checked: nothing
-    may be written before.
+    with features in the database, ``existing``, are not decoded again unless their file
+    changed) and the least number the mapper needs, once the images, the database and the
+    vocabulary tree are checked: nothing may be written before.
 
     Raises
     ------
     ReconstructionError
-        Too few images, or the database holds images not among them.
+        Too few images, or the database holds images that are not in the folder.
     ValueError
         A vocabulary tree this pycolmap cannot read.
     """
     if image_names is None:
-        image_names = list_images(image_path, known=frozenset(existing)).names
+        known = unchanged_images(database_path, Path(image_path), existing)
+        image_names = list_images(image_path, known=known).names
     min_images = check_image_count(len(image_names), image_path, min_num_images)
-    stale = sorted(set(database_image_names(database_path, extracted_only=False)) - set(image_names))
+    # Held images still in the folder but not used (no longer readable) are deleted from the
+    # database (provenance.plan_changes); those not in the folder at all mean other images.
+    stale = sorted(name for name in database_image_names(database_path, extracted_only=False)
+                   if name not in image_names and not os.path.lexists(Path(image_path) / name))
     if stale:
         raise ReconstructionError(
             f"{database_path} holds {len(stale)} images not in {image_path} (e.g. {stale[0]}); "

@@ -11,7 +11,9 @@ applied before any new work:
 - extraction settings (camera model and parameters, single camera, image size, features per
   image): every image is extracted again, in a cleared database;
 - an image's content (size and modification time, then SHA-256 where those differ): that image's
-  rows (features, matches, pairs, frame, pose prior) are deleted and it is extracted again;
+  rows (features, matches, pairs, frame, pose prior) are deleted and it is extracted again; the
+  listing decodes it again first (:func:`unchanged_images`), and one that no longer decodes (a
+  truncated copy) is skipped by name and its rows deleted;
 - matching settings or the random seed: all matches and verified pairs are deleted and matched
   again; the features are kept.
 
@@ -26,6 +28,7 @@ import hashlib
 import json
 import logging
 import sqlite3
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -80,14 +83,49 @@ class Changes:
     everything: str = ""  # why every image is extracted again ("" if not)
     images: tuple[str, ...] = ()  # images whose content changed
     matches: str = ""  # why every pair is matched again ("" if not)
+    # Images held but not used now: in the folder still, but no longer readable.
+    dropped: tuple[str, ...] = ()
 
     @property
     def any(self) -> bool:
-        return bool(self.everything or self.images or self.matches)
+        return bool(self.everything or self.images or self.matches or self.dropped)
 
 
 def _differences(old: dict[str, Any], new: dict[str, Any]) -> str:
     return ", ".join(f"{k} {old.get(k)!r} -> {new[k]!r}" for k in new if old.get(k) != new[k])
+
+
+def _read_record(database_path: Path) -> dict[str, Any] | None:
+    """The database's record, None when there is none of this version or it does not parse."""
+    path = record_path(database_path)
+    if not path.is_file():
+        return None
+    try:
+        record = json.loads(path.read_text())
+    except (OSError, ValueError, UnicodeDecodeError):
+        return None
+    return record if isinstance(record, dict) and record.get("version") == RECORD_VERSION else None
+
+
+def unchanged_images(database_path: Path, image_path: Path,
+                     held: Iterable[str]) -> frozenset[str]:
+    """The images among ``held`` (names the database holds) whose file has the size and
+    modification time the record noted: those a rerun need not decode again to know they are
+    readable. An image changed since (a truncated copy, say) is decoded again, as is every
+    image when the record is missing.
+    """
+    images = (_read_record(database_path) or {}).get("images") or {}
+    unchanged = set()
+    for name in held:
+        previous = images.get(name)
+        try:
+            stat = (image_path / name).stat()
+        except OSError:
+            continue
+        if (isinstance(previous, dict) and previous.get("size") == stat.st_size
+                and previous.get("mtime_ns") == stat.st_mtime_ns):
+            unchanged.add(name)
+    return frozenset(unchanged)
 
 
 def plan_changes(
@@ -114,15 +152,7 @@ def plan_changes(
         The database holds images but no readable record (written by another program or an
         older colmap-sdr): its features cannot be trusted and are not deleted either.
     """
-    path = record_path(database_path)
-    old: dict[str, Any] | None = None
-    if path.is_file():
-        try:
-            old = json.loads(path.read_text())
-            if not isinstance(old, dict) or old.get("version") != RECORD_VERSION:
-                old = None
-        except (OSError, ValueError, UnicodeDecodeError):
-            old = None
+    old = _read_record(database_path)
     old_images: dict[str, Any] = (old or {}).get("images") or {}
     record = {
         "version": RECORD_VERSION,
@@ -153,7 +183,8 @@ def plan_changes(
     # be compared: it is extracted again.
     changed += tuple(sorted(n for n in held if n in record["images"] and n not in old_images))
     matches = _differences(old.get("matching") or {}, record["matching"])
-    return Changes(images=changed, matches=matches), record
+    dropped = tuple(sorted(n for n in held if n not in record["images"]))
+    return Changes(images=changed, matches=matches, dropped=dropped), record
 
 
 def write_record(database_path: Path, record: dict[str, Any]) -> None:
@@ -180,7 +211,11 @@ def apply_changes(database_path: Path, changes: Changes) -> None:
         if changes.images:
             logger.warning("%d images changed since they were extracted (e.g. %s): extracted and "
                            "matched again", len(changes.images), changes.images[0])
-            _delete_images(connection, changes.images)
+        if changes.dropped:
+            logger.warning("%d images of the database are skipped now (e.g. %s): their features "
+                           "and pairs are deleted", len(changes.dropped), changes.dropped[0])
+        if changes.images or changes.dropped:
+            _delete_images(connection, changes.images + changes.dropped)
         if changes.matches:
             logger.warning("matching settings changed (%s): every pair is matched again",
                            changes.matches)
@@ -223,4 +258,5 @@ def _delete_images(connection: sqlite3.Connection, names: tuple[str, ...]) -> No
     connection.execute("DROP TABLE gone")
 
 
-__all__ = ["Changes", "apply_changes", "plan_changes", "record_path", "write_record"]
+__all__ = ["Changes", "apply_changes", "plan_changes", "record_path", "unchanged_images",
+           "write_record"]

@@ -43,7 +43,7 @@ from ..colmap.output import (
     replace_previous_outputs,
     write_manifest,
 )
-from ..colmap.provenance import record_path
+from ..colmap.provenance import record_path, unchanged_images
 from ..core.options import check_path, coerce_options
 from ..locations.distributed.executors import check_executor
 from .mapper import run_checked_mapper
@@ -175,7 +175,8 @@ def run_reconstruct(
         raise FileNotFoundError(f"no image folder at {image_path}")
     # Every check that needs no pycolmap work comes before anything is written.
     database_path = check_output(output_path, overwrite=overwrite) / DATABASE_NAME
-    listing = list_images(image_path, known=frozenset(database_image_names(database_path)))
+    listing = list_images(image_path, known=unchanged_images(
+        database_path, image_path, database_image_names(database_path)))
     check_image_count(len(listing.names), image_path, options.mapper.min_num_images)
     # A failed run leaves its database (with its record and SQLite's side files) and the log;
     # the same command then resumes from them.

@@ -129,6 +129,7 @@ def report_text(report: Mapping[str, Any]) -> str:
             f"{db['num_reused']} reused), {len(report['skipped_files'])} files skipped, "
             f"{db['num_verified_pairs']} verified pairs"
         )
+    lines += _skipped_text(report.get("skipped_files") or [])
     lines.append(
         f"view graph: {mapper['num_images']} images, {mapper['num_verified_pairs']} pairs; "
         f"rotations kept {mapper['num_rotation_nodes']} cameras, removed "
@@ -170,6 +171,22 @@ def report_text(report: Mapping[str, Any]) -> str:
         f"{name} {_number(seconds, '.1f')}" for name, seconds in report["timings_s"].items()
     ))
     return "\n".join(lines)
+
+
+# Skipped files the summary names; report.json lists every one.
+_MAX_SKIPPED_LINES = 20
+
+
+def _skipped_text(skipped: list[Mapping[str, str]]) -> list[str]:
+    """The summary's lines naming the files of the image folder that were not used."""
+    if not skipped:
+        return []
+    lines = [f"skipped {len(skipped)} files:"]
+    lines += [f"  {entry['file']}: {entry['reason']}" for entry in skipped[:_MAX_SKIPPED_LINES]]
+    if len(skipped) > _MAX_SKIPPED_LINES:
+        lines.append(f"  ... and {len(skipped) - _MAX_SKIPPED_LINES} more (report.json lists "
+                     "every one)")
+    return lines
 
 
 def verdict_text(model: Mapping[str, Any]) -> str:
