@@ -141,6 +141,13 @@ def test_a_refused_demo_leaves_no_temporary_folder(tmp_path, monkeypatch, capsys
                  "--config", str(config)]) == 2
     one_sentence_error(capsys.readouterr().err, "bad.toml")
     assert list(temporary.iterdir()) == []
+    # A scheduler that is none is refused before the scene is rendered.
+    assert main(["--log_level", "WARNING", "reconstruct", "--demo", "--demo_num_images", "4",
+                 "--scheduler", "notaurl"]) == 2
+    captured = capsys.readouterr()
+    one_sentence_error(captured.err, "notaurl")
+    assert "rendered" not in captured.out
+    assert list(temporary.iterdir()) == []
 
 
 def test_sigterm_stops_the_demo_synthesis(tmp_path):
