@@ -41,8 +41,8 @@ from ..colmap.output import (
     prepare_output,
     pycolmap_log_to,
 )
+from ..colmap.provenance import record_path, unchanged_images
 from ..colmap.staging import staged_results
-from ..colmap.provenance import record_path
 from ..core.options import check_bool, check_path, coerce_options
 from ..locations.distributed.executors import check_executor
 from .mapper import run_checked_mapper
@@ -183,7 +183,8 @@ def run_reconstruct(
     # Every check that needs no pycolmap work comes before anything is written.
     database_path = check_output(output_path, overwrite=overwrite,
                                  image_path=image_path) / DATABASE_NAME
-    listing = list_images(image_path, known=frozenset(database_image_names(database_path)))
+    listing = list_images(image_path, known=unchanged_images(
+        database_path, image_path, database_image_names(database_path)))
     check_image_count(len(listing.names), image_path, options.mapper.min_num_images)
     # A failed run leaves its database (with its record and SQLite's side files) and the log;
     # the same command then resumes from them.
