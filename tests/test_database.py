@@ -392,8 +392,8 @@ DAMAGES = {
                       r"the verified pair of image_ids 1 and 5 refers to image_id 5, which the "
                       r"images table does not hold"),
     "focal length 0": (_focal_zero_sql,
-                       r"camera 1 \(SIMPLE_RADIAL\) has the focal length f = 0, which must be "
-                       r"positive"),
+                       r"camera 1 \(SIMPLE_RADIAL\) has the focal length f = 0, which must be a "
+                       r"positive number"),
     "distortion NaN": (_distortion_nan_sql,
                        r"camera 1 \(SIMPLE_RADIAL\) has the parameter k = nan, which is not "
                        r"finite"),
@@ -457,7 +457,7 @@ def test_camera_records_the_mapper_cannot_use_are_named():
         "camera 3 has the model id 99, which pycolmap does not know")
     assert camera_problem(1, 2, 0, 768, params) == "camera 1 (SIMPLE_RADIAL) is 0 x 768 px"
     assert camera_problem(1, 1, 1024, 768, np.array([900.0, -5, 512, 384]).tobytes()) == (
-        "camera 1 (PINHOLE) has the focal length fy = -5, which must be positive")
+        "camera 1 (PINHOLE) has the focal length fy = -5, which must be a positive number")
 
 
 def test_min_num_images_above_the_databases_images_names_the_option(tmp_path):
