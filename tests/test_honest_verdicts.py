@@ -110,7 +110,8 @@ def test_the_python_api_names_the_camera_too(mapper_project, tmp_path):
 
 
 # ------------------------------------------------------------------------------------------
-# images that repeat another image are left out as copies, and the rest is mapped right
+# images that repeat another image are kept out of the global stages and posed by resection
+# beside their original, and the rest is mapped right
 
 
 @pytest.fixture(scope="module")
@@ -134,26 +135,37 @@ def copies_run(tmp_path_factory):
     return names, truth, output
 
 
-def test_copies_of_an_image_are_named_and_left_out(copies_run):
+def test_copies_of_an_image_are_named_and_posed_beside_it_by_resection(copies_run):
     names, _, output = copies_run
     mapper = output.report["mapper"]
     assert mapper["duplicate_images"] == [{"image_name": names[3], "duplicate_of": names[0]},
                                           {"image_name": names[4], "duplicate_of": names[1]}]
-    reasons = {e["image_name"]: e["reason"] for e in mapper["left_out_images"]}
-    assert reasons[names[3]].startswith(f"a copy of {names[0]}")
-    assert reasons[names[4]].startswith(f"a copy of {names[1]}")
-    assert {e["image_name"] for e in mapper["posed_images"]} == {names[k] for k in (0, 1, 2, 5)}
+    posed = {e["image_name"]: e["posed_by"] for e in mapper["posed_images"]}
+    assert posed[names[3]] == posed[names[4]] == "resection"
+    assert {posed[names[k]] for k in (0, 1, 2, 5)} == {"sdr"}
+    model = output.reconstructions[0]
+    centre = {image.name: image.projection_center() for image in model.images.values()}
+    extent = np.ptp(np.array(list(centre.values())), axis=0).max()
+    for copy, original in ((3, 0), (4, 1)):
+        assert np.linalg.norm(centre[names[copy]] - centre[names[original]]) < 1e-3 * extent
     text = output.files["text"].read_text()
-    assert "warning: 2 image(s) repeat another image and were left out as copies" in text
+    assert "warning: 2 image(s) repeat another image (no baseline between them)" in text
 
 
 def test_the_views_that_are_not_copies_are_posed_right(copies_run):
     from helpers import errors
 
-    _, truth, output = copies_run
+    import pycolmap
+
+    names, truth, output = copies_run
     model = output.reconstructions[0]
-    assert model.num_reg_images() == 4
-    rotation, centre = errors(model, truth)
+    assert model.num_reg_images() == 6
+    # The truth of a copy is the view it replaced, not its original's: the four others.
+    others = pycolmap.Reconstruction(model)
+    for image in model.images.values():
+        if image.name in (names[3], names[4]):
+            others.deregister_frame(image.frame_id)
+    rotation, centre = errors(others, truth)
     assert rotation.size == 4 and rotation.max() < 1.0 and np.median(centre) < 0.05
     assert output.report["mapper"]["models"][0]["verdict"] == "good"
 

@@ -1,10 +1,13 @@
 """Images that repeat another image's picture: a copy of the same file under another name, or
 the same view taken again (a re-encoded copy, a burst from a tripod).
 
-Two such images have no baseline, so no line between them, and a model that poses both places
-two cameras where one stood; with their identical observations, bundle adjustment then drifts
-(a real six-image set with two copies ended with a focal length of 190 px against 1418 px
-without them, one real image lost, and was called good). They are found from what the
+Two such images have no baseline, so no line between them, and global stages that pose both
+place two cameras where one stood; with their identical observations, bundle adjustment then
+drifts (a real six-image set with two copies ended with a focal length of 190 px against 1418 px
+without them, one real image lost, and was called good). So a copy is kept out of the global
+stages and registered by resection once the model stands, from its original's points: beside
+its original, where it was taken (Middlebury's dino holds eight views the gantry took twice from
+one place). They are found from what the
 database already holds: a verified pair whose inlier matches sit at the same pixels in both
 images (median shift at most :data:`DUPLICATE_MAX_SHIFT_PX`). Byte-identical copies give
 identical keypoints (shift 0); a re-encoded copy shifts them by a fraction of a pixel, while two
@@ -95,6 +98,7 @@ def find_duplicates(
             other, shift, count = evidence[node]
             logger.warning(
                 "%s is a copy of %s: %d inlier matches with %s sit %.2f px apart at the median "
-                "(no baseline); left out", names[node], names[original], count, names[other],
+                "(no baseline); left out of the global stages, posed by resection beside it",
+                names[node], names[original], count, names[other],
                 shift)
     return duplicate_of

@@ -216,8 +216,9 @@ def report_warnings(copies: list[dict[str, str]], models: list[ModelReport]) -> 
     warnings = []
     if copies:
         named = [f"{c['image_name']} (of {c['duplicate_of']})" for c in copies[:5]]
-        warnings.append(f"{len(copies)} image(s) repeat another image and were left out as "
-                        f"copies: {', '.join(named)}{', ...' if len(copies) > 5 else ''}")
+        warnings.append(f"{len(copies)} image(s) repeat another image (no baseline between "
+                        "them): the global stages left them out, resection poses them beside "
+                        f"it: {', '.join(named)}{', ...' if len(copies) > 5 else ''}")
     for model in models:
         found = model.num_color_images
         if found is not None and found < model.num_reg_images:

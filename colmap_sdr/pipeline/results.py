@@ -242,7 +242,8 @@ class MapperReport:
     # focal_after_px, pairs upgraded and rejected); empty when not asked for.
     focal_calibration: dict[str, Any] = dataclasses.field(default_factory=dict)
     # {"image_name", "duplicate_of"} of every image that repeats another's picture
-    # (colmap.duplicates), left out of every model.
+    # (colmap.duplicates): left out of the global stages, registered by resection (beside the
+    # image it repeats) where it can be.
     duplicate_images: list[dict[str, str]] = dataclasses.field(default_factory=list)
     # Sentences for the user beside the verdicts: copies left out, colours from too few images.
     warnings: list[str] = dataclasses.field(default_factory=list)
