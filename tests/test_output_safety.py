@@ -479,3 +479,22 @@ with staging.staged_results(Path({str(folder)!r}), model_folders="") as staged:
     assert after == {"report.json": "new report.json", "report.txt": "new report.txt",
                      "0/cameras.bin": "new 0/cameras.bin", "0/images.bin": "new 0/images.bin",
                      "2/cameras.bin": "new 2/cameras.bin", "1/mine.txt": "the user's"}
+
+
+def test_global_mapping_does_not_write_over_a_model_unless_asked(tmp_path):
+    # pycolmap.global_mapping writes over output_path/<k>/; the drop-in refuses a folder that
+    # holds a COLMAP model already, before any work, and replaces it with overwrite=True.
+    import colmap_sdr
+
+    output = tmp_path / "models"
+    (output / "0").mkdir(parents=True)
+    (output / "0" / "cameras.bin").write_bytes(b"the user's model")
+    with pytest.raises(ValueError, match="already holds a COLMAP model"):
+        colmap_sdr.global_mapping(tmp_path / "no.db", tmp_path, output)
+    assert (output / "0" / "cameras.bin").read_bytes() == b"the user's model"
+    with pytest.raises(ValueError, match="overwrite='yes'"):
+        colmap_sdr.global_mapping(tmp_path / "no.db", tmp_path, output, overwrite="yes")
+    database = tmp_path / "database.db"
+    synthesize_database(database, relative_pose=True, num_frames=8, point2d_stddev_px=0.3)
+    models = colmap_sdr.global_mapping(database, tmp_path, output, overwrite=True)
+    assert pycolmap.Reconstruction(output / "0").num_reg_images() == models[0].num_reg_images()

@@ -20,7 +20,7 @@ from pathlib import Path
 import pycolmap
 
 from ..errors import ReconstructionError
-from .manifest import (LOG_NAME, MANIFEST_NAME, MODEL_FILES, UNFINISHED_NAME,
+from .manifest import (COLMAP_MODEL_FILES, LOG_NAME, MANIFEST_NAME, MODEL_FILES, UNFINISHED_NAME,
                        _model_folder_holding, _refuse_files_in_the_way, _unfinished_files)
 from .scratch import SCRATCH_NAME
 
@@ -109,6 +109,31 @@ def output_lock(folder: Path, run_files: tuple[str, ...] = (LOG_NAME,)) -> Itera
         yield
     finally:
         lock.release()
+
+
+def check_models_folder(output_path: str | Path, *, overwrite: bool) -> Path:
+    """Refuse a folder for ``global_mapping``'s models (``output_path/<k>/``) that is no folder,
+    or that holds a COLMAP model already, unless ``overwrite``; changes nothing.
+
+    Raises
+    ------
+    ValueError
+        The path (or a folder above it) is a file or a dangling symbolic link, or a digit-named
+        folder in it holds a COLMAP model file and ``overwrite`` is False.
+    """
+    folder = Path(output_path)
+    obstacle = _not_a_folder(folder)
+    if obstacle:
+        path, what = obstacle
+        where = f"{folder} is" if path == folder else f"{folder} cannot be made: {path} is"
+        raise ValueError(f"output_path {where} {what}, not a folder")
+    if not overwrite and folder.is_dir():
+        held = sorted(p for entry in folder.iterdir() if entry.name.isdigit() and entry.is_dir()
+                      for p in entry.iterdir() if p.name in COLMAP_MODEL_FILES)
+        if held:
+            raise ValueError(f"output_path {folder} already holds a COLMAP model ({held[0]}); "
+                             "choose another folder, or pass overwrite=True to replace it")
+    return folder
 
 
 def check_output(

@@ -40,10 +40,10 @@ from ..colmap import refinement_job
 from ..colmap.calibration import FocalCalibration, calibrated_database
 from ..colmap.child import Child, started_child
 from ..colmap.database import check_database, read_view_graph
-from ..colmap.output import active_log_base, write_models
+from ..colmap.output import active_log_base, check_models_folder, write_models
 from ..colmap.pose_priors import no_priors, read_position_priors
 from ..colmap.refinement_job import RefinedModel
-from ..core.options import check_path, coerce_options
+from ..core.options import check_bool, check_path, coerce_options
 from ..core.timing import StageTimer
 from ..core.view_graph import ViewGraph
 from ..errors import ReconstructionError
@@ -232,6 +232,8 @@ def global_mapping(
     image_path: str | Path,
     output_path: str | Path,
     options: MapperOptions | Mapping[str, Any] | None = None,
+    *,
+    overwrite: bool = False,
 ) -> dict[int, pycolmap.Reconstruction]:
     """The drop-in for ``pycolmap.global_mapping``: map a database and write every model.
 
@@ -245,7 +247,11 @@ def global_mapping(
         Model ``k`` is written to ``output_path/k/`` in COLMAP's binary format (created if
         missing).
     options : MapperOptions or dict, optional
-        A dict holds MapperOptions fields (nested tables as dicts), as for :func:`~colmap_sdr.pipeline.reconstruct.map_database`.
+        A dict holds MapperOptions fields (nested tables as dicts), as for
+        :func:`~colmap_sdr.pipeline.reconstruct.map_database`.
+    overwrite : bool
+        Replace the COLMAP models ``output_path`` holds already (``pycolmap.global_mapping``
+        writes over them; here a model is never replaced unless asked).
 
     Returns
     -------
@@ -255,9 +261,12 @@ def global_mapping(
     Raises
     ------
     FileNotFoundError, TypeError, ValueError, ReconstructionError
-        As :func:`run_mapper`; ``output_path`` is checked first, before any work.
+        As :func:`run_mapper`; ``output_path`` is checked first, before any work: a file or a
+        dangling link, or a folder holding a COLMAP model without ``overwrite``, is refused.
     """
     check_path(output_path, "output_path")
+    check_bool({"overwrite": overwrite}, "overwrite")
+    check_models_folder(output_path, overwrite=overwrite)
     result = run_mapper(database_path, image_path, options)
     write_models(result.reconstructions, output_path)
     return result.reconstructions
