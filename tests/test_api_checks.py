@@ -230,3 +230,17 @@ def test_location_arguments_are_named(change, message, distributed):
     with pytest.raises(ValueError, match=message):
         solve(**arguments)
 
+
+
+@pytest.mark.parametrize("empty", ["", "  "])
+def test_an_empty_path_is_no_path(tmp_path, empty, monkeypatch):
+    # An empty output path would be the current folder: refused, nothing written there.
+    import colmap_sdr
+
+    monkeypatch.chdir(tmp_path)
+    for call in (lambda: colmap_sdr.reconstruct(tmp_path, empty),
+                 lambda: colmap_sdr.global_mapping(tmp_path / "db", tmp_path, empty),
+                 lambda: colmap_sdr.map_database(tmp_path / "db", tmp_path, empty)):
+        with pytest.raises(ValueError, match="is empty but expected a path"):
+            call()
+    assert list(tmp_path.iterdir()) == []

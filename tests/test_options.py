@@ -217,3 +217,11 @@ def test_a_value_where_a_table_belongs_is_refused_with_its_key(tmp_path, text, k
     if key.startswith("mapper"):
         with pytest.raises(ValueError, match=message):
             build_mapper_options("large", config, {"random_seed": 1})
+
+
+@pytest.mark.parametrize("threads", [-5, 0])
+def test_the_mappers_thread_count_is_checked_when_read(threads):
+    from colmap_sdr import MapperOptions
+
+    with pytest.raises(ValueError, match=f"num_threads={threads} but expected"):
+        MapperOptions.from_dict({"num_threads": threads})

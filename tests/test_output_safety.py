@@ -498,3 +498,21 @@ def test_global_mapping_does_not_write_over_a_model_unless_asked(tmp_path):
     synthesize_database(database, relative_pose=True, num_frames=8, point2d_stddev_px=0.3)
     models = colmap_sdr.global_mapping(database, tmp_path, output, overwrite=True)
     assert pycolmap.Reconstruction(output / "0").num_reg_images() == models[0].num_reg_images()
+
+
+def test_pycolmap_imported_before_colmap_sdr_costs_the_plot_not_the_run(tmp_path):
+    # Imported first, pycolmap's own zlib would make Pillow's PNG encoder abort the process
+    # (docs/reliability.md): the run writes everything but cameras.png, and says why.
+    database = tmp_path / "database.db"
+    synthesize_database(database, relative_pose=True, num_frames=8, point2d_stddev_px=0.3)
+    code = (
+        "import pycolmap\n"
+        "import colmap_sdr\n"
+        f"colmap_sdr.map_database({str(database)!r}, {str(tmp_path)!r}, {str(tmp_path / 'out')!r})\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert (tmp_path / "out" / "0" / "cameras.bin").is_file()
+    assert (tmp_path / "out" / "report.json").is_file()
+    assert not (tmp_path / "out" / "cameras.png").exists()

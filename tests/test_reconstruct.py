@@ -145,7 +145,7 @@ def test_non_image_and_corrupt_files_are_skipped_with_a_warning(tmp_path, scene,
     assert len(listing.names) == NUM_IMAGES
     assert dict(listing.skipped) == {
         "broken.png": "cannot be decoded (corrupt or unsupported)",
-        "notes.txt": "not an image file",
+        "notes.txt": "not an image format pycolmap reads",
     }
     assert "skipping broken.png" in caplog.text and "skipping notes.txt" in caplog.text
 

@@ -208,12 +208,27 @@ def test_an_image_whose_header_claims_a_huge_size_is_skipped_by_name(image_copie
     # OpenCV decodes this one at 1/8 scale without complaint; pycolmap would then allocate
     # 60000 x 60000 pixels.
     (image_copies / "huge.jpg").write_bytes(jpeg_claiming(60000, 60000, image_copies / names[0]))
+    # Under OpenCV's limit, but pycolmap aborts the whole extraction on this one.
+    (image_copies / "large.jpg").write_bytes(jpeg_claiming(27000, 27000, image_copies / names[0]))
+    # OpenCV reads WebP, pycolmap does not.
+    (image_copies / "picture.webp").write_bytes(b"RIFF\x00\x00\x00\x00WEBPVP8 ")
     listing = list_images(image_copies)
     assert list(listing.names) == names
     skipped = dict(listing.skipped)
-    assert sorted(skipped) == ["huge.jpg", "huge.png"]
-    for reason in skipped.values():
-        assert "60000 x 60000" in reason
+    assert sorted(skipped) == ["huge.jpg", "huge.png", "large.jpg", "picture.webp"]
+    for name in ("huge.jpg", "huge.png"):
+        assert "60000 x 60000" in skipped[name]
+    assert "27000 x 27000" in skipped["large.jpg"]
+    assert skipped["picture.webp"] == "not an image format pycolmap reads"
+
+
+def test_a_file_name_that_is_not_utf8_is_skipped_by_name(image_copies):
+    names = sorted(p.name for p in image_copies.iterdir())
+    odd = os.fsdecode(b"caf\xe9.png")
+    shutil.copy(image_copies / names[0], image_copies / odd)
+    listing = list_images(image_copies)
+    assert list(listing.names) == names
+    assert dict(listing.skipped) == {"caf\\udce9.png": "its name is not valid UTF-8"}
 
 
 def test_hidden_files_and_folders_and_broken_links_are_skipped_by_name(image_copies, tmp_path):
@@ -270,7 +285,7 @@ def test_an_image_replaced_by_a_truncated_copy_is_skipped_by_name(api_run, image
     assert "cannot be decoded" in report["skipped_files"][0]["reason"]
     assert f"{names[0]}: cannot be decoded" in report_text(report)
     # The summary names the first 20; report.json holds every one.
-    report["skipped_files"] = [{"file": f"junk{i}.txt", "reason": "not an image file"}
+    report["skipped_files"] = [{"file": f"junk{i}.txt", "reason": "not an image format pycolmap reads"}
                                for i in range(25)]
     text = report_text(report)
     assert "skipped 25 files:" in text and "junk19.txt" in text and "junk20.txt" not in text
@@ -287,7 +302,7 @@ def test_unreadable_files_are_counted_and_named_in_the_summary(image_copies, tmp
                  str(tmp_path / "out")]) == 0
     out = capsys.readouterr().out
     assert "2 files skipped" in out
-    assert "notes.txt: not an image file" in out and ".DS_Store: hidden file" in out
+    assert "notes.txt: not an image format pycolmap reads" in out and ".DS_Store: hidden file" in out
     report = json.loads((tmp_path / "out" / "report.json").read_text())
     assert {e["file"] for e in report["skipped_files"]} == {"notes.txt", ".DS_Store"}
 

@@ -23,15 +23,17 @@ from ..errors import ReconstructionError
 
 logger = logging.getLogger(__name__)
 
+# The formats pycolmap's reader decodes (WebP, which OpenCV reads, it does not).
 IMAGE_SUFFIXES = frozenset(
-    {".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".ppm", ".pgm", ".pnm", ".webp"}
+    {".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".ppm", ".pgm", ".pnm"}
 )
 
-# The most pixels an image may claim: OpenCV's own limit (CV_IO_MAX_IMAGE_PIXELS, 2^30), above
-# which the decode check below could not vouch for the file. A header claiming more is damaged
-# or hostile, and pycolmap would allocate it in full before reading a pixel (a JPEG claiming
-# 60000 x 60000 decodes at 1/8 scale as 7500 x 7500 grey without complaint).
-MAX_IMAGE_PIXELS = 1 << 30
+# The most pixels an image may claim (16384 x 16384). A header claiming more is damaged or
+# hostile: pycolmap allocates the image in full before reading a pixel, aborts the whole
+# extraction on a JPEG header of 27000 x 27000 (a length error without the file's name) and
+# decodes a 20000 x 20000 one at 3 GB, while a JPEG claiming 60000 x 60000 decodes at 1/8 scale
+# as 7500 x 7500 grey without complaint.
+MAX_IMAGE_PIXELS = 1 << 28
 
 
 @dataclass(frozen=True)
@@ -78,7 +80,7 @@ def list_images(image_path: str | Path, *, known: frozenset[str] = frozenset()) 
     try:
         for name in tqdm(files, desc="checking images", unit="file", disable=None, leave=False):
             if PurePosixPath(name).suffix.lower() not in IMAGE_SUFFIXES:
-                reason = "not an image file"
+                reason = "not an image format pycolmap reads"
             else:
                 reason = "" if name in known else _unreadable(folder / name)
             if reason:
@@ -94,6 +96,15 @@ def list_images(image_path: str | Path, *, known: frozenset[str] = frozenset()) 
         what = f"{num_entries} files, none of them a readable image" if num_entries else "no files"
         raise ReconstructionError(f"the image folder {folder} holds {what}")
     return ImageListing(names=tuple(names), skipped=tuple(skipped))
+
+
+def _utf8(name: str) -> bool:
+    """Whether a file name (as the file system gave it) is valid UTF-8."""
+    try:
+        name.encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True
 
 
 def _walk(folder: Path) -> tuple[list[str], list[tuple[str, str]]]:
@@ -125,6 +136,10 @@ def _walk(folder: Path) -> tuple[list[str], list[tuple[str, str]]]:
                 skipped.append((f"{name}/", "symbolic link to a folder, not searched"))
             elif is_folder:
                 pending.append(Path(entry.path))
+            elif entry.is_file() and not _utf8(name):
+                # COLMAP's database holds names as UTF-8 text, and pycolmap refuses others.
+                skipped.append((name.encode("utf-8", "backslashreplace").decode(),
+                                "its name is not valid UTF-8"))
             elif entry.is_file():  # a regular file, or a link to one
                 files.append(name)
             elif entry.is_symlink() and not os.path.exists(entry.path):
@@ -151,7 +166,7 @@ def _unreadable(path: Path) -> str:
         size = _header_size(path)
         if size is not None and size[0] * size[1] > MAX_IMAGE_PIXELS:
             return (f"its header claims {size[0]} x {size[1]} px, more than the "
-                    f"{MAX_IMAGE_PIXELS} px (2^30) an image may have")
+                    f"{MAX_IMAGE_PIXELS} px (16384 x 16384) an image may have")
         data = np.fromfile(path, dtype=np.uint8)
     except OSError as exc:
         return f"cannot be read ({(exc.strerror or str(exc)).lower()})"

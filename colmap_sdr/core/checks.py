@@ -22,9 +22,12 @@ def check_random_seed(random_seed: int) -> None:
 
 
 def check_path(value: Any, name: str) -> None:
-    """Raise TypeError unless ``value`` is a path (str or os.PathLike)."""
+    """Raise TypeError unless ``value`` is a path (str or os.PathLike), ValueError when it is
+    empty (which the file system would read as the current folder)."""
     if not isinstance(value, (str, os.PathLike)):
         raise TypeError(f"{name}={value!r} but expected a path (str or pathlib.Path)")
+    if not os.fspath(value).strip():
+        raise ValueError(f"{name}={os.fspath(value)!r} is empty but expected a path")
 
 
 def check_number(

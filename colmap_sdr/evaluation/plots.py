@@ -5,6 +5,7 @@ matplotlib is imported when a plot is drawn, not with this module.
 
 from __future__ import annotations
 
+import functools
 import os
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -13,6 +14,39 @@ import numpy as np
 
 if TYPE_CHECKING:
     from .evaluate import EvaluationResult
+
+
+class PngUnavailable(RuntimeError):
+    """No PNG can be written in this process (:func:`png_encoder_works`)."""
+
+
+@functools.cache
+def png_encoder_works() -> bool:
+    """Whether Pillow (matplotlib's PNG writer) can encode a PNG in this process.
+
+    Not when pycolmap was loaded before Python's zlib: pycolmap's extension exports its own
+    zlib, Pillow's encoder then binds to it and the process aborts ("corrupted size vs.
+    prev_size"). ``import colmap_sdr`` loads zlib first, but a script may have imported pycolmap
+    before. Probed once, in a forked child, so that the abort cannot take this process down.
+    """
+    if not hasattr(os, "fork"):
+        return True
+    pid = os.fork()
+    if pid == 0:  # the child: encode, then leave without running any of the parent's cleanup
+        code = 1
+        try:
+            import io
+
+            import numpy
+            from PIL import Image
+
+            pixels = numpy.random.default_rng(0).integers(0, 255, (64, 64, 3), dtype=numpy.uint8)
+            Image.fromarray(pixels).save(io.BytesIO(), format="PNG")
+            code = 0
+        finally:
+            os._exit(code)
+    _, status = os.waitpid(pid, 0)
+    return os.WIFEXITED(status) and os.WEXITSTATUS(status) == 0
 
 
 def top_view_axes(centres: np.ndarray) -> np.ndarray:
@@ -52,7 +86,16 @@ def plot_top_view(
     -------
     Path
         ``path``.
+
+    Raises
+    ------
+    PngUnavailable
+        This process cannot encode a PNG (:func:`png_encoder_works`); nothing is written.
     """
+    if not png_encoder_works():
+        raise PngUnavailable(
+            "no PNG can be written in this process: pycolmap was imported before colmap_sdr "
+            "(or Python's zlib), and Pillow's PNG encoder would abort it; import colmap_sdr first")
     # The object-oriented Figure API needs no GUI backend and leaves pyplot's global state alone.
     from matplotlib.figure import Figure
 

@@ -125,6 +125,9 @@ class MapperOptions(Options):
 
     def __post_init__(self) -> None:
         check_number(self, "min_num_images", low=3, integer=True)
+        check_number(self, "num_threads", low=-1, integer=True)
+        if self.num_threads == 0:
+            raise ValueError("num_threads=0 but expected -1 (all cores) or >= 1")
         check_number(self, "collinear_ratio_max", "parallel_lines_min", "min_rigid_share",
                      "loose_cameras_max_fraction", low=0, high=1)
         check_number(self, "loose_camera_ratio_max", "line_residual_p90_max_deg",

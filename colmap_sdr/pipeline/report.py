@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING, Any
 from ..colmap.output import PYCOLMAP_VERSION
 from ..version import __version__
 from ..colmap.model_refinement import model_statistics
-from ..evaluation.plots import plot_top_view
+from ..evaluation.plots import PngUnavailable, plot_top_view
 from ..evaluation.poses import CameraPoses
 from .results import MapperResult
 
@@ -221,8 +221,11 @@ def write_report(
         main = reconstructions[min(reconstructions)]
         poses = CameraPoses.from_reconstruction(main)
         if len(poses) >= 1:
-            written["plot"] = plot_top_view(
-                folder / "cameras.png", poses.centres,
-                title=f"model {min(reconstructions)}: {len(poses)} cameras, top view",
-            )
+            try:
+                written["plot"] = plot_top_view(
+                    folder / "cameras.png", poses.centres,
+                    title=f"model {min(reconstructions)}: {len(poses)} cameras, top view",
+                )
+            except PngUnavailable as exc:
+                logger.warning("cameras.png not written: %s", exc)
     return written
