@@ -400,6 +400,20 @@ DAMAGES = {
     "parameter missing": (lambda path: _params_sql(path, lambda params, camera: params[:3]),
                           r"camera 1 \(SIMPLE_RADIAL\) has 3 parameters but its model takes 4 "
                           r"\(f, cx, cy, k\)"),
+    "keypoints short": (lambda path: "UPDATE keypoints SET data = substr(data, 1, 100) "
+                                     "WHERE image_id = 3;",
+                        r"the keypoints of image_id 3 hold 100 bytes of data, not the"),
+    "pair rows": (lambda path: "UPDATE two_view_geometries SET rows = rows + 1 WHERE pair_id = "
+                               "(SELECT MIN(pair_id) FROM two_view_geometries);",
+                  r"the two_view_geometries of the pair of image_ids 1 and 2 hold"),
+    "pair with itself": (lambda path: "UPDATE two_view_geometries SET pair_id = 3 * 2147483647 "
+                                      "+ 3 WHERE pair_id = (SELECT MIN(pair_id) FROM "
+                                      "two_view_geometries);",
+                         r"a verified pair joins image_id 3 with itself"),
+    "pose NaN": (lambda path: "UPDATE two_view_geometries SET tvec = "
+                              "X'000000000000F87F000000000000F87F000000000000F87F' WHERE pair_id "
+                              "= (SELECT MIN(pair_id) FROM two_view_geometries);",
+                 r"the verified pair of image_ids 1 and 2 has a relative pose that is not finite"),
 }
 
 

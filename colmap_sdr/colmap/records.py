@@ -1,7 +1,8 @@
 """The records of a COLMAP database the mapper can use, checked before any work.
 
 pycolmap reads a database whose records do not hold together (an image whose camera is gone, a
-verified pair of a deleted image, a camera with a focal length of 0) and the mapper then fails
+verified pair of a deleted image, a camera with a focal length of 0, keypoints shorter than
+their row count, a relative pose of NaNs) and the mapper then fails
 deep inside a stage with a KeyError or a division by zero. :func:`record_problem` names the
 first such record, read over SQLite without pycolmap's writes;
 :func:`colmap_sdr.colmap.database.check_database` refuses the database with it.
@@ -14,7 +15,7 @@ import sqlite3
 import numpy as np
 import pycolmap
 
-__all__ = ["camera_problem", "image_pairs", "record_problem"]
+__all__ = ["blob_problem", "camera_problem", "image_pairs", "record_problem"]
 
 
 # pycolmap's pair_id of the images id1 < id2 is id1 * kMaxNumImages + id2.
@@ -64,6 +65,33 @@ def record_problem(connection: sqlite3.Connection) -> str:
         return (f"the verified pair of image_ids {first} and {second} refers to image_id "
                 f"{missing}, which the images table does not hold "
                 f"({int(unknown.any(axis=1).sum())} such pair(s))")
+    return blob_problem(connection)
+
+
+def blob_problem(connection: sqlite3.Connection) -> str:
+    """The first keypoints, matches or verified pair whose data does not hold together, in
+    words, or "": data of another size than its rows and columns say (pycolmap stops on it
+    with its own check text), a pair of an image with itself, or a relative pose that is not
+    finite. Reads the data's lengths, not the data, except the poses."""
+    for table, key in (("keypoints", "image_id"), ("matches", "pair_id"),
+                       ("two_view_geometries", "pair_id")):
+        row = connection.execute(
+            f"SELECT {key}, rows, cols, length(data) FROM {table} "  # noqa: S608 (fixed names)
+            "WHERE COALESCE(length(data), 0) != rows * cols * 4 LIMIT 1").fetchone()
+        if row:
+            what = (f"image_id {row[0]}" if key == "image_id"
+                    else "the pair of image_ids {} and {}".format(*image_pairs(row[0])[0]))
+            return (f"the {table} of {what} hold {row[3] or 0} bytes of data, not the "
+                    f"{row[1]} x {row[2]} values of 4 bytes its rows and columns say")
+    for pair_id, qvec, tvec in connection.execute(
+            "SELECT pair_id, qvec, tvec FROM two_view_geometries"):
+        first, second = (int(i) for i in image_pairs(pair_id)[0])
+        if first == second:
+            return f"a verified pair joins image_id {first} with itself"
+        pose = [np.frombuffer(b, dtype=np.float64) for b in (qvec, tvec) if b]
+        if any(not np.all(np.isfinite(v)) for v in pose):
+            return (f"the verified pair of image_ids {first} and {second} has a relative pose "
+                    "that is not finite")
     return ""
 
 
