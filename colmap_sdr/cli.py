@@ -150,6 +150,7 @@ def _reconstruct_demo(args: argparse.Namespace, overrides: dict) -> int:
     import tempfile
 
     from .colmap.demo_scene import check_num_images, synthesize_scene
+    from .colmap.output import check_output
     from .locations.distributed.executors import check_executor
     from .pipeline.presets import build_options
     from .pipeline.reconstruct import run_reconstruct
@@ -162,6 +163,8 @@ def _reconstruct_demo(args: argparse.Namespace, overrides: dict) -> int:
     options = build_options(args.preset, args.config, overrides)
     # As run_reconstruct will, but before a large scene takes a minute to render.
     check_executor(options.mapper.distributed, None)
+    if args.output_path:
+        check_output(args.output_path, overwrite=args.overwrite)
     root = Path(tempfile.mkdtemp(prefix="colmap_sdr_demo_"))
     image_path = root / "images"
     output_path = Path(args.output_path) if args.output_path else root / "out"

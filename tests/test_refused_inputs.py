@@ -148,6 +148,20 @@ def test_a_refused_demo_leaves_no_temporary_folder(tmp_path, monkeypatch, capsys
     one_sentence_error(captured.err, "notaurl")
     assert "rendered" not in captured.out
     assert list(temporary.iterdir()) == []
+    # So is an output folder it could not write to: not empty, or a file.
+    full = tmp_path / "full"
+    full.mkdir()
+    (full / "notes.txt").write_text("mine")
+    afile = tmp_path / "afile"
+    afile.write_text("mine")
+    for output in (full, afile):
+        assert main(["--log_level", "WARNING", "reconstruct", "--demo", "--demo_num_images", "4",
+                     "--output_path", str(output)]) == 2
+        captured = capsys.readouterr()
+        one_sentence_error(captured.err, str(output))
+        assert "rendered" not in captured.out
+    assert list(temporary.iterdir()) == []
+    assert (full / "notes.txt").read_text() == afile.read_text() == "mine"
 
 
 def test_sigterm_stops_the_demo_synthesis(tmp_path):
