@@ -31,13 +31,15 @@ def _demo(args: argparse.Namespace) -> int:
     from .locations import LocationOptions, estimate_locations
     from .locations.synthetic import noisy_directions, random_rigid_graph
 
-    if args.num_images < 4:
-        raise ValueError(f"--num_images={args.num_images} but at least 4 are needed")
-    # The noise model's flags before any work: noisy_directions checks them only once the
-    # graph is drawn.
-    flags = {f"--{name}": getattr(args, name)
-             for name in ("noise_sigma", "outlier_probability", "average_degree")}
-    check_number(flags, "--noise_sigma", low=0.0)
+    # Every flag before any work: noisy_directions checks its own only once the graph is
+    # drawn, and a graph of millions of nodes would exhaust the memory first. The SDR of this
+    # demo is a dense one: 20000 nodes already take hours.
+    flags = {f"--{name}": getattr(args, name) for name in
+             ("num_images", "noise_sigma", "outlier_probability", "average_degree", "random_seed")}
+    check_number(flags, "--num_images", low=4, high=20000, integer=True)
+    check_number(flags, "--random_seed", low=0, high=2**32 - 1, integer=True)
+    # Noise far above 1 is no noise model any more: the directions are noise alone.
+    check_number(flags, "--noise_sigma", low=0.0, high=10.0)
     check_number(flags, "--outlier_probability", low=0.0, high=1.0)
     check_number(flags, "--average_degree", low=0.0, low_open=True, optional=True)
     rng = np.random.default_rng(args.random_seed)

@@ -244,3 +244,20 @@ def test_an_empty_path_is_no_path(tmp_path, empty, monkeypatch):
         with pytest.raises(ValueError, match="is empty but expected a path"):
             call()
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("client", ["tcp://127.0.0.1:1", 5])
+def test_a_client_that_is_no_dask_client_is_named(client, tmp_path):
+    import numpy as np
+
+    import colmap_sdr
+    from colmap_sdr.locations.synthetic import erdos_renyi_edges
+
+    rng = np.random.default_rng(0)
+    edges = erdos_renyi_edges(12, 8, rng)
+    directions = rng.normal(size=(len(edges), 3))
+    with pytest.raises(TypeError, match="client=.* but expected a dask.distributed.Client"):
+        colmap_sdr.estimate_locations_distributed(
+            edges, directions, options={"executor": "dask", "max_patch_size": 10}, client=client)
+    with pytest.raises(TypeError, match="client=.* but expected a dask.distributed.Client"):
+        colmap_sdr.run_mapper(tmp_path / "db", tmp_path, client=client)

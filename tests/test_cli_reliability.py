@@ -275,3 +275,11 @@ def test_demo_flags_out_of_range_are_one_sentence(flag, value, message):
     assert result.returncode == 2, result.stderr
     one_sentence(result.stderr, message)
     assert "Synthetic problem" not in result.stdout
+
+
+@pytest.mark.parametrize(("flag", "value"), [("--num_images", "99999999"), ("--num_images", "3"),
+                                             ("--random_seed", "-1"), ("--noise_sigma", "1e308")])
+def test_the_location_demo_names_a_flag_out_of_range(flag, value):
+    result = run("demo", flag, value)
+    assert result.returncode == 2, result.stderr
+    one_sentence(result.stderr, flag)

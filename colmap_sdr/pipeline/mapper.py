@@ -164,10 +164,11 @@ def run_mapper(
         ``min_num_images`` cameras.
     """
     options = coerce_options(options, MapperOptions)
+    # A client that is none, or a cluster the run cannot use (no address, no dask, no
+    # scheduler answering there), is refused before any work, even though only models above
+    # max_patch_size would use it.
+    check_executor(options.distributed, client)
     database_path, image_path = _check_inputs(database_path, image_path, options)
-    # A cluster the run cannot use (no address, no dask, no scheduler answering there) is
-    # refused before any work, even though only models above max_patch_size would use it.
-    check_executor(options.distributed, client if options.distributed.executor == "dask" else None)
     return run_checked_mapper(database_path, image_path, options, client=client)
 
 

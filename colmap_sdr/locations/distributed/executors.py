@@ -158,12 +158,17 @@ def check_executor(options: DistributedOptions, client: Any | None) -> None:
 
     Raises
     ------
+    TypeError
+        ``client`` is neither None nor a Dask client (nothing with ``get_executor``).
     ValueError
         ``executor='dask'`` with neither a client nor a scheduler address, or with an address
         where no Dask scheduler answers.
     ImportError
         ``executor='dask'`` without a client and dask is not installed.
     """
+    if client is not None and not callable(getattr(client, "get_executor", None)):
+        raise TypeError(f"client={client!r} but expected a dask.distributed.Client or None (an "
+                        "address goes to options.distributed.scheduler_address)")
     if options.executor != "dask":
         if client is not None:
             logger.warning("a Dask client was given but executor=%r: the client is not used", options.executor)
