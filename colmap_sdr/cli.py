@@ -132,6 +132,8 @@ def _reconstruct(args: argparse.Namespace) -> int:
     overrides = _reconstruct_overrides(args)
     if args.demo:
         return _reconstruct_demo(args, overrides)
+    if args.demo_num_images is not None:
+        raise ValueError("--demo_num_images sizes the scene of --demo; add --demo or leave it out")
     if args.image_path is None or args.output_path is None:
         raise ValueError("reconstruct needs IMAGE_DIR and --output_path (or --demo)")
     image_path, output_path = Path(args.image_path), Path(args.output_path)
@@ -159,7 +161,8 @@ def _reconstruct_demo(args: argparse.Namespace, overrides: dict) -> int:
 
     if args.image_path is not None:
         raise ValueError("--demo renders its own images; leave out IMAGE_DIR")
-    num_images = check_num_images(args.demo_num_images, "--demo_num_images")
+    num_images = check_num_images(10 if args.demo_num_images is None else args.demo_num_images,
+                                  "--demo_num_images")
     # The synthetic images share one camera.
     overrides.setdefault("extraction", {}).setdefault("single_camera", True)
     options = build_options(args.preset, args.config, overrides)
@@ -296,8 +299,8 @@ def build_parser() -> argparse.ArgumentParser:
     recon.add_argument("--demo", action="store_true",
                        help="reconstruct a synthetic scene rendered by pycolmap and print "
                        "its errors")
-    recon.add_argument("--demo_num_images", type=int, default=10,
-                       help=f"cameras of the demo scene, 3 to {MAX_DEMO_IMAGES} (default 10)")
+    recon.add_argument("--demo_num_images", type=int, default=None,
+                       help=f"cameras of the demo scene, 4 to {MAX_DEMO_IMAGES} (default 10)")
     recon.set_defaults(func=_reconstruct)
     mapper = sub.add_parser(
         "mapper", help="the drop-in for `colmap global_mapper` on a database COLMAP made"

@@ -267,7 +267,7 @@ def test_a_bad_configuration_is_one_sentence_before_any_work(mapper_project, tmp
 @pytest.mark.parametrize(
     ("flag", "value", "message"),
     [("--outlier_probability", "2", "--outlier_probability=2.0 but expected a number in [0, 1]"),
-     ("--noise_sigma", "-1", "--noise_sigma=-1.0 but expected a number >= 0"),
+     ("--noise_sigma", "-1", "--noise_sigma=-1.0 but expected a number in [0, 10]"),
      ("--average_degree", "nan", "--average_degree=nan but expected None or a number > 0")],
 )
 def test_demo_flags_out_of_range_are_one_sentence(flag, value, message):
@@ -283,3 +283,15 @@ def test_the_location_demo_names_a_flag_out_of_range(flag, value):
     result = run("demo", flag, value)
     assert result.returncode == 2, result.stderr
     one_sentence(result.stderr, flag)
+
+
+def test_demo_num_images_belongs_to_the_demo(tmp_path):
+    (tmp_path / "images").mkdir()
+    result = run("reconstruct", tmp_path / "images", "--output_path", tmp_path / "out",
+                 "--demo_num_images", "5")
+    assert result.returncode == 2, result.stderr
+    one_sentence(result.stderr, "--demo_num_images", "--demo")
+    result = run("reconstruct", "--demo", "--demo_num_images", "3")
+    assert result.returncode == 2, result.stderr
+    one_sentence(result.stderr, "--demo_num_images=3", "4 to")
+    assert not (tmp_path / "out").exists()

@@ -16,7 +16,8 @@ MAX_NUM_IMAGES = 1000
 
 
 def check_num_images(num_images: object, name: str = "num_images") -> int:
-    """``num_images`` if the demo scene can have that many cameras (3 to :data:`MAX_NUM_IMAGES`).
+    """``num_images`` if the demo scene can have that many cameras (4 to :data:`MAX_NUM_IMAGES`:
+    three views of the scene keep too few well-triangulated points for a model of three).
 
     Raises
     ------
@@ -24,8 +25,8 @@ def check_num_images(num_images: object, name: str = "num_images") -> int:
         Not an integer in that range; the message names the value as ``name``.
     """
     if (not isinstance(num_images, numbers.Integral) or isinstance(num_images, bool)
-            or not 3 <= num_images <= MAX_NUM_IMAGES):
-        raise ValueError(f"{name}={num_images!r} but the demo scene takes 3 to "
+            or not 4 <= num_images <= MAX_NUM_IMAGES):
+        raise ValueError(f"{name}={num_images!r} but the demo scene takes 4 to "
                          f"{MAX_NUM_IMAGES} images")
     return int(num_images)
 
