@@ -139,8 +139,9 @@ def test_model_problems():
         ("700,700,400", "PINHOLE", "PINHOLE takes 4 comma-separated numbers (fx, fy, cx, cy)"),
         ("700,nan,400,266", "PINHOLE", "holds a value that is not finite"),
         ("700,700,400,inf", "PINHOLE", "holds a value that is not finite"),
-        ("-700,700,400,266", "PINHOLE", "must be positive"),
-        ("0,400,266,0", "SIMPLE_RADIAL", "must be positive"),
+        ("-700,700,400,266", "PINHOLE", "must be at least 1 px"),
+        ("0,400,266,0", "SIMPLE_RADIAL", "must be at least 1 px"),
+        ("1e-300,1e-300,512,341", "PINHOLE", "must be at least 1 px"),
     ],
 )
 def test_known_intrinsics_that_fit_no_model_are_refused_before_any_work(tmp_path, params, model, message):

@@ -471,7 +471,7 @@ def test_camera_records_the_mapper_cannot_use_are_named():
         "camera 3 has the model id 99, which pycolmap does not know")
     assert camera_problem(1, 2, 0, 768, params) == "camera 1 (SIMPLE_RADIAL) is 0 x 768 px"
     assert camera_problem(1, 1, 1024, 768, np.array([900.0, -5, 512, 384]).tobytes()) == (
-        "camera 1 (PINHOLE) has the focal length fy = -5, which must be a positive number")
+        "camera 1 (PINHOLE) has the focal length fy = -5, which must be a positive number of at least 1 px")
 
 
 def test_min_num_images_above_the_databases_images_names_the_option(tmp_path):

@@ -63,6 +63,11 @@ class ExtractionOptions(Options):
         return self.camera_model or "SIMPLE_RADIAL"
 
 
+# A focal length under a pixel is no camera (a field of view of nearly 180 degrees across
+# every pixel): its rays would overflow the two-view geometry (1e-300 px: NaN rotations).
+MIN_FOCAL_LENGTH_PX = 1.0
+
+
 def _camera_probe(model: str) -> pycolmap.Camera:
     return pycolmap.Camera.create_from_model_name(0, model, 1.0, 1, 1)
 
@@ -90,8 +95,9 @@ def _check_camera_params(text: str, model: str) -> None:
     if not all(math.isfinite(v) for v in values):
         raise ValueError(f"camera_params={text!r} holds a value that is not finite")
     focal = [values[i] for i in probe.focal_length_idxs()]
-    if any(f <= 0 for f in focal):
-        raise ValueError(f"camera_params={text!r} but the focal length(s) {focal} of {model} must be positive")
+    if any(f < MIN_FOCAL_LENGTH_PX for f in focal):
+        raise ValueError(f"camera_params={text!r} but the focal length(s) {focal} of {model} "
+                         f"must be at least {MIN_FOCAL_LENGTH_PX:g} px")
 
 
 @dataclass(kw_only=True)

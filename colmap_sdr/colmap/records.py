@@ -121,9 +121,10 @@ def camera_problem(camera_id: int, model: int, width: int, height: int,
                 f"takes {count} ({', '.join(labels)})")
     params = np.frombuffer(blob, dtype=np.float64)
     for index in expected.focal_length_idxs():
-        if not (np.isfinite(params[index]) and params[index] > 0):
+        # Under a pixel is no camera: its rays overflow the two-view geometry.
+        if not (np.isfinite(params[index]) and params[index] >= 1.0):
             return (f"camera {camera_id} ({name}) has the focal length {labels[index]} = "
-                    f"{params[index]:g}, which must be a positive number")
+                    f"{params[index]:g}, which must be a positive number of at least 1 px")
     bad = np.flatnonzero(~np.isfinite(params))
     if bad.size:
         return (f"camera {camera_id} ({name}) has the parameter {labels[bad[0]]} = "
