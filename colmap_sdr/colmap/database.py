@@ -76,7 +76,8 @@ def _keypoints(database: pycolmap.Database, image, camera) -> tuple[np.ndarray, 
 
 
 def read_view_graph(database_path: str | Path,
-                    options: ViewGraphOptions | Mapping[str, Any] | None = None) -> ViewGraph:
+                    options: ViewGraphOptions | Mapping[str, Any] | None = None, *,
+                    check: bool = True) -> ViewGraph:
     """Read the verified view graph of a COLMAP database.
 
     Parameters
@@ -84,6 +85,9 @@ def read_view_graph(database_path: str | Path,
     database_path : str or Path
         A COLMAP database (from pycolmap, the COLMAP GUI or CLI). It is not modified.
     options : ViewGraphOptions or dict, optional
+    check : bool
+        Check the database first (:func:`check_database`); False for one the caller has
+        checked already (its records take seconds to check on thousands of images).
 
     Returns
     -------
@@ -104,7 +108,8 @@ def read_view_graph(database_path: str | Path,
     """
     options = coerce_options(options, ViewGraphOptions)
     path = Path(database_path)
-    check_database(path)
+    if check:
+        check_database(path)
     start = time.perf_counter()
     with scratch_directory("colmap_sdr_db_") as folder:
         copy = copy_database(path, Path(folder))

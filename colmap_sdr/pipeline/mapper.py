@@ -91,9 +91,11 @@ logger = logging.getLogger(__name__)
 # 1. view graph
 
 
-def view_graph_stage(database_path: Path, options: MapperOptions) -> ViewGraph:
-    """The database's verified view graph; raises when too few images have a pair."""
-    view_graph = read_view_graph(database_path, options.view_graph)
+def view_graph_stage(database_path: Path, options: MapperOptions, *,
+                     check: bool = True) -> ViewGraph:
+    """The database's verified view graph (``check``: the database checked first, as
+    :func:`read_view_graph` does); raises when too few images have a pair."""
+    view_graph = read_view_graph(database_path, options.view_graph, check=check)
     num_with_pairs = int(np.unique(view_graph.edges).size)
     if num_with_pairs < options.min_num_images:
         copies = int(np.count_nonzero(view_graph.duplicate_of >= 0))
@@ -194,7 +196,9 @@ def _run_stages(calibration: FocalCalibration, image_path: Path, options: Mapper
     if calibration.seconds:
         stage.seconds["focal_calibration"] = calibration.seconds
     with stage("view_graph"):
-        view_graph = view_graph_stage(database_path, options)
+        # run_mapper and map_database checked the user's database before any work; this is
+        # it, or its calibrated private copy.
+        view_graph = view_graph_stage(database_path, options, check=False)
         # Read first: a bad prior is refused before the numerical stages run.
         priors = (read_position_priors(database_path) if options.priors.use_priors
                   else no_priors())

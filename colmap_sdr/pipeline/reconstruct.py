@@ -198,6 +198,9 @@ def run_reconstruct(
             min_num_images=options.mapper.min_num_images, image_names=listing.names,
             random_seed=options.mapper.random_seed,
         )
+        # Its records, once (the mapper reads it unchecked): a database reused from an earlier
+        # run may hold any of them.
+        check_database(database_path)
         return _map_and_report(
             database_path, image_path, folder, "sparse", options.mapper,
             recorded_options=options, start=start, listing=listing, summary=summary,
