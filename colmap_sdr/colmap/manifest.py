@@ -107,6 +107,15 @@ def owned_files(folder: Path, *, model_folders: str = "sparse") -> set[str]:
     return names | set(_unfinished_files(folder))
 
 
+def model_files_in(root: Path) -> list[Path]:
+    """The COLMAP model files (:data:`COLMAP_MODEL_FILES`) in the digit-named folders of
+    ``root``, sorted; empty when ``root`` is no folder."""
+    if not root.is_dir():
+        return []
+    return [p for entry in sorted(root.iterdir()) if entry.name.isdigit() and entry.is_dir()
+            for p in sorted(entry.iterdir()) if p.name in COLMAP_MODEL_FILES]
+
+
 def files_in_the_way(folder: Path, *, model_folders: str = "sparse") -> list[Path]:
     """Files where a run writes its results that no earlier run of colmap-sdr wrote.
 
@@ -123,11 +132,7 @@ def files_in_the_way(folder: Path, *, model_folders: str = "sparse") -> list[Pat
     if not folder.is_dir():
         return []
     candidates = [folder / name for name in REPORT_ENTRIES]
-    root = (folder / model_folders) if model_folders else folder
-    if root.is_dir():
-        for entry in sorted(root.iterdir()):
-            if entry.name.isdigit() and entry.is_dir():
-                candidates += sorted(p for p in entry.iterdir() if p.name in COLMAP_MODEL_FILES)
+    candidates += model_files_in((folder / model_folders) if model_folders else folder)
     owned = owned_files(folder, model_folders=model_folders)
     return [p for p in candidates
             if os.path.lexists(p) and _relative_name(p, folder) not in owned]

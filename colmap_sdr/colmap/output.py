@@ -20,8 +20,9 @@ from pathlib import Path
 import pycolmap
 
 from ..errors import ReconstructionError
-from .manifest import (COLMAP_MODEL_FILES, LOG_NAME, MANIFEST_NAME, MODEL_FILES, UNFINISHED_NAME,
-                       _model_folder_holding, _refuse_files_in_the_way, _unfinished_files)
+from .manifest import (LOG_NAME, MANIFEST_NAME, MODEL_FILES, UNFINISHED_NAME,
+                       _model_folder_holding, _refuse_files_in_the_way, _unfinished_files,
+                       model_files_in)
 from .scratch import SCRATCH_NAME
 
 PYCOLMAP_VERSION: str = pycolmap.__version__  # for the run report
@@ -122,14 +123,9 @@ def check_models_folder(output_path: str | Path, *, overwrite: bool) -> Path:
         folder in it holds a COLMAP model file and ``overwrite`` is False.
     """
     folder = Path(output_path)
-    obstacle = _not_a_folder(folder)
-    if obstacle:
-        path, what = obstacle
-        where = f"{folder} is" if path == folder else f"{folder} cannot be made: {path} is"
-        raise ValueError(f"output_path {where} {what}, not a folder")
-    if not overwrite and folder.is_dir():
-        held = sorted(p for entry in folder.iterdir() if entry.name.isdigit() and entry.is_dir()
-                      for p in entry.iterdir() if p.name in COLMAP_MODEL_FILES)
+    _refuse_non_folder(folder, "output_path")
+    if not overwrite:
+        held = model_files_in(folder)
         if held:
             raise ValueError(f"output_path {folder} already holds a COLMAP model ({held[0]}); "
                              "choose another folder, or pass overwrite=True to replace it")
@@ -169,11 +165,7 @@ def check_output(
         or a file no earlier run wrote is where the results go (:func:`~.manifest.files_in_the_way`).
     """
     folder = Path(output_path)
-    obstacle = _not_a_folder(folder)
-    if obstacle:
-        path, what = obstacle
-        where = f"{folder} is" if path == folder else f"{folder} cannot be made: {path} is"
-        raise ValueError(f"--output_path {where} {what}, not a folder")
+    _refuse_non_folder(folder, "--output_path")
     if image_path is not None:
         images, resolved = Path(image_path).resolve(), folder.resolve()
         if resolved == images or images in resolved.parents:
@@ -197,21 +189,23 @@ def check_output(
     return folder
 
 
-def _not_a_folder(folder: Path) -> tuple[Path, str] | None:
-    """What keeps a folder from being made at ``folder``: the path itself or the first folder
-    above it that is a file or a symbolic link to none ("a file", "a dangling symbolic link to
-    <target>"), or None."""
+def _refuse_non_folder(folder: Path, name: str) -> None:
+    """Raise ValueError, naming the argument ``name``, when a folder cannot be made at
+    ``folder``: the path itself or the first folder above it is a file or a symbolic link to
+    none."""
     for path in (folder, *folder.parents):
         if path.is_dir():
-            return None
+            return
         if path.is_symlink():
             target = os.readlink(path)
-            if path.exists():
-                return path, f"a symbolic link to the file {target}"
-            return path, f"a dangling symbolic link to {target}"
-        if os.path.lexists(path):
-            return path, "a file"
-    return None
+            what = (f"a symbolic link to the file {target}" if path.exists()
+                    else f"a dangling symbolic link to {target}")
+        elif os.path.lexists(path):
+            what = "a file"
+        else:
+            continue
+        where = f"{folder} is" if path == folder else f"{folder} cannot be made: {path} is"
+        raise ValueError(f"{name} {where} {what}, not a folder")
 
 
 def prepare_output(
