@@ -14,6 +14,18 @@ import scipy.sparse as sp
 from scipy.sparse import csgraph
 
 
+def array_argument(value: object, name: str, expected: str) -> np.ndarray:
+    """``value`` as a numpy array; ValueError naming ``name`` when it is none (None, ragged
+    rows, other objects), which numpy would keep as an object array or refuse itself."""
+    try:
+        array = np.asarray(value)
+    except ValueError:  # rows of different lengths
+        array = np.empty((), dtype=object)
+    if array.dtype == object:
+        raise ValueError(f"{name}={reprlib.repr(value)} but expected {expected}")
+    return array
+
+
 def validate_edges(edges: np.ndarray, num_nodes: int | None = None) -> tuple[np.ndarray, int]:
     """Check an undirected edge list and return it as int64 with the node count.
 
@@ -36,13 +48,7 @@ def validate_edges(edges: np.ndarray, num_nodes: int | None = None) -> tuple[np.
         not below ``num_nodes``, a ``num_nodes`` that is no positive integer, self-loops, or the
         same pair listed twice.
     """
-    try:
-        arr = np.asarray(edges)
-    except ValueError:  # rows of different lengths
-        arr = np.empty((), dtype=object)
-    if arr.dtype == object:
-        raise ValueError(f"edges={reprlib.repr(edges)} but expected an (m, 2) array of node "
-                         "indices")
+    arr = array_argument(edges, "edges", "an (m, 2) array of node indices")
     if arr.ndim != 2 or arr.shape[1] != 2:
         raise ValueError(f"edges.shape={arr.shape} but expected (m, 2)")
     if arr.shape[0] == 0:

@@ -9,7 +9,6 @@ the options of every solver and the result types; the solvers live beside it and
 
 from __future__ import annotations
 
-import reprlib
 import typing
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -17,7 +16,7 @@ from typing import Any, Literal
 import numpy as np
 import scipy.sparse as sp
 
-from ..core.graph import require_connected, validate_edges
+from ..core.graph import array_argument, require_connected, validate_edges
 from ..core.options import Options, check_bool, check_number, check_positive
 from ..core.status import Status
 
@@ -54,13 +53,7 @@ def location_arguments(
         that is not an array of numbers (None, ragged rows, strings).
     """
     edges, num_nodes = validate_edges(edges, num_nodes)
-    try:
-        values = np.asarray(directions)
-    except ValueError:  # rows of different lengths
-        values = np.empty((), dtype=object)
-    if values.dtype == object:
-        raise ValueError(f"directions={reprlib.repr(directions)} but expected an (m, d) array "
-                         "of numbers")
+    values = array_argument(directions, "directions", "an (m, d) array of numbers")
     if not (np.issubdtype(values.dtype, np.integer) or np.issubdtype(values.dtype, np.floating)):
         raise ValueError(f"directions must hold numbers, got dtype {values.dtype}")
     return edges, values.astype(np.float64), num_nodes
