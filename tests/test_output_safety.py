@@ -270,11 +270,23 @@ def test_an_overwrite_that_fails_to_replace_a_model_keeps_every_earlier_result(i
     assert results(output) == before
 
 
+def overwrite_ends_on_a_full_disk(database: Path, output: Path, capsys) -> None:
+    """``mapper --overwrite`` into ``output`` ends with exit 2 and one sentence naming the full
+    disk at ``output``."""
+    from colmap_sdr import cli
+
+    code = cli.main(["--log_level", "WARNING", "mapper", "--database_path", str(database),
+                     "--image_path", str(database.parent.parent / "images"),
+                     "--output_path", str(output), "--overwrite"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1, err
+    assert f"no space left on {output}" in err, err
+
+
 def test_an_overwrite_that_fails_writing_its_report_keeps_every_earlier_result(
         mapper_run, tmp_path, monkeypatch, capsys):
     # The plot cannot be written (a full disk, as Python reports it: no file name): the new
     # models and report were already written, the earlier ones must still be there.
-    from colmap_sdr import cli
     from colmap_sdr.pipeline import report
 
     database, earlier, _ = mapper_run
@@ -286,12 +298,7 @@ def test_an_overwrite_that_fails_writing_its_report_keeps_every_earlier_result(
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
 
     monkeypatch.setattr(report, "plot_top_view", full)
-    code = cli.main(["--log_level", "WARNING", "mapper", "--database_path", str(database),
-                     "--image_path", str(database.parent.parent / "images"),
-                     "--output_path", str(output), "--overwrite"])
-    err = capsys.readouterr().err.strip()
-    assert code == 2 and len(err.splitlines()) == 1, err
-    assert f"no space left on {output}" in err, err
+    overwrite_ends_on_a_full_disk(database, output, capsys)
     assert results(output) == before
 
 
@@ -327,19 +334,12 @@ def test_models_written_on_a_full_disk_are_not_taken_for_results(mapper_run, tmp
                                                                   monkeypatch, capsys):
     # pycolmap's model writer does not report a failed write: a model cut short on a full disk
     # would pass for a result.
-    from colmap_sdr import cli
-
     database, earlier, _ = mapper_run
     output = tmp_path / "out"
     shutil.copytree(earlier, output)
     before = results(output)
     no_space_below(monkeypatch, output)
-    code = cli.main(["--log_level", "WARNING", "mapper", "--database_path", str(database),
-                     "--image_path", str(database.parent.parent / "images"),
-                     "--output_path", str(output), "--overwrite"])
-    err = capsys.readouterr().err.strip()
-    assert code == 2 and len(err.splitlines()) == 1, err
-    assert f"no space left on {output}" in err, err
+    overwrite_ends_on_a_full_disk(database, output, capsys)
     assert results(output) == before
 
 
