@@ -53,7 +53,7 @@ import pycolmap
 from ..core.status import Status
 from .child import Child, run_in_child
 from .signals import signals_kept
-from .scratch import copy_database, scratch_directory
+from .scratch import copy_database, read_only_uri, scratch_directory
 from .output import active_log_base
 
 __all__ = ["FocalCalibration", "calibrated_database", "cameras_without_focal_prior"]
@@ -125,14 +125,7 @@ class FocalCalibration:
 def cameras_without_focal_prior(database_path: str | Path) -> list[int]:
     """Ids of the cameras of images in the database whose ``prior_focal_length`` is 0, read
     without writing the database (an SQLite read-only connection)."""
-    path = Path(database_path)
-    with path.open("rb") as file:
-        header = file.read(100)
-    wal_mode = len(header) > 18 and header[18] == 2
-    sidecars = any(path.with_name(path.name + s).exists() for s in ("-wal", "-shm"))
-    # As check_database: a write-ahead-log database without its side files is read as
-    # immutable, since a read-only connection would create them.
-    uri = f"file:{path.resolve()}?" + ("immutable=1" if wal_mode and not sidecars else "mode=ro")
+    uri = read_only_uri(Path(database_path))
     with contextlib.closing(sqlite3.connect(uri, uri=True, timeout=10.0)) as connection:
         rows = connection.execute(
             "SELECT camera_id FROM cameras WHERE prior_focal_length = 0 AND camera_id IN "

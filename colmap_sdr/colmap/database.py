@@ -30,7 +30,7 @@ from ..core.view_graph import ViewGraph
 from ..errors import ReconstructionError
 from .duplicates import find_duplicates
 from .records import record_problem
-from .scratch import copy_database, scratch_directory
+from .scratch import copy_database, read_only_uri, scratch_directory
 # essential_from_fundamental and pose_from_essential are public here as before the split.
 from .two_view import (
     EPIPOLAR_CONFIGS,
@@ -358,12 +358,7 @@ def _read_only(path: Path) -> Iterator[sqlite3.Connection]:
         header = file.read(100)
     if len(header) < 100 or not header.startswith(b"SQLite format 3\x00"):
         raise ValueError(f"{path} is not an SQLite database, so not a COLMAP database")
-    wal_mode = header[18] == 2
-    sidecars = any(path.with_name(path.name + s).exists() for s in ("-wal", "-shm"))
-    # A write-ahead-log database without its -wal/-shm files is open nowhere, and opening it
-    # read-only would create them: read it as immutable. Otherwise a read-only connection
-    # creates nothing and meets the lock of any writer.
-    uri = f"file:{path.resolve()}?" + ("immutable=1" if wal_mode and not sidecars else "mode=ro")
+    uri = read_only_uri(path)
     try:
         with contextlib.closing(sqlite3.connect(uri, uri=True, timeout=1.0)) as connection:
             yield connection

@@ -27,7 +27,6 @@ import contextlib
 import hashlib
 import json
 import logging
-import os
 import sqlite3
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
@@ -37,6 +36,7 @@ from typing import Any
 import pycolmap
 
 from ..errors import ReconstructionError
+from .scratch import read_only_uri
 
 logger = logging.getLogger(__name__)
 
@@ -71,12 +71,7 @@ def read_only_connection(database_path: Path) -> Iterator[sqlite3.Connection]:
         A query failed: not an SQLite file, or not a COLMAP database.
     """
     path = Path(database_path)
-    with path.open("rb") as file:
-        header = file.read(100)
-    wal_mode = len(header) == 100 and header[18] == 2
-    sidecars = any(os.path.lexists(path.with_name(path.name + s)) for s in ("-wal", "-shm"))
-    mode = "immutable=1" if wal_mode and not sidecars else "mode=ro"
-    connection = sqlite3.connect(f"{path.resolve().as_uri()}?{mode}", uri=True)
+    connection = sqlite3.connect(read_only_uri(path), uri=True)
     try:
         yield connection
     except sqlite3.DatabaseError as exc:

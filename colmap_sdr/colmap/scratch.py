@@ -5,13 +5,15 @@ migrates old schemas in place), so every stage that opens it works on a private 
 temporary folder. That folder is the system's, or, while a run holds an output folder, one
 inside it (:func:`scratch_folder_in`): a run killed with SIGKILL then leaves its copies where
 the next run into that folder sweeps them, not in /tmp. A child process takes its parent's
-scratch folder (:func:`scratch_folder_at`).
+scratch folder (:func:`scratch_folder_at`). What is only read goes through an SQLite
+connection that cannot change the file (:func:`read_only_uri`).
 """
 
 from __future__ import annotations
 
 import contextlib
 import contextvars
+import os
 import shutil
 import tempfile
 from collections.abc import Iterator
@@ -71,3 +73,19 @@ def copy_database(path: Path, folder: Path) -> Path:
         if side.exists():
             shutil.copyfile(side, folder / side.name)
     return target
+
+
+def read_only_uri(database_path: Path) -> str:
+    """The SQLite URI that reads ``database_path`` without changing it in any way.
+
+    A write-ahead-log database without its -wal/-shm files is open nowhere, and even a
+    read-only connection would create them: it is read as immutable. Otherwise a read-only
+    connection creates nothing and meets the lock of any writer.
+    """
+    path = Path(database_path)
+    with path.open("rb") as file:
+        header = file.read(100)
+    wal_mode = len(header) == 100 and header[18] == 2
+    sidecars = any(os.path.lexists(path.with_name(path.name + s)) for s in ("-wal", "-shm"))
+    mode = "immutable=1" if wal_mode and not sidecars else "mode=ro"
+    return f"{path.resolve().as_uri()}?{mode}"  # as_uri escapes ? and # in the path
