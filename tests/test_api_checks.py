@@ -4,10 +4,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 from helpers import synthesize_database
 
-from colmap_sdr import LocationOptions, MapperOptions, map_database, reconstruct
+from colmap_sdr import (
+    LocationOptions, MapperOptions, estimate_rotations, map_database, read_view_graph, reconstruct,
+)
 
 
 @pytest.fixture
@@ -261,3 +264,16 @@ def test_a_client_that_is_no_dask_client_is_named(client, tmp_path):
             edges, directions, options={"executor": "dask", "max_patch_size": 10}, client=client)
     with pytest.raises(TypeError, match="client=.* but expected a dask.distributed.Client"):
         colmap_sdr.run_mapper(tmp_path / "db", tmp_path, client=client)
+
+
+@pytest.mark.parametrize("relative", ["R", [[["a"] * 3] * 3] * 2, np.ones((2, 3, 3), dtype=bool)])
+def test_relative_rotations_that_are_no_numbers_are_named(relative):
+    with pytest.raises(ValueError, match="relative_rotations"):
+        estimate_rotations(3, np.array([[0, 1], [1, 2]]), relative)
+
+
+@pytest.mark.parametrize("path", [None, 5])
+def test_read_view_graph_names_a_database_path_that_is_no_path(path):
+    for check in (True, False):
+        with pytest.raises(TypeError, match=f"database_path={path} but expected a path"):
+            read_view_graph(path, check=check)

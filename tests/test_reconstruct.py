@@ -165,8 +165,12 @@ def test_fewer_than_three_images(tmp_path, scene):
     folder.mkdir()
     for path in sorted(images.iterdir())[:2]:
         shutil.copy(path, folder)
-    with pytest.raises(ReconstructionError, match="2 readable images but at least 3"):
+    with pytest.raises(ReconstructionError, match=r"2 readable images but at least 3 are needed$"):
         reconstruct(folder, tmp_path / "out")
+    # More than the folder holds because the user asked: the option is named, not the matcher.
+    with pytest.raises(ReconstructionError,
+                       match=r"at least 5 are needed \(mapper.min_num_images = 5\)"):
+        reconstruct(folder, tmp_path / "out", {"mapper": {"min_num_images": 5}})
 
 
 def test_no_verified_pairs(tmp_path):

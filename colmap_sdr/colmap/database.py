@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 import pycolmap
 
+from ..core.checks import check_path
 from ..core.options import Options, check_bool, check_number, coerce_options
 from ..core.view_graph import ViewGraph
 from ..errors import ReconstructionError
@@ -106,6 +107,7 @@ def read_view_graph(database_path: str | Path,
     ReconstructionError
         No verified pair survives the options.
     """
+    check_path(database_path, "database_path")  # before check_database, which check=False skips
     options = coerce_options(options, ViewGraphOptions)
     path = Path(database_path)
     if check:
@@ -309,6 +311,7 @@ def check_database(database_path: str | Path, *, min_num_images: int | None = No
     ReconstructionError
         Another process holds a lock on it (a COLMAP still writing it).
     """
+    check_path(database_path, "database_path")
     path = Path(database_path)
     with _read_only(path) as connection:
         rows = connection.execute("SELECT name FROM sqlite_master WHERE type='table'")

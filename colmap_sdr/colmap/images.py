@@ -227,7 +227,11 @@ def check_image_count(count: int, image_path: str | Path, min_num_images: int) -
     """The least number of images the mapper needs; raises when ``count`` is below it."""
     min_images = max(3, min_num_images)
     if count < min_images:
+        # Name the option when it, not the mapper's own floor of 3, asks for more.
+        because = (f" (mapper.min_num_images = {min_num_images})" if min_num_images > 3
+                   else "")
         raise ReconstructionError(
-            f"{image_path} holds {count} readable images but at least {min_images} are needed"
+            f"{image_path} holds {count} readable images but at least {min_images} are "
+            f"needed{because}"
         )
     return min_images

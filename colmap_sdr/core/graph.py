@@ -26,6 +26,15 @@ def array_argument(value: object, name: str, expected: str) -> np.ndarray:
     return array
 
 
+def number_array(value: object, name: str, expected: str) -> np.ndarray:
+    """``value`` as a float64 array; ValueError naming ``name`` unless it holds integers or
+    floats (None, ragged rows, strings, booleans are refused, not converted)."""
+    array = array_argument(value, name, expected)
+    if not (np.issubdtype(array.dtype, np.integer) or np.issubdtype(array.dtype, np.floating)):
+        raise ValueError(f"{name} must hold numbers ({expected}), got dtype {array.dtype}")
+    return array.astype(np.float64)
+
+
 def validate_edges(edges: np.ndarray, num_nodes: int | None = None) -> tuple[np.ndarray, int]:
     """Check an undirected edge list and return it as int64 with the node count.
 

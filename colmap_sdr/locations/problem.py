@@ -16,7 +16,7 @@ from typing import Any, Literal
 import numpy as np
 import scipy.sparse as sp
 
-from ..core.graph import array_argument, require_connected, validate_edges
+from ..core.graph import number_array, require_connected, validate_edges
 from ..core.options import Options, check_bool, check_number, check_positive
 from ..core.status import Status
 
@@ -53,10 +53,7 @@ def location_arguments(
         that is not an array of numbers (None, ragged rows, strings).
     """
     edges, num_nodes = validate_edges(edges, num_nodes)
-    values = array_argument(directions, "directions", "an (m, d) array of numbers")
-    if not (np.issubdtype(values.dtype, np.integer) or np.issubdtype(values.dtype, np.floating)):
-        raise ValueError(f"directions must hold numbers, got dtype {values.dtype}")
-    return edges, values.astype(np.float64), num_nodes
+    return edges, number_array(directions, "directions", "an (m, d) array"), num_nodes
 
 
 @dataclass(frozen=True)

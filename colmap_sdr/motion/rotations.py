@@ -33,7 +33,9 @@ from typing import Any
 
 import numpy as np
 
-from ..core.graph import induced_edge_mask, largest_connected_component, validate_edges
+from ..core.graph import (
+    induced_edge_mask, largest_connected_component, number_array, validate_edges,
+)
 from ..core.options import Options, check_number, check_positive, coerce_options
 from ..core.so3 import aligned_rotation_errors_deg, project_to_so3, rotation_angles_deg
 from ..core.status import Status
@@ -225,7 +227,7 @@ def estimate_rotations(
 
 def _checked_relative_rotations(relative_rotations: np.ndarray, num_edges: int) -> np.ndarray:
     """The relative rotations as float64 (m, 3, 3); ValueError unless each is a finite rotation."""
-    relative = np.asarray(relative_rotations, dtype=np.float64)
+    relative = number_array(relative_rotations, "relative_rotations", "an (m, 3, 3) array")
     if relative.shape != (num_edges, 3, 3):
         raise ValueError(f"relative_rotations.shape={relative.shape} but expected ({num_edges}, 3, 3)")
     if not np.all(np.isfinite(relative)):
