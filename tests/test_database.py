@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import sqlite3
+from contextlib import closing
 from pathlib import Path
 
 import numpy as np
@@ -354,9 +356,6 @@ def test_strecha_rotations_match_ground_truth(scene):
 def _damage(path: Path, sql: str) -> None:
     """Run ``sql`` on the database at ``path`` with SQLite's foreign-key checks off (their
     default), as a script or a hand edit leaves a database."""
-    import sqlite3
-    from contextlib import closing
-
     with closing(sqlite3.connect(path)) as connection:
         connection.executescript(sql)
         connection.commit()
@@ -384,6 +383,14 @@ def _distortion_nan_sql(path: Path) -> str:
     return _params_sql(path, nan)
 
 
+def _keypoint_nan_sql(path: Path) -> str:
+    with closing(sqlite3.connect(path)) as connection:
+        (data,) = connection.execute("SELECT data FROM keypoints WHERE image_id = 3").fetchone()
+    values = np.frombuffer(data, dtype=np.float32).copy()
+    values[0] = np.nan
+    return f"UPDATE keypoints SET data = x'{values.tobytes().hex()}' WHERE image_id = 3;"
+
+
 DAMAGES = {
     "camera missing": (lambda path: "UPDATE images SET camera_id = 99 WHERE image_id = 2;",
                        r"image camera000001_frame000001.png \(image_id 2\) has camera_id 99, "
@@ -403,6 +410,9 @@ DAMAGES = {
     "keypoints short": (lambda path: "UPDATE keypoints SET data = substr(data, 1, 100) "
                                      "WHERE image_id = 3;",
                         r"the keypoints of image_id 3 hold 100 bytes of data, not the"),
+    "keypoints NaN": (_keypoint_nan_sql,
+                      r"1 of the \d+ keypoints of image camera000001_frame000002.png are not "
+                      r"finite numbers; extract its features again"),
     "pair rows": (lambda path: "UPDATE two_view_geometries SET rows = rows + 1 WHERE pair_id = "
                                "(SELECT MIN(pair_id) FROM two_view_geometries);",
                   r"the two_view_geometries of the pair of image_ids 1 and 2 hold"),

@@ -73,6 +73,14 @@ def _keypoints(database: pycolmap.Database, image, camera) -> tuple[np.ndarray, 
     if keypoints.shape[0] == 0:
         return np.zeros((0, 2)), np.zeros((0, 2))
     pixels = np.ascontiguousarray(keypoints[:, :2])
+    if not np.all(np.isfinite(pixels)):
+        # Damaged features: every pair of the image would fail pose recovery and the image
+        # would be left out for a reason that is not its own.
+        bad = int(np.count_nonzero(~np.isfinite(pixels).all(axis=1)))
+        raise ValueError(  # a damaged record, as check_database's
+            f"the database is damaged: {bad} of the {pixels.shape[0]} keypoints of image "
+            f"{image.name} are not finite numbers; extract its features again"
+        )
     return pixels, np.asarray(camera.cam_from_img(pixels), dtype=np.float64)
 
 
