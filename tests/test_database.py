@@ -410,9 +410,6 @@ DAMAGES = {
     "keypoints short": (lambda path: "UPDATE keypoints SET data = substr(data, 1, 100) "
                                      "WHERE image_id = 3;",
                         r"the keypoints of image_id 3 hold 100 bytes of data, not the"),
-    "keypoints NaN": (_keypoint_nan_sql,
-                      r"1 of the \d+ keypoints of image camera000001_frame000002.png are not "
-                      r"finite numbers; extract its features again"),
     "pair rows": (lambda path: "UPDATE two_view_geometries SET rows = rows + 1 WHERE pair_id = "
                                "(SELECT MIN(pair_id) FROM two_view_geometries);",
                   r"the two_view_geometries of the pair of image_ids 1 and 2 hold"),
@@ -451,6 +448,26 @@ def test_a_database_record_pycolmap_trips_over_is_named_before_any_work(damaged_
     }
     with pytest.raises(ValueError, match=message):
         calls[entry]()
+    assert not (tmp_path / "out").exists()
+    assert digest(path) == before
+
+
+def test_keypoints_that_are_not_finite_are_named(tmp_path):
+    """Found when the view graph is read (decoding every keypoint to check costs seconds on a
+    large database): named, the database untouched, before any solve."""
+    from colmap_sdr import global_mapping
+
+    path = tmp_path / "damaged.db"
+    synthesize_database(path, relative_pose=True, num_frames=6)
+    _damage(path, _keypoint_nan_sql(path))
+    (tmp_path / "images").mkdir()
+    before = digest(path)
+    message = (r"1 of the \d+ keypoints of image camera000001_frame000002.png are not finite "
+               r"numbers; extract its features again")
+    for call in (lambda: read_view_graph(path),
+                 lambda: global_mapping(path, tmp_path / "images", tmp_path / "out")):
+        with pytest.raises(ValueError, match=message):
+            call()
     assert not (tmp_path / "out").exists()
     assert digest(path) == before
 
