@@ -43,6 +43,32 @@ def test_a_parallel_rigid_graph_says_so():
     assert nrmse(result.locations, truth) < 1e-4
 
 
+@pytest.mark.parametrize("options", [LocationOptions(), LocationOptions(method="ls")],
+                         ids=["lowrank", "ls"])
+@pytest.mark.parametrize("num_nodes", [8, 250], ids=["dense", "sparse"])
+def test_cameras_on_one_line_are_not_solved(options, num_nodes):
+    """A complete graph is parallel rigid, but at these directions (every camera on one line)
+    each camera can slide along it: the certified optimum is one of many."""
+    truth = np.zeros((num_nodes, 3))
+    truth[:, 0] = np.random.default_rng(3).permutation(num_nodes)
+    edges = np.array([(i, j) for i in range(num_nodes) for j in range(i + 1, num_nodes)
+                      if num_nodes < 20 or j - i <= 4])
+    assert is_parallel_rigid(num_nodes, edges, 3)
+    result = estimate_locations(edges, truth[edges[:, 0]] - truth[edges[:, 1]], num_nodes, options)
+    assert result.status is Status.UNDETERMINED and result.parallel_rigid is False
+    assert "a motion other than translation and scale keeps every line" in result.message
+
+
+def test_cameras_near_one_line_are_solved():
+    """A street: every camera within 2 % of the road's length off one line, still fixed."""
+    rng = np.random.default_rng(4)
+    truth = np.column_stack([np.arange(30.0), rng.normal(0, 0.6, 30), rng.normal(0, 0.3, 30)])
+    edges = np.array([(i, j) for i in range(30) for j in range(i + 1, min(i + 6, 30))])
+    result = estimate_locations(edges, truth[edges[:, 0]] - truth[edges[:, 1]])
+    assert result.status is Status.SOLVED and result.parallel_rigid is True
+    assert nrmse(result.locations, truth) < 1e-3
+
+
 @pytest.mark.parametrize("scale", [1e200, 1e-200, 1e-13])
 def test_directions_of_any_length_give_the_same_locations(scale):
     truth = np.random.default_rng(2).normal(size=(6, 3))

@@ -277,18 +277,24 @@ def street_instance(n: int = 100, neighbours: int = 8, sigma: float = 0.001):
     return LocationProblem(edges=edges, directions=directions, num_nodes=n)
 
 
-def test_the_preconditioner_certifies_a_barely_rigid_street_the_plain_solver_stalls_on():
+def test_the_preconditioner_certifies_a_barely_rigid_street():
     problem = street_instance()
     preconditioned = solve_sdr_lowrank(problem)
     plain = solve_sdr_lowrank(problem, LowRankOptions(precondition=False))
     assert preconditioned.status is Status.SOLVED and preconditioned.certified is True
-    # Without it L-BFGS creeps (measured: 32 updates, uncertified); the stall rule stops it
-    # well before the 100-update cap, and its gap bound is honest: it covers the distance to
-    # the certified optimum.
-    assert plain.status is Status.MAX_ITERATIONS and plain.certified is False
+    # Without it L-BFGS creeps: measured 32 updates and no certificate with one scipy, 15 and a
+    # certificate with scipy 1.17. Either way it stops well before the 100-update cap, and what
+    # it reports is honest: certified at the same optimum, or a gap bound that covers its
+    # distance to the certified one.
     assert plain.iterations < LowRankOptions().max_outer_iterations
-    assert plain.optimality_gap_bound >= plain.objective - preconditioned.objective - 1e-5 * preconditioned.objective
     assert plain.objective >= preconditioned.objective - 1e-5 * preconditioned.objective
+    if plain.certified:
+        assert plain.status is Status.SOLVED
+        assert abs(plain.objective - preconditioned.objective) <= 1e-5 * preconditioned.objective
+    else:
+        assert plain.status is Status.MAX_ITERATIONS
+        assert (plain.optimality_gap_bound
+                >= plain.objective - preconditioned.objective - 1e-5 * preconditioned.objective)
 
 
 @pytest.mark.parametrize("precondition", [True, False])

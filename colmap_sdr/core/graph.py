@@ -31,7 +31,7 @@ def number_array(value: object, name: str, expected: str) -> np.ndarray:
     floats (None, ragged rows, strings, booleans are refused, not converted)."""
     array = array_argument(value, name, expected)
     if not (np.issubdtype(array.dtype, np.integer) or np.issubdtype(array.dtype, np.floating)):
-        raise ValueError(f"{name} must hold numbers ({expected}), got dtype {array.dtype}")
+        raise ValueError(f"{name} must hold numbers, got dtype {array.dtype}")
     return array.astype(np.float64)
 
 

@@ -62,16 +62,51 @@ def centred_eigenpairs(lap: sp.spmatrix, num_nodes: int, dim: int,
     return values, q @ w
 
 
+# Second centred eigenvalue of L, over its mean diagonal, up to which the lines leave a motion
+# free: round-off on exactly degenerate directions (cameras on one line) is ~1e-16; a rigid
+# configuration has it at the scale of its weakest angle squared (1e-10: 1e-5 rad).
+FREE_MOTION_MAX_EIGENVALUE = 1e-10
+
+
+def _bottom_of_spectrum(problem: LocationProblem) -> tuple[np.ndarray, float]:
+    """The lowest centred eigenvector of L (dn,) and the second lowest centred eigenvalue over
+    L's mean diagonal, computed once per problem (the SDR's start reads the first, the
+    determinacy test the second)."""
+    if "ls" not in problem.cache:
+        n, d = problem.num_nodes, problem.dim
+        lap = problem.laplacian()
+        if n * d <= DENSE_MAX_DIM:
+            lifted = lift_translations(lap.toarray(), centroid_basis(n, d))
+            # The vector by itself (a second vector in the same call changes its last bits,
+            # and the low-rank solver's path from it), the second value without its vector.
+            vecs = sla.eigh(lifted, subset_by_index=[0, 0])[1]
+            values = sla.eigh(lifted, subset_by_index=[0, 1], eigvals_only=True)
+        else:
+            values, vecs = centred_eigenpairs(lap, n, d, 4)
+        second = max(float(values[1]), 0.0) / float(lap.diagonal().mean())
+        problem.cache["ls"] = (vecs[:, 0], second)
+    return problem.cache["ls"]
+
+
+def free_motion_eigenvalue(problem: LocationProblem) -> float:
+    """The second smallest eigenvalue of the location Laplacian L on the centred subspace, over
+    L's mean diagonal.
+
+    The lines fix the locations (up to translation and scale) exactly when L has one
+    eigenvalue near zero there: the solution (zero for exact lines, the noise's size
+    otherwise). A second one near zero is a motion other than translation and scale that
+    keeps every line, at these directions: cameras on one line in R^3, say, on a graph that
+    is generically parallel rigid. Below :data:`FREE_MOTION_MAX_EIGENVALUE` the lines leave
+    such a motion free.
+    """
+    return _bottom_of_spectrum(problem)[1]
+
+
 def solve_ls(problem: LocationProblem) -> tuple[np.ndarray, float]:
     """Solve (2.2): return the (n, d) centred unit-norm minimiser and its cost."""
     n, d = problem.num_nodes, problem.dim
-    lap = problem.laplacian()
     u = centroid_basis(n, d)
-    if n * d <= DENSE_MAX_DIM:
-        _, vec = sla.eigh(lift_translations(lap.toarray(), u), subset_by_index=[0, 0])
-        t = vec[:, 0]
-    else:
-        t = centred_eigenpairs(lap, n, d, 4)[1][:, 0]
+    t = _bottom_of_spectrum(problem)[0]
     t = t - u @ (u.T @ t)
     t /= np.linalg.norm(t)
     t = t * np.sign(t[np.argmax(np.abs(t))])

@@ -53,7 +53,7 @@ def location_arguments(
         that is not an array of numbers (None, ragged rows, strings).
     """
     edges, num_nodes = validate_edges(edges, num_nodes)
-    return edges, number_array(directions, "directions", "an (m, d) array"), num_nodes
+    return edges, number_array(directions, "directions", "an (m, d) array of numbers"), num_nodes
 
 
 @dataclass(frozen=True)
@@ -68,6 +68,9 @@ class LocationProblem:
     edges: np.ndarray  # (m, 2) int64
     directions: np.ndarray  # (m, d) float64, unit rows
     num_nodes: int
+    # What is computed once per problem and read by several stages of one solve (the LS
+    # eigenpairs: the low-rank and ADM solvers' start and the determinacy test).
+    cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         edges, num_nodes = validate_edges(self.edges, self.num_nodes)
