@@ -232,6 +232,26 @@ def test_a_folder_with_some_of_the_images_is_counted(mapper_project, tmp_path):
     assert any(np.any(p.color > 0) for p in points)
 
 
+def test_images_of_another_size_under_the_same_names_are_not_counted(mapper_project, tmp_path):
+    """Other pictures under the database's names (another shoot, resized copies): their
+    pixels are not where the keypoints were, so they colour nothing and are warned about."""
+    import pycolmap
+
+    from colmap_sdr.pipeline.mapper import run_mapper
+
+    with pycolmap.Database.open(mapper_project) as db:
+        names = sorted(image.name for image in db.read_all_images())
+        camera = db.read_all_cameras()[0]
+    images = tmp_path / "other"
+    images.mkdir()
+    for k, name in enumerate(names):
+        shape = (camera.height + 16, camera.width + 32) if k < 5 else (camera.height, camera.width)
+        pycolmap.Bitmap.from_array(np.full((*shape, 3), 200, dtype=np.uint8)).write(images / name)
+    result = run_mapper(mapper_project, images)
+    assert result.report.models[0].num_color_images == 3
+    assert any("only 3 of its 8 images were found" in w for w in result.report.warnings)
+
+
 def test_a_folder_of_copies_of_one_image_is_one_sentence(scene_images, tmp_path):
     from test_cli_reliability import one_sentence, run
 

@@ -213,6 +213,15 @@ def _header_size(path: Path) -> tuple[int, int] | None:
     return None
 
 
+def header_size_px(path: str | Path) -> tuple[int, int] | None:
+    """Width and height of an image file from its header alone, None when it cannot be read
+    that way (unreadable, or a format whose header Pillow does not take)."""
+    try:
+        return _header_size(Path(path))
+    except OSError:
+        return None
+
+
 def image_size_px(path: str | Path) -> tuple[int, int]:
     """Width and height of an image file (a full decode; for the few images that need it)."""
     import cv2

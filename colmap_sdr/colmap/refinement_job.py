@@ -19,6 +19,7 @@ import numpy as np
 import pycolmap
 
 from ..core.timing import StageTimer
+from .images import header_size_px
 from .positioning import pose_graph
 from .model_refinement import (
     load_database_cache,
@@ -132,15 +133,25 @@ def _pose_priors(cache: pycolmap.DatabaseCache, image_ids: np.ndarray,
 def extract_colors(reconstruction: pycolmap.Reconstruction, image_path: Path, *,
                    timer: StageTimer) -> int:
     """Colour the points from the image folder; returns how many of the model's registered
-    images were found there (0: nothing done, pycolmap would warn once per missing one). A
-    point seen only in images that are missing stays black."""
-    posed = [image.name for image in reconstruction.images.values() if image.has_pose]
-    missing = [name for name in posed if not (image_path / name).is_file()]
-    found = len(posed) - len(missing)
-    if missing:
-        logger.warning("point colours: %d of the model's %d images are not in %s (%s%s); the "
-                       "points seen only in those are black", len(missing), len(posed),
-                       image_path, ", ".join(missing[:3]), ", ..." if len(missing) > 3 else "")
+    images were found there at the size their camera says (0: nothing done, pycolmap would
+    warn once per missing one). A point seen only in images missing, or of another size (a
+    folder of other pictures under the same names), stays black."""
+    posed = [image for image in reconstruction.images.values() if image.has_pose]
+    missing = [image.name for image in posed if not (image_path / image.name).is_file()]
+    resized = []
+    for image in posed:
+        camera = reconstruction.cameras[image.camera_id]
+        size = header_size_px(image_path / image.name) if image.name not in missing else None
+        if size is not None and size != (camera.width, camera.height):
+            resized.append(f"{image.name} {size[0]}x{size[1]} against {camera.width}x"
+                           f"{camera.height}")
+    found = len(posed) - len(missing) - len(resized)
+    for unusable, why in ((missing, "are not in"), (resized, "are of another size in")):
+        if unusable:
+            logger.warning("point colours: %d of the model's %d images %s %s (%s%s); the "
+                           "points seen only in those are black", len(unusable), len(posed),
+                           why, image_path, ", ".join(unusable[:3]),
+                           ", ..." if len(unusable) > 3 else "")
     if found:
         with timer("colors"):
             reconstruction.extract_colors_for_all_images(str(image_path))
