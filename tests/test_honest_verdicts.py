@@ -136,46 +136,55 @@ def test_the_python_api_names_the_camera_too(mapper_project, tmp_path):
 
 
 # ------------------------------------------------------------------------------------------
-# images that repeat another image are kept out of the global stages and posed by resection
-# beside their original, and the rest is mapped right
+# images that repeat another image are posed beside their original from their pairs with the
+# other views (the pair between them has no line), and the rest is mapped right
 
 
 @pytest.fixture(scope="module")
 def copies_run(tmp_path_factory):
-    """The six rendered views of ``scene_images`` with views 3 and 4 replaced: 3 by a byte
-    copy of view 0, 4 by view 1 with +-2 grey levels of noise (a re-encoded copy)."""
+    """Seven rendered views of the demo scene with views 3, 4 and 5 replaced: 3 by a byte copy
+    of view 0, 4 by view 1 with +-2 grey levels of noise (a re-encoded copy), 5 by view 2
+    shifted by 15 x 8 px (a copy cut from a slightly different window)."""
     import pycolmap
 
     from colmap_sdr.colmap.demo_scene import synthesize_scene
     from colmap_sdr.pipeline.reconstruct import run_reconstruct
 
     images = tmp_path_factory.mktemp("copies") / "images"
-    truth = synthesize_scene(images, num_images=6, random_seed=5)
+    truth = synthesize_scene(images, num_images=7, random_seed=5)
     names = sorted(p.name for p in images.iterdir())
     (images / names[3]).write_bytes((images / names[0]).read_bytes())
-    pixels = pycolmap.Bitmap.read(images / names[1], as_rgb=True).to_array().astype(int)
-    noise = np.random.default_rng(0).integers(-2, 3, pixels.shape)
-    pycolmap.Bitmap.from_array(np.clip(pixels + noise, 0, 255).astype(np.uint8)).write(
-        images / names[4])
+
+    def pixels(k: int) -> np.ndarray:
+        return pycolmap.Bitmap.read(images / names[k], as_rgb=True).to_array().astype(int)
+
+    def write(k: int, array: np.ndarray) -> None:
+        pycolmap.Bitmap.from_array(np.clip(array, 0, 255).astype(np.uint8)).write(images / names[k])
+
+    write(4, pixels(1) + np.random.default_rng(0).integers(-2, 3, pixels(1).shape))
+    shifted = np.zeros_like(pixels(2))
+    shifted[8:, 15:] = pixels(2)[:-8, :-15]
+    write(5, shifted)
     output = run_reconstruct(images, images.parent / "out")
     return names, truth, output
 
 
-def test_copies_of_an_image_are_named_and_posed_beside_it_by_resection(copies_run):
+def test_copies_of_an_image_are_named_and_posed_beside_it(copies_run):
     names, _, output = copies_run
     mapper = output.report["mapper"]
     assert mapper["duplicate_images"] == [{"image_name": names[3], "duplicate_of": names[0]},
-                                          {"image_name": names[4], "duplicate_of": names[1]}]
+                                          {"image_name": names[4], "duplicate_of": names[1]},
+                                          {"image_name": names[5], "duplicate_of": names[2]}]
     posed = {e["image_name"]: e["posed_by"] for e in mapper["posed_images"]}
-    assert posed[names[3]] == posed[names[4]] == "resection"
-    assert {posed[names[k]] for k in (0, 1, 2, 5)} == {"sdr"}
+    # The pair with its original has no line; its pairs with the other views pose it.
+    assert {posed[name] for name in names} == {"sdr"}
     model = output.reconstructions[0]
     centre = {image.name: image.projection_center() for image in model.images.values()}
     extent = np.ptp(np.array(list(centre.values())), axis=0).max()
-    for copy, original in ((3, 0), (4, 1)):
+    for copy, original in ((3, 0), (4, 1), (5, 2)):
         assert np.linalg.norm(centre[names[copy]] - centre[names[original]]) < 1e-3 * extent
     text = output.files["text"].read_text()
-    assert "warning: 2 image(s) repeat another image (no baseline between them)" in text
+    assert "warning: 3 image(s) repeat another image (no baseline between them)" in text
 
 
 def test_the_views_that_are_not_copies_are_posed_right(copies_run):
@@ -185,11 +194,11 @@ def test_the_views_that_are_not_copies_are_posed_right(copies_run):
 
     names, truth, output = copies_run
     model = output.reconstructions[0]
-    assert model.num_reg_images() == 6
+    assert model.num_reg_images() == 7
     # The truth of a copy is the view it replaced, not its original's: the four others.
     others = pycolmap.Reconstruction(model)
     for image in model.images.values():
-        if image.name in (names[3], names[4]):
+        if image.name in (names[3], names[4], names[5]):
             others.deregister_frame(image.frame_id)
     rotation, centre = errors(others, truth)
     assert rotation.size == 4 and rotation.max() < 1.0 and np.median(centre) < 0.05
@@ -262,8 +271,32 @@ def test_a_folder_of_copies_of_one_image_is_one_sentence(scene_images, tmp_path)
         (images / f"copy{k}.png").write_bytes(first.read_bytes())
     result = run("reconstruct", images, "--output_path", tmp_path / "out")
     assert result.returncode == 2, result.stderr
-    one_sentence(result.stderr.splitlines()[-1], "once the 2 image(s) that copy another are left out")
+    one_sentence(result.stderr.splitlines()[-1],
+                 "once the pairs between the 2 image(s) that copy another and their originals "
+                 "are dropped")
     assert "copy1.png is a copy of copy0.png" in result.stderr
+
+
+def test_crops_of_one_photograph_are_one_sentence_not_a_model(scene_images, tmp_path):
+    """Six windows cut from one picture: no baseline anywhere, so no model (it would be a
+    flat poster seen from a camera moving sideways, focal length undetermined)."""
+    import pycolmap
+
+    from test_cli_reliability import one_sentence, run
+
+    images = tmp_path / "images"
+    images.mkdir()
+    picture = pycolmap.Bitmap.read(sorted(scene_images.iterdir())[0], as_rgb=True).to_array()
+    for k, (row, column) in enumerate([(0, 0), (20, 40), (40, 80), (60, 120), (80, 160),
+                                       (100, 60)]):
+        crop = np.ascontiguousarray(picture[row:row + 480, column:column + 640])
+        pycolmap.Bitmap.from_array(crop).write(images / f"crop{k}.png")
+    result = run("reconstruct", images, "--output_path", tmp_path / "out")
+    assert result.returncode == 2, result.stderr
+    one_sentence(result.stderr.splitlines()[-1],
+                 "once the pairs between the 5 image(s) that copy another and their originals "
+                 "are dropped")
+    assert not (tmp_path / "out" / "sparse").exists()
 
 
 def test_a_non_finite_distortion_parameter_is_named(mapper_project):

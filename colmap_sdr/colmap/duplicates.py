@@ -1,18 +1,25 @@
-"""Images that repeat another image's picture: a copy of the same file under another name, or
-the same view taken again (a re-encoded copy, a burst from a tripod).
+"""Images that repeat another image's picture: a copy of the same file under another name, a
+shifted or cropped copy, or the same view taken again (a re-encoded copy, a burst from a
+tripod).
 
-Two such images have no baseline, so no line between them, and global stages that pose both
-place two cameras where one stood; with their identical observations, bundle adjustment then
-drifts (a real six-image set with two copies ended with a focal length of 190 px against 1418 px
-without them, one real image lost, and was called good). So a copy is kept out of the global
-stages and registered by resection once the model stands, from its original's points: beside
-its original, where it was taken (Middlebury's dino holds eight views the gantry took twice from
-one place). They are found from what the
-database already holds: a verified pair whose inlier matches sit at the same pixels in both
-images (median shift at most :data:`DUPLICATE_MAX_SHIFT_PX`). Byte-identical copies give
-identical keypoints (shift 0); a re-encoded copy shifts them by a fraction of a pixel, while two
-views with any baseline or rotation move them by many pixels. Pairs COLMAP labels WATERMARK are
-not read: their inliers are, by definition, a logo at the same pixels of two different views.
+Two such images have no baseline, so the pair between them has no line: its relative pose's
+translation is noise, and a line from it puts a wrong constraint into the location solve (a
+real six-image set with two byte copies ended with a focal length of 190 px against 1418 px,
+one real image lost, and was called good). So the pairs within a group of images that repeat
+one another are not read; each image keeps its pairs with the others, whose lines pose it
+where it was taken, beside its original (Middlebury's dino holds ten views the gantry took
+twice from one place). A group that has no other pair (six crops of one photograph) leaves
+nothing to map, which the mapper says.
+
+They are found from what the database already holds: a verified pair whose inlier matches
+are one shift of the picture, every match moved by the same pixel offset up to
+:data:`DUPLICATE_MAX_SPREAD_PX` at the median. Byte-identical copies give identical
+keypoints (offset and spread 0), a shifted or cropped copy the same keypoints offset by the
+shift, a re-encoded copy or a repeat from a tripod a spread of a fraction of a pixel; two
+views with any baseline or rotation move the matches by different amounts (over the real
+sets of BENCHMARKS.md the smallest spread of a pair with a baseline is 1.9 px, on dino, and
+the repeats' largest 0.49 px). Pairs COLMAP labels WATERMARK are not read: their inliers
+are, by definition, a logo at the same pixels of two different views.
 """
 
 from __future__ import annotations
@@ -23,14 +30,14 @@ from collections.abc import Callable, Sequence
 import numpy as np
 import pycolmap
 
-__all__ = ["DUPLICATE_MAX_SHIFT_PX", "find_duplicates"]
+__all__ = ["DUPLICATE_MAX_SPREAD_PX", "find_duplicates", "repeat_groups"]
 
 logger = logging.getLogger(__name__)
 
-# Median pixel shift of a pair's inlier matches up to which its two images are one view. A
-# re-encoded copy moves SIFT keypoints by well under a pixel; a camera that moved or turned
-# enough to be posed apart moves them by several.
-DUPLICATE_MAX_SHIFT_PX = 1.0
+# Median distance (px) of a pair's inlier matches from their median offset up to which its two
+# images are one picture, shifted: measured 0.1-0.49 px for repeats, from 1.9 px for views
+# with a baseline (module docstring).
+DUPLICATE_MAX_SPREAD_PX = 1.0
 
 _WATERMARK = pycolmap.TwoViewGeometryConfiguration.WATERMARK
 
@@ -83,22 +90,30 @@ def find_duplicates(
         if (matches.min() < 0 or matches[:, 0].max() >= first.shape[0]
                 or matches[:, 1].max() >= second.shape[0]):
             continue  # matches past the keypoints: reading the view graph refuses them
-        shift = float(np.median(np.linalg.norm(first[matches[:, 0]] - second[matches[:, 1]],
-                                               axis=1)))
-        if shift <= DUPLICATE_MAX_SHIFT_PX:
+        offsets = second[matches[:, 1]] - first[matches[:, 0]]
+        offset = np.median(offsets, axis=0)
+        spread = float(np.median(np.linalg.norm(offsets - offset, axis=1)))
+        if spread <= DUPLICATE_MAX_SPREAD_PX:
             a, b = root(i), root(j)
             parent[max(a, b)] = min(a, b)
-            evidence.setdefault(i, (j, shift, matches.shape[0]))
-            evidence.setdefault(j, (i, shift, matches.shape[0]))
+            shift = float(np.linalg.norm(offset))
+            evidence.setdefault(i, (j, shift, spread, matches.shape[0]))
+            evidence.setdefault(j, (i, shift, spread, matches.shape[0]))
     duplicate_of = np.full(num_nodes, -1, dtype=np.int64)
     for node in range(num_nodes):
         original = root(node)
         if original != node:
             duplicate_of[node] = original
-            other, shift, count = evidence[node]
+            other, shift, spread, count = evidence[node]
             logger.warning(
-                "%s is a copy of %s: %d inlier matches with %s sit %.2f px apart at the median "
-                "(no baseline); left out of the global stages, posed by resection beside it",
-                names[node], names[original], count, names[other],
-                shift)
+                "%s is a copy of %s: its %d inlier matches with %s are one shift of %.1f px "
+                "(%.2f px apart from it at the median; no baseline); the pairs between them "
+                "are not used", names[node], names[original], count, names[other], shift,
+                spread)
     return duplicate_of
+
+
+def repeat_groups(duplicate_of: np.ndarray) -> np.ndarray:
+    """The group of each node: its original's node for a copy, its own otherwise (the
+    ``duplicate_of`` of :func:`find_duplicates`)."""
+    return np.where(duplicate_of >= 0, duplicate_of, np.arange(duplicate_of.shape[0]))

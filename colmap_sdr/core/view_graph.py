@@ -24,8 +24,8 @@ class ViewGraph:
     coordinates (undistorted, ``K^-1`` applied), so ``[x, y, 1]`` is the viewing ray.
 
     ``duplicate_of[k]`` is the node whose picture node ``k`` repeats (a copy of the same file,
-    or the same view again: their matches sit at the same pixels), -1 for every other node; a
-    copy has no edge, since it adds no baseline and would be posed twice.
+    shifted or not, or the same view again: their matches are one pixel shift), -1 for every
+    other node; no edge joins two images of one picture, since it has no baseline.
     """
 
     image_ids: np.ndarray  # (n,) int64, COLMAP image_id of each node

@@ -45,18 +45,6 @@ def _model_to_refine(model: LocatedModel, use_covariances: bool) -> ModelToRefin
                               else np.full((int(kept.sum()), 3, 3), np.nan)))
 
 
-def _with_copies(track_pairs: np.ndarray, view_graph: ViewGraph,
-                 options: MapperOptions) -> np.ndarray:
-    """``track_pairs`` and, with ``register_left_out``, each copy paired with the image it
-    repeats: the global stages never see a copy (no baseline, no line), but resection poses it
-    beside its original from the original's points, as COLMAP would register it."""
-    copies = np.flatnonzero(view_graph.duplicate_of >= 0)
-    if not options.refinement.register_left_out or not copies.size:
-        return track_pairs
-    return np.concatenate([track_pairs, np.column_stack([view_graph.duplicate_of[copies],
-                                                         copies])]).astype(np.int64)
-
-
 def refinement_job(
     database_path: Path,
     image_path: Path,
@@ -79,8 +67,7 @@ def refinement_job(
     return RefinementJob(
         database_path=Path(database_path), image_path=Path(image_path),
         image_ids=view_graph.image_ids, image_names=view_graph.image_names,
-        rotations=rotations.rotations, track_pairs=_with_copies(view_graph.edges[pairs],
-                                                                view_graph, options),
+        rotations=rotations.rotations, track_pairs=view_graph.edges[pairs],
         pose_pairs=view_graph.edges[inlier],
         relative_rotations=view_graph.relative_rotations[inlier],
         relative_translations=view_graph.relative_translations[inlier],
