@@ -30,7 +30,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 import pycolmap
 
-__all__ = ["DUPLICATE_MAX_SPREAD_PX", "find_duplicates", "repeat_groups"]
+__all__ = ["DUPLICATE_MAX_SPREAD_PX", "find_duplicates", "match_shift", "repeat_groups"]
 
 logger = logging.getLogger(__name__)
 
@@ -40,6 +40,15 @@ logger = logging.getLogger(__name__)
 DUPLICATE_MAX_SPREAD_PX = 1.0
 
 _WATERMARK = pycolmap.TwoViewGeometryConfiguration.WATERMARK
+
+
+def match_shift(first: np.ndarray, second: np.ndarray) -> tuple[float, float]:
+    """How far one pixel shift explains matched keypoints ``first[k] <-> second[k]`` (k, 2):
+    the length of their median offset and the median distance of the offsets from it (px)."""
+    offsets = second - first
+    offset = np.median(offsets, axis=0)
+    return (float(np.linalg.norm(offset)),
+            float(np.median(np.linalg.norm(offsets - offset, axis=1))))
 
 
 def find_duplicates(
@@ -90,13 +99,10 @@ def find_duplicates(
         if (matches.min() < 0 or matches[:, 0].max() >= first.shape[0]
                 or matches[:, 1].max() >= second.shape[0]):
             continue  # matches past the keypoints: reading the view graph refuses them
-        offsets = second[matches[:, 1]] - first[matches[:, 0]]
-        offset = np.median(offsets, axis=0)
-        spread = float(np.median(np.linalg.norm(offsets - offset, axis=1)))
+        shift, spread = match_shift(first[matches[:, 0]], second[matches[:, 1]])
         if spread <= DUPLICATE_MAX_SPREAD_PX:
             a, b = root(i), root(j)
             parent[max(a, b)] = min(a, b)
-            shift = float(np.linalg.norm(offset))
             evidence.setdefault(i, (j, shift, spread, matches.shape[0]))
             evidence.setdefault(j, (i, shift, spread, matches.shape[0]))
     duplicate_of = np.full(num_nodes, -1, dtype=np.int64)
