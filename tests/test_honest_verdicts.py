@@ -136,8 +136,8 @@ def test_the_python_api_names_the_camera_too(mapper_project, tmp_path):
 
 
 # ------------------------------------------------------------------------------------------
-# images that repeat another image are posed beside their original from their pairs with the
-# other views (the pair between them has no line), and the rest is mapped right
+# images that repeat another image are kept out of the global stages and posed beside their
+# original by the refinement, and the rest is mapped right
 
 
 @pytest.fixture(scope="module")
@@ -176,8 +176,9 @@ def test_copies_of_an_image_are_named_and_posed_beside_it(copies_run):
                                           {"image_name": names[4], "duplicate_of": names[1]},
                                           {"image_name": names[5], "duplicate_of": names[2]}]
     posed = {e["image_name"]: e["posed_by"] for e in mapper["posed_images"]}
-    # The pair with its original has no line; its pairs with the other views pose it.
-    assert {posed[name] for name in names} == {"sdr"}
+    # Started at its original's pose (no line joins them), then bundle-adjusted.
+    assert {posed[names[k]] for k in (3, 4, 5)} == {"original"}
+    assert {posed[names[k]] for k in (0, 1, 2, 6)} == {"sdr"}
     model = output.reconstructions[0]
     centre = {image.name: image.projection_center() for image in model.images.values()}
     extent = np.ptp(np.array(list(centre.values())), axis=0).max()
@@ -271,9 +272,7 @@ def test_a_folder_of_copies_of_one_image_is_one_sentence(scene_images, tmp_path)
         (images / f"copy{k}.png").write_bytes(first.read_bytes())
     result = run("reconstruct", images, "--output_path", tmp_path / "out")
     assert result.returncode == 2, result.stderr
-    one_sentence(result.stderr.splitlines()[-1],
-                 "once the pairs between the 2 image(s) that copy another and their originals "
-                 "are dropped")
+    one_sentence(result.stderr.splitlines()[-1], "once the 2 image(s) that copy another are left out")
     assert "copy1.png is a copy of copy0.png" in result.stderr
 
 
@@ -293,9 +292,7 @@ def test_crops_of_one_photograph_are_one_sentence_not_a_model(scene_images, tmp_
         pycolmap.Bitmap.from_array(crop).write(images / f"crop{k}.png")
     result = run("reconstruct", images, "--output_path", tmp_path / "out")
     assert result.returncode == 2, result.stderr
-    one_sentence(result.stderr.splitlines()[-1],
-                 "once the pairs between the 5 image(s) that copy another and their originals "
-                 "are dropped")
+    one_sentence(result.stderr.splitlines()[-1], "once the 5 image(s) that copy another are left out")
     assert not (tmp_path / "out" / "sparse").exists()
 
 

@@ -29,7 +29,7 @@ from ..core.checks import check_path
 from ..core.options import Options, check_bool, check_number, coerce_options
 from ..core.view_graph import ViewGraph
 from ..errors import ReconstructionError
-from .duplicates import find_duplicates, repeat_groups
+from .duplicates import find_duplicates
 from .records import record_problem
 from .scratch import copy_database, read_only_uri, scratch_directory
 # essential_from_fundamental and pose_from_essential are public here as before the split.
@@ -103,8 +103,8 @@ def read_view_graph(database_path: str | Path,
     ViewGraph
         One node per image (sorted by ``image_id``), one edge per verified pair kept, with the
         relative pose ``cam2_from_cam1`` (unit translation) and the normalised inlier points.
-        An image that repeats another's picture (:mod:`.duplicates`) is marked in
-        ``duplicate_of`` and keeps no edge to the images of its picture.
+        An image that repeats another's picture (:mod:`.duplicates`) keeps no edge and is
+        marked in ``duplicate_of``.
 
     Raises
     ------
@@ -133,8 +133,8 @@ def read_view_graph(database_path: str | Path,
         copies = int(np.count_nonzero(graph.duplicate_of >= 0))
         raise ReconstructionError(
             f"no verified image pair of {path} has {options.min_num_inliers} inliers"
-            + (f" once the pairs between the {copies} image(s) that copy another and their "
-               "originals are dropped (no baseline)" if copies else "")
+            + (f" once the {copies} image(s) that copy another are left out (no baseline)"
+               if copies else "")
             + "; check the matcher settings or lower min_num_inliers"
         )
     return graph
@@ -174,13 +174,13 @@ def _read(database: pycolmap.Database, options: ViewGraphOptions) -> ViewGraph:
     duplicate_of = find_duplicates(pair_ids, geometries, node_of,
                                    lambda node: keypoints_of(node)[0],
                                    [image.name for image in images], options.min_num_inliers)
-    group = repeat_groups(duplicate_of)
     records = []
     skipped = {"config": 0, "inliers": 0, "no_pose": 0, "copy": 0}
     for pair_id, geometry in zip(pair_ids, geometries):
         nodes = [node_of.get(i) for i in pycolmap.pair_id_to_image_pair(pair_id)]
-        # Two images of one picture: no baseline, so no line (colmap.duplicates).
-        if None not in nodes and group[nodes[0]] == group[nodes[1]]:
+        # A repeat's pairs repeat its original's, and the pair between them has no baseline:
+        # none is read (the refinement poses the repeat beside its original).
+        if any(node is not None and duplicate_of[node] >= 0 for node in nodes):
             skipped["copy"] += 1
             continue
         record = _pair_record(pair_id, geometry, node_of, images, points_of, calibrations, options)
@@ -191,7 +191,7 @@ def _read(database: pycolmap.Database, options: ViewGraphOptions) -> ViewGraph:
     if any(skipped.values()):
         logger.info(
             "read_view_graph: dropped %d pairs by configuration, %d with too few inliers, "
-            "%d without a recoverable pose, %d between images that repeat one another",
+            "%d without a recoverable pose, %d of images that repeat another",
             skipped["config"], skipped["inliers"], skipped["no_pose"], skipped["copy"],
         )
     return _view_graph(images, calibrations, records, duplicate_of)

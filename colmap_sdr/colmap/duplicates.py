@@ -5,11 +5,13 @@ tripod).
 Two such images have no baseline, so the pair between them has no line: its relative pose's
 translation is noise, and a line from it puts a wrong constraint into the location solve (a
 real six-image set with two byte copies ended with a focal length of 190 px against 1418 px,
-one real image lost, and was called good). So the pairs within a group of images that repeat
-one another are not read; each image keeps its pairs with the others, whose lines pose it
-where it was taken, beside its original (Middlebury's dino holds ten views the gantry took
-twice from one place). A group that has no other pair (six crops of one photograph) leaves
-nothing to map, which the mapper says.
+one real image lost, and was called good). So a repeat is kept out of the global stages: none
+of its pairs is read (its pairs with the others repeat its original's), and the refinement
+starts it at its original's pose, where it was taken, and bundle-adjusts it with the rest
+(Middlebury's dino holds ten views the gantry took twice from one place). A picture with no
+image but its repeats (six crops of one photograph) leaves nothing to map, which the mapper
+says. Keeping the repeats in the global stages with only the pairs between them dropped was
+measured worse on dino (BENCHMARKS.md, "Repeated images").
 
 They are found from what the database already holds: a verified pair whose inlier matches
 are one shift of the picture, every match moved by the same pixel offset up to
@@ -30,7 +32,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 import pycolmap
 
-__all__ = ["DUPLICATE_MAX_SPREAD_PX", "find_duplicates", "match_shift", "repeat_groups"]
+__all__ = ["DUPLICATE_MAX_SPREAD_PX", "find_duplicates", "match_shift"]
 
 logger = logging.getLogger(__name__)
 
@@ -113,13 +115,7 @@ def find_duplicates(
             other, shift, spread, count = evidence[node]
             logger.warning(
                 "%s is a copy of %s: its %d inlier matches with %s are one shift of %.1f px "
-                "(%.2f px apart from it at the median; no baseline); the pairs between them "
-                "are not used", names[node], names[original], count, names[other], shift,
-                spread)
+                "(%.2f px apart from it at the median; no baseline); left out of the global "
+                "stages, posed beside it", names[node], names[original], count, names[other],
+                shift, spread)
     return duplicate_of
-
-
-def repeat_groups(duplicate_of: np.ndarray) -> np.ndarray:
-    """The group of each node: its original's node for a copy, its own otherwise (the
-    ``duplicate_of`` of :func:`find_duplicates`)."""
-    return np.where(duplicate_of >= 0, duplicate_of, np.arange(duplicate_of.shape[0]))

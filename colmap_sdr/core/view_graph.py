@@ -25,7 +25,8 @@ class ViewGraph:
 
     ``duplicate_of[k]`` is the node whose picture node ``k`` repeats (a copy of the same file,
     shifted or not, or the same view again: their matches are one pixel shift), -1 for every
-    other node; no edge joins two images of one picture, since it has no baseline.
+    other node; a copy has no edge, since it adds no baseline (the refinement poses it beside
+    its original).
     """
 
     image_ids: np.ndarray  # (n,) int64, COLMAP image_id of each node

@@ -102,8 +102,7 @@ def view_graph_stage(database_path: Path, options: MapperOptions, *,
         raise ReconstructionError(
             f"only {num_with_pairs} of {view_graph.num_nodes} images have verified pairs but "
             f"{options.min_num_images} are needed"
-            + (f" ({copies} repeat another image, the pairs between them not used)"
-               if copies else "")
+            + (f" ({copies} left out as copies of another image)" if copies else "")
             + "; check the matcher settings"
         )
     return view_graph

@@ -96,9 +96,9 @@ def _first_dropping_stage(
     reasons = {}
     for node in np.flatnonzero(~in_model):
         original = int(view_graph.duplicate_of[node])
-        if original >= 0 and not has_pair[node]:
-            reasons[node] = (f"a copy of {view_graph.image_names[original]} with no verified "
-                             "pair besides those with its picture's images (no baseline)")
+        if original >= 0:
+            reasons[node] = (f"a copy of {view_graph.image_names[original]} (no baseline), "
+                             "which no model holds")
         elif not has_pair[node]:
             reasons[node] = "no verified image pair with enough inlier matches"
         elif not rotations.in_large_part[node]:
@@ -165,8 +165,9 @@ def mapper_report(
         models.append(dataclasses.replace(
             _model_report(index, model, located, lines),
             priors=prior_report(model, located, view_graph, priors) if priors else {}))
+    # A repeat starts at its original's pose (refinement_stage), whatever located the rest.
     posed = sorted(
-        (int(node), index, how)
+        (int(node), index, "original" if view_graph.duplicate_of[node] >= 0 else how)
         for index, (model, report) in enumerate(zip(refined.models, models))
         for nodes, how in ((model.located_nodes, report.location_method),
                            (model.resected_nodes, "resection"))
@@ -217,9 +218,8 @@ def report_warnings(copies: list[dict[str, str]], models: list[ModelReport]) -> 
     if copies:
         named = [f"{c['image_name']} (of {c['duplicate_of']})" for c in copies[:5]]
         warnings.append(f"{len(copies)} image(s) repeat another image (no baseline between "
-                        "them): the pairs between them are not used, their pairs with the "
-                        f"others pose them: {', '.join(named)}"
-                        f"{', ...' if len(copies) > 5 else ''}")
+                        "them): the global stages left them out, each is posed beside its "
+                        f"original: {', '.join(named)}{', ...' if len(copies) > 5 else ''}")
     for model in models:
         found = model.num_color_images
         if found is not None and found < model.num_reg_images:

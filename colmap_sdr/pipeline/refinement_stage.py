@@ -29,12 +29,21 @@ __all__ = ["RefinedModel", "RefinementStage", "refinement_job", "refinement_stag
 logger = logging.getLogger(__name__)
 
 
-def _model_to_refine(model: LocatedModel, use_covariances: bool) -> ModelToRefine:
-    """The arrays of one located model the refinement reads."""
+def _model_to_refine(model: LocatedModel, duplicate_of: np.ndarray,
+                     use_covariances: bool) -> ModelToRefine:
+    """The arrays of one located model the refinement reads, with the repeats of its images
+    (:mod:`colmap_sdr.colmap.duplicates`) at their original's centre: the global stages never
+    see a repeat (no baseline, no line), but bundle adjustment refines it from the start, as
+    if the same camera had taken the picture again."""
+    copies = np.flatnonzero(np.isin(duplicate_of, model.nodes))
+    originals = np.searchsorted(model.nodes, duplicate_of[copies])
+    order = np.argsort(np.concatenate([model.nodes, copies]), kind="stable")
     metric = model.priors is not None and model.priors.used
     kept = model.priors.kept if metric else np.zeros(0, dtype=bool)
     return ModelToRefine(
-        nodes=model.nodes, centres=model.centres, reposition=model.reposition,
+        nodes=np.concatenate([model.nodes, copies])[order],
+        centres=np.concatenate([model.centres, model.centres[originals]])[order],
+        reposition=model.reposition,
         reposition_from_centres=model.conditioning is not None
         and model.conditioning.general_position,
         frame_rotation=model.frame_rotation,
@@ -43,6 +52,20 @@ def _model_to_refine(model: LocatedModel, use_covariances: bool) -> ModelToRefin
         # Covariances not trusted: NaN, so that bundle adjustment takes prior_stddev_m.
         prior_covariances_m2=(model.priors.covariances_m2[kept] if metric and use_covariances
                               else np.full((int(kept.sum()), 3, 3), np.nan)))
+
+
+def _repeats_posed(rotations: np.ndarray, track_pairs: np.ndarray,
+                   duplicate_of: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The rotations with each repeat given its original's, and the track pairs with each
+    repeat paired with its original: its matches, at the same pixels, join its original's
+    tracks."""
+    copies = np.flatnonzero(duplicate_of >= 0)
+    if not copies.size:
+        return rotations, track_pairs
+    rotations = rotations.copy()
+    rotations[copies] = rotations[duplicate_of[copies]]
+    pairs = np.column_stack([duplicate_of[copies], copies])
+    return rotations, np.concatenate([track_pairs, pairs]).astype(np.int64)
 
 
 def refinement_job(
@@ -64,15 +87,18 @@ def refinement_job(
         if options.refinement.register_left_out else np.zeros(0, dtype=np.int64)
     pairs = np.union1d(rotations.inlier_edges, touching).astype(np.int64)
     inlier = rotations.inlier_edges
+    posed_rotations, track_pairs = _repeats_posed(rotations.rotations, view_graph.edges[pairs],
+                                                  view_graph.duplicate_of)
     return RefinementJob(
         database_path=Path(database_path), image_path=Path(image_path),
         image_ids=view_graph.image_ids, image_names=view_graph.image_names,
-        rotations=rotations.rotations, track_pairs=view_graph.edges[pairs],
+        rotations=posed_rotations, track_pairs=track_pairs,
         pose_pairs=view_graph.edges[inlier],
         relative_rotations=view_graph.relative_rotations[inlier],
         relative_translations=view_graph.relative_translations[inlier],
         num_inliers=view_graph.num_inliers[inlier],
-        models=tuple(_model_to_refine(model, options.priors.use_covariances)
+        models=tuple(_model_to_refine(model, view_graph.duplicate_of,
+                                      options.priors.use_covariances)
                      for model in locations.models),
         settings=options.refine_settings(),
     )

@@ -235,7 +235,8 @@ class MapperReport:
     timings_s: dict[str, float]  # seconds per stage, and "total"
     left_out_images: list[dict[str, str]]  # {"image_name", "reason"} of images in no model
     # {"image_name", "model", "posed_by"} of every registered image; posed_by is the model's
-    # location method ("sdr", "sdr-distributed", "ls", "points") or "resection".
+    # location method ("sdr", "sdr-distributed", "ls", "points"), "resection", or "original"
+    # for an image that repeats another (started at its original's pose, bundle-adjusted).
     posed_images: list[dict[str, Any]] = dataclasses.field(default_factory=list)
     # The focal-length calibration of cameras without a prior before the view graph was read
     # (colmap.calibration.FocalCalibration.to_dict: status, per camera focal_before_px and
