@@ -77,12 +77,13 @@ def position_with_points(
 
 
 def tracks_subset(reconstruction: pycolmap.Reconstruction, cache: pycolmap.DatabaseCache,
-                  per_image: int) -> tuple[pycolmap.Reconstruction, float]:
+                  per_image: int, pair_ids: set[int] | None = None,
+                  ) -> tuple[pycolmap.Reconstruction, float]:
     """A copy of ``reconstruction`` (no points needed) with, of every registered image, its
-    ``per_image`` longest tracks of the correspondence graph (:mod:`.tracks`) as points at
-    the origin; and the share of all the tracks' observations in registered images that
-    those points hold."""
-    tracks = correspondence_tracks(cache)
+    ``per_image`` longest tracks of the correspondence graph (:mod:`.tracks`; of the pairs
+    ``pair_ids`` only, when given) as points at the origin; and the share of all the tracks'
+    observations in registered images that those points hold."""
+    tracks = correspondence_tracks(cache, pair_ids)
     registered = np.array(sorted(reconstruction.reg_image_ids()), dtype=np.int64)
     per_track = tracks.lengths_in(registered)
     total = int(per_track[per_track >= 2].sum())

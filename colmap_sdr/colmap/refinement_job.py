@@ -68,7 +68,8 @@ class RefinementJob:
     rotations: np.ndarray  # (n, 3, 3) cam_from_world, NaN where none
     track_pairs: np.ndarray  # (p, 2) node pairs whose inlier matches make the tracks
     # Rotation-inlier pairs with their relative poses cam2_from_cam1 and inlier counts, for
-    # repositioning.
+    # repositioning (their matches alone make the tracks of a positioning from random
+    # centres).
     pose_pairs: np.ndarray  # (q, 2)
     relative_rotations: np.ndarray  # (q, 3, 3)
     relative_translations: np.ndarray  # (q, 3)
@@ -209,6 +210,7 @@ def refine_models(job: RefinementJob) -> RefinementOutcome:
         resected = triangulate_and_refine(
             cache, reconstruction, settings, candidates=candidates, reposition=reposition,
             reposition_from_model=model.reposition_from_centres,
+            positioning_pairs=ids[job.pose_pairs[np.isin(job.pose_pairs, nodes).all(axis=1)]],
             pose_priors=_pose_priors(cache, ids, model), timer=timer)
         if reconstruction.num_reg_images() < settings.min_num_images:
             logger.warning(

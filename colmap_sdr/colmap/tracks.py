@@ -157,9 +157,11 @@ def tracks_from_matches(
                   offsets=offsets)
 
 
-def correspondence_tracks(cache: pycolmap.DatabaseCache) -> Tracks:
-    """The transitive tracks of every image pair in ``cache``'s correspondence graph (its
-    verified inlier matches): :func:`tracks_from_matches`."""
+def correspondence_tracks(cache: pycolmap.DatabaseCache,
+                          pair_ids: set[int] | None = None) -> Tracks:
+    """The transitive tracks of the image pairs in ``cache``'s correspondence graph (its
+    verified inlier matches), of only those whose COLMAP pair id is in ``pair_ids`` when given:
+    :func:`tracks_from_matches`."""
     graph = cache.correspondence_graph
     image_ids = np.array(sorted(cache.images), dtype=np.int64)
     row = {int(image_id): k for k, image_id in enumerate(image_ids)}
@@ -167,6 +169,8 @@ def correspondence_tracks(cache: pycolmap.DatabaseCache) -> Tracks:
                             dtype=np.int64)
     pairs, matches = [], []
     for pair_id in graph.image_pairs():
+        if pair_ids is not None and pair_id not in pair_ids:
+            continue
         a, b = pycolmap.pair_id_to_image_pair(pair_id)
         if a not in row or b not in row:
             continue

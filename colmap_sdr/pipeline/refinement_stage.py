@@ -78,16 +78,15 @@ def refinement_job(
 ) -> RefinementJob:
     """The refinement's input: the located models' arrays, the relative poses and the pairs
     whose matches make the tracks."""
-    in_model = np.zeros(view_graph.num_nodes, dtype=bool)
-    for model in locations.models:
-        in_model[model.nodes] = True
-    # Tracks come from the rotation-inlier pairs, plus every pair of an image outside the
-    # located models: all such an image has, and what resection needs to see the points.
-    touching = np.flatnonzero((~in_model)[view_graph.edges].any(axis=1)) \
-        if options.refinement.register_left_out else np.zeros(0, dtype=np.int64)
-    pairs = np.union1d(rotations.inlier_edges, touching).astype(np.int64)
+    # Tracks come from every verified pair, as COLMAP's incremental mapper and GLOMAP's
+    # retriangulation make them: a pair the rotation averaging rejected can hold right matches
+    # under a poor relative pose, and the triangulator checks each track against the poses.
+    # With the rotation-inlier pairs' tracks only, two dino views whose pairs were 8-40 deg
+    # off the truth kept only each other and one neighbour, and were solved 11 deg and 12 cm
+    # off, which neither bundle adjustment nor the weak-frame test could see (BENCHMARKS.md,
+    # "Reliability round 2").
     inlier = rotations.inlier_edges
-    posed_rotations, track_pairs = _repeats_posed(rotations.rotations, view_graph.edges[pairs],
+    posed_rotations, track_pairs = _repeats_posed(rotations.rotations, view_graph.edges,
                                                   view_graph.duplicate_of)
     return RefinementJob(
         database_path=Path(database_path), image_path=Path(image_path),
