@@ -120,7 +120,22 @@ def test_ls_baseline_in_place_of_sdr(tmp_path):
     assert rotation.max() < 0.2 and centre.size == 12
 
 
-def test_rotation_outlier_pairs_are_removed_and_never_feed_tracks(tmp_path):
+def test_rotation_outlier_pairs_leave_the_averaging_but_their_matches_make_tracks(
+        tmp_path, monkeypatch):
+    # A pair can hold right matches under a wrong relative pose (dino: two views whose pairs
+    # were all 8-40 deg off the truth were solved 12 cm off while only the rotation-inlier
+    # pairs made tracks). Its matches make tracks as in COLMAP's mappers; its pose does not
+    # enter the averaging or the positioning's pose graph.
+    from colmap_sdr.pipeline import refinement_stage
+
+    jobs = []
+
+    def kept_job(*args, **kwargs):
+        jobs.append(refinement_stage_job(*args, **kwargs))
+        return jobs[-1]
+
+    refinement_stage_job = refinement_stage.refinement_job
+    monkeypatch.setattr(refinement_stage, "refinement_job", kept_job)
     database = tmp_path / "database.db"
     truth = synthesize(database, point2d_stddev_px=0.5)
     # Corrupt the stored relative rotation of four pairs by 40 degrees.
@@ -140,6 +155,11 @@ def test_rotation_outlier_pairs_are_removed_and_never_feed_tracks(tmp_path):
     assert result.report.num_reg_images == 12
     rotation, centre = errors(result.reconstructions[0], truth)
     assert rotation.max() < 0.2
+    job = jobs[0]
+    track_pairs = {tuple(p) for p in np.sort(job.image_ids[job.track_pairs], axis=1).tolist()}
+    pose_pairs = {tuple(p) for p in np.sort(job.image_ids[job.pose_pairs], axis=1).tolist()}
+    assert set(corrupted) <= track_pairs
+    assert not set(corrupted) & pose_pairs
 
 
 def test_disconnected_view_graph_gives_separate_models(tmp_path):

@@ -47,6 +47,24 @@ def test_a_wrong_match_does_not_put_an_image_twice_in_a_track():
         assert np.unique(tracks.image_ids[lo:hi]).size == hi - lo
 
 
+def test_correspondence_tracks_of_the_named_pairs_only(tmp_path):
+    # The positioning from random centres takes the tracks of the rotation-inlier pairs only:
+    # with one pair named, every track is a match of that pair.
+    import pycolmap
+
+    from colmap_sdr.colmap.tracks import correspondence_tracks
+
+    database = tmp_path / "database.db"
+    synthesize(database, num_frames=5)
+    with pycolmap.Database.open(database) as opened:
+        cache = pycolmap.DatabaseCache.create(opened, pycolmap.DatabaseCacheOptions())
+        matches = opened.read_two_view_geometry(2, 4).inlier_matches
+    every = correspondence_tracks(cache)
+    one = correspondence_tracks(cache, {int(pycolmap.image_pair_to_pair_id(2, 4))})
+    assert set(np.unique(every.image_ids).tolist()) == {1, 2, 3, 4, 5}
+    assert as_sets(one) == {frozenset({(2, int(a)), (4, int(b))}) for a, b in matches}
+
+
 def test_longest_tracks_per_image():
     tracks = tracks_from_matches(
         np.array([0, 1, 2]), np.array([3, 3, 3]), np.array([[0, 1], [1, 2]]),

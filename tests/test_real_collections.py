@@ -36,7 +36,9 @@ def database_of(name: str):
 
 def test_dino_gives_one_accurate_model_of_every_view():
     """363 views of an untextured object: one model, every view, GLOMAP's accuracy (measured
-    363 / 363, median centre error 1.55 mm, rotation 0.158 deg; GLOMAP 1.80 mm, 0.192 deg)."""
+    363 / 363, median centre error 1.46 mm, largest 5.7 mm, rotation 0.16 deg; GLOMAP 1.83 mm,
+    7.0 mm, 0.195 deg). With the tracks of the rotation-inlier pairs only, two views whose
+    pairs were all 8-40 deg off the truth were solved 12 cm off, the rest as now."""
     folder = DATASETS / "middlebury" / "dino"
     result = run_mapper(database_of("dino"), folder, mapper_options(extract_colors=False))
     assert len(result.reconstructions) == 1
@@ -45,6 +47,7 @@ def test_dino_gives_one_accurate_model_of_every_view():
     truth = CameraPoses.from_poses(load_middlebury_ground_truth(folder / "dino_par.txt"))
     errors = evaluate_reconstruction(model, truth)
     assert np.median(errors.centre_errors_m) < 0.0025
+    assert np.max(errors.centre_errors_m) < 0.015
     assert np.median(errors.rotation_errors_deg) < 0.3
 
 
