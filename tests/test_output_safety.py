@@ -195,6 +195,35 @@ def test_reconstruct_overwrite_refuses_a_users_model_in_sparse(images, earlier_r
     assert state(output) == before
 
 
+def test_a_link_in_place_of_an_earlier_model_folder_is_not_written_through(
+        images, earlier_run, mapper_run, tmp_path):
+    # The manifest lists sparse/0's files by name; a link put there later to another model
+    # holds other content, so the run refuses it rather than replacing that model's files.
+    output = earlier_run
+    users = tmp_path / "users_model"
+    another_model(users, mapper_run[1] / "0")
+    before = state(users)
+    shutil.rmtree(output / "sparse" / "0")
+    (output / "sparse" / "0").symlink_to(users, target_is_directory=True)
+    run = colmap_sdr("reconstruct", images, "--output_path", output, "--overwrite")
+    one_sentence(run, str(output / "sparse" / "0" / "cameras.bin"),
+                 "not from an earlier colmap-sdr run")
+    assert state(users) == before
+
+
+def test_a_users_file_copied_over_an_earlier_report_is_kept(mapper_run, tmp_path):
+    database, earlier, _ = mapper_run
+    output = tmp_path / "out"
+    shutil.copytree(earlier, output)
+    (output / "report.txt").write_text("the user's notes, saved under the report's name")
+    run = mapper(database, output, "--overwrite")
+    one_sentence(run, str(output / "report.txt"), "not from an earlier colmap-sdr run")
+    assert (output / "report.txt").read_text().startswith("the user's notes")
+    # The earlier run's own files, copied with the folder, are still its own.
+    (output / "report.txt").unlink()
+    assert mapper(database, output, "--overwrite").returncode == 0
+
+
 @pytest.mark.parametrize("name", ["report.txt", "report.json", "cameras.png", "pycolmap.log"])
 def test_overwrite_refuses_a_users_file_named_like_a_report(mapper_project, tmp_path, name):
     output = tmp_path / "out"

@@ -4,6 +4,7 @@ refuses instead of replacing."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from collections.abc import Iterable
@@ -74,10 +75,14 @@ def previous_outputs(folder: Path, *, model_folders: str = "sparse") -> list[Pat
                 f"{manifest} is damaged, so colmap-sdr cannot tell its own files from yours; "
                 "remove the old results by hand or choose another output folder"
             ) from None
+        digests = _recorded_digests(manifest)
         # A hand-edited manifest may not point outside the folder ("..", absolute paths); a
         # symbolic link in it (OUT/sparse on another disk) is followed, as writing followed it.
+        # A file whose content is no longer what the run wrote there is the user's now (a
+        # model folder replaced by a link to another model, a report copied over ours).
         return [folder / name for name in names
-                if isinstance(name, str) and _lexically_inside(name)]
+                if isinstance(name, str) and _lexically_inside(name)
+                and (name not in digests or _digest(folder / name) == digests[name])]
     try:
         report = json.loads((folder / "report.json").read_text())
         num_models = int(report["mapper"]["num_models"]) if "colmap_sdr_version" in report else 0
@@ -87,6 +92,24 @@ def previous_outputs(folder: Path, *, model_folders: str = "sparse") -> list[Pat
     files = [folder / name for name in REPORT_ENTRIES]
     files += [root / str(k) / name for k in range(num_models) for name in sorted(MODEL_FILES)]
     return [f for f in files if f.is_file()]
+
+
+def _digest(path: Path) -> str | None:
+    """SHA-256 of the file at ``path`` (a link followed), None when it is no readable file."""
+    try:
+        with open(path, "rb") as file:
+            return hashlib.file_digest(file, "sha256").hexdigest()
+    except OSError:
+        return None
+
+
+def _recorded_digests(manifest: Path) -> dict[str, str]:
+    """The content digests a finished run recorded in its manifest (none before they were)."""
+    try:
+        digests = json.loads(manifest.read_text()).get("sha256", {})
+    except (OSError, ValueError, AttributeError, UnicodeDecodeError):
+        return {}
+    return digests if isinstance(digests, dict) else {}
 
 
 def _lexically_inside(name: str) -> bool:
@@ -161,8 +184,15 @@ def write_manifest(folder: Path, files: Iterable[Path], *, finished: bool = True
     # Lexical paths, not resolved ones: a file written through a symbolic link in the folder is
     # listed by its path in the folder.
     names = sorted({_relative_name(f, folder) for f in files})
+    record: dict[str, object] = {"files": names}
+    if finished:
+        # What each file holds, so that a file put later under one of these names (a link to
+        # another model, a user's report) is not taken for this run's. Not while the results
+        # move in (the names then hold either set), and not the log, which grows after this.
+        digests = {name: _digest(folder / name) for name in names if name != LOG_NAME}
+        record["sha256"] = {name: d for name, d in digests.items() if d is not None}
     path = folder / MANIFEST_NAME
-    path.write_text(json.dumps({"files": names}, indent=1) + "\n")
+    path.write_text(json.dumps(record, indent=1) + "\n")
     if finished:
         (folder / UNFINISHED_NAME).unlink(missing_ok=True)
     return path
