@@ -397,6 +397,16 @@ def test_a_dangling_symlink_as_the_output_path_is_named(mapper_project, images, 
     assert link.is_symlink() and not (tmp_path / "nowhere").exists()
 
 
+def test_a_dangling_link_as_the_models_folder_is_named_before_any_work(images, tmp_path):
+    output = tmp_path / "out"
+    output.mkdir()
+    (output / "sparse").symlink_to(tmp_path / "nowhere")
+    run = colmap_sdr("reconstruct", images, "--output_path", output, "--overwrite")
+    one_sentence(run, f"{output / 'sparse'} is a dangling symbolic link")
+    # Refused before the features: no database was made.
+    assert sorted(p.name for p in output.iterdir()) == ["sparse"]
+
+
 # --- moving the results in: all or none ----------------------------------------------------------
 
 

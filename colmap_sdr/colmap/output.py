@@ -239,6 +239,9 @@ def prepare_output(
     """
     folder = check_output(output_path, overwrite=overwrite, model_folders=model_folders)
     root = (folder / model_folders) if model_folders else folder
+    if model_folders:
+        # OUT/sparse a file or a link to nothing: said now, not after the whole run.
+        _refuse_non_folder(root, "the models' folder")
     for what, path in (inputs or {}).items():
         inside = _model_folder_holding(Path(path), root, nested=bool(model_folders))
         if inside is not None:
