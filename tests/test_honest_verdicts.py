@@ -309,3 +309,25 @@ def test_a_non_finite_distortion_parameter_is_named(mapper_project):
         db.update_camera(camera)
     with pytest.raises(ValueError, match=r"camera 1 .*not finite \(used by 8 images"):
         check_database(mapper_project)
+
+
+def test_a_model_whose_centres_disagree_with_its_pairs_is_suspect(tmp_path):
+    """Six views of templeSparseRing (0002-0007), no intrinsics: the largest model, three views
+    on a short arc, goes to the points (its lines nearly parallel), which place it 0.15 m off on
+    a 0.1 m object with free focal lengths at 1900-3300 px (truth 1520). Its baselines are 57 deg
+    off the pairs' translations at the median; a good model's are 2-9 deg."""
+    import json
+    import shutil
+
+    from helpers import MIDDLEBURY
+
+    from colmap_sdr.pipeline.reconstruct import run_reconstruct
+
+    images = tmp_path / "images"
+    images.mkdir()
+    for k in range(2, 8):
+        shutil.copy(MIDDLEBURY / f"templeSR{k:04d}.png", images)
+    output = run_reconstruct(images, tmp_path / "out")
+    model = json.loads(output.files["json"].read_text())["mapper"]["models"][0]
+    assert model["verdict"] == "suspect"
+    assert any("disagree with the verified pairs" in p for p in model["problems"])

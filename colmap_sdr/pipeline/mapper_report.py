@@ -20,6 +20,8 @@ from .results import (LineStage, LocatedModel, LocationStage, MapperReport, Mode
                       RefinementStage, RigidityStage, RotationStage)
 
 if TYPE_CHECKING:
+    import pycolmap
+
     from ..colmap.pose_priors import ImagePriors
     from ..colmap.refinement_job import RefinedModel
     from ..core.view_graph import ViewGraph
@@ -27,8 +29,40 @@ if TYPE_CHECKING:
 logger = logging.getLogger(__name__)
 
 
+# Median angle (deg) between a model's baselines c_i - c_j and their pairs' two-view
+# translations, past which its centres are not those the verified pairs saw. Measured on the
+# final models: 2.1 on dino, 3.6 on 8 fountain-P11 views, 9.1 on templeSparseRing-noK (its
+# pairs verified under a focal length guessed at half the true one); 57 on three temple views
+# positioned from the points to 0.15 m on a 0.1 m object, with the verdict "good".
+BASELINE_DISAGREEMENT_MAX_DEG = 30.0
+
+
+def baseline_disagreement_deg(reconstruction: pycolmap.Reconstruction,
+                              view_graph: ViewGraph) -> float:
+    """The median angle (deg) between the model's baseline ``c_i - c_j`` of each verified pair
+    of its registered images and that pair's translation, ``R_j^T t_ij`` in the model's frame
+    (the two-view geometry's ``cam2_from_cam1 = [R_ij | t_ij]`` gives ``t_ij ~ R_j (c_i -
+    c_j)``); NaN when no pair has two posed images."""
+    poses = {}
+    for image_id in reconstruction.reg_image_ids():
+        pose = reconstruction.image(image_id).cam_from_world()
+        rotation = pose.rotation.matrix()
+        poses[int(image_id)] = (rotation, -rotation.T @ pose.translation)
+    angles = []
+    for (i, j), translation in zip(view_graph.edges, view_graph.relative_translations):
+        first, second = poses.get(int(view_graph.image_ids[i])), poses.get(
+            int(view_graph.image_ids[j]))
+        if first is None or second is None:
+            continue
+        baseline, seen = first[1] - second[1], second[0].T @ translation
+        norms = np.linalg.norm(baseline) * np.linalg.norm(seen)
+        if norms > 0:
+            angles.append(np.degrees(np.arccos(np.clip(baseline @ seen / norms, -1.0, 1.0))))
+    return float(np.median(angles)) if angles else math.nan
+
+
 def _model_report(index: int, model: RefinedModel, located: LocatedModel,
-                  lines: LineStage) -> ModelReport:
+                  lines: LineStage, view_graph: ViewGraph) -> ModelReport:
     result, nodes = located.result, located.nodes
     certified = result.certified
     if isinstance(result, DistributedResult):
@@ -49,6 +83,10 @@ def _model_report(index: int, model: RefinedModel, located: LocatedModel,
         problems = [p for p in problems if p == "no 3D points"]
     else:
         problems += [p for p in located.conditioning.problems if p not in problems]
+    disagreement = baseline_disagreement_deg(model.reconstruction, view_graph)
+    if disagreement > BASELINE_DISAGREEMENT_MAX_DEG:
+        problems.append(f"its centres disagree with the verified pairs (a baseline "
+                        f"{disagreement:.0f} deg off its pair's translation at the median)")
     return ModelReport(
         index=index,
         num_cameras_rigid=int(nodes.size),
@@ -163,7 +201,7 @@ def mapper_report(
     for index, model in enumerate(refined.models):
         located = locations.models[model.model_index]
         models.append(dataclasses.replace(
-            _model_report(index, model, located, lines),
+            _model_report(index, model, located, lines, view_graph),
             priors=prior_report(model, located, view_graph, priors) if priors else {}))
     # A repeat starts at its original's pose (refinement_stage), whatever located the rest.
     posed = sorted(
