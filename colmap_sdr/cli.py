@@ -362,7 +362,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 2
-    previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    if args.command == "demo":
+        # The demo writes nothing, and its solve can stay in one long numerical call, where
+        # a Python handler never runs: SIGTERM and Ctrl-C end it at once (the default action).
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+        previous = signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    else:
+        previous = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         return int(args.func(args))
     except (ValueError, FileNotFoundError, ImportError, ReconstructionError) as exc:

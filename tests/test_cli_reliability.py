@@ -52,12 +52,13 @@ def test_a_second_run_into_a_busy_folder_is_refused(mapper_project, tmp_path):
     assert run(*mapper_args(database, output)).returncode == 0
 
 
-@pytest.mark.parametrize(("signum", "code", "word"), [(signal.SIGINT, 130, "interrupted"),
-                                                      (signal.SIGTERM, 143, "terminated")])
-def test_ctrl_c_and_sigterm_stop_with_one_sentence(signum, code, word):
-    # A location problem large enough to take minutes; the signal comes once it has started
-    # (the demo prints its problem first; on a loaded machine the imports alone take seconds).
-    process = subprocess.Popen([*COMMAND, "demo", "--num_images", "1000"], stdout=subprocess.PIPE,
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_ctrl_c_and_sigterm_end_the_demo_at_once(signum):
+    # The demo writes nothing and solves in long numerical calls, where a Python handler
+    # would wait for the call to return (a 9999-camera demo ignored SIGTERM for ten minutes):
+    # both signals take their default action. The runs that write (reconstruct, mapper) end
+    # with one sentence (tests/test_refused_inputs.py, tests/test_rerun_changes.py).
+    process = subprocess.Popen([*COMMAND, "demo", "--num_images", "3000"], stdout=subprocess.PIPE,
                                stderr=subprocess.PIPE, text=True)
     for line in process.stdout:
         if line.startswith("Synthetic problem"):
@@ -65,10 +66,9 @@ def test_ctrl_c_and_sigterm_stop_with_one_sentence(signum, code, word):
     time.sleep(1.0)
     process.send_signal(signum)
     start = time.monotonic()
-    _, err = process.communicate(timeout=120)
-    assert process.returncode == code, err
-    one_sentence(err, word)
-    assert time.monotonic() - start < 60
+    process.communicate(timeout=120)
+    assert process.returncode == -signum
+    assert time.monotonic() - start < 5
 
 
 def test_an_output_folder_under_a_file_is_one_sentence(mapper_project, tmp_path):
