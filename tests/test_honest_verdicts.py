@@ -55,7 +55,8 @@ def test_cameras_on_one_line_are_not_solved(options, num_nodes):
                       if num_nodes < 20 or j - i <= 4])
     assert is_parallel_rigid(num_nodes, edges, 3)
     result = estimate_locations(edges, truth[edges[:, 0]] - truth[edges[:, 1]], num_nodes, options)
-    assert result.status is Status.UNDETERMINED and result.parallel_rigid is False
+    # The graph is rigid (the field says so, as the message does); these directions are not.
+    assert result.status is Status.UNDETERMINED and result.parallel_rigid is True
     assert "a motion other than translation and scale keeps every line" in result.message
 
 
@@ -331,3 +332,21 @@ def test_a_model_whose_centres_disagree_with_its_pairs_is_suspect(tmp_path):
     model = json.loads(output.files["json"].read_text())["mapper"]["models"][0]
     assert model["verdict"] == "suspect"
     assert any("disagree with the verified pairs" in p for p in model["problems"])
+
+
+@pytest.mark.parametrize("layout", ["one line", "a cycle"])
+def test_the_distributed_sdr_says_why_it_located_nothing(layout):
+    from colmap_sdr import estimate_locations_distributed
+
+    n = 10
+    if layout == "one line":
+        truth = np.zeros((n, 3))
+        truth[:, 0] = np.arange(n)
+        edges = np.array([(i, j) for i in range(n) for j in range(i + 1, n)])
+    else:
+        truth = np.random.default_rng(0).standard_normal((n, 3))
+        edges = np.sort(np.array([(i, (i + 1) % n) for i in range(n)]), axis=1)
+    result = estimate_locations_distributed(edges, truth[edges[:, 0]] - truth[edges[:, 1]], n)
+    assert np.isnan(result.locations).all()
+    assert result.status is Status.UNDETERMINED
+    assert "do not fix" in result.message

@@ -82,10 +82,10 @@ def estimate_locations(
     edges, directions, num_nodes = location_arguments(edges, directions, num_nodes)
     problem = LocationProblem(edges=edges, directions=directions, num_nodes=num_nodes)
     start = time.perf_counter()
-    reason = _undetermined_reason(problem)
+    verdict = undetermined_reason(problem)
     if options.method == "ls":
-        return _undetermined_unless(reason, _ls_result(problem, start))
-    return _undetermined_unless(reason, _sdr_result(problem, options, start))
+        return _undetermined_unless(verdict, _ls_result(problem, start))
+    return _undetermined_unless(verdict, _sdr_result(problem, options, start))
 
 
 def _sdr_result(problem: LocationProblem, options: LocationOptions, start: float) -> LocationResult:
@@ -125,34 +125,36 @@ def _sdr_result(problem: LocationProblem, options: LocationOptions, start: float
     )
 
 
-def _undetermined_reason(problem: LocationProblem) -> str:
-    """Why the lines of ``problem`` do not fix its locations up to translation and scale, or
-    "" when they do: the graph is not parallel rigid (any directions leave each rigid piece
-    free), or these directions leave a motion free (:func:`.ls.free_motion_eigenvalue`)."""
+def undetermined_reason(problem: LocationProblem) -> tuple[bool, str]:
+    """Whether the graph of ``problem`` is parallel rigid, and why its lines do not fix its
+    locations up to translation and scale ("" when they do): the graph is not parallel rigid
+    (any directions leave each rigid piece free), or these directions leave a motion free
+    (:func:`.ls.free_motion_eigenvalue`; cameras on one line)."""
     n = problem.num_nodes
     if not is_parallel_rigid(n, problem.edges, problem.dim):
-        return (f"the graph of {n} nodes is not parallel rigid: its lines do not fix the "
+        return False, (f"the graph of {n} nodes is not parallel rigid: its lines do not fix the "
                 "locations (each rigid piece can be moved and scaled on its own), so these are "
                 "one of many optimal solutions; add edges or solve each maximal rigid "
                 "component (motion.rigidity.maximal_rigid_components)")
     value = free_motion_eigenvalue(problem)
     if value <= FREE_MOTION_MAX_EIGENVALUE:
-        return (f"the directions of the {n} nodes do not fix their locations although the "
+        return True, (f"the directions of the {n} nodes do not fix their locations although the "
                 f"graph is parallel rigid: a motion other than translation and scale keeps "
                 f"every line (second eigenvalue of L {value:.1e} of its mean diagonal; cameras "
                 "on one line, say), so these are one of many optimal solutions")
-    return ""
+    return True, ""
 
 
-def _undetermined_unless(reason: str, result: LocationResult) -> LocationResult:
-    """``result`` with its rigidity verdict: where the lines do not fix the locations
-    (``reason``), a solve that met its criteria is UNDETERMINED (an unfinished or broken one
+def _undetermined_unless(verdict: tuple[bool, str], result: LocationResult) -> LocationResult:
+    """``result`` with its rigidity verdict (the graph's rigidity, and the reason the lines do
+    not fix the locations, "" when they do): where they do not, a solve that met its criteria is UNDETERMINED (an unfinished or broken one
     keeps its own status)."""
+    rigid, reason = verdict
     if not reason:
         return dataclasses.replace(result, parallel_rigid=True)
     logger.warning("locations: %s", reason)
     status = Status.UNDETERMINED if result.status is Status.SOLVED else result.status
-    return dataclasses.replace(result, status=status, parallel_rigid=False, message=reason)
+    return dataclasses.replace(result, status=status, parallel_rigid=rigid, message=reason)
 
 
 def _ls_result(problem: LocationProblem, start: float) -> LocationResult:

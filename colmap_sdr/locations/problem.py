@@ -286,6 +286,7 @@ class LocationResult:
     optimality_gap_bound: float = float("nan")
     # Whether the graph is parallel rigid (motion.rigidity.is_parallel_rigid), i.e. whether its
     # lines fix the locations up to one translation, scale and sign; None when not tested.
-    # A graph that is not has status UNDETERMINED: every rigid piece can be moved on its own.
+    # A graph that is not has status UNDETERMINED: every rigid piece can be moved on its own
+    # (as has a rigid graph whose directions leave a motion free: cameras on one line).
     parallel_rigid: bool | None = None
     message: str = ""  # why the result is not a unique answer ("" when it is)

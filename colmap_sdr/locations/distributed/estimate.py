@@ -17,6 +17,7 @@ This package takes numpy arrays only and never imports pycolmap.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -27,6 +28,7 @@ import numpy as np
 from ...core.options import coerce_options
 from ...core.status import Status
 from ...core.timing import StageTimer
+from ..estimate import undetermined_reason
 from ..problem import LocationProblem, LocationResult, location_arguments
 from .executors import PatchSolver, check_executor, solve_patches
 from .options import DistributedOptions
@@ -53,7 +55,8 @@ class DistributedResult:
     # SOLVED: every patch and the stitching solved, every node located; MAX_ITERATIONS: every
     # node located, but some patch SDR stopped at its work limit; PARTIAL: some patches failed
     # or some nodes are NaN (listed in ``dropped``); NUMERICAL_ERROR: the stitching program
-    # (3.3) did not solve, and every location is NaN.
+    # (3.3) did not solve, and every location is NaN; UNDETERMINED: nothing located because the
+    # lines do not fix the locations (``message`` says why, as estimate_locations does).
     status: Status
     stitch_status: Status
     timings: dict[str, float]  # seconds per stage: partition, rigid_patches, patch_sdrs, signs, stitching
@@ -63,6 +66,7 @@ class DistributedResult:
     # Node ids of every stitched component of the patch graph (disjoint, the main one first):
     # each one's rows of ``locations`` are in a frame of its own (translation, scale and sign).
     components: tuple[np.ndarray, ...] = ()
+    message: str = ""  # why no node was located ("" when some were)
 
     @property
     def patch_certified(self) -> list[bool | None]:
@@ -189,7 +193,17 @@ def estimate_locations_distributed(
         components, results = _solve(edges, directions, n, components, options, rng, client,
                                      patch_solver)
     logger.info("patch SDRs ... done in %.2f s", timer.seconds["patch_sdrs"])
-    return _stitch(problem, components, results, options, timer)
+    result = _stitch(problem, components, results, options, timer)
+    if result.dropped.size < num_nodes:
+        return result
+    # Nothing located: say why, as estimate_locations does (the lines may not fix the
+    # locations at all, which every patch then met).
+    _, reason = undetermined_reason(problem)
+    if reason:
+        return dataclasses.replace(result, status=Status.UNDETERMINED, message=reason)
+    return dataclasses.replace(result, message=(
+        f"no patch could be stitched (the stitching program (3.3) ended "
+        f"{result.stitch_status.name}; {result.num_failed_patches} patch(es) failed)"))
 
 
 def _solve(edges: np.ndarray, directions: np.ndarray, num_nodes: int,
