@@ -219,6 +219,8 @@ def _bad_lines():
          r"^directions must hold numbers, got dtype <U1$"),
         ({"num_nodes": [6]}, r"^num_nodes=\[6\] but expected a positive integer$"),
         ({"num_nodes": "6"}, r"^num_nodes='6' but expected a positive integer$"),
+        # Isolated nodes counted without a count per node (10**12 of them would not fit).
+        ({"num_nodes": 10**12}, r"^node 6 has no edge \(999999999994 isolated node\(s\)"),
     ]
 
 

@@ -129,10 +129,15 @@ def degrees(num_nodes: int, edges: np.ndarray) -> np.ndarray:
 
 def require_connected(num_nodes: int, edges: np.ndarray) -> None:
     """Raise ValueError when a node has no edge or the graph has several components."""
-    isolated = np.flatnonzero(degrees(num_nodes, edges) == 0)
-    if isolated.size:
+    touched = np.unique(edges)
+    if touched.size < num_nodes:
+        # Counted from the nodes the edges touch: a count per node of a num_nodes of 10**12
+        # would not fit in memory.
+        gaps = np.flatnonzero(touched != np.arange(touched.size))
+        first = int(gaps[0]) if gaps.size else touched.size
         raise ValueError(
-            f"node {isolated[0]} has no edge ({isolated.size} isolated node(s) of {num_nodes})"
+            f"node {first} has no edge ({num_nodes - touched.size} isolated node(s) of "
+            f"{num_nodes})"
         )
     count, labels = connected_components(num_nodes, edges)
     if count > 1:
