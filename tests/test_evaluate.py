@@ -340,3 +340,14 @@ def test_ransac_centre_errors_are_exact_on_the_right_cameras_and_repeatable():
     for errors in runs[1:]:
         np.testing.assert_array_equal(errors, runs[0])
 
+
+
+@pytest.mark.parametrize(("text", "says"), [
+    ("garbage\n", "does not start with the image count"),
+    ("1\nimg.png " + "x " * 21 + "\n", "holds something other than numbers"),
+])
+def test_a_malformed_parameter_file_is_named(tmp_path, text, says):
+    path = tmp_path / "bad_par.txt"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=says):
+        load_reference(path)

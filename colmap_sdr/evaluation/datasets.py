@@ -78,7 +78,7 @@ def load_middlebury_ground_truth(par_path: str | Path) -> dict[str, Pose]:
     if not path.is_file():
         raise FileNotFoundError(f"no Middlebury parameter file at {path}")
     lines = [line.split() for line in path.read_text().splitlines() if line.strip()]
-    if not lines or len(lines[0]) != 1:
+    if not lines or len(lines[0]) != 1 or not lines[0][0].isdigit():
         raise ValueError(f"{path} does not start with the image count")
     count = int(lines[0][0])
     if len(lines) - 1 != count:
@@ -87,7 +87,11 @@ def load_middlebury_ground_truth(par_path: str | Path) -> dict[str, Pose]:
     for fields in lines[1:]:
         if len(fields) != 22:
             raise ValueError(f"{path}: line for {fields[0]} holds {len(fields) - 1} numbers, not 21")
-        values = np.array(fields[1:], dtype=np.float64)
+        try:
+            values = np.array(fields[1:], dtype=np.float64)
+        except ValueError:
+            raise ValueError(f"{path}: the line for {fields[0]} holds something other than "
+                             "numbers") from None
         # The nearest rotation: the file prints six digits.
         poses[fields[0]] = (project_to_so3(values[9:18].reshape(3, 3)), values[18:21].copy())
     return poses
