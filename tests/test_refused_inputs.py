@@ -320,3 +320,16 @@ def test_unreadable_files_are_counted_and_named_in_the_summary(image_copies, tmp
     report = json.loads((tmp_path / "out" / "report.json").read_text())
     assert {e["file"] for e in report["skipped_files"]} == {"notes.txt", ".DS_Store"}
 
+
+
+def test_an_image_under_8_px_a_side_is_not_called_corrupt(tmp_path):
+    # Decoded at an eighth of its size to check it, an 8 x 6 PNG left nothing and was named
+    # "cannot be decoded"; it decodes (and then has no features, like any blank image).
+    import cv2
+    import numpy as np
+
+    from colmap_sdr.colmap.images import list_images
+
+    cv2.imwrite(str(tmp_path / "tiny.png"), np.zeros((6, 8), np.uint8))
+    listing = list_images(tmp_path)
+    assert listing.names == ("tiny.png",) and listing.skipped == ()

@@ -171,7 +171,11 @@ def _unreadable(path: Path) -> str:
     except OSError as exc:
         return f"cannot be read ({(exc.strerror or str(exc)).lower()})"
     try:
-        decoded = data.size > 0 and cv2.imdecode(data, cv2.IMREAD_REDUCED_GRAYSCALE_8) is not None
+        # An eighth of the size is enough to know it decodes, but leaves nothing of an image
+        # under 8 px on a side: that one is decoded whole.
+        mode = (cv2.IMREAD_GRAYSCALE if size is not None and min(size) < 8
+                else cv2.IMREAD_REDUCED_GRAYSCALE_8)
+        decoded = data.size > 0 and cv2.imdecode(data, mode) is not None
     except cv2.error:
         # OpenCV asserts, rather than failing, on some headers no other check caught.
         decoded = False
