@@ -350,3 +350,23 @@ def test_the_distributed_sdr_says_why_it_located_nothing(layout):
     assert np.isnan(result.locations).all()
     assert result.status is Status.UNDETERMINED
     assert "do not fix" in result.message
+
+
+def test_turned_copies_of_one_picture_are_one_sentence_not_a_model(scene_images, tmp_path):
+    """Five copies of one picture turned in the image plane by 0-16 deg: COLMAP verifies each
+    pair as PANORAMIC (a pure rotation, its stored quaternion normalised to 1e-5 only, which
+    was once refused as "not a rotation matrix"); no pair has a baseline, so no model."""
+    import cv2
+
+    from test_cli_reliability import one_sentence, run
+
+    images = tmp_path / "images"
+    images.mkdir()
+    picture = cv2.imread(str(sorted(scene_images.iterdir())[0]))
+    height, width = picture.shape[:2]
+    for k in range(5):
+        turn = cv2.getRotationMatrix2D((width / 2, height / 2), 4.0 * k, 1.0)
+        cv2.imwrite(str(images / f"turn{k}.png"), cv2.warpAffine(picture, turn, (width, height)))
+    result = run("reconstruct", images, "--output_path", tmp_path / "out")
+    assert result.returncode == 2, result.stderr
+    one_sentence(result.stderr.splitlines()[-1], "verified pairs has a baseline")

@@ -347,11 +347,14 @@ def _calibrate(path: Path, copy: Path, unknown: list[int], random_seed: int,
     change = max(abs(e["focal_after_px"] / e["focal_before_px"] - 1.0) for e in cameras)
     upgraded = rejected = 0
     if not observability >= _MIN_OBSERVABILITY:
+        # NaN: no residual to compare (every pair a pure rotation, say).
+        rise = (f"rises only {observability:.2f}-fold" if np.isfinite(observability)
+                else "cannot be compared")
         logger.warning(
-            "focal calibration: the pairs barely see the focal length (their residual rises "
-            "only %.2f-fold when it is scaled by %.1f; optical axes that meet, as on a ring "
-            "around an object?); the estimate is not used, mapping with the database's focal "
-            "lengths", observability, _OBSERVABILITY_STEP)
+            "focal calibration: the pairs barely see the focal length (their residual %s "
+            "when it is scaled by %.1f; optical axes that meet, as on a ring around an "
+            "object?); the estimate is not used, mapping with the database's focal lengths",
+            rise, _OBSERVABILITY_STEP)
         outcome, copy = CalibrationOutcome.UNOBSERVABLE, path
     elif change < _MAX_UNCHANGED_FOCAL_CHANGE:
         logger.info("focal calibration: the estimate is within %.1f %% of the database's focal "

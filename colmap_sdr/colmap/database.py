@@ -27,6 +27,7 @@ import pycolmap
 
 from ..core.checks import check_path
 from ..core.options import Options, check_bool, check_number, coerce_options
+from ..core.so3 import project_to_so3
 from ..core.view_graph import ViewGraph
 from ..errors import ReconstructionError
 from .duplicates import find_duplicates
@@ -241,6 +242,11 @@ def _pair_record(pair_id: int, geometry: pycolmap.TwoViewGeometry, node_of: dict
         if recovered is None:
             return "no_pose"
         rotation, translation = recovered
+    if not np.all(np.isfinite(rotation)):
+        return "no_pose"
+    # The stored quaternion is normalised only to float32-like precision (1e-5 seen on pure
+    # rotations COLMAP labels PANORAMIC): the nearest rotation.
+    rotation = project_to_so3(rotation)
     norm = np.linalg.norm(translation)
     if not np.isfinite(norm) or norm == 0.0:
         # Pure rotation: the line stage flags the edge, the rotation is still valid.

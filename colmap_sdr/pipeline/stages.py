@@ -166,6 +166,12 @@ def rigidity_stage(lines: LineStage, num_nodes: int, options: MapperOptions, *,
     )
     if not models:
         largest = sizes[0] if sizes else 0
+        if lines.num_lines and lines.num_degenerate == lines.num_lines:
+            raise ReconstructionError(
+                f"none of the {lines.num_lines} verified pairs has a baseline (each a pure "
+                "rotation, or too little parallax for a line): the images were taken from one "
+                "place (a panorama, or copies of one picture), which gives no 3D model"
+            )
         raise ReconstructionError(
             f"the largest parallel rigid component of the view graph has {largest} cameras but "
             f"{options.min_num_images} are needed; match more image pairs (e.g. exhaustive "
