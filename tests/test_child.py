@@ -130,7 +130,8 @@ def test_a_bad_vocabulary_tree_is_one_sentence_before_extraction(tmp_path):
     assert run.returncode == 2, run.stderr
     last = run.stderr.strip().splitlines()[-1]
     assert last.startswith("colmap-sdr: error:") and "is not a vocabulary tree" in last
-    assert not (output / "database.db").exists()  # refused before extraction
+    # Refused before anything is written: no database, no lock, log or unfinished-run marker.
+    assert not output.exists() or list(output.iterdir()) == []
 
 
 @pytest.mark.parametrize(("signum", "expected"), [(signal.SIGINT, KeyboardInterrupt),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 from pathlib import Path
 
 import pycolmap
@@ -11,6 +12,10 @@ from ..errors import ReconstructionError
 from .child import run_in_child
 
 logger = logging.getLogger(__name__)
+
+# Trees already read in this process, by path, size and modification time: reconstruct checks
+# its tree before it writes anything and the database build checks it again.
+_READ: dict[tuple[str, int, int], tuple[int, int]] = {}
 
 
 def _read_vocab_tree(path: str) -> tuple[int, int]:
@@ -30,8 +35,15 @@ def check_vocab_tree(path: str | Path) -> None:
         one for descriptors other than SIFT's 128.
     """
     try:
-        num_words, dimension = run_in_child(_read_vocab_tree, str(path),
-                                            what="reading the vocabulary tree")
+        stat = os.stat(path)
+        key = (os.path.realpath(path), stat.st_size, stat.st_mtime_ns)
+        if key not in _READ:
+            _READ[key] = run_in_child(_read_vocab_tree, str(path),
+                                      what="reading the vocabulary tree")
+        num_words, dimension = _READ[key]
+    except OSError as exc:
+        raise ValueError(f"--vocab_tree_path {path}: "
+                         f"{(exc.strerror or str(exc)).lower()}") from None
     except (ValueError, RuntimeError, ReconstructionError) as exc:
         legacy = " (a legacy flann-based tree? COLMAP's vocab_tree_upgrader converts one)" \
             if "flann" in str(exc) else ""

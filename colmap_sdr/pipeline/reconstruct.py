@@ -43,6 +43,7 @@ from ..colmap.output import (
 )
 from ..colmap.provenance import record_path, unchanged_images
 from ..colmap.staging import staged_results
+from ..colmap.vocab_tree import check_vocab_tree
 from ..core.options import check_bool, check_path, coerce_options
 from ..locations.distributed.executors import check_executor
 from .mapper import run_checked_mapper
@@ -186,6 +187,8 @@ def run_reconstruct(
     listing = list_images(image_path, known=unchanged_images(
         database_path, image_path, database_image_names(database_path)))
     check_image_count(len(listing.names), image_path, options.mapper.min_num_images)
+    if options.matching.matcher == "vocabtree":
+        check_vocab_tree(options.matching.vocab_tree_path)
     # A failed run leaves its database (with its record and SQLite's side files) and the log;
     # the same command then resumes from them.
     run_files = (DATABASE_NAME, record_path(database_path).name, LOG_NAME,
