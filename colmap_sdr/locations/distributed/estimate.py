@@ -193,11 +193,14 @@ def estimate_locations_distributed(
         components, results = _solve(edges, directions, n, components, options, rng, client,
                                      patch_solver)
     logger.info("patch SDRs ... done in %.2f s", timer.seconds["patch_sdrs"])
-    result = _stitch(problem, components, results, options, timer)
-    if result.dropped.size < num_nodes:
+    return _said_why(problem, _stitch(problem, components, results, options, timer))
+
+
+def _said_why(problem: LocationProblem, result: DistributedResult) -> DistributedResult:
+    """``result``, with why nothing was located when nothing was, as estimate_locations says
+    it (the lines may not fix the locations at all, which every patch then met)."""
+    if result.dropped.size < problem.num_nodes:
         return result
-    # Nothing located: say why, as estimate_locations does (the lines may not fix the
-    # locations at all, which every patch then met).
     _, reason = undetermined_reason(problem)
     if reason:
         return dataclasses.replace(result, status=Status.UNDETERMINED, message=reason)
