@@ -204,7 +204,9 @@ def test_the_views_that_are_not_copies_are_posed_right(copies_run):
             others.deregister_frame(image.frame_id)
     rotation, centre = errors(others, truth)
     assert rotation.size == 4 and rotation.max() < 1.0 and np.median(centre) < 0.05
-    assert output.report["mapper"]["models"][0]["verdict"] == "good"
+    report = output.report["mapper"]["models"][0]
+    # Its baselines agree with the pairs' translations (the copies' pairs were not read).
+    assert report["verdict"] == "good" and report["baseline_disagreement_deg"] < 10
 
 
 # ------------------------------------------------------------------------------------------
@@ -330,7 +332,7 @@ def test_a_model_whose_centres_disagree_with_its_pairs_is_suspect(tmp_path):
         shutil.copy(MIDDLEBURY / f"templeSR{k:04d}.png", images)
     output = run_reconstruct(images, tmp_path / "out")
     model = json.loads(output.files["json"].read_text())["mapper"]["models"][0]
-    assert model["verdict"] == "suspect"
+    assert model["verdict"] == "suspect" and model["baseline_disagreement_deg"] > 30
     assert any("disagree with the verified pairs" in p for p in model["problems"])
 
 

@@ -107,6 +107,7 @@ def _model_report(index: int, model: RefinedModel, located: LocatedModel,
         collinearity=located.conditioning.collinearity,
         location_problems=list(located.conditioning.problems),
         repositioned=located.reposition,
+        baseline_disagreement_deg=disagreement,
     )
 
 

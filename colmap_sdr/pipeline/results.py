@@ -197,7 +197,9 @@ class ModelReport:
     num_color_images: int | None = None
     # "good", or "suspect" when any of ``problems`` holds: no 3D points, a location solve that
     # did not end SOLVED (iteration limit, PARTIAL, numerical error, UNDETERMINED: lines that
-    # do not fix the centres), or an SDR whose optimality certificate failed. A suspect model is written, but not reported like a good one.
+    # do not fix the centres), an SDR whose optimality certificate failed, or centres that
+    # disagree with the verified pairs (``baseline_disagreement_deg``). A suspect model is
+    # written, but not reported like a good one.
     verdict: str = "good"
     problems: list[str] = dataclasses.field(default_factory=list)
     # Second over first singular value of the centred SDR centres (0: on a line).
@@ -207,6 +209,9 @@ class ModelReport:
     # (location_fallback "points"), which takes those problems off the verdict.
     location_problems: list[str] = dataclasses.field(default_factory=list)
     repositioned: bool = False
+    # Median angle (deg) between the model's baselines and their verified pairs' two-view
+    # translations (pipeline.mapper_report.baseline_disagreement_deg); NaN without such pairs.
+    baseline_disagreement_deg: float = float("nan")
     # Its position priors (pipeline.mapper_report.prior_report): frame, rejected, residuals.
     priors: dict[str, Any] = dataclasses.field(default_factory=dict)
 
