@@ -261,3 +261,16 @@ def test_the_child_imports_the_colmap_sdr_of_its_parent(tmp_path, monkeypatch):
     with started_child() as child:
         found = child.run(eval, "__import__('colmap_sdr').__file__", what="a lookup")
     assert Path(found).resolve() == Path(colmap_sdr.__file__).resolve()
+
+
+def test_a_vocabulary_tree_without_its_matcher_is_one_sentence(tmp_path):
+    # Exhaustive matching reads no tree: a path given with it (a typo, or --matcher left out)
+    # would be ignored without a word.
+    images = write_noise_images(tmp_path / "images")
+    run = subprocess.run([*COMMAND, "reconstruct", images, "--output_path", tmp_path / "out",
+                          "--vocab_tree_path", tmp_path / "no_such_tree.bin"],
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 2, run.stderr
+    last = run.stderr.strip().splitlines()[-1]
+    assert "--vocab_tree_path is read only by --matcher vocabtree" in last
+    assert not (tmp_path / "out").exists()

@@ -135,6 +135,12 @@ class MatchingOptions(Options):
                 )
             if not Path(self.vocab_tree_path).is_file():
                 raise FileNotFoundError(f"no vocabulary tree file at {self.vocab_tree_path}")
+        elif self.vocab_tree_path:
+            # Another matcher would ignore it, a typo in its path included.
+            raise ValueError(
+                f"--vocab_tree_path is read only by --matcher vocabtree, and the matcher is "
+                f"{self.matcher}; add --matcher vocabtree or leave the tree out"
+            )
         check_bool(self, "guided_matching")
         check_positive(self, "sequential_overlap", "vocabtree_num_images", integer=True)
         check_positive(self, "max_error_px")
