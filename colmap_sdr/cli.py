@@ -372,7 +372,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args))
     except (ValueError, FileNotFoundError, ImportError, ReconstructionError) as exc:
-        print(f"colmap-sdr: error: {exc}", file=sys.stderr)
+        # A FileNotFoundError of the OS (an errno, no sentence of ours) is worded like the rest.
+        text = (_os_error_text(exc) if isinstance(exc, OSError) and exc.errno is not None
+                else str(exc))
+        print(f"colmap-sdr: error: {text}", file=sys.stderr)
         return 2
     except OSError as exc:
         print(f"colmap-sdr: error: {_os_error_text(exc)}", file=sys.stderr)

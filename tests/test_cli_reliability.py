@@ -296,3 +296,11 @@ def test_demo_num_images_belongs_to_the_demo(tmp_path):
     assert result.returncode == 2, result.stderr
     one_sentence(result.stderr, "--demo_num_images=3", "4 to")
     assert not (tmp_path / "out").exists()
+
+
+def test_an_output_folder_the_system_will_not_make_is_one_sentence(mapper_project, tmp_path):
+    # /proc takes no new folder: the OS's own error, worded as the others (path first).
+    result = run(*mapper_args(mapper_project, Path("/proc/colmap_sdr_out")))
+    assert result.returncode == 2
+    one_sentence(result.stderr, "/proc/colmap_sdr_out: ")
+    assert "[Errno" not in result.stderr
