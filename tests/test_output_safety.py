@@ -206,9 +206,29 @@ def test_a_link_in_place_of_an_earlier_model_folder_is_not_written_through(
     shutil.rmtree(output / "sparse" / "0")
     (output / "sparse" / "0").symlink_to(users, target_is_directory=True)
     run = colmap_sdr("reconstruct", images, "--output_path", output, "--overwrite")
-    one_sentence(run, str(output / "sparse" / "0" / "cameras.bin"),
-                 "not from an earlier colmap-sdr run")
+    one_sentence(run, f"{output / 'sparse' / '0'} is not from an earlier colmap-sdr run")
     assert state(users) == before
+
+
+@pytest.mark.parametrize("target", ["a copy of that model", "an empty folder"])
+def test_a_link_in_place_of_an_earlier_model_folder_is_refused_whatever_it_holds(
+        mapper_run, tmp_path, target):
+    # The link's files match the manifest's digests when they copy the model: still the
+    # user's, outside OUT, and never written or deleted through the link.
+    database, earlier, _ = mapper_run
+    output = tmp_path / "out"
+    shutil.copytree(earlier, output)
+    users = tmp_path / "users_model"
+    if target == "an empty folder":
+        users.mkdir()
+    else:
+        shutil.copytree(output / "0", users)
+    before = state(users)
+    shutil.rmtree(output / "0")
+    (output / "0").symlink_to(users, target_is_directory=True)
+    run = mapper(database, output, "--overwrite")
+    one_sentence(run, str(output / "0"), "not from an earlier colmap-sdr run")
+    assert state(users) == before and sorted(p.name for p in users.iterdir()) == sorted(before)
 
 
 def test_a_users_file_copied_over_an_earlier_report_is_kept(mapper_run, tmp_path):

@@ -76,12 +76,15 @@ def previous_outputs(folder: Path, *, model_folders: str = "sparse") -> list[Pat
                 "remove the old results by hand or choose another output folder"
             ) from None
         digests = _recorded_digests(manifest)
-        # A hand-edited manifest may not point outside the folder ("..", absolute paths); a
-        # symbolic link in it (OUT/sparse on another disk) is followed, as writing followed it.
-        # A file whose content is no longer what the run wrote there is the user's now (a
-        # model folder replaced by a link to another model, a report copied over ours).
+        # A hand-edited manifest may not point outside the folder ("..", absolute paths). A
+        # file whose content is no longer what the run wrote there is the user's now (a
+        # report copied over ours), and so is one reached through a symbolic link a run never
+        # makes (a model folder replaced by a link to a model elsewhere, even to a copy of
+        # this one): only the models' folder itself may be a link (OUT/sparse on another
+        # disk), followed as writing followed it.
         return [folder / name for name in names
                 if isinstance(name, str) and _lexically_inside(name)
+                and not _through_a_link(folder, name, model_folders)
                 and (name not in digests or _digest(folder / name) == digests[name])]
     try:
         report = json.loads((folder / "report.json").read_text())
@@ -110,6 +113,17 @@ def _recorded_digests(manifest: Path) -> dict[str, str]:
     except (OSError, ValueError, AttributeError, UnicodeDecodeError):
         return {}
     return digests if isinstance(digests, dict) else {}
+
+
+def _through_a_link(folder: Path, name: str, model_folders: str) -> bool:
+    """Whether a folder between ``folder`` and its entry ``name`` is a symbolic link other
+    than the models' folder (``folder/model_folders``)."""
+    parent = folder
+    for part in Path(name).parts[:-1]:
+        parent = parent / part
+        if parent.is_symlink() and not (model_folders and parent == folder / model_folders):
+            return True
+    return False
 
 
 def _lexically_inside(name: str) -> bool:
@@ -154,11 +168,17 @@ def files_in_the_way(folder: Path, *, model_folders: str = "sparse") -> list[Pat
     """
     if not folder.is_dir():
         return []
+    root = (folder / model_folders) if model_folders else folder
     candidates = [folder / name for name in REPORT_ENTRIES]
-    candidates += model_files_in((folder / model_folders) if model_folders else folder)
+    candidates += model_files_in(root)
     owned = owned_files(folder, model_folders=model_folders)
-    return [p for p in candidates
-            if os.path.lexists(p) and _relative_name(p, folder) not in owned]
+    # A model folder that is a symbolic link is the user's (a run makes real folders): the run
+    # would write, or delete, through it.
+    links = sorted(e for e in root.iterdir() if e.name.isdigit() and e.is_symlink()) \
+        if root.is_dir() else []
+    return links + [p for p in candidates if os.path.lexists(p)
+                    and _relative_name(p, folder) not in owned
+                    and not any(link in p.parents for link in links)]
 
 
 def _refuse_files_in_the_way(folder: Path, model_folders: str) -> None:
