@@ -345,9 +345,19 @@ def test_ransac_centre_errors_are_exact_on_the_right_cameras_and_repeatable():
 @pytest.mark.parametrize(("text", "says"), [
     ("garbage\n", "does not start with the image count"),
     ("1\nimg.png " + "x " * 21 + "\n", "holds something other than numbers"),
+    ("1\nimg.png " + "nan " * 21 + "\n", "holds no rotation and translation"),
+    ("1\nimg.png " + "1 " * 9 + "0 " * 12 + "\n", "holds no rotation and translation"),
 ])
 def test_a_malformed_parameter_file_is_named(tmp_path, text, says):
+    # Named with the file and the line, not numpy's or the SVD's own words.
     path = tmp_path / "bad_par.txt"
     path.write_text(text)
     with pytest.raises(ValueError, match=says):
+        load_reference(path)
+
+
+def test_a_binary_file_named_like_a_parameter_file_is_named(tmp_path):
+    path = tmp_path / "bad_par.txt"
+    path.write_bytes(np.random.default_rng(0).bytes(3000))
+    with pytest.raises(ValueError, match="is not a text file"):
         load_reference(path)

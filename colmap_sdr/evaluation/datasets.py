@@ -77,7 +77,11 @@ def load_middlebury_ground_truth(par_path: str | Path) -> dict[str, Pose]:
     path = Path(par_path)
     if not path.is_file():
         raise FileNotFoundError(f"no Middlebury parameter file at {path}")
-    lines = [line.split() for line in path.read_text().splitlines() if line.strip()]
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError:
+        raise ValueError(f"{path} is not a text file, so no Middlebury parameter file") from None
+    lines = [line.split() for line in text.splitlines() if line.strip()]
     if not lines or len(lines[0]) != 1 or not lines[0][0].isdigit():
         raise ValueError(f"{path} does not start with the image count")
     count = int(lines[0][0])
@@ -92,6 +96,11 @@ def load_middlebury_ground_truth(par_path: str | Path) -> dict[str, Pose]:
         except ValueError:
             raise ValueError(f"{path}: the line for {fields[0]} holds something other than "
                              "numbers") from None
+        rotation = values[9:18].reshape(3, 3)
+        orthonormal = np.abs(rotation @ rotation.T - np.eye(3)).max() <= 1e-3
+        if not (np.all(np.isfinite(values)) and orthonormal):
+            raise ValueError(f"{path}: the line for {fields[0]} holds no rotation and "
+                             "translation (non-finite numbers, or R not orthonormal)")
         # The nearest rotation: the file prints six digits.
-        poses[fields[0]] = (project_to_so3(values[9:18].reshape(3, 3)), values[18:21].copy())
+        poses[fields[0]] = (project_to_so3(rotation), values[18:21].copy())
     return poses
