@@ -133,15 +133,15 @@ def undetermined_reason(problem: LocationProblem) -> tuple[bool, str]:
     n = problem.num_nodes
     if not is_parallel_rigid(n, problem.edges, problem.dim):
         return False, (f"the graph of {n} nodes is not parallel rigid: its lines do not fix the "
-                "locations (each rigid piece can be moved and scaled on its own), so these are "
-                "one of many optimal solutions; add edges or solve each maximal rigid "
-                "component (motion.rigidity.maximal_rigid_components)")
+                "locations (each rigid piece can be moved and scaled on its own), so the "
+                "optimum is not unique; add edges or solve each maximal rigid component "
+                "(motion.rigidity.maximal_rigid_components)")
     value = free_motion_eigenvalue(problem)
     if value <= FREE_MOTION_MAX_EIGENVALUE:
         return True, (f"the directions of the {n} nodes do not fix their locations although the "
                 f"graph is parallel rigid: a motion other than translation and scale keeps "
                 f"every line (second eigenvalue of L {value:.1e} of its mean diagonal; cameras "
-                "on one line, say), so these are one of many optimal solutions")
+                "on one line, say), so the optimum is not unique")
     return True, ""
 
 
