@@ -231,16 +231,20 @@ def test_a_link_in_place_of_an_earlier_model_folder_is_refused_whatever_it_holds
     assert state(users) == before and sorted(p.name for p in users.iterdir()) == sorted(before)
 
 
-def test_a_users_file_copied_over_an_earlier_report_is_kept(mapper_run, tmp_path):
+@pytest.mark.parametrize("name", ["report.txt", "pycolmap.log"])
+def test_a_users_file_copied_over_an_earlier_report_is_kept(mapper_run, tmp_path, name):
+    # The log grows after the manifest is written: its start is what the run recorded.
     database, earlier, _ = mapper_run
     output = tmp_path / "out"
     shutil.copytree(earlier, output)
-    (output / "report.txt").write_text("the user's notes, saved under the report's name")
+    (output / name).write_text("the user's notes, saved under the report's name")
     run = mapper(database, output, "--overwrite")
-    one_sentence(run, str(output / "report.txt"), "not from an earlier colmap-sdr run")
-    assert (output / "report.txt").read_text().startswith("the user's notes")
-    # The earlier run's own files, copied with the folder, are still its own.
-    (output / "report.txt").unlink()
+    one_sentence(run, str(output / name), "not from an earlier colmap-sdr run")
+    assert (output / name).read_text().startswith("the user's notes")
+    # The earlier run's own files, copied with the folder, are still its own, and so are
+    # the new run's: a third run replaces them.
+    (output / name).unlink()
+    assert mapper(database, output, "--overwrite").returncode == 0
     assert mapper(database, output, "--overwrite").returncode == 0
 
 

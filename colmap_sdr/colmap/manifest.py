@@ -85,7 +85,7 @@ def previous_outputs(folder: Path, *, model_folders: str = "sparse") -> list[Pat
         return [folder / name for name in names
                 if isinstance(name, str) and _lexically_inside(name)
                 and not _through_a_link(folder, name, model_folders)
-                and (name not in digests or _digest(folder / name) == digests[name])]
+                and _holds_what_was_written(folder / name, digests.get(name))]
     try:
         report = json.loads((folder / "report.json").read_text())
         num_models = int(report["mapper"]["num_models"]) if "colmap_sdr_version" in report else 0
@@ -97,22 +97,35 @@ def previous_outputs(folder: Path, *, model_folders: str = "sparse") -> list[Pat
     return [f for f in files if f.is_file()]
 
 
-def _digest(path: Path) -> str | None:
-    """SHA-256 of the file at ``path`` (a link followed), None when it is no readable file."""
+def _digest(path: Path, length: int | None = None) -> str | None:
+    """SHA-256 of the file at ``path`` (a link followed), or of its first ``length`` bytes;
+    None when it is no readable file, or shorter than ``length``."""
     try:
         with open(path, "rb") as file:
-            return hashlib.file_digest(file, "sha256").hexdigest()
+            if length is None:
+                return hashlib.file_digest(file, "sha256").hexdigest()
+            start = file.read(length)
     except OSError:
         return None
+    return hashlib.sha256(start).hexdigest() if len(start) == length else None
 
 
-def _recorded_digests(manifest: Path) -> dict[str, str]:
-    """The content digests a finished run recorded in its manifest (none before they were)."""
+def _recorded_digests(manifest: Path) -> dict[str, tuple[int | None, str]]:
+    """The content digests a finished run recorded in its manifest (none before they were):
+    name to (None, digest of the file) or, for the log, (length, digest of its start)."""
     try:
-        digests = json.loads(manifest.read_text()).get("sha256", {})
-    except (OSError, ValueError, AttributeError, UnicodeDecodeError):
+        record = json.loads(manifest.read_text())
+        digests = {name: (None, d) for name, d in record.get("sha256", {}).items()}
+        length, digest = record.get("log_start", (None, None))
+    except (OSError, ValueError, AttributeError, TypeError, UnicodeDecodeError):
         return {}
-    return digests if isinstance(digests, dict) else {}
+    if isinstance(length, int) and isinstance(digest, str):
+        digests[LOG_NAME] = (length, digest)
+    return digests
+
+
+def _holds_what_was_written(path: Path, recorded: tuple[int | None, str] | None) -> bool:
+    return recorded is None or _digest(path, recorded[0]) == recorded[1]
 
 
 def _through_a_link(folder: Path, name: str, model_folders: str) -> bool:
@@ -206,9 +219,9 @@ def write_manifest(folder: Path, files: Iterable[Path], *, finished: bool = True
     names = sorted({_relative_name(f, folder) for f in files})
     record: dict[str, object] = {"files": names}
     if finished:
-        # What each file holds, so that a file put later under one of these names (a link to
-        # another model, a user's report) is not taken for this run's. Not while the results
-        # move in (the names then hold either set), and not the log, which grows after this.
+        # What each file holds, so that a file put later under one of these names (a user's
+        # report) is not taken for this run's. Not while the results move in (the names then
+        # hold either set), and not the log, which is written after (record_log_start).
         digests = {name: _digest(folder / name) for name in names if name != LOG_NAME}
         record["sha256"] = {name: d for name, d in digests.items() if d is not None}
     path = folder / MANIFEST_NAME
@@ -216,3 +229,18 @@ def write_manifest(folder: Path, files: Iterable[Path], *, finished: bool = True
     if finished:
         (folder / UNFINISHED_NAME).unlink(missing_ok=True)
     return path
+
+
+def record_log_start(folder: Path) -> None:
+    """Add to a finished run's manifest what its log holds now: a later run appends to the
+    log, so a log that does not start so is the user's (a file put under its name)."""
+    manifest, log = folder / MANIFEST_NAME, folder / LOG_NAME
+    try:
+        record = json.loads(manifest.read_text())
+        listed = LOG_NAME in record["files"] and "sha256" in record
+    except (OSError, ValueError, KeyError, TypeError, UnicodeDecodeError):
+        return
+    if listed and log.is_file():
+        length = log.stat().st_size
+        record["log_start"] = [length, _digest(log, length)]
+        manifest.write_text(json.dumps(record, indent=1) + "\n")

@@ -22,7 +22,7 @@ import pycolmap
 from ..errors import ReconstructionError
 from .manifest import (LOG_NAME, MANIFEST_NAME, MODEL_FILES, UNFINISHED_NAME,
                        _model_folder_holding, _refuse_files_in_the_way, _unfinished_files,
-                       model_files_in)
+                       model_files_in, record_log_start)
 from .scratch import SCRATCH_NAME
 
 PYCOLMAP_VERSION: str = pycolmap.__version__  # for the run report
@@ -108,6 +108,8 @@ def output_lock(folder: Path, run_files: tuple[str, ...] = (LOG_NAME,)) -> Itera
             names = sorted({*earlier, *created})
             (folder / UNFINISHED_NAME).write_text(json.dumps({"files": names}, indent=1) + "\n")
         yield
+        # The log is complete once the run's blocks inside this one have ended.
+        record_log_start(folder)
     finally:
         lock.release()
 
