@@ -413,3 +413,24 @@ def test_fountain_p11_end_to_end(tmp_path):
     scale = (s * np.diag(d)).sum() / (est_c**2).sum()
     residual = np.linalg.norm(scale * est_c @ (u @ d @ vt).T - true_c, axis=1)
     assert np.median(residual) < 0.01  # metres (measured 0.002)
+
+
+@pytest.mark.parametrize("cameras_per_rig", [1, 2])
+def test_a_rig_the_mapper_does_not_solve_as_one_is_said(tmp_path, cameras_per_rig):
+    # Until rigs are solved as rigs (issue 28) a stereo database gives a model that is not
+    # metric: the report says so, and says nothing for one camera per frame.
+    database = tmp_path / "database.db"
+    pycolmap.set_random_seed(0)
+    options = pycolmap.SyntheticDatasetOptions()
+    options.num_rigs, options.num_cameras_per_rig = 1, cameras_per_rig
+    options.num_frames_per_rig = 12 // cameras_per_rig
+    options.num_points3D = 200
+    options.two_view_geometry_has_relative_pose = True
+    with pycolmap.Database.open(database) as opened:
+        pycolmap.synthesize_dataset(options, opened)
+    result = run_mapper(database, tmp_path, mapper_options(extract_colors=False))
+    rig = [w for w in result.report.warnings if "does not solve rigs as rigs yet" in w]
+    assert result.report.num_reg_images == 12
+    assert rig == ([] if cameras_per_rig == 1 else
+                   [w for w in result.report.warnings if "a rig of 2 cameras" in w])
+    assert len(rig) == (cameras_per_rig > 1)

@@ -237,7 +237,10 @@ def mapper_report(
                        "posed_by": how} for node, index, how in posed],
         focal_calibration=dict(focal_calibration or {}),
         duplicate_images=duplicate_images(view_graph),
-        warnings=report_warnings(duplicate_images(view_graph), models),
+        warnings=report_warnings(duplicate_images(view_graph), models,
+                                 rig_sensors=max((rig.num_sensors() for model in refined.models
+                                                  for rig in model.reconstruction.rigs.values()),
+                                                 default=1)),
     )
 
 
@@ -249,11 +252,20 @@ def duplicate_images(view_graph: ViewGraph) -> list[dict[str, str]]:
             for node, original in enumerate(view_graph.duplicate_of.tolist()) if original >= 0]
 
 
-def report_warnings(copies: list[dict[str, str]], models: list[ModelReport]) -> list[str]:
+def report_warnings(copies: list[dict[str, str]], models: list[ModelReport], *,
+                    rig_sensors: int = 1) -> list[str]:
     """What the user should know although the models are written: images left out as copies of
-    others, and models whose point colours miss some or all of their images (each logged as a
-    warning where it was found)."""
+    others, models whose point colours miss some or all of their images (each logged as a
+    warning where it was found), and a rig of ``rig_sensors`` cameras the mapper does not yet
+    solve as one."""
     warnings = []
+    if rig_sensors > 1:
+        # Each image is solved on its own (issue 28): the rig's known offsets do not fix the
+        # scale, and its sensors' relative poses come back scaled with the model.
+        warnings.append(f"the database describes a rig of {rig_sensors} cameras; colmap-sdr "
+                        "does not solve rigs as rigs yet: each image is posed on its own, so "
+                        "the model is not metric and its rig offsets are scaled with it")
+        logger.warning("%s", warnings[-1])
     if copies:
         named = [f"{c['image_name']} (of {c['duplicate_of']})" for c in copies[:5]]
         warnings.append(f"{len(copies)} image(s) repeat another image (no baseline between "
