@@ -90,3 +90,11 @@ def export_commit(revision: str, folder: Path) -> str:
     with tarfile.open(fileobj=io.BytesIO(archive)) as tar:
         tar.extractall(folder)
     return sha
+
+
+def publish(key: str, title: str, body: str, *, write: bool) -> None:
+    """Print a benchmark's table, and write it as the section ``key`` of BENCHMARKS.md when
+    ``write`` (the scripts' ``--no_write`` leaves the file alone)."""
+    print(body)
+    if write:
+        write_section(key, title, body)

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _benchmarks import markdown_table, write_section  # noqa: E402
+from _benchmarks import markdown_table, publish  # noqa: E402
 from bench_real import REPO_ROOT, SETS, load_ground_truth  # noqa: E402
 
 REAL_SETS = ["templeSparseRing", "fountain-P11", "Herz-Jesus-P25", "kitti-clip_1", "dino"]
@@ -91,9 +91,8 @@ def main() -> None:
                           "pairs with a baseline called repeats", "largest spread of a repeat",
                           "smallest spread of a pair with a baseline"], table)
     )
-    print(body)
-    if not args.no_write:
-        write_section("repeats", "Repeated images: one shift against a baseline (issue 27)", body)
+    publish("repeats", "Repeated images: one shift against a baseline (issue 27)", body,
+            write=not args.no_write)
 
 
 if __name__ == "__main__":

@@ -212,7 +212,7 @@ def mapper_report(
                            (model.resected_nodes, "resection"))
         for node in nodes
     )
-    main = models[0]
+    main, copies = models[0], duplicate_images(view_graph)
     return MapperReport(
         num_images=view_graph.num_nodes,
         num_verified_pairs=view_graph.num_edges,
@@ -236,12 +236,15 @@ def mapper_report(
         posed_images=[{"image_name": view_graph.image_names[node], "model": index,
                        "posed_by": how} for node, index, how in posed],
         focal_calibration=dict(focal_calibration or {}),
-        duplicate_images=duplicate_images(view_graph),
-        warnings=report_warnings(duplicate_images(view_graph), models,
-                                 rig_sensors=max((rig.num_sensors() for model in refined.models
-                                                  for rig in model.reconstruction.rigs.values()),
-                                                 default=1)),
+        duplicate_images=copies,
+        warnings=report_warnings(copies, models, rig_sensors=_rig_sensors(refined)),
     )
+
+
+def _rig_sensors(refined: RefinementStage) -> int:
+    """The most cameras of any rig of the output models (1: no rig of several)."""
+    return max((rig.num_sensors() for model in refined.models
+                for rig in model.reconstruction.rigs.values()), default=1)
 
 
 def duplicate_images(view_graph: ViewGraph) -> list[dict[str, str]]:
