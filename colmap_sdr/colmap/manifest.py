@@ -69,13 +69,14 @@ def previous_outputs(folder: Path, *, model_folders: str = "sparse") -> list[Pat
     manifest = folder / MANIFEST_NAME
     if manifest.is_file():
         try:
-            names = json.loads(manifest.read_text())["files"]
+            record = json.loads(manifest.read_text())
+            names = record["files"]
         except (ValueError, KeyError, TypeError, UnicodeDecodeError):
             raise ValueError(
                 f"{manifest} is damaged, so colmap-sdr cannot tell its own files from yours; "
                 "remove the old results by hand or choose another output folder"
             ) from None
-        digests = _recorded_digests(manifest)
+        digests = _recorded_digests(record)
         # A hand-edited manifest may not point outside the folder ("..", absolute paths). A
         # file whose content is no longer what the run wrote there is the user's now (a
         # report copied over ours), and so is one reached through a symbolic link a run never
@@ -110,14 +111,14 @@ def _digest(path: Path, length: int | None = None) -> str | None:
     return hashlib.sha256(start).hexdigest() if len(start) == length else None
 
 
-def _recorded_digests(manifest: Path) -> dict[str, tuple[int | None, str]]:
-    """The content digests a finished run recorded in its manifest (none before they were):
-    name to (None, digest of the file) or, for the log, (length, digest of its start)."""
+def _recorded_digests(record: object) -> dict[str, tuple[int | None, str]]:
+    """The content digests a finished run recorded in its manifest ``record`` (none before
+    they were): name to (None, digest of the file) or, for the log, (length, digest of its
+    start)."""
     try:
-        record = json.loads(manifest.read_text())
         digests = {name: (None, d) for name, d in record.get("sha256", {}).items()}
         length, digest = record.get("log_start", (None, None))
-    except (OSError, ValueError, AttributeError, TypeError, UnicodeDecodeError):
+    except (ValueError, AttributeError, TypeError):
         return {}
     if isinstance(length, int) and isinstance(digest, str):
         digests[LOG_NAME] = (length, digest)

@@ -5,8 +5,8 @@ Poses cam_from_world = [R | -R c] go into a ``pycolmap.Reconstruction`` loaded f
 ``pycolmap.DatabaseCache``; the triangulator makes tracks from the database's inlier matches of
 the pairs the caller names (the mapper: every verified pair); rounds of robust bundle
 adjustment, filtering of high-error observations and retriangulation follow; the model is
-normalised. The input database
-is never written: the cache is read from a private, pruned copy.
+normalised. The input database is never written: the cache is read from a private, pruned
+copy.
 
 The options are the refinement fields of :class:`colmap_sdr.pipeline.options.MapperOptions`
 (:class:`~.settings.RefineSettings`; bundle adjustment's own options and solver choice are in
@@ -138,14 +138,12 @@ def _first_tracks(mapper: pycolmap.IncrementalMapper, cache: pycolmap.DatabaseCa
                   reposition: pycolmap.PoseGraph | None, reposition_from_model: bool,
                   adjust: GlobalAdjustment, first: pycolmap.IncrementalTriangulatorOptions,
                   triangulator: pycolmap.IncrementalTriangulatorOptions,
-                  positioning_pairs: set[int] | None,
                   timer: Timer) -> pycolmap.IncrementalMapper:
     """The tracks before the full rounds (:func:`triangulate_and_refine`): triangulated from
     the located poses with the loose thresholds ``first``, or the centres solved again from the
-    points (``reposition``; from random centres, on the tracks of ``positioning_pairs``
-    only); then the capped rounds on each image's longest tracks, and every track
-    triangulated again from the poses they gave (``triangulator``). The mapper the rounds go
-    on with."""
+    points (``reposition``; from random centres, on the tracks of its pairs only); then the
+    capped rounds on each image's longest tracks, and every track triangulated again from the
+    poses they gave (``triangulator``). The mapper the rounds go on with."""
     mapper_options = adjust.mapper_options
     subset = None  # the points fixing the poses before the full rounds
     share = 1.0  # of all the observations that subset holds
@@ -153,9 +151,11 @@ def _first_tracks(mapper: pycolmap.IncrementalMapper, cache: pycolmap.DatabaseCa
         # A random start ignores the poses: the tracks come from the correspondence graph,
         # and every track is triangulated once, from the solved poses.
         with timer("positioning"):
+            # The pose graph's pairs, those the rotation averaging kept: with no pose yet to
+            # check a track against, a rejected pair's wrong matches would join it.
             subset, share = tracks_subset(reconstruction, cache,
                                           options.positioning_tracks_per_image,
-                                          positioning_pairs)
+                                          set(reposition.edges.keys()))
             subset = position_with_points(reconstruction, subset, reposition,
                                           from_model=False, random_seed=options.random_seed)
     if subset is None:
@@ -272,7 +272,6 @@ def triangulate_and_refine(
     candidates: Iterable[int] = (),
     reposition: pycolmap.PoseGraph | None = None,
     reposition_from_model: bool = False,
-    positioning_pairs: np.ndarray | None = None,
     pose_priors: Iterable[pycolmap.PosePrior] = (),
     timer: Timer = untimed,
 ) -> set[int]:
@@ -297,11 +296,9 @@ def triangulate_and_refine(
     With ``reposition`` (the model's pose graph), the centres are solved again from the tracks
     after triangulation (:func:`position_with_points`, from the model's centres and points
     with ``reposition_from_model``), for location problems the SDR leaves ill-posed or
-    unfinished. From random centres, the positioning's tracks come from the image pairs
-    ``positioning_pairs`` ((p, 2) COLMAP image ids; all the cache's when None), as GLOMAP's
-    come from the pairs its rotation averaging kept: with no pose yet to check a track
-    against, a rejected pair's wrong matches would join it; the triangulator, from poses,
-    checks every track it makes, so the rounds use all of the cache's pairs.
+    unfinished. From random centres, the positioning's tracks come from the pose graph's pairs
+    only, as GLOMAP's come from the pairs its rotation averaging kept; the triangulator, from
+    poses, checks every track it makes, so the rounds use all of the cache's pairs.
 
     With ``ba_tracks_per_image``, rounds of bundle adjustment on each image's longest tracks
     come first (:func:`~.positioning.capped_adjustment`, on the positioning's subset when
@@ -331,10 +328,8 @@ def triangulate_and_refine(
                               bundle_adjustment_options(options), tuple(pose_priors),
                               options.prior_stddev_m)
     first, triangulator = _triangulator_options(options)
-    pair_ids = None if positioning_pairs is None else {
-        int(pycolmap.image_pair_to_pair_id(int(a), int(b))) for a, b in positioning_pairs}
     mapper = _first_tracks(mapper, cache, reconstruction, options, reposition,
-                           reposition_from_model, adjust, first, triangulator, pair_ids, timer)
+                           reposition_from_model, adjust, first, triangulator, timer)
     candidates = set(map(int, candidates))
     adjust, adjusted = _adjustment_rounds(mapper, reconstruction, options, adjust, triangulator,
                                           candidates, timer)

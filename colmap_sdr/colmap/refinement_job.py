@@ -138,11 +138,13 @@ def extract_colors(reconstruction: pycolmap.Reconstruction, image_path: Path, *,
     warn once per missing one). A point seen only in images missing, or of another size (a
     folder of other pictures under the same names), stays black."""
     posed = [image for image in reconstruction.images.values() if image.has_pose]
-    missing = [image.name for image in posed if not (image_path / image.name).is_file()]
-    resized = []
+    missing, resized = [], []
     for image in posed:
+        if not (image_path / image.name).is_file():
+            missing.append(image.name)
+            continue
         camera = reconstruction.cameras[image.camera_id]
-        size = header_size_px(image_path / image.name) if image.name not in missing else None
+        size = header_size_px(image_path / image.name)
         if size is not None and size != (camera.width, camera.height):
             resized.append(f"{image.name} {size[0]}x{size[1]} against {camera.width}x"
                            f"{camera.height}")
@@ -210,7 +212,6 @@ def refine_models(job: RefinementJob) -> RefinementOutcome:
         resected = triangulate_and_refine(
             cache, reconstruction, settings, candidates=candidates, reposition=reposition,
             reposition_from_model=model.reposition_from_centres,
-            positioning_pairs=ids[job.pose_pairs[np.isin(job.pose_pairs, nodes).all(axis=1)]],
             pose_priors=_pose_priors(cache, ids, model), timer=timer)
         if reconstruction.num_reg_images() < settings.min_num_images:
             logger.warning(

@@ -147,8 +147,8 @@ def undetermined_reason(problem: LocationProblem) -> tuple[bool, str]:
 
 def _undetermined_unless(verdict: tuple[bool, str], result: LocationResult) -> LocationResult:
     """``result`` with its rigidity verdict (the graph's rigidity, and the reason the lines do
-    not fix the locations, "" when they do): where they do not, a solve that met its criteria is UNDETERMINED (an unfinished or broken one
-    keeps its own status)."""
+    not fix the locations, "" when they do): where they do not, a solve that met its criteria
+    is UNDETERMINED (an unfinished or broken one keeps its own status)."""
     rigid, reason = verdict
     if not reason:
         return dataclasses.replace(result, parallel_rigid=True)

@@ -227,7 +227,8 @@ def estimate_rotations(
 
 def _checked_relative_rotations(relative_rotations: np.ndarray, num_edges: int) -> np.ndarray:
     """The relative rotations as float64 (m, 3, 3); ValueError unless each is a finite rotation."""
-    relative = number_array(relative_rotations, "relative_rotations", "an (m, 3, 3) array of numbers")
+    relative = number_array(relative_rotations, "relative_rotations",
+                            "an (m, 3, 3) array of numbers")
     if relative.shape != (num_edges, 3, 3):
         raise ValueError(f"relative_rotations.shape={relative.shape} but expected ({num_edges}, 3, 3)")
     if not np.all(np.isfinite(relative)):
