@@ -72,19 +72,27 @@ def covisible_share(reconstruction: pycolmap.Reconstruction, max_points: int = 2
 @dataclass(frozen=True)
 class GlobalAdjustment:
     """One global bundle adjustment of a model, then its gauge: COLMAP's (two cameras fixed,
-    then the model normalised) or, with ``pose_priors``, pycolmap's pose-prior bundle adjuster
-    (position priors in the model's metric frame fix the gauge; the model stays in it)."""
+    then the model normalised); with ``pose_priors``, pycolmap's pose-prior bundle adjuster
+    (position priors in the model's metric frame fix the gauge; the model stays in it); with
+    ``metric_rig``, one frame held and the scale left to the rigs' held sensor offsets (the
+    model stays metric)."""
 
     mapper_options: pycolmap.IncrementalMapperOptions
     ba_options: pycolmap.BundleAdjustmentOptions
     pose_priors: tuple[pycolmap.PosePrior, ...] = ()
     # The standard deviation of a prior without a covariance (the location stage's).
     prior_stddev_m: float = 1.0
+    metric_rig: bool = False
+
+    @property
+    def metric(self) -> bool:
+        """Whether the model keeps its frame and scale (no normalisation)."""
+        return bool(self.pose_priors) or self.metric_rig
 
     def __call__(self, mapper: pycolmap.IncrementalMapper,
                  reconstruction: pycolmap.Reconstruction) -> bool:
         """Whether the solution is usable (Ceres's word)."""
-        if not self.pose_priors:
+        if not self.metric:
             usable = mapper.adjust_global_bundle(self.mapper_options, self.ba_options)
             reconstruction.normalize()
             return usable
@@ -93,6 +101,12 @@ class GlobalAdjustment:
         config = pycolmap.BundleAdjustmentConfig()
         for image_id in reconstruction.reg_image_ids():
             config.add_image(image_id)
+        if not self.pose_priors:
+            # COLMAP's gauge would also hold one coordinate of a second frame, fixing the
+            # scale at the start's; the held sensor offsets fix it, one frame the rest.
+            config.set_constant_rig_from_world_pose(min(reconstruction.reg_frame_ids()))
+            return pycolmap.create_default_bundle_adjuster(
+                self.ba_options, config, reconstruction).solve().is_solution_usable()
         prior_options = pycolmap.PosePriorBundleAdjustmentOptions()
         prior_options.prior_position_fallback_stddev = self.prior_stddev_m
         adjuster = pycolmap.create_pose_prior_bundle_adjuster(

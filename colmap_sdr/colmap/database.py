@@ -27,11 +27,13 @@ import pycolmap
 
 from ..core.checks import check_path
 from ..core.options import Options, check_bool, check_number, coerce_options
+from ..core.rigs import RigLayout
 from ..core.so3 import project_to_so3
 from ..core.view_graph import ViewGraph
 from ..errors import ReconstructionError
 from .duplicates import find_duplicates
 from .records import record_problem
+from .rigs import read_rig_layout
 from .scratch import copy_database, read_only_uri, scratch_directory
 # essential_from_fundamental and pose_from_essential are public here as before the split.
 from .two_view import (
@@ -195,7 +197,8 @@ def _read(database: pycolmap.Database, options: ViewGraphOptions) -> ViewGraph:
             "%d without a recoverable pose, %d of images that repeat another",
             skipped["config"], skipped["inliers"], skipped["no_pose"], skipped["copy"],
         )
-    return _view_graph(images, calibrations, records, duplicate_of)
+    return _view_graph(images, calibrations, records, duplicate_of,
+                       read_rig_layout(database, images))
 
 
 def _pair_record(pair_id: int, geometry: pycolmap.TwoViewGeometry, node_of: dict[int, int],
@@ -257,7 +260,7 @@ def _pair_record(pair_id: int, geometry: pycolmap.TwoViewGeometry, node_of: dict
 
 
 def _view_graph(images: list[pycolmap.Image], calibrations: np.ndarray,
-                records: list[tuple], duplicate_of: np.ndarray) -> ViewGraph:
+                records: list[tuple], duplicate_of: np.ndarray, rig: RigLayout) -> ViewGraph:
     """The view graph of the pairs' records (:func:`_pair_record`), edges in node order."""
     records.sort(key=lambda r: (r[0], r[1]))
     counts = np.array([r[4].shape[0] for r in records], dtype=np.int64)
@@ -277,6 +280,7 @@ def _view_graph(images: list[pycolmap.Image], calibrations: np.ndarray,
         points1=np.concatenate([r[4] for r in records]) if m else np.zeros((0, 2)),
         points2=np.concatenate([r[5] for r in records]) if m else np.zeros((0, 2)),
         duplicate_of=duplicate_of,
+        rig=rig,
     )
 
 

@@ -27,6 +27,7 @@ import numpy as np
 import pycolmap
 from tqdm import tqdm
 
+from ..core.rigs import RigCalibration
 from .adjustment import (
     GlobalAdjustment,
     bundle_adjustment_options,
@@ -43,6 +44,7 @@ from .positioning import (
     tracks_subset,
 )
 from .resection import deregister_weak_frames, register_by_resection
+from .rigs import apply_rig_calibration
 from .settings import RefineSettings
 
 logger = logging.getLogger(__name__)
@@ -97,12 +99,15 @@ def load_database_cache(
 
 def posed_reconstruction(
     cache: pycolmap.DatabaseCache, image_ids: np.ndarray, rotations: np.ndarray,
-    centres: np.ndarray,
+    centres: np.ndarray, rig_calibration: RigCalibration | None = None,
 ) -> pycolmap.Reconstruction:
     """All of the cache's rigs, cameras, frames and images, the frames of ``image_ids`` posed
-    and registered with cam_from_world = [R | -R c] (rotations (k, 3, 3), centres (k, 3))."""
+    and registered with cam_from_world = [R | -R c] (rotations (k, 3, 3), centres (k, 3)),
+    after the estimated sensor poses of ``rig_calibration`` are set in the rigs."""
     reconstruction = pycolmap.Reconstruction()
     reconstruction.load(cache)
+    if rig_calibration is not None:
+        apply_rig_calibration(reconstruction, rig_calibration)
     frame_ids = set()
     for image_id, rotation, centre in zip(image_ids, rotations, centres):
         image = reconstruction.image(int(image_id))
@@ -273,6 +278,7 @@ def triangulate_and_refine(
     reposition: pycolmap.PoseGraph | None = None,
     reposition_from_model: bool = False,
     pose_priors: Iterable[pycolmap.PosePrior] = (),
+    rig_calibration: RigCalibration | None = None,
     timer: Timer = untimed,
 ) -> set[int]:
     """Tracks, triangulation and rounds of robust bundle adjustment, in place, with the images
@@ -324,9 +330,13 @@ def triangulate_and_refine(
         pycolmap.set_random_seed(options.random_seed)
     mapper = pycolmap.IncrementalMapper(cache)
     mapper.begin_reconstruction(reconstruction)
-    adjust = GlobalAdjustment(incremental_mapper_options(options),
-                              bundle_adjustment_options(options), tuple(pose_priors),
-                              options.prior_stddev_m)
+    ba_options = bundle_adjustment_options(options)
+    metric_rig = False
+    if rig_calibration is not None:
+        metric_rig = rig_calibration.metric and not options.ba_refine_sensor_from_rig
+        ba_options.refine_sensor_from_rig = not metric_rig
+    adjust = GlobalAdjustment(incremental_mapper_options(options), ba_options,
+                              tuple(pose_priors), options.prior_stddev_m, metric_rig)
     first, triangulator = _triangulator_options(options)
     mapper = _first_tracks(mapper, cache, reconstruction, options, reposition,
                            reposition_from_model, adjust, first, triangulator, timer)
@@ -364,7 +374,7 @@ def _finish(mapper: pycolmap.IncrementalMapper, reconstruction: pycolmap.Reconst
             adjust(mapper, reconstruction)
             mapper.filter_points(mapper_options)
     mapper.filter_frames(mapper_options)
-    if not adjust.pose_priors:
+    if not adjust.metric:
         reconstruction.normalize()
     mapper.end_reconstruction(False)
     reconstruction.tear_down()

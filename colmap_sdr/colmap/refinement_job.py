@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
+from ..core.rigs import RigCalibration
 from ..core.timing import StageTimer
 from .images import header_size_px
 from .positioning import pose_graph
@@ -54,6 +55,9 @@ class ModelToRefine:
     prior_nodes: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     prior_positions_m: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     prior_covariances_m2: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3)))
+    # The sensor poses of its rigs (estimated ones set before posing; held when metric), None
+    # without rigs of several sensors.
+    rig_calibration: RigCalibration | None = None
 
 
 @dataclass(frozen=True)
@@ -202,7 +206,8 @@ def refine_models(job: RefinementJob) -> RefinementOutcome:
         # cam_from_world R_i of the rotations' frame is R_i F^T in the centres' (F maps the
         # first to the second).
         rotations = job.rotations[nodes] @ model.frame_rotation.T
-        reconstruction = posed_reconstruction(cache, ids[nodes], rotations, model.centres[keep])
+        reconstruction = posed_reconstruction(cache, ids[nodes], rotations, model.centres[keep],
+                                              model.rig_calibration)
         candidates = ()
         if settings.register_left_out:
             free = has_pair & ~registered
@@ -212,7 +217,8 @@ def refine_models(job: RefinementJob) -> RefinementOutcome:
         resected = triangulate_and_refine(
             cache, reconstruction, settings, candidates=candidates, reposition=reposition,
             reposition_from_model=model.reposition_from_centres,
-            pose_priors=_pose_priors(cache, ids, model), timer=timer)
+            pose_priors=_pose_priors(cache, ids, model),
+            rig_calibration=model.rig_calibration, timer=timer)
         if reconstruction.num_reg_images() < settings.min_num_images:
             logger.warning(
                 "a %d-camera model kept only %d images after bundle adjustment; dropped",

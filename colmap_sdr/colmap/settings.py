@@ -74,6 +74,11 @@ class RefinementOptions(Options):
     ba_refine_focal_length: bool = True
     ba_refine_principal_point: bool = False
     ba_refine_extra_params: bool = True
+    # Refine the rigs' sensor poses the database gives (COLMAP's ba_refine_sensor_from_rig):
+    # the model is then not metric and is normalised. Poses the database leaves unknown are
+    # estimated by the mapper and always refined; known ones are held by default, so that
+    # their offsets fix the model's scale.
+    ba_refine_sensor_from_rig: bool = False
     # Observations with a larger reprojection error are removed after each round.
     filter_max_reproj_error_px: float = 4.0
     # Points whose rays meet at a smaller angle are removed after each round.
@@ -136,7 +141,8 @@ class RefinementOptions(Options):
         check_number(self, "filter_min_tri_angle_deg", low=0, high=90, high_open=True)
         check_number(self, "ba_function_tolerance", "ba_max_refinement_change", low=0)
         check_bool(self, "ba_refine_focal_length", "ba_refine_principal_point",
-                   "ba_refine_extra_params", "extract_colors", "register_left_out")
+                   "ba_refine_extra_params", "ba_refine_sensor_from_rig", "extract_colors",
+                   "register_left_out")
         # Fail at construction, not mid-run, on a bad triangulation override.
         triangulator_options(self.triangulation)
 

@@ -15,6 +15,9 @@ import scipy.sparse.linalg as spla
 # thread, SuperLU's symmetric-mode LU 2.6 s (the Erdos-Renyi graph leaves little sparsity).
 # 4000 rows are 128 MB dense.
 DENSE_FACTOR_MAX_DIM = 4000
+# A sparse system is taken as singular when a pivot of its LU factors is this small beside the
+# largest.
+SINGULAR_PIVOT_RATIO = 1e-10
 
 
 def is_symmetric_positive_definite(matrix: np.ndarray) -> bool:
@@ -28,6 +31,20 @@ def is_symmetric_positive_definite(matrix: np.ndarray) -> bool:
     except np.linalg.LinAlgError:
         return False
     return True
+
+
+def solve_nonsingular(matrix: sp.csc_matrix, rhs: np.ndarray) -> np.ndarray | None:
+    """x of A x = b by a sparse LU, or None where A is singular to round-off (a direction the
+    system leaves free: its pivot vanishes beside the others)."""
+    try:
+        factor = spla.splu(matrix)
+    except RuntimeError:  # exactly singular
+        return None
+    pivots = np.abs(factor.U.diagonal())
+    if pivots.min() <= SINGULAR_PIVOT_RATIO * pivots.max():
+        return None
+    x = factor.solve(rhs)
+    return x if np.all(np.isfinite(x)) else None
 
 
 def inverse_operator(matrix: sp.spmatrix, *,

@@ -10,6 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .rigs import RigLayout
+
 
 @dataclass(frozen=True)
 class ViewGraph:
@@ -27,6 +29,10 @@ class ViewGraph:
     shifted or not, or the same view again: their matches are one pixel shift), -1 for every
     other node; a copy has no edge, since it adds no baseline (the refinement poses it beside
     its original).
+
+    ``rig`` says which frame (capture instant of a multi-camera rig) each node belongs to and
+    where its sensor sits on the rig (:class:`~.rigs.RigLayout`); without rigs, one frame per
+    node.
     """
 
     image_ids: np.ndarray  # (n,) int64, COLMAP image_id of each node
@@ -41,12 +47,17 @@ class ViewGraph:
     points1: np.ndarray  # (K, 2) float64, normalised points in image i of each edge
     points2: np.ndarray  # (K, 2) float64, normalised points in image j of each edge
     duplicate_of: np.ndarray | None = None  # (n,) int64, the node a copy repeats, else -1
+    rig: RigLayout | None = None  # frames and sensor poses; None: one frame per node
 
     def __post_init__(self) -> None:
         n = self.image_ids.shape[0]
         m = self.edges.shape[0]
         if self.duplicate_of is None:
             object.__setattr__(self, "duplicate_of", np.full(n, -1, dtype=np.int64))
+        if self.rig is None:
+            object.__setattr__(self, "rig", RigLayout.single_images(n, self.camera_ids))
+        elif self.rig.frames.shape != (n,):
+            raise ValueError(f"rig.frames.shape={self.rig.frames.shape} but expected ({n},)")
         expected = {
             "image_ids": (self.image_ids, (n,)),
             "camera_ids": (self.camera_ids, (n,)),

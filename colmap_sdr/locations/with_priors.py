@@ -47,16 +47,13 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
-from ..core.linalg import is_symmetric_positive_definite
+from ..core.linalg import is_symmetric_positive_definite, solve_nonsingular
 from ..core.options import Options, check_bool, check_number, check_positive
 from ..core.status import Status
 
 logger = logging.getLogger(__name__)
 
-# A is taken as singular when a pivot of its LU factors is this small beside the largest.
-SINGULAR_PIVOT_RATIO = 1e-10
 # The IRLS stops when no centre moved by more than this fraction of the largest coordinate.
 STOP_CHANGE = 1e-5
 # R is refined after this many first solves only, then held: the alternation converges
@@ -165,9 +162,11 @@ def _cauchy(squared: np.ndarray, scale: float) -> np.ndarray:
     return 1.0 / (1.0 + squared / scale)
 
 
-def _system(num_nodes: int, edges: np.ndarray, directions: np.ndarray, line_weights: np.ndarray,
-            priors: PositionPriors, weights: np.ndarray) -> tuple[sp.csc_matrix, np.ndarray]:
-    """A and b of A t = b (module docstring), t flattened node-major (3n,)."""
+def line_matrix_entries(edges: np.ndarray, directions: np.ndarray, line_weights: np.ndarray
+                        ) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray],
+                                   np.ndarray]:
+    """The COO rows, columns and values of L_w (the weighted L of (2.4), t flattened
+    node-major) as lists to concatenate, and its per-line blocks w_ij Q_ij (m, 3, 3)."""
     q = np.eye(3)[None] - directions[:, :, None] * directions[:, None, :]
     blocks = line_weights[:, None, None] * q
     i, j = edges[:, 0], edges[:, 1]
@@ -179,6 +178,14 @@ def _system(num_nodes: int, edges: np.ndarray, directions: np.ndarray, line_weig
         rows.append(np.broadcast_to(r, blocks.shape).ravel())
         cols.append(np.broadcast_to(c, blocks.shape).ravel())
         vals.append((sign * blocks).ravel())
+    return rows, cols, vals, blocks
+
+
+def _system(num_nodes: int, edges: np.ndarray, directions: np.ndarray, line_weights: np.ndarray,
+            priors: PositionPriors, weights: np.ndarray) -> tuple[sp.csc_matrix, np.ndarray]:
+    """A and b of A t = b (module docstring), t flattened node-major (3n,)."""
+    rows, cols, vals, _ = line_matrix_entries(edges, directions, line_weights)
+    offsets = np.arange(3)
     k = priors.nodes
     r = (3 * k)[:, None, None] + offsets[None, :, None]
     c = (3 * k)[:, None, None] + offsets[None, None, :]
@@ -191,20 +198,6 @@ def _system(num_nodes: int, edges: np.ndarray, directions: np.ndarray, line_weig
     rhs = np.zeros(dim)
     np.add.at(rhs.reshape(-1, 3), k, np.einsum("kab,kb->ka", weights, priors.positions))
     return matrix, rhs
-
-
-def _solve(matrix: sp.csc_matrix, rhs: np.ndarray) -> np.ndarray | None:
-    """t of A t = b, or None where A is singular to round-off (a direction neither the lines
-    nor the priors fix: its pivot vanishes beside the others)."""
-    try:
-        factor = spla.splu(matrix)
-    except RuntimeError:  # exactly singular
-        return None
-    pivots = np.abs(factor.U.diagonal())
-    if pivots.min() <= SINGULAR_PIVOT_RATIO * pivots.max():
-        return None
-    t = factor.solve(rhs)
-    return t if np.all(np.isfinite(t)) else None
 
 
 def _line_angles(edges: np.ndarray, directions: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -351,7 +344,7 @@ def _irls(state: _IrlsState, num_nodes: int, edges: np.ndarray, directions: np.n
         line_weights = state.omega_line / (sigma ** 2 * np.maximum(baselines, floor) ** 2)
         weights = (state.omega_prior * active)[:, None, None] * base_weights
         matrix, rhs = _system(num_nodes, edges, rotated, line_weights, priors, weights)
-        solved = _solve(matrix, rhs)
+        solved = solve_nonsingular(matrix, rhs)
         if solved is None:
             return None
         new_t = solved.reshape(num_nodes, 3)

@@ -52,6 +52,7 @@ from .mapper_report import mapper_report
 from .options import MapperOptions
 from .prior_stage import prior_stage
 from .refinement_stage import refinement_stage
+from .rig_stages import rig_location_stage, rig_rigidity_stage, rig_rotation_stage, uses_rigs
 from .results import (
     LineStage,
     LocatedModel,
@@ -202,15 +203,19 @@ def _run_stages(calibration: FocalCalibration, image_path: Path, options: Mapper
         # Read first: a bad prior is refused before the numerical stages run.
         priors = (read_position_priors(database_path) if options.priors.use_priors
                   else no_priors())
+    rigs = uses_rigs(view_graph, options)
     with stage("rotations"):
-        rotations = rotation_stage(view_graph, options)
+        rotations = (rig_rotation_stage if rigs else rotation_stage)(view_graph, options)
     with stage("lines"):
         lines = line_stage(view_graph, rotations, options)
     with stage("rigidity"):
-        rigidity = rigidity_stage(lines, view_graph.num_nodes, options,
-                                  pairs=view_graph.edges[rotations.inlier_edges])
+        rigidity = (rig_rigidity_stage(lines, view_graph, rotations, options) if rigs else
+                    rigidity_stage(lines, view_graph.num_nodes, options,
+                                   pairs=view_graph.edges[rotations.inlier_edges]))
     with stage("locations"):
-        locations = location_stage(view_graph, lines, rigidity, options, client=client)
+        locations = (rig_location_stage(view_graph, lines, rigidity, rotations, options,
+                                        client=client) if rigs else
+                     location_stage(view_graph, lines, rigidity, options, client=client))
     if priors.num_priors:
         with stage("priors"):
             locations = prior_stage(locations, lines, view_graph, priors, options)

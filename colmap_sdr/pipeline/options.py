@@ -15,6 +15,7 @@ from ..colmap.settings import RefinementOptions, RefineSettings
 from ..core.options import Options, check_bool, check_number, check_random_seed
 from ..locations import LocationOptions
 from ..locations.distributed import DistributedOptions
+from ..locations.rig_frames import RigLocationOptions
 from ..locations.with_priors import PriorLocationOptions
 from ..motion.lines import LineOptions
 from ..motion.rotations import RotationOptions
@@ -26,8 +27,8 @@ class MapperOptions(Options):
 
     A TOML configuration has the same layout (see :meth:`Options.from_dict`): top-level keys for the
     scalar fields and tables ``[view_graph]``, ``[rotations]``, ``[lines]``, ``[locations]``
-    (with ``[locations.lowrank]`` and ``[locations.admm]``), ``[distributed]``, ``[priors]``
-    and ``[refinement]`` (with ``[refinement.triangulation]``). The refinement's keys of
+    (with ``[locations.lowrank]`` and ``[locations.admm]``), ``[distributed]``, ``[priors]``,
+    ``[rigs]`` and ``[refinement]`` (with ``[refinement.triangulation]``). The refinement's keys of
     earlier releases at the top level (``ba_refinements``, ...) are refused with a sentence
     naming their new place.
     """
@@ -58,6 +59,9 @@ class MapperOptions(Options):
     # (its centres solved with them in their metric frame, then bundle adjustment held to
     # them: a metric, geo-registered model); use_priors = false ignores them.
     priors: PriorLocationOptions = field(default_factory=PriorLocationOptions)
+    # Multi-camera rigs (the database's rigs and frames): rotations and centres solved per
+    # frame, metric from the known sensor offsets (locations/rig_frames.py).
+    rigs: RigLocationOptions = field(default_factory=RigLocationOptions)
     # Triangulation, bundle adjustment, filtering and resection (stage 6): [refinement].
     refinement: RefinementOptions = field(default_factory=RefinementOptions)
     # Cameras without a focal-length prior (no EXIF: COLMAP guessed 1.2 * max(width, height))

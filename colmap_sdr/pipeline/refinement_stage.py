@@ -51,7 +51,8 @@ def _model_to_refine(model: LocatedModel, duplicate_of: np.ndarray,
         prior_positions_m=model.priors.positions_m[kept] if metric else np.zeros((0, 3)),
         # Covariances not trusted: NaN, so that bundle adjustment takes prior_stddev_m.
         prior_covariances_m2=(model.priors.covariances_m2[kept] if metric and use_covariances
-                              else np.full((int(kept.sum()), 3, 3), np.nan)))
+                              else np.full((int(kept.sum()), 3, 3), np.nan)),
+        rig_calibration=model.rig_calibration)
 
 
 def _repeats_posed(rotations: np.ndarray, track_pairs: np.ndarray,

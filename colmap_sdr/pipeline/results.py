@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ..core.rigs import RigCalibration, RigLayout
 from ..core.status import Status
 from ..locations import LocationResult
 from ..locations.distributed import DistributedResult
@@ -51,6 +52,9 @@ class RotationStage:
     num_outlier_edges: int  # edges of those parts removed as rotation outliers
     status: Status  # of the largest part (its EVM passes and refinement)
     stop_reason: RotationStop  # of the largest part's EVM passes
+    # The rig layout the rotations were averaged on (frames as the unknowns; unknown sensor
+    # rotations estimated), None without rigs.
+    rig: RigLayout | None = None
 
 
 @dataclass(frozen=True)
@@ -149,6 +153,9 @@ class LocatedModel:
     # location stage, or the prior stage when it replaced them; :func:`.conditioning.conditioned`).
     conditioning: Conditioning | None = None
     reposition: bool = False
+    # The sensor poses of its rigs the refinement uses (None without rigs of several
+    # sensors), metric when the frame solve fixed the scale from them (:mod:`.rig_stages`).
+    rig_calibration: RigCalibration | None = None
 
 
 @dataclass(frozen=True)

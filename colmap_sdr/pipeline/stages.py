@@ -41,7 +41,16 @@ LOOSE = ("its centre is only loosely fixed by the lines (a nearly collinear chai
 
 
 def rotation_stage(view_graph: ViewGraph, options: MapperOptions) -> RotationStage:
-    """Robust rotations (section 4.1, then IRLS) on each connected part with enough images.
+    """Robust rotations (section 4.1, then IRLS) on each connected part with enough images:
+    :func:`graph_rotation_stage` of the view graph's edges."""
+    return graph_rotation_stage(view_graph.num_nodes, view_graph.edges,
+                                view_graph.relative_rotations, options)
+
+
+def graph_rotation_stage(n: int, edges: np.ndarray, relative_rotations: np.ndarray,
+                         options: MapperOptions) -> RotationStage:
+    """Robust rotations (section 4.1, then IRLS) on each connected part of the graph of ``n``
+    nodes and ``edges`` (m, 2) with their ``relative_rotations`` that has enough nodes.
 
     :func:`estimate_rotations` with ``options.rotations``: by default the iterative EVM with
     the "robust" outlier rule (which keeps each part connected) and the Geman-McClure IRLS
@@ -50,8 +59,6 @@ def rotation_stage(view_graph: ViewGraph, options: MapperOptions) -> RotationSta
     graph falls into are separate models (each with its own gauge), as COLMAP's mappers
     return them.
     """
-    n = view_graph.num_nodes
-    edges = view_graph.edges
     _, labels = connected_components(n, edges)
     sizes = np.bincount(labels, minlength=labels.max() + 1 if n else 0)
     rotations = np.full((n, 3, 3), np.nan)
@@ -64,7 +71,7 @@ def rotation_stage(view_graph: ViewGraph, options: MapperOptions) -> RotationSta
         in_large[labels == label] = True
         rows = np.flatnonzero(labels[edges[:, 0]] == label)
         result = estimate_rotations(
-            n, edges[rows], view_graph.relative_rotations[rows], options.rotations
+            n, edges[rows], relative_rotations[rows], options.rotations
         )
         rotations[result.kept_nodes] = result.rotations[result.kept_nodes]
         kept.append(result.kept_nodes)

@@ -1,0 +1,205 @@
+"""The mapper's numerical stages for multi-camera rigs: frames as the unknowns.
+
+A database whose frames hold several images (stereo pairs, camera rings; COLMAP's ``rigs`` and
+``frames`` tables, :class:`~colmap_sdr.core.rigs.RigLayout`) is mapped frame by frame:
+
+- rotations (:func:`rig_rotation_stage`): averaged over the frame graph, each pair between
+  two frames read as a frame-to-frame rotation through the known sensor rotations
+  (:mod:`colmap_sdr.motion.rig_rotations`); a pair within a frame is no edge. Sensor
+  rotations the database leaves unknown are estimated first from an averaging of the images.
+- lines: per image pair as without rigs (the images' rotations are the frames' composed with
+  the sensors').
+- parallel rigidity (:func:`rig_rigidity_stage`): of the frame graph of the lines; a model is
+  every image of its frames.
+- locations (:func:`rig_location_stage`): the frames' centres by the relaxation with the
+  sensors' known offsets (:mod:`colmap_sdr.locations.rig_frames`), metric; where the offsets
+  do not fix the scale (co-located sensors) or some sensor pose is unknown, the images are
+  located one by one as without rigs, and the unknown sensor centres are then read from them
+  (not metric: bundle adjustment refines the estimated calibration).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from typing import Any
+
+import numpy as np
+
+from ..core.rigs import RigCalibration, RigLayout
+from ..core.status import Status
+from ..core.view_graph import ViewGraph
+from ..locations import LocationResult
+from ..locations.line_fit import line_alignment
+from ..locations.rig_frames import locate_frames
+from ..motion.rig_rotations import (
+    estimate_sensor_rotations,
+    frame_edges,
+    image_rotations,
+    pair_errors_deg,
+)
+from .conditioning import conditioned
+from .options import MapperOptions
+from .results import LineStage, LocatedModel, LocationStage, RigidityStage, RotationStage
+from .stages import graph_rotation_stage, induced_lines, location_stage, rigidity_stage, \
+    rotation_stage
+
+logger = logging.getLogger(__name__)
+
+
+def uses_rigs(view_graph: ViewGraph, options: MapperOptions) -> bool:
+    """Whether the mapper solves this view graph frame by frame."""
+    return options.rigs.use_rigs and view_graph.rig.has_rigs
+
+
+def rig_rotation_stage(view_graph: ViewGraph, options: MapperOptions) -> RotationStage:
+    """Robust rotations of the frames (module docstring), as the images' rotations.
+
+    An image pair is a rotation inlier when its relative rotation agrees with the frames' and
+    sensors' within ``rotations.max_consistency_error_deg`` and, between two frames, their
+    frame edge is an inlier of the averaging."""
+    layout = view_graph.rig
+    if not layout.known.all():
+        single = rotation_stage(view_graph, options)
+        layout = dataclasses.replace(
+            layout, sensor_rotations=estimate_sensor_rotations(layout, single.rotations))
+        logger.info("rigs: %d sensor rotation(s) the database leaves unknown estimated from "
+                    "the images", np.unique(layout.sensor_ids[~layout.known]).size)
+    frames = frame_edges(layout, view_graph.edges, view_graph.relative_rotations,
+                         view_graph.num_inliers)
+    stage = graph_rotation_stage(layout.num_frames, frames.edges, frames.relative_rotations,
+                                 options)
+    rotations = image_rotations(layout, stage.rotations)
+    errors = pair_errors_deg(layout, rotations, view_graph.edges, view_graph.relative_rotations)
+    # The last slot answers edge_of -1, a pair within a frame: no frame edge to reject it.
+    frame_inlier = np.zeros(frames.edges.shape[0] + 1, dtype=bool)
+    frame_inlier[stage.inlier_edges] = True
+    frame_inlier[-1] = True
+    inlier = np.flatnonzero((errors <= options.rotations.max_consistency_error_deg)
+                            & frame_inlier[frames.edge_of])
+    kept = np.flatnonzero(np.isin(layout.frames, stage.kept_nodes)
+                          & (view_graph.duplicate_of < 0))
+    rotations[np.setdiff1d(np.arange(view_graph.num_nodes), kept)] = np.nan
+    logger.info("rigs: rotations of %d frames (%d frame pairs from %d image pairs), %d of "
+                "%d image pairs inliers", stage.kept_nodes.size, frames.edges.shape[0],
+                view_graph.num_edges, inlier.size, view_graph.num_edges)
+    return RotationStage(
+        rotations=rotations, kept_nodes=kept, inlier_edges=inlier,
+        in_large_part=stage.in_large_part[layout.frames],
+        num_outlier_edges=view_graph.num_edges - inlier.size, status=stage.status,
+        stop_reason=stage.stop_reason, rig=layout)
+
+
+def _frame_pairs(layout: RigLayout, pairs: np.ndarray) -> np.ndarray:
+    """The distinct frame pairs (f < g) of image ``pairs`` between different frames."""
+    frames = np.sort(layout.frames[pairs.reshape(-1, 2)], axis=1)
+    return np.unique(frames[frames[:, 0] != frames[:, 1]], axis=0).reshape(-1, 2)
+
+
+def rig_rigidity_stage(lines: LineStage, view_graph: ViewGraph, rotations: RotationStage,
+                       options: MapperOptions) -> RigidityStage:
+    """:func:`~.stages.rigidity_stage` on the frame graph of the lines (component sizes in
+    frames); each model is the images with a rotation of its frames."""
+    layout = rotations.rig
+    frame_lines = _frame_pairs(layout, lines.edges)
+    frame_stage = rigidity_stage(
+        LineStage(edges=frame_lines, directions=np.zeros((frame_lines.shape[0], 3)),
+                  num_lines=lines.num_lines, num_degenerate=lines.num_degenerate),
+        layout.num_frames, options,
+        pairs=_frame_pairs(layout, view_graph.edges[rotations.inlier_edges]))
+    has = np.zeros(view_graph.num_nodes, dtype=bool)
+    has[rotations.kept_nodes] = True
+    models = tuple(np.flatnonzero(np.isin(layout.frames, frames) & has)
+                   for frames in frame_stage.models)
+    return dataclasses.replace(frame_stage, models=models)
+
+
+def _metric_model(nodes: np.ndarray, lines: LineStage, layout: RigLayout,
+                  rotations: np.ndarray, options: MapperOptions) -> LocatedModel | None:
+    """The model of ``nodes`` with its frames' centres from the rig relaxation, metric; None
+    when the offsets leave them undetermined."""
+    local, directions = induced_lines(lines, nodes)
+    frames_of = layout.frames[nodes]
+    frames, renumbered = np.unique(frames_of, return_inverse=True)
+    pairs = renumbered[local]
+    between = pairs[:, 0] != pairs[:, 1]
+    offsets = layout.offsets(rotations[nodes])
+    deltas = offsets[local[:, 0]] - offsets[local[:, 1]]
+    solved = locate_frames(frames.size, pairs[between], directions[between], deltas[between],
+                           options.rigs)
+    if solved.status is Status.NUMERICAL_ERROR:
+        return None
+    located = np.all(np.isfinite(solved.centres[renumbered]), axis=1)
+    centres = solved.centres[renumbered] + offsets
+    residuals = solved.residuals_deg[np.isfinite(solved.residuals_deg)]
+    result = LocationResult(
+        locations=centres, status=solved.status, method="rig", solver="rig_frames",
+        iterations=solved.iterations, seconds=0.0, objective=float("nan"),
+        eigenvalues=np.zeros(0), spectral_gap=float("nan"), message=solved.message)
+    return LocatedModel(
+        nodes=nodes[located], centres=centres[located], unlocated=nodes[~located],
+        result=result, line_alignment=line_alignment(directions),
+        line_residual_p90_deg=float(np.percentile(residuals, 90)) if residuals.size
+        else float("nan"),
+        rig_calibration=RigCalibration.of_layout(layout, nodes[located], metric=True))
+
+
+def estimate_sensor_centres(layout: RigLayout, nodes: np.ndarray, rotations: np.ndarray,
+                            centres: np.ndarray) -> RigLayout:
+    """``layout`` with the unknown sensors' centres o_s read from the located ``nodes``
+    (centres (k, 3)): per sensor, the median over its frames of R_f (c_i - c_f), c_f from the
+    frame's nodes of known sensors (c_k - R_f^T o_k); in the located centres' scale."""
+    estimated = layout.sensor_centres.copy()
+    offsets = layout.offsets(rotations[nodes])
+    known = layout.known[nodes]
+    for sensor in np.unique(layout.sensor_ids[nodes][~known]):
+        readings = []
+        for k in np.flatnonzero((layout.sensor_ids[nodes] == sensor) & ~known):
+            same = known & (layout.frames[nodes] == layout.frames[nodes[k]])
+            if not same.any():
+                continue
+            frame_centre = np.mean(centres[same] - offsets[same], axis=0)
+            frame_rotation = layout.frame_rotations(rotations[nodes[k:k + 1]])[0]
+            readings.append(frame_rotation @ (centres[k] - frame_centre))
+        if readings:
+            estimated[layout.sensor_ids == sensor] = np.median(readings, axis=0)
+    return dataclasses.replace(layout, sensor_centres=estimated)
+
+
+def rig_location_stage(view_graph: ViewGraph, lines: LineStage, rigidity: RigidityStage,
+                       rotations: RotationStage, options: MapperOptions, *,
+                       client: Any | None = None) -> LocationStage:
+    """Every rigid model of frames located (module docstring) and conditioned: a metric
+    model's centres are not solved again from the points (its scale is the rig's)."""
+    layout = rotations.rig
+    located: list[LocatedModel] = []
+    rest: list[int] = []
+    for index, nodes in enumerate(rigidity.models):
+        model = None
+        if layout.known[nodes].all() and not rigidity.why_not_by_lines(index):
+            model = _metric_model(nodes, lines, layout, rotations.rotations, options)
+        if model is None:
+            rest.append(index)
+        else:
+            located.append(dataclasses.replace(conditioned(model, options), reposition=False))
+    stage = location_stage(view_graph, lines, dataclasses.replace(
+        rigidity, models=tuple(rigidity.models[k] for k in rest),
+        unlocated_by_lines=tuple(rigidity.why_not_by_lines(k) for k in rest)), options,
+        client=client)
+    for model in stage.models:
+        estimated = estimate_sensor_centres(layout, model.nodes, rotations.rotations,
+                                            model.centres)
+        located.append(dataclasses.replace(model, rig_calibration=RigCalibration.of_layout(
+            estimated, model.nodes, metric=False)))
+    located.sort(key=lambda model: -model.nodes.size)
+    left_out = dict(stage.left_out)
+    for model in located:
+        left_out.update(dict.fromkeys(model.unlocated.tolist(),
+                                      "its frame is outside the rig model's located frames"))
+    return LocationStage(
+        models=tuple(m for m in located if m.nodes.size >= options.min_num_images),
+        sdr_locations={**stage.sdr_locations, **{
+            view_graph.image_names[node]: centre.copy()
+            for model in located if model.rig_calibration.metric
+            for node, centre in zip(model.nodes, model.centres)}},
+        left_out=left_out)
