@@ -86,50 +86,12 @@ def _evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _reconstruct_overrides(args: argparse.Namespace) -> dict:
-    """The flags a user gave, as nested option overrides (flags left out keep the config's)."""
-    tables = {
-        "extraction": ("camera_model", "single_camera", "camera_params", "num_threads"),
-        "matching": ("matcher", "vocab_tree_path", "num_threads"),
-    }
-    overrides: dict = {}
-    for table, names in tables.items():
-        given = {name: getattr(args, name) for name in names if getattr(args, name) is not None}
-        if given:
-            overrides[table] = given
-    mapper: dict = {}
-    if args.num_threads is not None:
-        mapper["num_threads"] = args.num_threads
-    if args.camera_params is not None:
-        # Known intrinsics stay fixed in bundle adjustment (COLMAP's ba_refine_* off).
-        mapper["refinement"] = {name: False for name in (
-            "ba_refine_focal_length", "ba_refine_principal_point", "ba_refine_extra_params")}
-    mapper.update(_mapper_flag_overrides(args))
-    if mapper:
-        overrides["mapper"] = mapper
-    return overrides
-
-
-def _mapper_flag_overrides(args: argparse.Namespace) -> dict:
-    """``--scheduler`` (the distributed SDR's patches go to that Dask scheduler),
-    ``--random_seed`` and ``--GlobalMapper.use_prior_position``, as overrides of the mapper's
-    options."""
-    overrides: dict = {}
-    if args.scheduler is not None:
-        overrides["distributed"] = {"executor": "dask", "scheduler_address": args.scheduler}
-    if args.random_seed is not None:
-        overrides["random_seed"] = args.random_seed
-    if args.use_prior_position is not None:
-        overrides["priors"] = {"use_priors": bool(args.use_prior_position)}
-    return overrides
-
-
 def _reconstruct(args: argparse.Namespace) -> int:
     """Images to a COLMAP model: features, matches, the SDR mapper, PLY and report."""
-    from .pipeline.presets import build_options
+    from .pipeline.presets import build_options, reconstruct_flag_overrides
     from .pipeline.reconstruct import run_reconstruct
 
-    overrides = _reconstruct_overrides(args)
+    overrides = reconstruct_flag_overrides(vars(args))
     if args.demo:
         return _reconstruct_demo(args, overrides)
     if args.demo_num_images is not None:
@@ -194,10 +156,10 @@ def _reconstruct_demo(args: argparse.Namespace, overrides: dict) -> int:
 
 def _mapper(args: argparse.Namespace) -> int:
     """The drop-in for ``colmap global_mapper`` on an existing database."""
-    from .pipeline.presets import build_mapper_options
+    from .pipeline.presets import build_mapper_options, mapper_flag_overrides
     from .pipeline.reconstruct import run_map_database
 
-    options = build_mapper_options(args.preset, args.config, _mapper_flag_overrides(args))
+    options = build_mapper_options(args.preset, args.config, mapper_flag_overrides(vars(args)))
     output = run_map_database(args.database_path, args.image_path, args.output_path, options,
                               overwrite=args.overwrite)
     _print_summary(output, Path(args.output_path))
@@ -232,14 +194,22 @@ def _add_options_flags(parser: argparse.ArgumentParser) -> None:
                         help="seed of every randomized step (RANSAC, triangulation, our solvers); "
                         "the same seed gives the same cameras; -1: unseeded (default 0)")
     parser.add_argument("--scheduler", default=None, metavar="ADDRESS",
-                        help="Dask scheduler (e.g. tcp://host:8786) that solves the patch SDRs "
-                        "of rigid models larger than max_patch_size (default: a local process "
-                        "pool)")
-    parser.add_argument("--GlobalMapper.use_prior_position", dest="use_prior_position",
-                        type=int, choices=(0, 1), default=None,
-                        help="1: use the database's position priors (GPS) in the location solve "
-                        "and bundle adjustment, for a metric, geo-registered model; 0: ignore "
-                        "them (default: the config's priors.use_priors, true)")
+                        help="Dask scheduler (e.g. tcp://host:8786) for the patch SDRs of rigid "
+                        "models above max_patch_size (default: a local process pool)")
+    for name, text in GLOBAL_MAPPER_FLAGS.items():
+        parser.add_argument(f"--GlobalMapper.{name}", dest=name, type=int, choices=(0, 1),
+                            default=None, help=text)
+
+
+# COLMAP's global_mapper flags of 0 or 1 that the mapper takes.
+GLOBAL_MAPPER_FLAGS = {
+    "use_prior_position": "1: use the database's position priors (GPS) in the location solve "
+    "and bundle adjustment, for a metric, geo-registered model; 0: ignore them (default: the "
+    "config's priors.use_priors, true)",
+    "refine_sensor_from_rig": "1: bundle adjustment refines the rigs' known sensor poses too "
+    "(the model is then not metric); 0: holds them (default; unknown ones are estimated and "
+    "refined either way)",
+}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -290,6 +260,9 @@ def build_parser() -> argparse.ArgumentParser:
     recon.add_argument("--camera_params", default=None,
                        help="known intrinsics in the model's order, e.g. \"fx,fy,cx,cy\" for "
                        "PINHOLE; bundle adjustment keeps them fixed")
+    recon.add_argument("--rig_config_path", default=None,
+                       help="rigs in COLMAP's rig_configurator JSON (image prefix per sensor, "
+                       "known poses): one camera per folder, rigs and frames before matching")
     recon.add_argument("--matcher", default=None, choices=MATCHERS,
                        help="image pairs to match (default exhaustive)")
     recon.add_argument("--vocab_tree_path", default=None,

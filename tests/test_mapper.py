@@ -21,6 +21,7 @@ from colmap_sdr import (
 from colmap_sdr.core.status import Status
 from colmap_sdr.core.so3 import aligned_rotation_errors_deg
 from colmap_sdr.locations.line_fit import orient_by_lines
+from colmap_sdr.locations.rig_frames import RigLocationOptions
 from colmap_sdr.pipeline import stages
 from colmap_sdr.pipeline.mapper import (
     line_stage,
@@ -416,9 +417,9 @@ def test_fountain_p11_end_to_end(tmp_path):
 
 
 @pytest.mark.parametrize("cameras_per_rig", [1, 2])
-def test_a_rig_the_mapper_does_not_solve_as_one_is_said(tmp_path, cameras_per_rig):
-    # Until rigs are solved as rigs (issue 28) a stereo database gives a model that is not
-    # metric: the report says so, and says nothing for one camera per frame.
+def test_a_rig_left_unsolved_as_a_rig_is_said(tmp_path, cameras_per_rig):
+    # With rigs.use_rigs off each image of a stereo database is posed on its own, and the
+    # model is not metric: the report says so, and says nothing for one camera per frame.
     database = tmp_path / "database.db"
     pycolmap.set_random_seed(0)
     options = pycolmap.SyntheticDatasetOptions()
@@ -428,8 +429,9 @@ def test_a_rig_the_mapper_does_not_solve_as_one_is_said(tmp_path, cameras_per_ri
     options.two_view_geometry_has_relative_pose = True
     with pycolmap.Database.open(database) as opened:
         pycolmap.synthesize_dataset(options, opened)
-    result = run_mapper(database, tmp_path, mapper_options(extract_colors=False))
-    rig = [w for w in result.report.warnings if "does not solve rigs as rigs yet" in w]
+    result = run_mapper(database, tmp_path, mapper_options(
+        extract_colors=False, rigs=RigLocationOptions(use_rigs=False)))
+    rig = [w for w in result.report.warnings if "leaves unsolved as a rig" in w]
     assert result.report.num_reg_images == 12
     assert rig == ([] if cameras_per_rig == 1 else
                    [w for w in result.report.warnings if "a rig of 2 cameras" in w])

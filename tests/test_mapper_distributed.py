@@ -14,7 +14,8 @@ import pycolmap
 import pytest
 
 from colmap_sdr import LocationOptions, MapperOptions, estimate_locations, run_mapper
-from colmap_sdr.cli import _reconstruct_overrides, build_parser, main
+from colmap_sdr.cli import build_parser, main
+from colmap_sdr.pipeline.presets import reconstruct_flag_overrides
 from colmap_sdr.locations.distributed import DistributedOptions
 from colmap_sdr.locations.distributed import executors
 from colmap_sdr.pipeline.presets import build_options
@@ -92,11 +93,11 @@ def test_reconstruct_scheduler_flag_selects_the_dask_executor(tmp_path):
     parser = build_parser()
     flags = ["reconstruct", str(tmp_path), "--output_path", str(tmp_path / "out")]
     args = parser.parse_args([*flags, "--scheduler", "tcp://10.0.0.1:8786"])
-    options = build_options(args.preset, args.config, _reconstruct_overrides(args)).mapper
+    options = build_options(args.preset, args.config, reconstruct_flag_overrides(vars(args))).mapper
     assert options.distributed.executor == "dask"
     assert options.distributed.scheduler_address == "tcp://10.0.0.1:8786"
     args = parser.parse_args(flags)
-    options = build_options(args.preset, args.config, _reconstruct_overrides(args)).mapper
+    options = build_options(args.preset, args.config, reconstruct_flag_overrides(vars(args))).mapper
     assert options.distributed.executor == "process"
 
 

@@ -45,9 +45,24 @@ class ExtractionOptions(Options):
     num_threads: int = -1
     # "auto" uses a GPU when pycolmap was built with CUDA, "cpu" never does.
     device: Device = "auto"
+    # A multi-camera rig configuration in COLMAP's rig_configurator JSON format (image
+    # prefixes per sensor, optional known poses; colmap/rigs.py): the images get one camera
+    # per folder (ImageReader.single_camera_per_folder), and the rigs and frames are written
+    # into the database before matching. Empty: no rigs.
+    rig_config_path: str = ""
+
+    @property
+    def camera_per_folder(self) -> bool:
+        """One camera per folder of images (a rig configuration's sensors)."""
+        return bool(self.rig_config_path)
 
     def __post_init__(self) -> None:
         check_bool(self, "single_camera")
+        if not isinstance(self.rig_config_path, str):
+            raise TypeError(f"rig_config_path={self.rig_config_path!r} but expected a path")
+        if self.rig_config_path and self.single_camera:
+            raise ValueError("single_camera=True and a rig_config_path: a rig's sensors are "
+                             "one camera per folder; drop single_camera")
         models = set(pycolmap.CameraModelId.__members__) - {"INVALID"}
         if not isinstance(self.camera_model, str) or (self.camera_model and self.camera_model not in models):
             raise ValueError(f"camera_model={self.camera_model!r} is not a COLMAP camera model")

@@ -29,6 +29,7 @@ from .images import IMAGE_SUFFIXES, ImageListing, check_image_count, image_size_
 from .output import active_log_base
 from .provenance import (apply_changes, plan_changes, read_only_connection, unchanged_images,
                          write_record)
+from .rigs import apply_rig_config, check_rig_config
 from .vocab_tree import check_vocab_tree
 
 logger = logging.getLogger(__name__)
@@ -113,11 +114,16 @@ def build_database(
     existing = database_image_names(database_path)
     image_names, min_images = _checked_images(image_path, database_path, image_names, existing,
                                               min_num_images, matching)
+    rig_configs = (check_rig_config(extraction.rig_config_path) if extraction.rig_config_path
+                   else None)
     existing = _applied_changes(image_path, database_path, image_names, existing, extraction,
                                 matching, random_seed)
     new_names = [name for name in image_names if name not in existing]
     extraction_s = _extract_new(image_path, database_path, new_names, extraction, existing,
                                 random_seed)
+    if rig_configs:
+        # Before matching, as `colmap rig_configurator` is run: each run writes them again.
+        apply_rig_config(rig_configs, database_path)
     logger.info("extraction of %d new images (%d reused) ... done in %.1f s",
                 len(new_names), len(image_names) - len(new_names), extraction_s)
     summary = _match_all(database_path, matching, random_seed, len(existing), extraction_s)
@@ -298,7 +304,9 @@ def _extract(image_path, database_path: Path, names: list[str], options: Extract
     extraction.max_image_size = options.max_image_size_px
     extraction.num_threads = options.num_threads
     extraction.sift.max_num_features = options.max_num_features
-    mode = pycolmap.CameraMode.SINGLE if options.single_camera else pycolmap.CameraMode.AUTO
+    mode = (pycolmap.CameraMode.SINGLE if options.single_camera else
+            pycolmap.CameraMode.PER_FOLDER if options.camera_per_folder else
+            pycolmap.CameraMode.AUTO)
     pycolmap.extract_features(
         database_path, image_path, image_names=names, camera_mode=mode,
         reader_options=reader, extraction_options=extraction, device=_device(options.device),

@@ -49,7 +49,11 @@ _CAMERA = int(pycolmap.SensorType.CAMERA)
 
 # The options fields that change what extraction or matching writes (threads and device do not).
 EXTRACTION_FIELDS = ("model_name", "single_camera", "camera_params", "max_image_size_px",
-                     "max_num_features")
+                     "max_num_features", "camera_per_folder")
+# Fields added after records were first written, with the value the earlier records meant: a
+# record holds them only when they differ from it, so that an earlier database is not taken as
+# built otherwise.
+LATER_FIELDS = {"camera_per_folder": False}
 MATCHING_FIELDS = ("matcher", "vocab_tree_path", "sequential_overlap", "vocabtree_num_images",
                    "guided_matching", "min_num_inliers", "max_error_px")
 
@@ -86,7 +90,8 @@ def record_path(database_path: Path) -> Path:
 
 
 def _settings(options: Any, fields: tuple[str, ...]) -> dict[str, Any]:
-    return {name: getattr(options, name) for name in fields}
+    return {name: getattr(options, name) for name in fields
+            if name not in LATER_FIELDS or getattr(options, name) != LATER_FIELDS[name]}
 
 
 def _sha256(path: Path) -> str:
@@ -119,7 +124,12 @@ class Changes:
 
 
 def _differences(old: dict[str, Any], new: dict[str, Any]) -> str:
-    return ", ".join(f"{k} {old.get(k)!r} -> {new[k]!r}" for k in new if old.get(k) != new[k])
+    def value(settings: dict[str, Any], key: str) -> Any:
+        return settings.get(key, LATER_FIELDS.get(key))
+
+    keys = [*new, *(k for k in old if k not in new)]
+    return ", ".join(f"{k} {value(old, k)!r} -> {value(new, k)!r}" for k in keys
+                     if value(old, k) != value(new, k))
 
 
 def _read_record(database_path: Path) -> dict[str, Any] | None:

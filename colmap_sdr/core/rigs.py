@@ -94,12 +94,16 @@ class RigCalibration:
     metric: bool
 
     @classmethod
-    def of_layout(cls, layout: RigLayout, nodes: np.ndarray, metric: bool) -> RigCalibration:
-        """The calibration of the sensors of ``nodes`` as ``layout`` holds it (its unknown
-        rows estimated by the caller)."""
+    def of_layout(cls, layout: RigLayout, nodes: np.ndarray, *, metric: bool,
+                  estimated: np.ndarray | None = None) -> RigCalibration:
+        """The calibration of the sensors of ``nodes`` as ``layout`` holds it; ``estimated``
+        (per node of ``nodes``) marks the poses the caller estimated (default: those
+        ``layout`` does not know)."""
         sensors, first = np.unique(layout.sensor_ids[nodes], return_index=True)
         rows = nodes[first]
         rotations = layout.sensor_rotations[rows]
         return cls(sensor_ids=sensors.astype(np.int64), rotations=rotations,
                    translations=-np.einsum("kab,kb->ka", rotations, layout.sensor_centres[rows]),
-                   estimated=~layout.known[rows], metric=metric)
+                   estimated=(~layout.known[rows] if estimated is None
+                              else np.asarray(estimated, dtype=bool)[first]),
+                   metric=metric)

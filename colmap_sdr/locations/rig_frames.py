@@ -20,15 +20,17 @@ The relaxation. Lift c to X = [c; 1][c; 1]^T, as the position priors lift t: the
 <C, X> with C = [[L_w, b], [b^T, e]], L_w the weighted L of (2.4) on the frames, b the
 frames' sums of +-w_ij Q_ij delta_ij and e = sum_ij w_ij |Q_ij delta_ij|^2, and the SDR is
 
-    min <C, X>  subject to  X >= 0 (PSD),  X_{3F+1, 3F+1} = 1,  c_a = c_a^0.
+    min <C, X>  subject to  X >= 0 (PSD),  X_{3F+1, 3F+1} = 1,  X_aa = 0,
 
-The offsets fix the scale that (2.6) fixes by Tr(L_ij G) >= 1: shrinking the frames' centres
+with X_aa the 3 x 3 diagonal block of one frame a, held at the origin (the translation the
+lines leave free; PSD makes its rows and columns zero too). The offsets fix the scale that (2.6) fixes by Tr(L_ij G) >= 1: shrinking the frames' centres
 together leaves the residuals Q_ij delta_ij, which the lines between different sensors of two
-frames measure; so that constraint goes, and the output is metric. One frame a is held at its
-start (the translation the lines leave free). C is PSD, and as for the priors the relaxation is
-tight (X minus the lift of its last column is PSD with zero last row): its minimiser has rank
-one and is the solution of the sparse system L_w c = -b with c_a fixed, which is solved instead
-of the SDP. It is determined when the frame graph of the lines is parallel rigid and some line
+frames measure; so that constraint goes, and the output is metric. C is PSD, and as for the
+priors the relaxation is tight (X minus the lift of its last column is PSD with zero last row,
+and zero anchor rows; on that subspace C is definite once the centres are determined): its
+minimiser has rank one and is the solution of the sparse system L_w c = -b with c_a = 0, which
+is solved instead of the SDP (``tests/test_rigs.py`` checks the two against Clarabel). The
+solution is then moved so that frame a sits at its start. It is determined when the frame graph of the lines is parallel rigid and some line
 joins different sensors at an angle to their frames' baseline (a rig of one sensor, or pairs
 of the reference sensor only, leaves the scale free: the system is then singular).
 """
@@ -113,6 +115,35 @@ def _angles_deg(pairs: np.ndarray, directions: np.ndarray, offsets: np.ndarray,
     return np.degrees(np.arccos(np.clip(cos, 0.0, 1.0))), norms
 
 
+def _irls(num_frames: int, pairs: np.ndarray, directions: np.ndarray, offsets: np.ndarray,
+          baselines: np.ndarray, free: np.ndarray, held: np.ndarray, inside: np.ndarray,
+          options: RigLocationOptions) -> tuple[np.ndarray, np.ndarray, int, bool] | None:
+    """The IRLS of the frame solve from the first ``baselines``: the centres, the lines'
+    angles (degrees), the solves and whether they settled; None when L_w is singular."""
+    sigma = math.radians(options.line_stddev_deg)
+    omega = np.ones(pairs.shape[0])
+    current = None
+    for iterations in range(1, options.max_iterations + 1):
+        floor = max(float(np.median(baselines)) * 1e-2, 1e-9)
+        weights = omega / (sigma ** 2 * np.maximum(baselines, floor) ** 2)
+        matrix, rhs = _system(num_frames, pairs, directions, offsets, weights)
+        solved = _solve_anchored(matrix, rhs, free, held.reshape(-1))
+        if solved is None:
+            return None
+        new = held.copy().reshape(-1)
+        new[free] = solved
+        new = new.reshape(num_frames, 3)
+        change = (np.inf if current is None else np.abs(new - current)[inside].max()
+                  / max(np.abs(new[inside]).max(), 1e-300))
+        current = new
+        angles, baselines = _angles_deg(pairs, directions, offsets, current)
+        if options.robust:
+            omega = 1.0 / (1.0 + (np.radians(angles) / sigma) ** 2 / LINE_CAUCHY_SCALE)
+        if change < STOP_CHANGE and iterations > 1:
+            return current, angles, iterations, True
+    return current, angles, iterations, False
+
+
 def locate_frames(num_frames: int, pairs: np.ndarray, directions: np.ndarray,
                   offsets: np.ndarray, options: RigLocationOptions, *,
                   start: np.ndarray | None = None) -> RigLocationResult:
@@ -157,38 +188,19 @@ def locate_frames(num_frames: int, pairs: np.ndarray, directions: np.ndarray,
         held[anchor] = start[anchor]
     free = np.repeat(inside, 3)
     free[3 * anchor:3 * anchor + 3] = False
-    sigma = math.radians(options.line_stddev_deg)
-    omega = np.ones(pairs_in.shape[0])
     if start is not None and np.all(np.isfinite(start[inside])):
         _, baselines = _angles_deg(pairs_in, directions_in, offsets_in, start)
     else:
         baselines = np.ones(pairs_in.shape[0])
-    current = None
-    settled = False
-    iterations = 0
-    for iterations in range(1, options.max_iterations + 1):
-        floor = max(float(np.median(baselines)) * 1e-2, 1e-9)
-        weights = omega / (sigma ** 2 * np.maximum(baselines, floor) ** 2)
-        matrix, rhs = _system(num_frames, pairs_in, directions_in, offsets_in, weights)
-        solved = _solve_anchored(matrix, rhs, free, held.reshape(-1))
-        if solved is None:
-            message = ("the lines leave the frames' centres undetermined (no line between "
-                       "different sensors fixes the scale, or the frame graph is not rigid)")
-            logger.warning("rig frame locations: %s", message)
-            return RigLocationResult(centres, Status.NUMERICAL_ERROR,
-                                     np.full(pairs.shape[0], np.nan), iterations, message)
-        new = held.copy().reshape(-1)
-        new[free] = solved
-        new = new.reshape(num_frames, 3)
-        change = (np.inf if current is None else np.abs(new - current)[inside].max()
-                  / max(np.abs(new[inside]).max(), 1e-300))
-        current = new
-        angles, baselines = _angles_deg(pairs_in, directions_in, offsets_in, current)
-        if options.robust:
-            omega = 1.0 / (1.0 + (np.radians(angles) / sigma) ** 2 / LINE_CAUCHY_SCALE)
-        if change < STOP_CHANGE and iterations > 1:
-            settled = True
-            break
+    solved = _irls(num_frames, pairs_in, directions_in, offsets_in, baselines, free, held,
+                   inside, options)
+    if solved is None:
+        message = ("the lines leave the frames' centres undetermined (no line between "
+                   "different sensors fixes the scale, or the frame graph is not rigid)")
+        logger.warning("rig frame locations: %s", message)
+        return RigLocationResult(centres, Status.NUMERICAL_ERROR,
+                                 np.full(pairs.shape[0], np.nan), 0, message)
+    current, angles, iterations, settled = solved
     centres[inside] = current[inside]
     residuals = np.full(pairs.shape[0], np.nan)
     residuals[used] = angles

@@ -225,6 +225,7 @@ def _run_stages(calibration: FocalCalibration, image_path: Path, options: Mapper
         view_graph, rotations, lines, rigidity, locations, refined, options.min_num_images,
         timings_s={**stage.seconds, "total": time.perf_counter() - start},
         focal_calibration=calibration.to_dict(), priors=priors,
+        refine_sensor_from_rig=options.refinement.ba_refine_sensor_from_rig,
     )
     logger.info(
         "mapper: %d model(s), %d of %d images registered ... done in %.2f s",

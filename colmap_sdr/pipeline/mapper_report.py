@@ -11,11 +11,12 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ..colmap.model_refinement import model_statistics
+from ..colmap.statistics import model_statistics
 from ..core.graph import induced_edge_mask
 from ..core.status import Status
 from ..locations.distributed import DistributedResult
 from .conditioning import solve_problems
+from .rig_report import rig_report
 from .results import (LineStage, LocatedModel, LocationStage, MapperReport, ModelReport,
                       RefinementStage, RigidityStage, RotationStage)
 
@@ -159,24 +160,10 @@ def _first_dropping_stage(
     return reasons
 
 
-def mapper_report(
-    view_graph: ViewGraph,
-    rotations: RotationStage,
-    lines: LineStage,
-    rigidity: RigidityStage,
-    locations: LocationStage,
-    refined: RefinementStage,
-    min_num_images: int,
-    *,
-    timings_s: dict[str, float],
-    focal_calibration: dict[str, Any] | None = None,
-    priors: ImagePriors | None = None,
-) -> MapperReport:
-    """The report of one mapper run from its stage results; logs every left-out image.
-
-    An image's reason is that of the last stage that dropped it: bundle adjustment, then the
-    location stage, then the first of the view graph, rotation, line and rigidity stages.
-    """
+def _left_out_images(view_graph: ViewGraph, rotations: RotationStage, lines: LineStage,
+                     locations: LocationStage, refined: RefinementStage,
+                     min_num_images: int) -> list[dict[str, str]]:
+    """``{"image_name", "reason"}`` of every image no output model holds, each logged."""
     reasons = {
         **_first_dropping_stage(
             view_graph, rotations, lines, [m.nodes for m in locations.models], min_num_images
@@ -198,12 +185,36 @@ def mapper_report(
     ]
     for entry in left_out:
         logger.info("left out %s: %s", entry["image_name"], entry["reason"])
-    models = []
-    for index, model in enumerate(refined.models):
-        located = locations.models[model.model_index]
-        models.append(dataclasses.replace(
-            _model_report(index, model, located, lines, view_graph),
-            priors=prior_report(model, located, view_graph, priors) if priors else {}))
+    return left_out
+
+
+def mapper_report(
+    view_graph: ViewGraph,
+    rotations: RotationStage,
+    lines: LineStage,
+    rigidity: RigidityStage,
+    locations: LocationStage,
+    refined: RefinementStage,
+    min_num_images: int,
+    *,
+    timings_s: dict[str, float],
+    focal_calibration: dict[str, Any] | None = None,
+    priors: ImagePriors | None = None,
+    refine_sensor_from_rig: bool = False,
+) -> MapperReport:
+    """The report of one mapper run from its stage results; logs every left-out image.
+
+    An image's reason is that of the last stage that dropped it: bundle adjustment, then the
+    location stage, then the first of the view graph, rotation, line and rigidity stages.
+    """
+    left_out = _left_out_images(view_graph, rotations, lines, locations, refined,
+                                min_num_images)
+    models = [dataclasses.replace(
+        _model_report(index, model, located, lines, view_graph),
+        priors=prior_report(model, located, view_graph, priors) if priors else {},
+        rigs=rig_report(model, located, refine_sensor_from_rig))
+        for index, model in enumerate(refined.models)
+        for located in (locations.models[model.model_index],)]
     # A repeat starts at its original's pose (refinement_stage), whatever located the rest.
     posed = sorted(
         (int(node), index, "original" if view_graph.duplicate_of[node] >= 0 else how)
@@ -237,7 +248,8 @@ def mapper_report(
                        "posed_by": how} for node, index, how in posed],
         focal_calibration=dict(focal_calibration or {}),
         duplicate_images=copies,
-        warnings=report_warnings(copies, models, rig_sensors=_rig_sensors(refined)),
+        warnings=report_warnings(copies, models, rig_sensors=_rig_sensors(refined)
+                                 if not rotations.rig else 1),
     )
 
 
@@ -259,16 +271,27 @@ def report_warnings(copies: list[dict[str, str]], models: list[ModelReport], *,
                     rig_sensors: int = 1) -> list[str]:
     """What the user should know although the models are written: images left out as copies of
     others, models whose point colours miss some or all of their images (each logged as a
-    warning where it was found), and a rig of ``rig_sensors`` cameras the mapper does not yet
-    solve as one."""
+    warning where it was found), a rig of ``rig_sensors`` cameras left unsolved as a rig
+    (``rigs.use_rigs`` off), and models whose rigs fix no metric scale."""
     warnings = []
     if rig_sensors > 1:
-        # Each image is solved on its own (issue 28): the rig's known offsets do not fix the
-        # scale, and its sensors' relative poses come back scaled with the model.
-        warnings.append(f"the database describes a rig of {rig_sensors} cameras; colmap-sdr "
-                        "does not solve rigs as rigs yet: each image is posed on its own, so "
-                        "the model is not metric and its rig offsets are scaled with it")
+        # rigs.use_rigs off: each image is solved on its own, the rig's known offsets do not
+        # fix the scale, and its sensors' relative poses come back scaled with the model.
+        warnings.append(f"the database describes a rig of {rig_sensors} cameras, which "
+                        "rigs.use_rigs = false leaves unsolved as a rig: each image is posed on "
+                        "its own, so the model is not metric and its rig offsets are scaled "
+                        "with it")
         logger.warning("%s", warnings[-1])
+    for model in models:
+        if model.rigs and not model.rigs["metric"]:
+            why = {"estimated, refined": "the database leaves some sensor poses unknown, so "
+                                         "they were estimated and refined",
+                   "database, refined": "ba_refine_sensor_from_rig refines the known sensor "
+                                        "poses"}.get(model.rigs["calibration"],
+                                                     "its sensors' offsets fix no scale")
+            warnings.append(f"model {model.index}: {why}; the model is not metric (its scale "
+                            "is arbitrary)")
+            logger.warning("%s", warnings[-1])
     if copies:
         named = [f"{c['image_name']} (of {c['duplicate_of']})" for c in copies[:5]]
         warnings.append(f"{len(copies)} image(s) repeat another image (no baseline between "

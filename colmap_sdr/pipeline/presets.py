@@ -151,3 +151,48 @@ def build_mapper_options(
     if unknown:
         raise ValueError(f"unknown option {unknown[0]}; expected one of {tables}")
     return from_dict(MapperOptions, values.get("mapper", {}), "mapper.")
+
+
+def reconstruct_flag_overrides(flags: Mapping[str, Any]) -> dict:
+    """The command-line flags of ``reconstruct`` a user gave (``flags``: name -> value, None
+    when not given), as nested option overrides; flags left out keep the config's."""
+    tables = {
+        "extraction": ("camera_model", "single_camera", "camera_params", "rig_config_path",
+                       "num_threads"),
+        "matching": ("matcher", "vocab_tree_path", "num_threads"),
+    }
+    overrides: dict = {}
+    for table, names in tables.items():
+        given = {name: flags[name] for name in names if flags.get(name) is not None}
+        if given:
+            overrides[table] = given
+    mapper: dict = {}
+    if flags.get("num_threads") is not None:
+        mapper["num_threads"] = flags["num_threads"]
+    if flags.get("camera_params") is not None:
+        # Known intrinsics stay fixed in bundle adjustment (COLMAP's ba_refine_* off).
+        mapper["refinement"] = {name: False for name in (
+            "ba_refine_focal_length", "ba_refine_principal_point", "ba_refine_extra_params")}
+    for key, value in mapper_flag_overrides(flags).items():
+        # A table both set (refinement: --camera_params and a rig flag) gets both.
+        mapper[key] = {**mapper.get(key, {}), **value} if isinstance(value, dict) else value
+    if mapper:
+        overrides["mapper"] = mapper
+    return overrides
+
+
+def mapper_flag_overrides(flags: Mapping[str, Any]) -> dict:
+    """``scheduler`` (the distributed SDR's patches go to that Dask scheduler),
+    ``random_seed``, ``use_prior_position`` and ``refine_sensor_from_rig`` (COLMAP's
+    ``--GlobalMapper.*`` flags, 0 or 1) as overrides of the mapper's options."""
+    overrides: dict = {}
+    if flags.get("scheduler") is not None:
+        overrides["distributed"] = {"executor": "dask", "scheduler_address": flags["scheduler"]}
+    if flags.get("random_seed") is not None:
+        overrides["random_seed"] = flags["random_seed"]
+    if flags.get("use_prior_position") is not None:
+        overrides["priors"] = {"use_priors": bool(flags["use_prior_position"])}
+    if flags.get("refine_sensor_from_rig") is not None:
+        overrides["refinement"] = {
+            "ba_refine_sensor_from_rig": bool(flags["refine_sensor_from_rig"])}
+    return overrides

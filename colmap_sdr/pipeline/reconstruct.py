@@ -32,6 +32,7 @@ from ..colmap.features import (
     list_images,
 )
 from ..colmap.disk_space import full_disk_named
+from ..colmap.rigs import check_rig_config
 from ..colmap.manifest import LOG_NAME
 from ..colmap.output import (
     DATABASE_NAME,
@@ -189,6 +190,8 @@ def run_reconstruct(
     check_image_count(len(listing.names), image_path, options.mapper.min_num_images)
     if options.matching.matcher == "vocabtree":
         check_vocab_tree(options.matching.vocab_tree_path)
+    if options.extraction.rig_config_path:
+        check_rig_config(options.extraction.rig_config_path)
     # A failed run leaves its database (with its record and SQLite's side files) and the log;
     # the same command then resumes from them.
     run_files = (DATABASE_NAME, record_path(database_path).name, LOG_NAME,

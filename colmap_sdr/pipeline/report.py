@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Any
 
 from ..colmap.output import PYCOLMAP_VERSION
 from ..version import __version__
-from ..colmap.model_refinement import model_statistics
+from ..colmap.statistics import model_statistics
 from ..evaluation.plots import PngUnavailable, plot_top_view
 from ..evaluation.poses import CameraPoses
 from .results import MapperResult
@@ -62,6 +62,23 @@ def prior_text(model: dict) -> str:
             f"{' (' + ', '.join(rejected[:5]) + (', ...' if len(rejected) > 5 else '') + ')' if rejected else ''}"
             f"; residual median {_metres(entry['residual_median_m'])}, max "
             f"{_metres(entry['residual_max_m'])}")
+
+
+def rig_text(model: dict) -> str:
+    """One line of the report's text for a model's rigs ("" without rigs of several sensors)."""
+    entry = model.get("rigs") or {}
+    if not entry:
+        return ""
+    sensors = entry["sensors"]
+    moved = max((s["centre_moved_m"] for s in sensors if s["centre_moved_m"] is not None),
+                default=None)
+    return (f"  rigs: {entry['num_frames']} frames of {entry['num_sensors']} sensors, "
+            f"calibration {entry['calibration']}, "
+            f"{'metric' if entry['metric'] else 'not metric'}; sensor poses moved by at most "
+            f"{entry['largest_rotation_moved_deg']:.3g} deg"
+            + (f" and {moved:.3g} m" if moved is not None else
+               f", their centres' directions by "
+               f"{max((s['centre_direction_moved_deg'] for s in sensors), default=0.0):.3g} deg"))
 
 
 def _metres(value: float | None) -> str:
@@ -162,8 +179,7 @@ def report_text(report: Mapping[str, Any]) -> str:
                f"{'; centres solved again from the points' if model.get('repositioned') else ''}")
             + f"; {verdict_text(model)}"
         )
-        if prior_text(model):
-            lines.append(prior_text(model))
+        lines += [text for text in (prior_text(model), rig_text(model)) if text]
     lines += [f"warning: {warning}" for warning in mapper.get("warnings", [])]
     if mapper["left_out_images"]:
         lines.append(f"left out {len(mapper['left_out_images'])} images:")

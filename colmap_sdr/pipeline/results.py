@@ -221,6 +221,9 @@ class ModelReport:
     baseline_disagreement_deg: float = float("nan")
     # Its position priors (pipeline.mapper_report.prior_report): frame, rejected, residuals.
     priors: dict[str, Any] = dataclasses.field(default_factory=dict)
+    # Its rigs of several sensors (pipeline.rig_report.rig_report): the calibration used, how
+    # far bundle adjustment moved it, whether the model is metric; empty without rigs.
+    rigs: dict[str, Any] = dataclasses.field(default_factory=dict)
 
 
 @dataclass(frozen=True)

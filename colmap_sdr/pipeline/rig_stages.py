@@ -114,10 +114,12 @@ def rig_rigidity_stage(lines: LineStage, view_graph: ViewGraph, rotations: Rotat
     return dataclasses.replace(frame_stage, models=models)
 
 
-def _metric_model(nodes: np.ndarray, lines: LineStage, layout: RigLayout,
-                  rotations: np.ndarray, options: MapperOptions) -> LocatedModel | None:
-    """The model of ``nodes`` with its frames' centres from the rig relaxation, metric; None
-    when the offsets leave them undetermined."""
+def _frame_model(nodes: np.ndarray, lines: LineStage, layout: RigLayout,
+                 rotations: np.ndarray, options: MapperOptions, *,
+                 estimated: np.ndarray | None = None) -> LocatedModel | None:
+    """The model of ``nodes`` with its frames' centres from the rig relaxation; None when the
+    offsets leave them undetermined. Metric unless some sensor's pose was ``estimated`` (per
+    node; then in the scale of the centres it was read from)."""
     local, directions = induced_lines(lines, nodes)
     frames_of = layout.frames[nodes]
     frames, renumbered = np.unique(frames_of, return_inverse=True)
@@ -141,7 +143,9 @@ def _metric_model(nodes: np.ndarray, lines: LineStage, layout: RigLayout,
         result=result, line_alignment=line_alignment(directions),
         line_residual_p90_deg=float(np.percentile(residuals, 90)) if residuals.size
         else float("nan"),
-        rig_calibration=RigCalibration.of_layout(layout, nodes[located], metric=True))
+        rig_calibration=RigCalibration.of_layout(
+            layout, nodes[located], metric=estimated is None,
+            estimated=None if estimated is None else estimated[nodes[located]]))
 
 
 def estimate_sensor_centres(layout: RigLayout, nodes: np.ndarray, rotations: np.ndarray,
@@ -177,7 +181,7 @@ def rig_location_stage(view_graph: ViewGraph, lines: LineStage, rigidity: Rigidi
     for index, nodes in enumerate(rigidity.models):
         model = None
         if layout.known[nodes].all() and not rigidity.why_not_by_lines(index):
-            model = _metric_model(nodes, lines, layout, rotations.rotations, options)
+            model = _frame_model(nodes, lines, layout, rotations.rotations, options)
         if model is None:
             rest.append(index)
         else:
@@ -187,10 +191,19 @@ def rig_location_stage(view_graph: ViewGraph, lines: LineStage, rigidity: Rigidi
         unlocated_by_lines=tuple(rigidity.why_not_by_lines(k) for k in rest)), options,
         client=client)
     for model in stage.models:
+        # The images located one by one give the unknown sensors' centres; the frames are
+        # then solved with them, so that the start is one rig (in the images' scale).
         estimated = estimate_sensor_centres(layout, model.nodes, rotations.rotations,
                                             model.centres)
+        framed = None
+        if not layout.known[model.nodes].all() and not model.sdr_skipped:
+            framed = _frame_model(model.nodes, lines, estimated, rotations.rotations, options,
+                                  estimated=~layout.known)
+        if framed is not None:
+            located.append(dataclasses.replace(conditioned(framed, options), reposition=False))
+            continue
         located.append(dataclasses.replace(model, rig_calibration=RigCalibration.of_layout(
-            estimated, model.nodes, metric=False)))
+            estimated, model.nodes, metric=False, estimated=~layout.known[model.nodes])))
     located.sort(key=lambda model: -model.nodes.size)
     left_out = dict(stage.left_out)
     for model in located:
