@@ -29,7 +29,7 @@ from colmap_sdr.motion.rig_rotations import (
 )
 from colmap_sdr.pipeline.mapper import run_mapper
 
-from helpers import mapper_options
+from helpers import delete_pairs, mapper_options
 
 
 def _random_rotations(rng: np.random.Generator, k: int) -> np.ndarray:
@@ -280,3 +280,52 @@ def test_the_rig_path_leaves_a_database_without_rigs_as_it_was(tmp_path):
         assert image.has_pose == other.has_pose
         if image.has_pose:
             assert np.array_equal(image.cam_from_world().matrix(), other.cam_from_world().matrix())
+
+
+@pytest.mark.parametrize("known", [True, False])
+def test_a_frame_without_pairs_is_left_out_and_the_rest_solved(tmp_path, known):
+    # The model then holds fewer images than the view graph: the frames' offsets and the
+    # estimated calibration are read for its own images only.
+    database = tmp_path / "database.db"
+    truth = _rig_database(database, 2, 12, known=known)
+    first = [image.image_id for image in truth.images.values() if image.frame_id == 1]
+    others = [image.image_id for image in truth.images.values() if image.frame_id != 1]
+    delete_pairs(database, [(a, b) for a in first for b in others + first if a != b])
+    result = run_mapper(database, tmp_path, mapper_options(extract_colors=False,
+                                                           register_left_out=False))
+    model = result.reconstructions[0]
+    assert model.num_reg_images() == 22
+    assert not any(model.image(i).has_pose for i in first if model.exists_image(i))
+    errors = evaluate_reconstruction(model, CameraPoses.from_reconstruction(truth))
+    assert np.median(errors.centre_errors_m) < 0.01
+    if known:
+        assert errors.similarity.scale == pytest.approx(1.0, abs=0.01)
+    (rig,) = truth.rigs.values()
+    for sensor, pose in rig.non_ref_sensors.items():
+        found = model.rigs[rig.rig_id].sensor_from_rig(sensor)
+        assert rotation_angles_deg(found.rotation.matrix()[None],
+                                   pose.rotation.matrix()[None])[0] < 0.5
+
+
+def test_a_frame_the_global_stages_leave_out_is_resected_whole(tmp_path):
+    # The last frame keeps one verified pair (its left image with the first frame's): a frame
+    # of degree one is in no parallel rigid component, so resection registers it, both its
+    # images with the rig's calibration (pycolmap's generalized absolute pose).
+    database = tmp_path / "database.db"
+    truth = _rig_database(database, 2, 10)
+    frames = {}
+    for image in truth.images.values():
+        frames.setdefault(image.frame_id, []).append(image)
+    last = [image.image_id for image in sorted(frames[max(frames)], key=lambda i: i.camera_id)]
+    first = min(image.image_id for image in frames[min(frames)] if image.camera_id == 1)
+    others = [i for i in truth.images if i not in last]
+    delete_pairs(database, [(a, b) for a in last for b in others + last
+                            if a != b and (a, b) != (last[0], first)])
+    result = run_mapper(database, tmp_path, mapper_options(extract_colors=False))
+    model = result.reconstructions[0]
+    assert model.num_reg_images() == 20 and result.report.left_out_images == []
+    posed = {e["image_name"]: e["posed_by"] for e in result.report.posed_images}
+    assert [posed[truth.image(i).name] for i in last] == ["resection", "resection"]
+    errors = evaluate_reconstruction(model, CameraPoses.from_reconstruction(truth))
+    assert errors.similarity.scale == pytest.approx(1.0, abs=0.01)
+    assert np.max(errors.centre_errors_m) < 0.05

@@ -229,7 +229,11 @@ def refine_models(job: RefinementJob) -> RefinementOutcome:
                             if settings.extract_colors else None)
         held = np.array(sorted(node_of[i] for i in reconstruction.reg_image_ids()), dtype=np.int64)
         registered[held] = True
-        resected_nodes = np.array(sorted(node_of[i] for i in resected), dtype=np.int64)
+        # Resection registers a rig's frame whole: its images without a pair of their own
+        # come with the ones resected.
+        resected_nodes = np.union1d(
+            np.array(sorted(node_of[i] for i in resected), dtype=np.int64),
+            np.setdiff1d(held, nodes))
         refined.append(RefinedModel(
             reconstruction=reconstruction, model_index=index,
             located_nodes=np.setdiff1d(np.intersect1d(held, nodes), resected_nodes),

@@ -37,6 +37,9 @@ class FrameEdges:
     edges: np.ndarray  # (p, 2) int64 frame pairs, f < g
     relative_rotations: np.ndarray  # (p, 3, 3)
     edge_of: np.ndarray  # (m,) int64 row of ``edges`` of each image edge, -1 within a frame
+    # (m,) angle (deg) between each image edge's reading of R_fg and the combined one (0 for
+    # a frame pair of one reading), NaN within a frame.
+    reading_errors_deg: np.ndarray
 
 
 def _robust_mean(readings: np.ndarray, weights: np.ndarray) -> np.ndarray:
@@ -75,10 +78,14 @@ def frame_edges(layout: RigLayout, edges: np.ndarray, relative_rotations: np.nda
     starts = np.searchsorted(edge_of[order], np.arange(keys.shape[0] + 1))
     combined = np.empty((keys.shape[0], 3, 3))
     weights = np.asarray(num_inliers, dtype=np.float64)
+    reading_errors = np.full(edges.shape[0], np.nan)
     for row in range(keys.shape[0]):
         members = rows[order[starts[row]:starts[row + 1]]]
         combined[row] = _robust_mean(readings[members], weights[members])
-    return FrameEdges(keys.astype(np.int64).reshape(-1, 2), combined, of_image_edge)
+        reading_errors[members] = (0.0 if members.size == 1 else rotation_angles_deg(
+            readings[members], combined[row][None]))
+    return FrameEdges(keys.astype(np.int64).reshape(-1, 2), combined, of_image_edge,
+                      reading_errors)
 
 
 def image_rotations(layout: RigLayout, frame_rotations: np.ndarray) -> np.ndarray:

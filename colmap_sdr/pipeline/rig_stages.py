@@ -33,6 +33,7 @@ from ..locations import LocationResult
 from ..locations.line_fit import line_alignment
 from ..locations.rig_frames import locate_frames
 from ..motion.rig_rotations import (
+    READING_AGREEMENT_DEG,
     estimate_sensor_rotations,
     frame_edges,
     image_rotations,
@@ -41,8 +42,14 @@ from ..motion.rig_rotations import (
 from .conditioning import conditioned
 from .options import MapperOptions
 from .results import LineStage, LocatedModel, LocationStage, RigidityStage, RotationStage
-from .stages import graph_rotation_stage, induced_lines, location_stage, rigidity_stage, \
-    rotation_stage
+from .stages import (
+    graph_rotation_stage,
+    induced_lines,
+    location_stage,
+    rigidity_stage,
+    rotation_stage,
+    sdr_skip_reason,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -55,9 +62,11 @@ def uses_rigs(view_graph: ViewGraph, options: MapperOptions) -> bool:
 def rig_rotation_stage(view_graph: ViewGraph, options: MapperOptions) -> RotationStage:
     """Robust rotations of the frames (module docstring), as the images' rotations.
 
-    An image pair is a rotation inlier when its relative rotation agrees with the frames' and
-    sensors' within ``rotations.max_consistency_error_deg`` and, between two frames, their
-    frame edge is an inlier of the averaging."""
+    An image pair between two frames is a rotation inlier when their frame edge is an inlier
+    of the averaging and the pair's reading of it is one the robust mean kept (within
+    READING_AGREEMENT_DEG; a frame pair of one image pair: that pair, as without rigs); a
+    pair within a frame, when it agrees with the calibration within
+    ``rotations.max_consistency_error_deg``."""
     layout = view_graph.rig
     if not layout.known.all():
         single = rotation_stage(view_graph, options)
@@ -70,13 +79,14 @@ def rig_rotation_stage(view_graph: ViewGraph, options: MapperOptions) -> Rotatio
     stage = graph_rotation_stage(layout.num_frames, frames.edges, frames.relative_rotations,
                                  options)
     rotations = image_rotations(layout, stage.rotations)
-    errors = pair_errors_deg(layout, rotations, view_graph.edges, view_graph.relative_rotations)
-    # The last slot answers edge_of -1, a pair within a frame: no frame edge to reject it.
-    frame_inlier = np.zeros(frames.edges.shape[0] + 1, dtype=bool)
+    frame_inlier = np.zeros(frames.edges.shape[0], dtype=bool)
     frame_inlier[stage.inlier_edges] = True
-    frame_inlier[-1] = True
-    inlier = np.flatnonzero((errors <= options.rotations.max_consistency_error_deg)
-                            & frame_inlier[frames.edge_of])
+    within = frames.edge_of < 0
+    errors = pair_errors_deg(layout, rotations, view_graph.edges, view_graph.relative_rotations)
+    inlier = np.flatnonzero(np.where(
+        within, errors <= options.rotations.max_consistency_error_deg,
+        frame_inlier[np.maximum(frames.edge_of, 0)]
+        & (frames.reading_errors_deg <= READING_AGREEMENT_DEG)))
     kept = np.flatnonzero(np.isin(layout.frames, stage.kept_nodes)
                           & (view_graph.duplicate_of < 0))
     rotations[np.setdiff1d(np.arange(view_graph.num_nodes), kept)] = np.nan
@@ -125,7 +135,7 @@ def _frame_model(nodes: np.ndarray, lines: LineStage, layout: RigLayout,
     frames, renumbered = np.unique(frames_of, return_inverse=True)
     pairs = renumbered[local]
     between = pairs[:, 0] != pairs[:, 1]
-    offsets = layout.offsets(rotations[nodes])
+    offsets = layout.offsets(rotations)[nodes]
     deltas = offsets[local[:, 0]] - offsets[local[:, 1]]
     solved = locate_frames(frames.size, pairs[between], directions[between], deltas[between],
                            options.rigs)
@@ -154,7 +164,8 @@ def estimate_sensor_centres(layout: RigLayout, nodes: np.ndarray, rotations: np.
     (centres (k, 3)): per sensor, the median over its frames of R_f (c_i - c_f), c_f from the
     frame's nodes of known sensors (c_k - R_f^T o_k); in the located centres' scale."""
     estimated = layout.sensor_centres.copy()
-    offsets = layout.offsets(rotations[nodes])
+    offsets = layout.offsets(rotations)[nodes]
+    frame_rotations = layout.frame_rotations(rotations)[nodes]
     known = layout.known[nodes]
     for sensor in np.unique(layout.sensor_ids[nodes][~known]):
         readings = []
@@ -163,8 +174,7 @@ def estimate_sensor_centres(layout: RigLayout, nodes: np.ndarray, rotations: np.
             if not same.any():
                 continue
             frame_centre = np.mean(centres[same] - offsets[same], axis=0)
-            frame_rotation = layout.frame_rotations(rotations[nodes[k:k + 1]])[0]
-            readings.append(frame_rotation @ (centres[k] - frame_centre))
+            readings.append(frame_rotations[k] @ (centres[k] - frame_centre))
         if readings:
             estimated[layout.sensor_ids == sensor] = np.median(readings, axis=0)
     return dataclasses.replace(layout, sensor_centres=estimated)
@@ -173,19 +183,24 @@ def estimate_sensor_centres(layout: RigLayout, nodes: np.ndarray, rotations: np.
 def rig_location_stage(view_graph: ViewGraph, lines: LineStage, rigidity: RigidityStage,
                        rotations: RotationStage, options: MapperOptions, *,
                        client: Any | None = None) -> LocationStage:
-    """Every rigid model of frames located (module docstring) and conditioned: a metric
-    model's centres are not solved again from the points (its scale is the rig's)."""
+    """Every rigid model of frames located (module docstring) and conditioned as without rigs
+    (:func:`.conditioning.conditioned`): a model whose frame solve is doubtful has its centres
+    solved again from the points, by pycolmap's rig-aware global positioning (the sensors'
+    offsets held, so the model stays metric)."""
     layout = rotations.rig
     located: list[LocatedModel] = []
     rest: list[int] = []
     for index, nodes in enumerate(rigidity.models):
         model = None
-        if layout.known[nodes].all() and not rigidity.why_not_by_lines(index):
+        # The lines that would not give an SDR its centres (nearly parallel, noisy) do not
+        # give the frames theirs either: those models' centres come from the points.
+        if (layout.known[nodes].all() and not rigidity.why_not_by_lines(index)
+                and not sdr_skip_reason(*induced_lines(lines, nodes), nodes.size, options)):
             model = _frame_model(nodes, lines, layout, rotations.rotations, options)
         if model is None:
             rest.append(index)
         else:
-            located.append(dataclasses.replace(conditioned(model, options), reposition=False))
+            located.append(conditioned(model, options))
     stage = location_stage(view_graph, lines, dataclasses.replace(
         rigidity, models=tuple(rigidity.models[k] for k in rest),
         unlocated_by_lines=tuple(rigidity.why_not_by_lines(k) for k in rest)), options,
@@ -200,10 +215,14 @@ def rig_location_stage(view_graph: ViewGraph, lines: LineStage, rigidity: Rigidi
             framed = _frame_model(model.nodes, lines, estimated, rotations.rotations, options,
                                   estimated=~layout.known)
         if framed is not None:
-            located.append(dataclasses.replace(conditioned(framed, options), reposition=False))
+            located.append(conditioned(framed, options))
             continue
+        # Known offsets off the rig's origin keep the model metric in bundle adjustment,
+        # whatever located its frames (the points, when the lines did not).
+        metric = bool(layout.known[model.nodes].all()
+                      and np.any(layout.sensor_centres[model.nodes] != 0))
         located.append(dataclasses.replace(model, rig_calibration=RigCalibration.of_layout(
-            estimated, model.nodes, metric=False, estimated=~layout.known[model.nodes])))
+            estimated, model.nodes, metric=metric, estimated=~layout.known[model.nodes])))
     located.sort(key=lambda model: -model.nodes.size)
     left_out = dict(stage.left_out)
     for model in located:
