@@ -103,3 +103,21 @@ def test_a_rig_configuration_that_fits_no_image_is_one_sentence(stereo_images, t
                                                {"image_prefix": "middle/"}]}]))
     with pytest.raises(ValueError, match="does not fit the images"):
         reconstruct(images, tmp_path / "out", {"extraction": {"rig_config_path": str(config)}})
+
+
+def test_the_command_line_takes_a_rig_configuration(stereo_images, tmp_path, capsys):
+    from colmap_sdr.cli import main
+
+    images, config = stereo_images[:2]
+    bad = tmp_path / "bad.json"
+    bad.write_text("[]")
+    assert main(["--log_level", "WARNING", "reconstruct", str(images), "--output_path",
+                 str(tmp_path / "refused"), "--rig_config_path", str(bad)]) != 0
+    err = capsys.readouterr().err
+    assert "a list of rigs" in err and len(err.strip().splitlines()) == 1
+    assert main(["--log_level", "WARNING", "reconstruct", str(images), "--output_path",
+                 str(tmp_path / "out"), "--rig_config_path", str(config)]) == 0
+    with pycolmap.Database.open(tmp_path / "out" / "database.db") as database:
+        assert sum(len(frame.data_ids) == 2 for frame in database.read_all_frames()) == 8
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert report["mapper"]["models"][0]["rigs"]["metric"]

@@ -329,3 +329,34 @@ def test_a_frame_the_global_stages_leave_out_is_resected_whole(tmp_path):
     errors = evaluate_reconstruction(model, CameraPoses.from_reconstruction(truth))
     assert errors.similarity.scale == pytest.approx(1.0, abs=0.01)
     assert np.max(errors.centre_errors_m) < 0.05
+
+
+def test_a_rig_with_position_priors_is_metric_in_the_priors_frame(tmp_path):
+    # The priors (5 cm noise) and the rig's offsets both fix the scale: the model stays in the
+    # priors' frame, and the calibration moves only by the priors' alignment.
+    database = tmp_path / "database.db"
+    pycolmap.set_random_seed(0)
+    options = pycolmap.SyntheticDatasetOptions()
+    options.num_rigs, options.num_cameras_per_rig, options.num_frames_per_rig = 1, 2, 15
+    options.num_points3D = 300
+    options.camera_has_prior_focal_length = True
+    options.two_view_geometry_has_relative_pose = True
+    options.sensor_from_rig_translation_stddev = 0.3
+    options.prior_position = True
+    with pycolmap.Database.open(database) as opened:
+        truth = pycolmap.synthesize_dataset(options, opened)
+        noise = pycolmap.SyntheticNoiseOptions()
+        noise.point2D_stddev = 0.5
+        noise.prior_position_stddev = 0.05
+        pycolmap.synthesize_noise(noise, truth, opened)
+    result = run_mapper(database, tmp_path, mapper_options(extract_colors=False))
+    model = result.reconstructions[0]
+    assert model.num_reg_images() == 30 and result.report.models[0].priors["used"]
+    # In the priors' frame without any alignment (measured 0.018 m).
+    unaligned = [np.linalg.norm(model.image(i).projection_center()
+                                - truth.image(i).projection_center())
+                 for i in model.reg_image_ids()]
+    assert np.median(unaligned) < 0.05
+    output, expected = _sensor_centres(model), _sensor_centres(truth)
+    for sensor, centre in expected.items():
+        assert np.linalg.norm(output[sensor]) == pytest.approx(np.linalg.norm(centre), rel=0.01)
