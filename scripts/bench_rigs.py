@@ -305,7 +305,8 @@ def main() -> None:
         "sensor_from_rig distance over the truth's; 'sensor centre err' the largest distance "
         "of a sensor's centre in the rig from the truth's after the similarity's scale, over "
         "its baseline; 'sensor rot err' the largest angle of a sensor's rotation in the rig "
-        "from the truth's.\n\n"
+        "from the truth's. The table before rigs were solved as rigs is in "
+        "docs/benchmark-history.md.\n\n"
         + markdown_table(["case", "mapper", "models", "registered (largest / images)",
                           "centre err median", "similarity scale", "baseline ratio",
                           "sensor centre err", "sensor rot err deg", "mapper s"], rows)

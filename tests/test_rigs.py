@@ -360,3 +360,31 @@ def test_a_rig_with_position_priors_is_metric_in_the_priors_frame(tmp_path):
     output, expected = _sensor_centres(model), _sensor_centres(truth)
     for sensor, centre in expected.items():
         assert np.linalg.norm(output[sensor]) == pytest.approx(np.linalg.norm(centre), rel=0.01)
+
+
+def test_co_located_sensors_give_a_model_that_is_said_not_metric(tmp_path):
+    # A ring of cameras sharing one centre (a 360 rig): the offsets fix no scale, so the frames
+    # are located as images are without rigs; the sensors' known rotations are held.
+    database = tmp_path / "database.db"
+    pycolmap.set_random_seed(0)
+    options = pycolmap.SyntheticDatasetOptions()
+    options.num_rigs, options.num_cameras_per_rig, options.num_frames_per_rig = 1, 3, 8
+    options.num_points3D = 300
+    options.camera_has_prior_focal_length = True
+    options.two_view_geometry_has_relative_pose = True
+    options.sensor_from_rig_translation_stddev = 0.0
+    with pycolmap.Database.open(database) as opened:
+        truth = pycolmap.synthesize_dataset(options, opened)
+    result = run_mapper(database, tmp_path, mapper_options(extract_colors=False))
+    model = result.reconstructions[0]
+    assert model.num_reg_images() == 24
+    rigs = result.report.models[0].rigs
+    assert rigs["calibration"] == "database, held" and not rigs["metric"]
+    assert [w for w in result.report.warnings if "fix no scale" in w]
+    (rig,) = truth.rigs.values()
+    for sensor, pose in rig.non_ref_sensors.items():
+        found = model.rigs[rig.rig_id].sensor_from_rig(sensor)
+        assert rotation_angles_deg(found.rotation.matrix()[None],
+                                   pose.rotation.matrix()[None])[0] < 1e-9
+    errors = evaluate_reconstruction(model, CameraPoses.from_reconstruction(truth))
+    assert np.median(errors.centre_errors_m) < 0.01

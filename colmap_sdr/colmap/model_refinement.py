@@ -333,8 +333,11 @@ def triangulate_and_refine(
     ba_options = bundle_adjustment_options(options)
     metric_rig = False
     if rig_calibration is not None:
-        metric_rig = rig_calibration.metric and not options.ba_refine_sensor_from_rig
-        ba_options.refine_sensor_from_rig = not metric_rig
+        # Estimated poses are refined; known ones only when asked (co-located sensors, which
+        # fix no scale, are held too: the model is then normalised as without rigs).
+        refine = bool(rig_calibration.estimated.any()) or options.ba_refine_sensor_from_rig
+        ba_options.refine_sensor_from_rig = refine
+        metric_rig = rig_calibration.metric and not refine
     adjust = GlobalAdjustment(incremental_mapper_options(options), ba_options,
                               tuple(pose_priors), options.prior_stddev_m, metric_rig)
     first, triangulator = _triangulator_options(options)

@@ -174,9 +174,13 @@ def report_text(report: Mapping[str, Any]) -> str:
             f"points, reprojection error {_number(model['mean_reprojection_error_px'])} px, "
             + (f"centres from the points ({'; '.join(model['location_problems'])})"
                if model["location_method"] == "points" else
+               # The rig relaxation is tight by construction: a linear system, no gap to show.
+               f"frame centres by the rig relaxation {model['location_status']}"
+               if model["location_method"] == "rig" else
                f"locations {model['location_method']} {model['location_status']}, spectral gap "
-               f"{_number(gap)} ({certified})"
-               f"{'; centres solved again from the points' if model.get('repositioned') else ''}")
+               f"{_number(gap)} ({certified})")
+            + ("; centres solved again from the points" if model.get("repositioned")
+               and model["location_method"] != "points" else "")
             + f"; {verdict_text(model)}"
         )
         lines += [text for text in (prior_text(model), rig_text(model)) if text]

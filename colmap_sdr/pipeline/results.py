@@ -189,7 +189,7 @@ class ModelReport:
     num_points3D: int
     num_observations: int
     mean_reprojection_error_px: float
-    location_method: str  # "sdr", "ls", "sdr-distributed" or "points" (no SDR solved)
+    location_method: str  # "sdr", "ls", "sdr-distributed", "rig" (frames of rigs) or "points"
     # Status name of the location solver (of the whole distributed SDR when distributed).
     location_status: str
     # (lambda_1 - lambda_2) / lambda_1 of T*: 1 means a tight relaxation (distributed: the
