@@ -83,6 +83,14 @@ def test_reconstruct_takes_a_rig_configuration(stereo_images, tmp_path):
     ('{"cameras": []}', "a list of rigs"),
     ('[{"cameras": [{"image_prefix": "left/"}]}]', "exactly one camera"),
     ('[{"cameras": [{"ref_sensor": true}]}]', 'needs an "image_prefix"'),
+    ('[{"cameras": [{"image_prefix": "left/", "ref_sensor": true}, {"image_prefix": "right/", '
+     '"cam_from_rig_rotation": [0, 0, 0, 0], "cam_from_rig_translation": [1, 0, 0]}]}]',
+     "unit quaternion"),
+    ('[{"cameras": [{"image_prefix": "left/", "ref_sensor": true}, {"image_prefix": "right/", '
+     '"cam_from_rig_rotation": [1, 0, 0], "cam_from_rig_translation": [1, 0, 0]}]}]',
+     "expected 4 finite numbers"),
+    ('[{"cameras": [{"image_prefix": "left/", "ref_sensor": true}, {"image_prefix": "right/", '
+     '"cam_from_rig_rotation": [1, 0, 0, 0]}]}]', "gives only one of"),
 ])
 def test_a_bad_rig_configuration_is_one_sentence_before_any_work(stereo_images, tmp_path,
                                                                   text, message):

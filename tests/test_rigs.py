@@ -388,3 +388,22 @@ def test_co_located_sensors_give_a_model_that_is_said_not_metric(tmp_path):
                                    pose.rotation.matrix()[None])[0] < 1e-9
     errors = evaluate_reconstruction(model, CameraPoses.from_reconstruction(truth))
     assert np.median(errors.centre_errors_m) < 0.01
+
+
+def test_a_sensor_pose_of_nan_in_the_database_is_taken_as_unknown(tmp_path):
+    # COLMAP marks a pose to estimate by a NaN translation: the layout reads it unknown.
+    from colmap_sdr.colmap.database import read_view_graph
+
+    database = tmp_path / "database.db"
+    _rig_database(database, 2, 6)
+    with pycolmap.Database.open(database) as opened:
+        rig = opened.read_all_rigs()[0]
+        (sensor,) = list(rig.non_ref_sensors)
+        pose = rig.sensor_from_rig(sensor)
+        rig.set_sensor_from_rig(sensor, pycolmap.Rigid3d(pose.rotation,
+                                                         np.array([np.nan, 0.0, 0.0])))
+        opened.update_rig(rig)
+    layout = read_view_graph(database).rig
+    assert layout.has_rigs and layout.num_frames == 6
+    assert not layout.known[layout.sensor_ids == sensor.id].any()
+    assert layout.known[layout.sensor_ids != sensor.id].all()

@@ -27,8 +27,9 @@ def read_rig_layout(database: pycolmap.Database, images: list[pycolmap.Image]) -
     """The frames and sensor poses of ``images`` (the view graph's nodes, in node order).
 
     A sensor's pose in its rig is R_s = cam_from_rig's rotation and o_s its centre; the
-    reference sensor's is the identity. An image in no frame of the database (or one of
-    another rig's) is a frame of its own.
+    reference sensor's is the identity; one the rigs table leaves out, or gives with a
+    non-finite value, is unknown. An image in no frame of the database (or one of another
+    rig's) is a frame of its own.
     """
     rigs = {rig.rig_id: rig for rig in database.read_all_rigs()}
     frame_rigs = {frame.frame_id: frame.rig_id for frame in database.read_all_frames()}
@@ -46,10 +47,13 @@ def read_rig_layout(database: pycolmap.Database, images: list[pycolmap.Image]) -
         keys.append(("frame", image.frame_id))
         if rig.ref_sensor_id == sensor:
             continue
-        if not rig.has_sensor_from_rig(sensor):
+        pose = rig.sensor_from_rig(sensor) if rig.has_sensor_from_rig(sensor) else None
+        # COLMAP writes a NaN translation for a pose to be estimated.
+        if pose is None or not (np.all(np.isfinite(pose.rotation.quat))
+                                and np.all(np.isfinite(pose.translation))
+                                and np.linalg.norm(pose.rotation.quat) > 0):
             known[node] = False
             continue
-        pose = rig.sensor_from_rig(sensor)
         rotations[node] = pose.rotation.matrix()
         centres[node] = -rotations[node].T @ np.asarray(pose.translation)
     order = {key: k for k, key in enumerate(sorted(set(keys)))}
@@ -84,11 +88,48 @@ def check_rig_config(path: str | Path) -> list[pycolmap.RigConfig]:
             if not isinstance(camera, dict) or not camera.get("image_prefix"):
                 raise ValueError(f"rig configuration {path}: every camera needs an "
                                  "\"image_prefix\"")
+            _check_known_pose(camera, path)
     try:
-        return pycolmap.read_rig_config(path)
+        configs = pycolmap.read_rig_config(path)
     except Exception as error:  # pycolmap's check failures carry its message
         raise ValueError(f"rig configuration {path} cannot be read: "
                          f"{str(error).splitlines()[-1]}") from None
+    # pycolmap keeps a quaternion as written; a rotation needs it of unit length.
+    for config in configs:
+        cameras = list(config.cameras)
+        for camera in cameras:
+            if camera.cam_from_rig is not None:
+                quaternion = np.asarray(camera.cam_from_rig.rotation.quat)
+                camera.cam_from_rig = pycolmap.Rigid3d(
+                    pycolmap.Rotation3d(quaternion / np.linalg.norm(quaternion)),
+                    np.asarray(camera.cam_from_rig.translation))
+        config.cameras = cameras
+    return configs
+
+
+def _check_known_pose(camera: dict, path: Path) -> None:
+    """A camera's known pose: both of cam_from_rig_rotation (a unit quaternion [w, x, y, z],
+    to 1e-3) and cam_from_rig_translation (3 numbers), or neither (the pose is unknown)."""
+    given = [key in camera for key in ("cam_from_rig_rotation", "cam_from_rig_translation")]
+    if not any(given):
+        return
+    prefix = camera["image_prefix"]
+    if not all(given):
+        raise ValueError(f"rig configuration {path}: camera {prefix} gives only one of "
+                         "cam_from_rig_rotation and cam_from_rig_translation; give both (a "
+                         "known pose) or neither (estimated)")
+    for key, size in (("cam_from_rig_rotation", 4), ("cam_from_rig_translation", 3)):
+        value = camera[key]
+        if not (isinstance(value, list) and len(value) == size and all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v)
+                for v in value)):
+            raise ValueError(f"rig configuration {path}: {key} of camera {prefix} is "
+                             f"{value!r} but expected {size} finite numbers")
+    norm = float(np.linalg.norm(camera["cam_from_rig_rotation"]))
+    if abs(norm - 1.0) > 1e-3:
+        raise ValueError(f"rig configuration {path}: cam_from_rig_rotation of camera {prefix} "
+                         f"has length {norm:.4g} but a rotation is a unit quaternion "
+                         "[w, x, y, z]")
 
 
 def apply_rig_config(configs: list[pycolmap.RigConfig], database_path: Path) -> int:
