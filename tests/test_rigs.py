@@ -407,3 +407,54 @@ def test_a_sensor_pose_of_nan_in_the_database_is_taken_as_unknown(tmp_path):
     assert layout.has_rigs and layout.num_frames == 6
     assert not layout.known[layout.sensor_ids == sensor.id].any()
     assert layout.known[layout.sensor_ids != sensor.id].all()
+
+
+def test_priors_belong_to_frames_in_the_location_solve(tmp_path):
+    # The prior stage's centres of a rig model, solved again per frame with the priors: each
+    # image stands at its frame's centre plus its sensor's offset, in the priors' frame.
+    from colmap_sdr.colmap.pose_priors import read_position_priors
+    from colmap_sdr.pipeline.mapper import line_stage, view_graph_stage
+    from colmap_sdr.pipeline.options import MapperOptions
+    from colmap_sdr.pipeline.prior_stage import prior_stage
+    from colmap_sdr.pipeline.rig_stages import (rig_location_stage, rig_prior_stage,
+                                                rig_rigidity_stage, rig_rotation_stage)
+
+    database = tmp_path / "database.db"
+    pycolmap.set_random_seed(0)
+    options = pycolmap.SyntheticDatasetOptions()
+    options.num_rigs, options.num_cameras_per_rig, options.num_frames_per_rig = 1, 3, 10
+    options.num_points3D = 300
+    options.camera_has_prior_focal_length = True
+    options.two_view_geometry_has_relative_pose = True
+    options.sensor_from_rig_translation_stddev = 0.3
+    options.prior_position = True
+    with pycolmap.Database.open(database) as opened:
+        truth = pycolmap.synthesize_dataset(options, opened)
+        noise = pycolmap.SyntheticNoiseOptions()
+        noise.point2D_stddev = 0.5
+        noise.prior_position_stddev = 0.05
+        pycolmap.synthesize_noise(noise, truth, opened)
+    mapper = MapperOptions()
+    graph = view_graph_stage(database, mapper)
+    rotations = rig_rotation_stage(graph, mapper)
+    lines = line_stage(graph, rotations, mapper)
+    rigidity = rig_rigidity_stage(lines, graph, rotations, mapper)
+    located = rig_location_stage(graph, lines, rigidity, rotations, mapper)
+    priors = read_position_priors(database)
+    images = prior_stage(located, lines, graph, priors, mapper)
+    framed = rig_prior_stage(images, lines, rotations, mapper)
+    (model,), (before,) = framed.models, images.models
+    layout = rotations.rig
+    offsets = layout.offsets(rotations.rotations)[model.nodes] @ model.frame_rotation.T
+    frame_centres = model.centres - offsets
+    for frame in np.unique(layout.frames[model.nodes]):
+        members = layout.frames[model.nodes] == frame
+        assert np.ptp(frame_centres[members], axis=0).max() < 1e-9  # one centre per frame
+    spread = [np.ptp((before.centres - offsets)[layout.frames[model.nodes] == f], axis=0).max()
+              for f in np.unique(layout.frames[model.nodes])]
+    assert max(spread) > 1e-6  # the image-by-image solve was not one rig
+    # In the priors' frame: the truth's centres (the priors are of them, 5 cm noise).
+    true = np.array([truth.image(int(graph.image_ids[n])).projection_center()
+                     for n in model.nodes])
+    assert np.median(np.linalg.norm(model.centres - true, axis=1)) < 0.05
+    assert np.nanmedian(model.priors.residuals_m) < 0.15

@@ -23,7 +23,10 @@ frames' sums of +-w_ij Q_ij delta_ij and e = sum_ij w_ij |Q_ij delta_ij|^2, and 
     min <C, X>  subject to  X >= 0 (PSD),  X_{3F+1, 3F+1} = 1,  X_aa = 0,
 
 with X_aa the 3 x 3 diagonal block of one frame a, held at the origin (the translation the
-lines leave free; PSD makes its rows and columns zero too). The offsets fix the scale that (2.6) fixes by Tr(L_ij G) >= 1: shrinking the frames' centres
+lines leave free; PSD makes its rows and columns zero too). Position priors p_k on images k
+(of frame f(k), offset d_k; :class:`FramePriors`) add sum_k (c_f(k) + d_k - p_k)^T W_k (...)
+to the cost, as in :mod:`.with_priors`: W_k on C's diagonal blocks, W_k (p_k - d_k) in b;
+they fix the translation, and no frame is held. The offsets fix the scale that (2.6) fixes by Tr(L_ij G) >= 1: shrinking the frames' centres
 together leaves the residuals Q_ij delta_ij, which the lines between different sensors of two
 frames measure; so that constraint goes, and the output is metric. C is PSD, and as for the
 priors the relaxation is tight (X minus the lift of its last column is PSD with zero last row,
@@ -71,6 +74,16 @@ class RigLocationOptions(Options):
         check_number(self, "max_iterations", integer=True, low=1)
 
 
+@dataclass(frozen=True)
+class FramePriors:
+    """Position priors on frames: per prior, its image's frame, p_k - d_k (the prior
+    position less the image's offset, in the lines' frame) and its weight W_k (3, 3)."""
+
+    frames: np.ndarray  # (k,) int64
+    targets: np.ndarray  # (k, 3)
+    weights: np.ndarray  # (k, 3, 3)
+
+
 @dataclass
 class RigLocationResult:
     """Frame centres (num_frames, 3), NaN for frames outside the anchor's part of the line
@@ -84,14 +97,23 @@ class RigLocationResult:
 
 
 def _system(num_frames: int, pairs: np.ndarray, directions: np.ndarray, offsets: np.ndarray,
-            weights: np.ndarray) -> tuple[sp.csc_matrix, np.ndarray]:
-    """L_w and -b of L_w c = -b (module docstring), c flattened frame-major (3F,)."""
+            weights: np.ndarray, priors: FramePriors | None = None
+            ) -> tuple[sp.csc_matrix, np.ndarray]:
+    """L_w (+ W) and -b of L_w c = -b (module docstring), c flattened frame-major (3F,)."""
     rows, cols, vals, blocks = line_matrix_entries(pairs, directions, weights)
+    rhs = np.zeros((num_frames, 3))
+    if priors is not None:
+        offsets3 = np.arange(3)
+        r = (3 * priors.frames)[:, None, None] + offsets3[None, :, None]
+        c = (3 * priors.frames)[:, None, None] + offsets3[None, None, :]
+        rows.append(np.broadcast_to(r, priors.weights.shape).ravel())
+        cols.append(np.broadcast_to(c, priors.weights.shape).ravel())
+        vals.append(priors.weights.ravel())
+        np.add.at(rhs, priors.frames, np.einsum("kab,kb->ka", priors.weights, priors.targets))
     dim = 3 * num_frames
     matrix = sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
                            shape=(dim, dim))
     pulled = np.einsum("mab,mb->ma", blocks, offsets)
-    rhs = np.zeros((num_frames, 3))
     np.add.at(rhs, pairs[:, 0], -pulled)
     np.add.at(rhs, pairs[:, 1], pulled)
     return matrix, rhs.reshape(-1)
@@ -117,7 +139,8 @@ def _angles_deg(pairs: np.ndarray, directions: np.ndarray, offsets: np.ndarray,
 
 def _irls(num_frames: int, pairs: np.ndarray, directions: np.ndarray, offsets: np.ndarray,
           baselines: np.ndarray, free: np.ndarray, held: np.ndarray, inside: np.ndarray,
-          options: RigLocationOptions) -> tuple[np.ndarray, np.ndarray, int, bool] | None:
+          options: RigLocationOptions, priors: FramePriors | None
+          ) -> tuple[np.ndarray, np.ndarray, int, bool] | None:
     """The IRLS of the frame solve from the first ``baselines``: the centres, the lines'
     angles (degrees), the solves and whether they settled; None when L_w is singular."""
     sigma = math.radians(options.line_stddev_deg)
@@ -126,7 +149,7 @@ def _irls(num_frames: int, pairs: np.ndarray, directions: np.ndarray, offsets: n
     for iterations in range(1, options.max_iterations + 1):
         floor = max(float(np.median(baselines)) * 1e-2, 1e-9)
         weights = omega / (sigma ** 2 * np.maximum(baselines, floor) ** 2)
-        matrix, rhs = _system(num_frames, pairs, directions, offsets, weights)
+        matrix, rhs = _system(num_frames, pairs, directions, offsets, weights, priors)
         solved = _solve_anchored(matrix, rhs, free, held.reshape(-1))
         if solved is None:
             return None
@@ -146,7 +169,8 @@ def _irls(num_frames: int, pairs: np.ndarray, directions: np.ndarray, offsets: n
 
 def locate_frames(num_frames: int, pairs: np.ndarray, directions: np.ndarray,
                   offsets: np.ndarray, options: RigLocationOptions, *,
-                  start: np.ndarray | None = None) -> RigLocationResult:
+                  start: np.ndarray | None = None,
+                  priors: FramePriors | None = None) -> RigLocationResult:
     """Metric frame centres from the lines between frames (module docstring).
 
     Parameters
@@ -162,6 +186,9 @@ def locate_frames(num_frames: int, pairs: np.ndarray, directions: np.ndarray,
         Frame centres (num_frames, 3) in metres to take the first baselines from, and the
         anchor frame's centre; without, the first solve weighs every line alike and the anchor
         is at the origin.
+    priors : FramePriors, optional
+        Position priors of the frames (module docstring), in the lines' frame: they fix the
+        translation, so no frame is held.
 
     Returns
     -------
@@ -187,13 +214,17 @@ def locate_frames(num_frames: int, pairs: np.ndarray, directions: np.ndarray,
     if start is not None and np.all(np.isfinite(start[anchor])):
         held[anchor] = start[anchor]
     free = np.repeat(inside, 3)
-    free[3 * anchor:3 * anchor + 3] = False
+    if priors is None:
+        free[3 * anchor:3 * anchor + 3] = False
+    else:
+        keep = inside[priors.frames]
+        priors = FramePriors(priors.frames[keep], priors.targets[keep], priors.weights[keep])
     if start is not None and np.all(np.isfinite(start[inside])):
         _, baselines = _angles_deg(pairs_in, directions_in, offsets_in, start)
     else:
         baselines = np.ones(pairs_in.shape[0])
     solved = _irls(num_frames, pairs_in, directions_in, offsets_in, baselines, free, held,
-                   inside, options)
+                   inside, options, priors)
     if solved is None:
         message = ("the lines leave the frames' centres undetermined (no line between "
                    "different sensors fixes the scale, or the frame graph is not rigid)")

@@ -52,7 +52,13 @@ from .mapper_report import mapper_report
 from .options import MapperOptions
 from .prior_stage import prior_stage
 from .refinement_stage import refinement_stage
-from .rig_stages import rig_location_stage, rig_rigidity_stage, rig_rotation_stage, uses_rigs
+from .rig_stages import (
+    rig_location_stage,
+    rig_prior_stage,
+    rig_rigidity_stage,
+    rig_rotation_stage,
+    uses_rigs,
+)
 from .results import (
     LineStage,
     LocatedModel,
@@ -219,6 +225,8 @@ def _run_stages(calibration: FocalCalibration, image_path: Path, options: Mapper
     if priors.num_priors:
         with stage("priors"):
             locations = prior_stage(locations, lines, view_graph, priors, options)
+            if rigs:
+                locations = rig_prior_stage(locations, lines, rotations, options)
     refined = refinement_stage(database_path, image_path, view_graph, rotations, locations,
                                options, timer=stage, child=refiner)
     report = mapper_report(

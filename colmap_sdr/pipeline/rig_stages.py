@@ -16,6 +16,9 @@ A database whose frames hold several images (stereo pairs, camera rings; COLMAP'
   do not fix the scale (co-located sensors) or some sensor pose is unknown, the images are
   located one by one as without rigs, and the unknown sensor centres are then read from them
   (not metric: bundle adjustment refines the estimated calibration).
+- position priors (:func:`rig_prior_stage`): after the prior stage solved a model's centres
+  with its priors image by image (its frame rotation and outlier test), its frames are solved
+  with the lines, the offsets and the kept priors together, each prior on its image's frame.
 """
 
 from __future__ import annotations
@@ -31,7 +34,8 @@ from ..core.status import Status
 from ..core.view_graph import ViewGraph
 from ..locations import LocationResult
 from ..locations.line_fit import line_alignment
-from ..locations.rig_frames import locate_frames
+from ..locations.rig_frames import FramePriors, locate_frames
+from ..locations.with_priors import PositionPriors, prior_weights
 from ..motion.rig_rotations import (
     READING_AGREEMENT_DEG,
     estimate_sensor_rotations,
@@ -235,3 +239,59 @@ def rig_location_stage(view_graph: ViewGraph, lines: LineStage, rigidity: Rigidi
             for model in located if model.rig_calibration.metric
             for node, centre in zip(model.nodes, model.centres)}},
         left_out=left_out)
+
+
+def _with_frame_priors(model: LocatedModel, lines: LineStage, layout: RigLayout,
+                       rotations: np.ndarray, options: MapperOptions) -> LocatedModel:
+    """``model`` (centres solved with its priors image by image, in the priors' frame) with
+    its frames' centres solved again from the lines, the sensors' offsets and the kept priors
+    together (:func:`locate_frames` with :class:`FramePriors`: a prior belongs to its image's
+    frame); as it was when that solve fails."""
+    record, frame_rotation = model.priors, model.frame_rotation
+    nodes = model.nodes
+    local, directions = induced_lines(lines, nodes)
+    frames, renumbered = np.unique(layout.frames[nodes], return_inverse=True)
+    pairs = renumbered[local]
+    between = pairs[:, 0] != pairs[:, 1]
+    # Offsets and lines turned into the priors' frame.
+    offsets = layout.offsets(rotations)[nodes] @ frame_rotation.T
+    deltas = offsets[local[:, 0]] - offsets[local[:, 1]]
+    kept = record.kept
+    index = np.searchsorted(nodes, record.nodes[kept])
+    weights = prior_weights(PositionPriors(index, record.positions_m[kept],
+                                           record.covariances_m2[kept]), options.priors)
+    start = np.zeros((frames.size, 3))
+    np.add.at(start, renumbered, model.centres - offsets)
+    start /= np.bincount(renumbered, minlength=frames.size)[:, None]
+    solved = locate_frames(
+        frames.size, pairs[between], (directions @ frame_rotation.T)[between], deltas[between],
+        options.rigs, start=start,
+        priors=FramePriors(renumbered[index], record.positions_m[kept] - offsets[index],
+                           weights))
+    if solved.status is Status.NUMERICAL_ERROR or np.isnan(solved.centres).any():
+        return model
+    centres = solved.centres[renumbered] + offsets
+    residuals = np.full(record.nodes.size, np.nan)
+    residuals[np.flatnonzero(kept)] = np.linalg.norm(centres[index] - record.positions_m[kept],
+                                                     axis=1)
+    rejected = ~kept
+    residuals[rejected] = np.linalg.norm(
+        centres[np.searchsorted(nodes, record.nodes[rejected])] - record.positions_m[rejected],
+        axis=1)
+    logger.info("rigs: %d frames solved with %d position prior(s), median residual %.3g m",
+                frames.size, int(kept.sum()), float(np.nanmedian(residuals[kept])))
+    return dataclasses.replace(model, centres=centres,
+                               priors=dataclasses.replace(record, residuals_m=residuals))
+
+
+def rig_prior_stage(locations: LocationStage, lines: LineStage, rotations: RotationStage,
+                    options: MapperOptions) -> LocationStage:
+    """After :func:`~.prior_stage.prior_stage`: each rig model of known calibration whose
+    priors were used has its frames solved with them (:func:`_with_frame_priors`)."""
+    layout = rotations.rig
+    models = tuple(
+        _with_frame_priors(model, lines, layout, rotations.rotations, options)
+        if (model.rig_calibration is not None and model.rig_calibration.metric
+            and model.priors is not None and model.priors.used) else model
+        for model in locations.models)
+    return dataclasses.replace(locations, models=models)
