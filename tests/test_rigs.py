@@ -21,6 +21,7 @@ from colmap_sdr.core.so3 import project_to_so3, rotation_angles_deg
 from colmap_sdr.core.status import Status
 from colmap_sdr.evaluation.evaluate import evaluate_reconstruction
 from colmap_sdr.evaluation.poses import CameraPoses
+from colmap_sdr.locations.distributed import DistributedOptions
 from colmap_sdr.locations.rig_frames import RigLocationOptions, _system, locate_frames
 from colmap_sdr.motion.rig_rotations import (
     estimate_sensor_rotations,
@@ -458,3 +459,29 @@ def test_priors_belong_to_frames_in_the_location_solve(tmp_path):
                      for n in model.nodes])
     assert np.median(np.linalg.norm(model.centres - true, axis=1)) < 0.05
     assert np.nanmedian(model.priors.residuals_m) < 0.15
+
+
+def test_an_unknown_calibration_of_a_large_model_is_read_from_a_patch_of_frames(tmp_path,
+                                                                                caplog):
+    # Above max_patch_size the calibration is read from whole frames of one SDR, and every
+    # frame is then solved together: no distributed SDR splits a frame's images.
+    database = tmp_path / "database.db"
+    truth = _rig_database(database, 3, 12, known=False)
+    with caplog.at_level("INFO", logger="colmap_sdr.pipeline.stages"):
+        result = run_mapper(database, tmp_path, mapper_options(
+            extract_colors=False, distributed=DistributedOptions(max_patch_size=15)))
+    assert not [r for r in caplog.records if "distributed SDR" in r.getMessage()]
+    model = result.reconstructions[0]
+    assert model.num_reg_images() == 36
+    report = result.report.models[0]
+    assert report.location_method == "rig" and report.num_patches == 0
+    errors = evaluate_reconstruction(model, CameraPoses.from_reconstruction(truth))
+    output, expected = _sensor_centres(model), _sensor_centres(truth)
+    for rig in truth.rigs.values():
+        for sensor, pose in rig.non_ref_sensors.items():
+            found = model.rigs[rig.rig_id].sensor_from_rig(sensor)
+            assert rotation_angles_deg(found.rotation.matrix()[None],
+                                       pose.rotation.matrix()[None])[0] < 0.5
+            moved = np.linalg.norm(errors.similarity.scale * output[sensor.id]
+                                   - expected[sensor.id])
+            assert moved < 0.03 * np.linalg.norm(expected[sensor.id])

@@ -23,6 +23,7 @@ A database whose frames hold several images (stereo pairs, camera rings; COLMAP'
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import logging
 from typing import Any
@@ -53,6 +54,7 @@ from .stages import (
     rigidity_stage,
     rotation_stage,
     sdr_skip_reason,
+    select_rigid_models,
 )
 
 logger = logging.getLogger(__name__)
@@ -184,6 +186,35 @@ def estimate_sensor_centres(layout: RigLayout, nodes: np.ndarray, rotations: np.
     return dataclasses.replace(layout, sensor_centres=estimated)
 
 
+def calibration_patch(nodes: np.ndarray, lines: LineStage, layout: RigLayout,
+                      max_images: int, min_size: int) -> np.ndarray:
+    """Whole frames of the model ``nodes``, about ``max_images`` images, to read an unknown
+    calibration from: grown breadth first over the frames' lines from the frame with the
+    most, then the largest parallel rigid component of their images' lines."""
+    local, _ = induced_lines(lines, nodes)
+    frames = layout.frames[nodes]
+    pairs = frames[local]
+    pairs = pairs[pairs[:, 0] != pairs[:, 1]]
+    degree = np.bincount(pairs.ravel(), minlength=layout.num_frames)
+    neighbours: dict[int, set[int]] = {}
+    for f, g in pairs.tolist():
+        neighbours.setdefault(f, set()).add(g)
+        neighbours.setdefault(g, set()).add(f)
+    sizes = np.bincount(frames, minlength=layout.num_frames)
+    chosen, queue, count = set(), collections.deque([int(np.argmax(degree))]), 0
+    while queue and count < max_images:
+        frame = queue.popleft()
+        if frame in chosen:
+            continue
+        chosen.add(frame)
+        count += int(sizes[frame])
+        queue.extend(sorted(neighbours.get(frame, set()) - chosen))
+    patch = nodes[np.isin(frames, sorted(chosen))]
+    inside, _ = induced_lines(lines, patch)
+    components, _ = select_rigid_models(patch.size, inside, min_size=min_size, max_models=1)
+    return patch[components[0]] if components else patch
+
+
 def rig_location_stage(view_graph: ViewGraph, lines: LineStage, rigidity: RigidityStage,
                        rotations: RotationStage, options: MapperOptions, *,
                        client: Any | None = None) -> LocationStage:
@@ -205,8 +236,23 @@ def rig_location_stage(view_graph: ViewGraph, lines: LineStage, rigidity: Rigidi
             rest.append(index)
         else:
             located.append(conditioned(model, options))
+    # A model of unknown calibration larger than one SDR reads its calibration from a patch
+    # of whole frames; its frames are then solved all together (no image of a frame is
+    # located apart from the others).
+    whole = {}
+    patches = []
+    for k in rest:
+        nodes = rigidity.models[k]
+        patch = nodes
+        if (not layout.known[nodes].all() and options.locations.method == "sdr"
+                and nodes.size > options.distributed.max_patch_size
+                and not rigidity.why_not_by_lines(k)):
+            patch = calibration_patch(nodes, lines, layout, options.distributed.max_patch_size,
+                                      options.min_num_images)
+        whole.update(dict.fromkeys(patch.tolist(), nodes))
+        patches.append(patch)
     stage = location_stage(view_graph, lines, dataclasses.replace(
-        rigidity, models=tuple(rigidity.models[k] for k in rest),
+        rigidity, models=tuple(patches),
         unlocated_by_lines=tuple(rigidity.why_not_by_lines(k) for k in rest)), options,
         client=client)
     for model in stage.models:
@@ -216,7 +262,9 @@ def rig_location_stage(view_graph: ViewGraph, lines: LineStage, rigidity: Rigidi
                                             model.centres)
         framed = None
         if not layout.known[model.nodes].all() and not model.sdr_skipped:
-            framed = _frame_model(model.nodes, lines, estimated, rotations.rotations, options,
+            nodes = next((whole[int(node)] for node in model.nodes if int(node) in whole),
+                         model.nodes)
+            framed = _frame_model(nodes, lines, estimated, rotations.rotations, options,
                                   estimated=~layout.known)
         if framed is not None:
             located.append(conditioned(framed, options))
@@ -228,7 +276,8 @@ def rig_location_stage(view_graph: ViewGraph, lines: LineStage, rigidity: Rigidi
         located.append(dataclasses.replace(model, rig_calibration=RigCalibration.of_layout(
             estimated, model.nodes, metric=metric, estimated=~layout.known[model.nodes])))
     located.sort(key=lambda model: -model.nodes.size)
-    left_out = dict(stage.left_out)
+    placed = {int(node) for model in located for node in model.nodes}
+    left_out = {node: why for node, why in stage.left_out.items() if node not in placed}
     for model in located:
         left_out.update(dict.fromkeys(model.unlocated.tolist(),
                                       "its frame is outside the rig model's located frames"))
