@@ -215,6 +215,29 @@ def calibration_patch(nodes: np.ndarray, lines: LineStage, layout: RigLayout,
     return patch[components[0]] if components else patch
 
 
+def _calibration_patches(rigidity: RigidityStage, rest: list[int], lines: LineStage,
+                         layout: RigLayout, options: MapperOptions
+                         ) -> tuple[RigidityStage, dict[int, np.ndarray]]:
+    """The models ``rest`` of ``rigidity`` for the images' location solve, each of unknown
+    calibration and more than one SDR's images replaced by its :func:`calibration_patch`
+    (its frames are then solved all together: no image of a frame is located apart from the
+    others); and per node of those, the whole model it stands for."""
+    whole: dict[int, np.ndarray] = {}
+    patches = []
+    for k in rest:
+        nodes = patch = rigidity.models[k]
+        if (not layout.known[nodes].all() and options.locations.method == "sdr"
+                and nodes.size > options.distributed.max_patch_size
+                and not rigidity.why_not_by_lines(k)):
+            patch = calibration_patch(nodes, lines, layout, options.distributed.max_patch_size,
+                                      options.min_num_images)
+        whole.update(dict.fromkeys(patch.tolist(), nodes))
+        patches.append(patch)
+    return dataclasses.replace(
+        rigidity, models=tuple(patches),
+        unlocated_by_lines=tuple(rigidity.why_not_by_lines(k) for k in rest)), whole
+
+
 def rig_location_stage(view_graph: ViewGraph, lines: LineStage, rigidity: RigidityStage,
                        rotations: RotationStage, options: MapperOptions, *,
                        client: Any | None = None) -> LocationStage:
@@ -236,25 +259,8 @@ def rig_location_stage(view_graph: ViewGraph, lines: LineStage, rigidity: Rigidi
             rest.append(index)
         else:
             located.append(conditioned(model, options))
-    # A model of unknown calibration larger than one SDR reads its calibration from a patch
-    # of whole frames; its frames are then solved all together (no image of a frame is
-    # located apart from the others).
-    whole = {}
-    patches = []
-    for k in rest:
-        nodes = rigidity.models[k]
-        patch = nodes
-        if (not layout.known[nodes].all() and options.locations.method == "sdr"
-                and nodes.size > options.distributed.max_patch_size
-                and not rigidity.why_not_by_lines(k)):
-            patch = calibration_patch(nodes, lines, layout, options.distributed.max_patch_size,
-                                      options.min_num_images)
-        whole.update(dict.fromkeys(patch.tolist(), nodes))
-        patches.append(patch)
-    stage = location_stage(view_graph, lines, dataclasses.replace(
-        rigidity, models=tuple(patches),
-        unlocated_by_lines=tuple(rigidity.why_not_by_lines(k) for k in rest)), options,
-        client=client)
+    patched, whole = _calibration_patches(rigidity, rest, lines, layout, options)
+    stage = location_stage(view_graph, lines, patched, options, client=client)
     for model in stage.models:
         # The images located one by one give the unknown sensors' centres; the frames are
         # then solved with them, so that the start is one rig (in the images' scale).
@@ -276,13 +282,17 @@ def rig_location_stage(view_graph: ViewGraph, lines: LineStage, rigidity: Rigidi
         located.append(dataclasses.replace(model, rig_calibration=RigCalibration.of_layout(
             estimated, model.nodes, metric=metric, estimated=~layout.known[model.nodes])))
     located.sort(key=lambda model: -model.nodes.size)
-    placed = {int(node) for model in located for node in model.nodes}
+    kept = [m for m in located if m.nodes.size >= options.min_num_images]
+    placed = {int(node) for model in kept for node in model.nodes}
     left_out = {node: why for node, why in stage.left_out.items() if node not in placed}
     for model in located:
         left_out.update(dict.fromkeys(model.unlocated.tolist(),
                                       "its frame is outside the rig model's located frames"))
+        if model.nodes.size < options.min_num_images:
+            left_out.update(dict.fromkeys(model.nodes.tolist(), f"its rig model kept fewer "
+                                          f"than {options.min_num_images} cameras"))
     return LocationStage(
-        models=tuple(m for m in located if m.nodes.size >= options.min_num_images),
+        models=tuple(kept),
         sdr_locations={**stage.sdr_locations, **{
             view_graph.image_names[node]: centre.copy()
             for model in located if model.rig_calibration.metric
