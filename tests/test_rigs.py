@@ -195,7 +195,13 @@ def test_one_solve_is_the_optimum_of_the_lifted_relaxation_clarabel():
 # the mapper on pycolmap's synthetic rig databases
 
 
-def _rig_database(path, cameras_per_rig: int, num_frames: int, *, known: bool = True):
+def _rig_database(path, cameras_per_rig: int, num_frames: int, *, known: bool = True,
+                  offset_stddev: float = 0.3, point2d_stddev_px: float = 0.5,
+                  prior_stddev_m: float | None = None):
+    """pycolmap's synthetic database of one rig (300 points, focal priors, relative poses),
+    its keypoints noisy by ``point2d_stddev_px`` (0: exact), position priors of
+    ``prior_stddev_m`` noise when given, every non-reference sensor pose left unknown unless
+    ``known``; returns the truth."""
     pycolmap.set_random_seed(0)
     options = pycolmap.SyntheticDatasetOptions()
     options.num_rigs, options.num_cameras_per_rig = 1, cameras_per_rig
@@ -203,12 +209,16 @@ def _rig_database(path, cameras_per_rig: int, num_frames: int, *, known: bool = 
     options.num_points3D = 300
     options.camera_has_prior_focal_length = True
     options.two_view_geometry_has_relative_pose = True
-    options.sensor_from_rig_translation_stddev = 0.3
+    options.sensor_from_rig_translation_stddev = offset_stddev
+    options.prior_position = prior_stddev_m is not None
     with pycolmap.Database.open(path) as database:
         truth = pycolmap.synthesize_dataset(options, database)
-        noise = pycolmap.SyntheticNoiseOptions()
-        noise.point2D_stddev = 0.5
-        pycolmap.synthesize_noise(noise, truth, database)
+        if point2d_stddev_px or prior_stddev_m is not None:
+            noise = pycolmap.SyntheticNoiseOptions()
+            noise.point2D_stddev = point2d_stddev_px
+            if prior_stddev_m is not None:
+                noise.prior_position_stddev = prior_stddev_m
+            pycolmap.synthesize_noise(noise, truth, database)
         if not known:
             rig = database.read_all_rigs()[0]
             for sensor in list(rig.non_ref_sensors):
@@ -336,20 +346,7 @@ def test_a_rig_with_position_priors_is_metric_in_the_priors_frame(tmp_path):
     # The priors (5 cm noise) and the rig's offsets both fix the scale: the model stays in the
     # priors' frame, and the calibration moves only by the priors' alignment.
     database = tmp_path / "database.db"
-    pycolmap.set_random_seed(0)
-    options = pycolmap.SyntheticDatasetOptions()
-    options.num_rigs, options.num_cameras_per_rig, options.num_frames_per_rig = 1, 2, 15
-    options.num_points3D = 300
-    options.camera_has_prior_focal_length = True
-    options.two_view_geometry_has_relative_pose = True
-    options.sensor_from_rig_translation_stddev = 0.3
-    options.prior_position = True
-    with pycolmap.Database.open(database) as opened:
-        truth = pycolmap.synthesize_dataset(options, opened)
-        noise = pycolmap.SyntheticNoiseOptions()
-        noise.point2D_stddev = 0.5
-        noise.prior_position_stddev = 0.05
-        pycolmap.synthesize_noise(noise, truth, opened)
+    truth = _rig_database(database, 2, 15, prior_stddev_m=0.05)
     result = run_mapper(database, tmp_path, mapper_options(extract_colors=False))
     model = result.reconstructions[0]
     assert model.num_reg_images() == 30 and result.report.models[0].priors["used"]
@@ -367,15 +364,7 @@ def test_co_located_sensors_give_a_model_that_is_said_not_metric(tmp_path):
     # A ring of cameras sharing one centre (a 360 rig): the offsets fix no scale, so the frames
     # are located as images are without rigs; the sensors' known rotations are held.
     database = tmp_path / "database.db"
-    pycolmap.set_random_seed(0)
-    options = pycolmap.SyntheticDatasetOptions()
-    options.num_rigs, options.num_cameras_per_rig, options.num_frames_per_rig = 1, 3, 8
-    options.num_points3D = 300
-    options.camera_has_prior_focal_length = True
-    options.two_view_geometry_has_relative_pose = True
-    options.sensor_from_rig_translation_stddev = 0.0
-    with pycolmap.Database.open(database) as opened:
-        truth = pycolmap.synthesize_dataset(options, opened)
+    truth = _rig_database(database, 3, 8, offset_stddev=0.0, point2d_stddev_px=0.0)
     result = run_mapper(database, tmp_path, mapper_options(extract_colors=False))
     model = result.reconstructions[0]
     assert model.num_reg_images() == 24
@@ -421,20 +410,7 @@ def test_priors_belong_to_frames_in_the_location_solve(tmp_path):
                                                 rig_rigidity_stage, rig_rotation_stage)
 
     database = tmp_path / "database.db"
-    pycolmap.set_random_seed(0)
-    options = pycolmap.SyntheticDatasetOptions()
-    options.num_rigs, options.num_cameras_per_rig, options.num_frames_per_rig = 1, 3, 10
-    options.num_points3D = 300
-    options.camera_has_prior_focal_length = True
-    options.two_view_geometry_has_relative_pose = True
-    options.sensor_from_rig_translation_stddev = 0.3
-    options.prior_position = True
-    with pycolmap.Database.open(database) as opened:
-        truth = pycolmap.synthesize_dataset(options, opened)
-        noise = pycolmap.SyntheticNoiseOptions()
-        noise.point2D_stddev = 0.5
-        noise.prior_position_stddev = 0.05
-        pycolmap.synthesize_noise(noise, truth, opened)
+    truth = _rig_database(database, 3, 10, prior_stddev_m=0.05)
     mapper = MapperOptions()
     graph = view_graph_stage(database, mapper)
     rotations = rig_rotation_stage(graph, mapper)
