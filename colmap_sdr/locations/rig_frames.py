@@ -51,7 +51,8 @@ from ..core.graph import connected_components
 from ..core.linalg import solve_nonsingular
 from ..core.options import Options, check_bool, check_number, check_positive
 from ..core.status import Status
-from .with_priors import LINE_CAUCHY_SCALE, STOP_CHANGE, line_matrix_entries
+from .with_priors import (LINE_CAUCHY_SCALE, STOP_CHANGE, add_prior_entries,
+                          line_matrix_entries)
 
 logger = logging.getLogger(__name__)
 
@@ -103,12 +104,7 @@ def _system(num_frames: int, pairs: np.ndarray, directions: np.ndarray, offsets:
     rows, cols, vals, blocks = line_matrix_entries(pairs, directions, weights)
     rhs = np.zeros((num_frames, 3))
     if priors is not None:
-        offsets3 = np.arange(3)
-        r = (3 * priors.frames)[:, None, None] + offsets3[None, :, None]
-        c = (3 * priors.frames)[:, None, None] + offsets3[None, None, :]
-        rows.append(np.broadcast_to(r, priors.weights.shape).ravel())
-        cols.append(np.broadcast_to(c, priors.weights.shape).ravel())
-        vals.append(priors.weights.ravel())
+        add_prior_entries(rows, cols, vals, priors.frames, priors.weights)
         np.add.at(rhs, priors.frames, np.einsum("kab,kb->ka", priors.weights, priors.targets))
     dim = 3 * num_frames
     matrix = sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),

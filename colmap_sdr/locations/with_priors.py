@@ -181,17 +181,24 @@ def line_matrix_entries(edges: np.ndarray, directions: np.ndarray, line_weights:
     return rows, cols, vals, blocks
 
 
+def add_prior_entries(rows: list[np.ndarray], cols: list[np.ndarray], vals: list[np.ndarray],
+                      nodes: np.ndarray, weights: np.ndarray) -> None:
+    """Append to the COO lists of :func:`line_matrix_entries` the priors' blocks W_k (k, 3, 3)
+    on the diagonal blocks of ``nodes`` (k,) (a node may have several)."""
+    offsets = np.arange(3)
+    r = (3 * nodes)[:, None, None] + offsets[None, :, None]
+    c = (3 * nodes)[:, None, None] + offsets[None, None, :]
+    rows.append(np.broadcast_to(r, weights.shape).ravel())
+    cols.append(np.broadcast_to(c, weights.shape).ravel())
+    vals.append(weights.ravel())
+
+
 def _system(num_nodes: int, edges: np.ndarray, directions: np.ndarray, line_weights: np.ndarray,
             priors: PositionPriors, weights: np.ndarray) -> tuple[sp.csc_matrix, np.ndarray]:
     """A and b of A t = b (module docstring), t flattened node-major (3n,)."""
     rows, cols, vals, _ = line_matrix_entries(edges, directions, line_weights)
-    offsets = np.arange(3)
     k = priors.nodes
-    r = (3 * k)[:, None, None] + offsets[None, :, None]
-    c = (3 * k)[:, None, None] + offsets[None, None, :]
-    rows.append(np.broadcast_to(r, weights.shape).ravel())
-    cols.append(np.broadcast_to(c, weights.shape).ravel())
-    vals.append(weights.ravel())
+    add_prior_entries(rows, cols, vals, k, weights)
     dim = 3 * num_nodes
     matrix = sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
                            shape=(dim, dim))
