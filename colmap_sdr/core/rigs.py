@@ -63,10 +63,6 @@ class RigLayout:
         """Whether some frame holds more than one node."""
         return self.num_frames < self.frames.size
 
-    def nodes_of_frames(self, frames: np.ndarray) -> np.ndarray:
-        """The sorted nodes of the given frames."""
-        return np.flatnonzero(np.isin(self.frames, frames))
-
     def frame_rotations(self, rotations: np.ndarray) -> np.ndarray:
         """R_f = R_s^T R_i of each node's rotation (n, 3, 3): its frame's rotation as that node
         reads it."""

@@ -26,6 +26,7 @@ from __future__ import annotations
 import collections
 import dataclasses
 import logging
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -130,25 +131,49 @@ def rig_rigidity_stage(lines: LineStage, view_graph: ViewGraph, rotations: Rotat
     return dataclasses.replace(frame_stage, models=models)
 
 
+@dataclass(frozen=True)
+class _FrameLines:
+    """A model's lines as constraints on its frames' centres (locations/rig_frames.py)."""
+
+    num_frames: int  # the model's frames, numbered 0 .. num_frames - 1
+    frame_of: np.ndarray  # (k,) that number of each of the model's nodes
+    offsets: np.ndarray  # (k, 3) each node's offset R_f^T o_s
+    pairs: np.ndarray  # (m, 2) the frames of the lines between two frames
+    directions: np.ndarray  # (m, 3)
+    deltas: np.ndarray  # (m, 3) d_i - d_j
+    alignment: float  # of all the model's lines (locations.line_fit.line_alignment)
+
+
+def _frame_lines(nodes: np.ndarray, lines: LineStage, layout: RigLayout,
+                 rotations: np.ndarray, turn: np.ndarray | None = None) -> _FrameLines:
+    """The lines of the images ``nodes`` between their frames, with the nodes' offsets from
+    ``rotations``; offsets and lines turned by ``turn`` (the priors' frame) when given."""
+    local, directions = induced_lines(lines, nodes)
+    frames, frame_of = np.unique(layout.frames[nodes], return_inverse=True)
+    pairs = frame_of[local]
+    between = pairs[:, 0] != pairs[:, 1]
+    offsets = layout.offsets(rotations)[nodes]
+    alignment = line_alignment(directions)
+    if turn is not None:
+        offsets, directions = offsets @ turn.T, directions @ turn.T
+    deltas = offsets[local[:, 0]] - offsets[local[:, 1]]
+    return _FrameLines(frames.size, frame_of, offsets, pairs[between], directions[between],
+                       deltas[between], alignment)
+
+
 def _frame_model(nodes: np.ndarray, lines: LineStage, layout: RigLayout,
                  rotations: np.ndarray, options: MapperOptions, *,
                  estimated: np.ndarray | None = None) -> LocatedModel | None:
     """The model of ``nodes`` with its frames' centres from the rig relaxation; None when the
     offsets leave them undetermined. Metric unless some sensor's pose was ``estimated`` (per
     node; then in the scale of the centres it was read from)."""
-    local, directions = induced_lines(lines, nodes)
-    frames_of = layout.frames[nodes]
-    frames, renumbered = np.unique(frames_of, return_inverse=True)
-    pairs = renumbered[local]
-    between = pairs[:, 0] != pairs[:, 1]
-    offsets = layout.offsets(rotations)[nodes]
-    deltas = offsets[local[:, 0]] - offsets[local[:, 1]]
-    solved = locate_frames(frames.size, pairs[between], directions[between], deltas[between],
+    framed = _frame_lines(nodes, lines, layout, rotations)
+    solved = locate_frames(framed.num_frames, framed.pairs, framed.directions, framed.deltas,
                            options.rigs)
     if solved.status is Status.NUMERICAL_ERROR:
         return None
-    located = np.all(np.isfinite(solved.centres[renumbered]), axis=1)
-    centres = solved.centres[renumbered] + offsets
+    located = np.all(np.isfinite(solved.centres[framed.frame_of]), axis=1)
+    centres = solved.centres[framed.frame_of] + framed.offsets
     residuals = solved.residuals_deg[np.isfinite(solved.residuals_deg)]
     result = LocationResult(
         locations=centres, status=solved.status, method="rig", solver="rig_frames",
@@ -156,7 +181,7 @@ def _frame_model(nodes: np.ndarray, lines: LineStage, layout: RigLayout,
         eigenvalues=np.zeros(0), spectral_gap=float("nan"), message=solved.message)
     return LocatedModel(
         nodes=nodes[located], centres=centres[located], unlocated=nodes[~located],
-        result=result, line_alignment=line_alignment(directions),
+        result=result, line_alignment=framed.alignment,
         line_residual_p90_deg=float(np.percentile(residuals, 90)) if residuals.size
         else float("nan"),
         rig_calibration=RigCalibration.of_layout(
@@ -170,19 +195,20 @@ def estimate_sensor_centres(layout: RigLayout, nodes: np.ndarray, rotations: np.
     (centres (k, 3)): per sensor, the median over its frames of R_f (c_i - c_f), c_f from the
     frame's nodes of known sensors (c_k - R_f^T o_k); in the located centres' scale."""
     estimated = layout.sensor_centres.copy()
-    offsets = layout.offsets(rotations)[nodes]
-    frame_rotations = layout.frame_rotations(rotations)[nodes]
+    frames, frame_of = np.unique(layout.frames[nodes], return_inverse=True)
     known = layout.known[nodes]
+    # Each frame's centre, from its nodes of known sensors (NaN for a frame without one).
+    sums = np.zeros((frames.size, 3))
+    np.add.at(sums, frame_of[known], (centres - layout.offsets(rotations)[nodes])[known])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        frame_centres = sums / np.bincount(frame_of[known], minlength=frames.size)[:, None]
+    readings = np.einsum("kab,kb->ka", layout.frame_rotations(rotations)[nodes],
+                         centres - frame_centres[frame_of])
     for sensor in np.unique(layout.sensor_ids[nodes][~known]):
-        readings = []
-        for k in np.flatnonzero((layout.sensor_ids[nodes] == sensor) & ~known):
-            same = known & (layout.frames[nodes] == layout.frames[nodes[k]])
-            if not same.any():
-                continue
-            frame_centre = np.mean(centres[same] - offsets[same], axis=0)
-            readings.append(frame_rotations[k] @ (centres[k] - frame_centre))
-        if readings:
-            estimated[layout.sensor_ids == sensor] = np.median(readings, axis=0)
+        mine = (layout.sensor_ids[nodes] == sensor) & ~known
+        mine &= np.all(np.isfinite(readings), axis=1)
+        if mine.any():
+            estimated[layout.sensor_ids == sensor] = np.median(readings[mine], axis=0)
     return dataclasses.replace(layout, sensor_centres=estimated)
 
 
@@ -306,39 +332,28 @@ def _with_frame_priors(model: LocatedModel, lines: LineStage, layout: RigLayout,
     its frames' centres solved again from the lines, the sensors' offsets and the kept priors
     together (:func:`locate_frames` with :class:`FramePriors`: a prior belongs to its image's
     frame); as it was when that solve fails."""
-    record, frame_rotation = model.priors, model.frame_rotation
-    nodes = model.nodes
-    local, directions = induced_lines(lines, nodes)
-    frames, renumbered = np.unique(layout.frames[nodes], return_inverse=True)
-    pairs = renumbered[local]
-    between = pairs[:, 0] != pairs[:, 1]
+    record, nodes = model.priors, model.nodes
     # Offsets and lines turned into the priors' frame.
-    offsets = layout.offsets(rotations)[nodes] @ frame_rotation.T
-    deltas = offsets[local[:, 0]] - offsets[local[:, 1]]
+    framed = _frame_lines(nodes, lines, layout, rotations, turn=model.frame_rotation)
     kept = record.kept
     index = np.searchsorted(nodes, record.nodes[kept])
     weights = prior_weights(PositionPriors(index, record.positions_m[kept],
                                            record.covariances_m2[kept]), options.priors)
-    start = np.zeros((frames.size, 3))
-    np.add.at(start, renumbered, model.centres - offsets)
-    start /= np.bincount(renumbered, minlength=frames.size)[:, None]
+    start = np.zeros((framed.num_frames, 3))
+    np.add.at(start, framed.frame_of, model.centres - framed.offsets)
+    start /= np.bincount(framed.frame_of, minlength=framed.num_frames)[:, None]
     solved = locate_frames(
-        frames.size, pairs[between], (directions @ frame_rotation.T)[between], deltas[between],
-        options.rigs, start=start,
-        priors=FramePriors(renumbered[index], record.positions_m[kept] - offsets[index],
-                           weights))
+        framed.num_frames, framed.pairs, framed.directions, framed.deltas, options.rigs,
+        start=start, priors=FramePriors(framed.frame_of[index],
+                                        record.positions_m[kept] - framed.offsets[index],
+                                        weights))
     if solved.status is Status.NUMERICAL_ERROR or np.isnan(solved.centres).any():
         return model
-    centres = solved.centres[renumbered] + offsets
-    residuals = np.full(record.nodes.size, np.nan)
-    residuals[np.flatnonzero(kept)] = np.linalg.norm(centres[index] - record.positions_m[kept],
-                                                     axis=1)
-    rejected = ~kept
-    residuals[rejected] = np.linalg.norm(
-        centres[np.searchsorted(nodes, record.nodes[rejected])] - record.positions_m[rejected],
-        axis=1)
+    centres = solved.centres[framed.frame_of] + framed.offsets
+    residuals = np.linalg.norm(centres[np.searchsorted(nodes, record.nodes)]
+                               - record.positions_m, axis=1)
     logger.info("rigs: %d frames solved with %d position prior(s), median residual %.3g m",
-                frames.size, int(kept.sum()), float(np.nanmedian(residuals[kept])))
+                framed.num_frames, int(kept.sum()), float(np.median(residuals[kept])))
     return dataclasses.replace(model, centres=centres,
                                priors=dataclasses.replace(record, residuals_m=residuals))
 
