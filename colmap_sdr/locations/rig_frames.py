@@ -25,17 +25,20 @@ frames' sums of +-w_ij Q_ij delta_ij and e = sum_ij w_ij |Q_ij delta_ij|^2, and 
 with X_aa the 3 x 3 diagonal block of one frame a, held at the origin (the translation the
 lines leave free; PSD makes its rows and columns zero too). Position priors p_k on images k
 (of frame f(k), offset d_k; :class:`FramePriors`) add sum_k (c_f(k) + d_k - p_k)^T W_k (...)
-to the cost, as in :mod:`.with_priors`: W_k on C's diagonal blocks, W_k (p_k - d_k) in b;
-they fix the translation, and no frame is held. The offsets fix the scale that (2.6) fixes by Tr(L_ij G) >= 1: shrinking the frames' centres
+to the cost, as in :mod:`.with_priors`: W_k on C's diagonal blocks, W_k (p_k - d_k) in b; they
+fix the translation, and no frame is held.
+
+The offsets fix the scale that (2.6) fixes by Tr(L_ij G) >= 1: shrinking the frames' centres
 together leaves the residuals Q_ij delta_ij, which the lines between different sensors of two
 frames measure; so that constraint goes, and the output is metric. C is PSD, and as for the
 priors the relaxation is tight (X minus the lift of its last column is PSD with zero last row,
 and zero anchor rows; on that subspace C is definite once the centres are determined): its
 minimiser has rank one and is the solution of the sparse system L_w c = -b with c_a = 0, which
 is solved instead of the SDP (``tests/test_rigs.py`` checks the two against Clarabel). The
-solution is then moved so that frame a sits at its start. It is determined when the frame graph of the lines is parallel rigid and some line
-joins different sensors at an angle to their frames' baseline (a rig of one sensor, or pairs
-of the reference sensor only, leaves the scale free: the system is then singular).
+solution is then moved so that frame a sits at its start. It is determined when the frame
+graph of the lines is parallel rigid and some line joins different sensors at an angle to
+their frames' baseline (a rig of one sensor, or pairs of the reference sensor only, leaves the
+scale free: the system is then singular).
 """
 
 from __future__ import annotations
