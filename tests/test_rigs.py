@@ -235,6 +235,21 @@ def _sensor_centres(reconstruction) -> dict[int, np.ndarray]:
     return out
 
 
+def _assert_calibration_recovered(model, truth) -> None:
+    """Every sensor's pose in the rig within 0.5 deg of the truth's, its centre within 3 % of
+    its baseline after the similarity's scale (an estimated calibration is not metric)."""
+    errors = evaluate_reconstruction(model, CameraPoses.from_reconstruction(truth))
+    output, expected = _sensor_centres(model), _sensor_centres(truth)
+    for rig in truth.rigs.values():
+        for sensor, pose in rig.non_ref_sensors.items():
+            found = model.rigs[rig.rig_id].sensor_from_rig(sensor)
+            assert rotation_angles_deg(found.rotation.matrix()[None],
+                                       pose.rotation.matrix()[None])[0] < 0.5
+            moved = np.linalg.norm(errors.similarity.scale * output[sensor.id]
+                                   - expected[sensor.id])
+            assert moved < 0.03 * np.linalg.norm(expected[sensor.id])
+
+
 @pytest.mark.parametrize("cameras_per_rig", [2, 3])
 def test_a_rig_database_gives_a_metric_model_with_its_calibration_held(tmp_path,
                                                                         cameras_per_rig):
@@ -262,16 +277,7 @@ def test_unknown_sensor_poses_are_estimated_and_refined(tmp_path):
     result = run_mapper(database, tmp_path, mapper_options(extract_colors=False))
     model = result.reconstructions[0]
     assert model.num_reg_images() == 30
-    errors = evaluate_reconstruction(model, CameraPoses.from_reconstruction(truth))
-    output, expected = _sensor_centres(model), _sensor_centres(truth)
-    for rig in truth.rigs.values():
-        for sensor, pose in rig.non_ref_sensors.items():
-            found = model.rigs[rig.rig_id].sensor_from_rig(sensor)
-            assert rotation_angles_deg(found.rotation.matrix()[None],
-                                       pose.rotation.matrix()[None])[0] < 0.5
-            moved = np.linalg.norm(errors.similarity.scale * output[sensor.id]
-                                   - expected[sensor.id])
-            assert moved < 0.03 * np.linalg.norm(expected[sensor.id])
+    _assert_calibration_recovered(model, truth)
     rigs = result.report.models[0].rigs
     assert rigs["calibration"] == "estimated, refined" and not rigs["metric"]
     assert [w for w in result.report.warnings if "not metric" in w]
@@ -451,13 +457,4 @@ def test_an_unknown_calibration_of_a_large_model_is_read_from_a_patch_of_frames(
     assert model.num_reg_images() == 36
     report = result.report.models[0]
     assert report.location_method == "rig" and report.num_patches == 0
-    errors = evaluate_reconstruction(model, CameraPoses.from_reconstruction(truth))
-    output, expected = _sensor_centres(model), _sensor_centres(truth)
-    for rig in truth.rigs.values():
-        for sensor, pose in rig.non_ref_sensors.items():
-            found = model.rigs[rig.rig_id].sensor_from_rig(sensor)
-            assert rotation_angles_deg(found.rotation.matrix()[None],
-                                       pose.rotation.matrix()[None])[0] < 0.5
-            moved = np.linalg.norm(errors.similarity.scale * output[sensor.id]
-                                   - expected[sensor.id])
-            assert moved < 0.03 * np.linalg.norm(expected[sensor.id])
+    _assert_calibration_recovered(model, truth)
